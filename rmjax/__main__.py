@@ -1,0 +1,3 @@
+from rmjax.cli import main
+
+main()

@@ -1,0 +1,357 @@
+"""DDPG (Lillicrap et al. 2016) in pure JAX, following OpenAI Baselines' ``ddpg_learner``.
+
+Everything is a pure function of a :class:`DDPGState` pytree, so it can be jitted, scanned
+and vmapped over seeds and over the array-valued hyperparameters of :class:`DDPGConfig`.
+
+What follows Baselines (the code the RM paper ran, ``baselines.ddpg``):
+- actor ``tanh(MLP(s))``, critic ``MLP(concat(s, a))`` (action at the input, as the current
+  Baselines ``Critic``), orthogonal hidden init, ``U(-3e-3, 3e-3)`` output kernels;
+- target ``y = r * reward_scale + gamma * (1 - terminal) * Q'(s', mu'(s'))``, optionally
+  clipped to ``[return_min, return_max]`` (Baselines' ``return_range``; off by default);
+- critic loss ``mean((Q(s,a) - y)^2) + critic_l2 * sum_w ||w||^2 / 2`` over the critic's
+  hidden-layer kernels (Baselines: variables named ``.../w`` outside ``output``; biases, layer
+  norm and the output layer are not penalised);
+- actor loss ``-mean(Q(s, mu(s)))``; both gradients are taken at the parameters *before*
+  the step (Baselines computes them in one ``sess.run``), then Adam steps on both, then the
+  soft target update ``target <- (1 - tau) * target + tau * online`` (``update_target_net``
+  after every ``train()``);
+- Adam ``b1=0.9, b2=0.999, eps=1e-8`` (optax's, which adds eps to the bias-corrected
+  ``sqrt(v)``; Baselines' MpiAdam adds it before the correction: a negligible difference);
+- observation normalisation: running mean/std (count initialised at 1e-2, std floored at
+  0.1 as ``mpi_running_mean_std``), normalised inputs clipped to ``[-5, 5]``, applied to the
+  network input (environment observation ++ one-hot RM state) of actor, critic and targets;
+- exploration: ``"normal"`` Gaussian action noise of stddev ``noise_stddev``, or
+  ``"adaptive-param"`` (Plappert et al. 2018): a perturbed actor copy (Gaussian noise of
+  stddev ``param_noise_stddev`` added to every actor parameter except layer norms); the
+  stddev is adapted by measuring ``sqrt(mean((mu(s) - mu~(s))^2))`` on a batch of observations
+  and dividing by ``param_noise_adoption`` (1.01) when it exceeds
+  ``param_noise_desired_stddev``, multiplying otherwise; actions are clipped to ``[-1, 1]``.
+
+Choices, documented:
+- Default exploration is ``noise_type="normal"``, stddev 0.2 (Baselines' ``normal_0.2``)
+  because it has no schedule for the loop to get right; the RM code's default is
+  ``adaptive-param_0.2`` (``DDPGConfig.from_noise_string("adaptive-param_0.2")``).
+- ``layer_norm=False`` by default: Baselines' ``mlp`` network default, which the RM code's
+  DDPG ran (the seed names 2 x 256 ReLU and no layer norm). The 2017 Baselines DDPG used
+  layer norm by default; set ``layer_norm=True`` to get it (recommended with param noise).
+- ``normalize_obs=True`` by default, as the RM code's ``learn(normalize_observations=True)``.
+- Return normalisation / PopArt are not implemented (off in the RM code).
+
+Schedule the training loop owns (Baselines): per cycle of 100 environment steps, 50
+``update`` calls; with ``adaptive-param``, ``adapt_param_noise`` every 50 updates (once a
+cycle, once the buffer holds a batch) on a sampled batch of network inputs, and
+``perturb_actor`` when an episode ends (Baselines with one env) or at the start of each cycle
+(Baselines with several envs, which share one perturbed actor). ``update_obs_normaliser`` is
+called with what is stored: Baselines updates the statistics in ``store_transition``, i.e.
+with every stored row's observation (all U counterfactual inputs under CRM).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from rmjax.agents.experience import Batch, network_input
+from rmjax.agents.networks import Actor, Critic, path_names
+
+NOISE_TYPES = ("normal", "adaptive-param", "none")
+
+
+@struct.dataclass
+class DDPGConfig:
+    """DDPG hyperparameters. Static (shape- or code-changing) fields are hashable metadata;
+    the rest are array leaves that a sweep may vmap over."""
+
+    # -- static -------------------------------------------------------------------------------
+    hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(256, 256))
+    activation: str = struct.field(pytree_node=False, default="relu")
+    layer_norm: bool = struct.field(pytree_node=False, default=False)
+    batch_size: int = struct.field(pytree_node=False, default=64)  # for the loop / replay
+    noise_type: str = struct.field(pytree_node=False, default="normal")
+    normalize_obs: bool = struct.field(pytree_node=False, default=True)
+    clip_returns: bool = struct.field(pytree_node=False, default=False)
+    # -- array leaves -------------------------------------------------------------------------
+    actor_lr: Any = 1e-4
+    critic_lr: Any = 1e-3
+    tau: Any = 0.01
+    gamma: Any = 0.99
+    critic_l2: Any = 1e-2
+    reward_scale: Any = 1.0
+    noise_stddev: Any = 0.2  # Gaussian action noise stddev, and the initial param-noise stddev
+    param_noise_desired_stddev: Any = 0.2
+    param_noise_adoption: Any = 1.01
+    obs_clip: Any = 5.0
+    return_min: Any = -math.inf
+    return_max: Any = math.inf
+
+    def __post_init__(self):
+        if self.noise_type not in NOISE_TYPES:
+            raise ValueError(f"noise_type must be one of {NOISE_TYPES}, got {self.noise_type!r}")
+
+    @classmethod
+    def from_noise_string(cls, noise: str, **kwargs) -> "DDPGConfig":
+        """Baselines' ``--noise_type``: ``"normal_0.2"``, ``"adaptive-param_0.2"`` or ``"none"``.
+
+        As Baselines, ``adaptive-param_x`` sets both the initial and the desired stddev to x.
+        """
+        noise = noise.strip()
+        if noise == "none":
+            return cls(noise_type="none", **kwargs)
+        kind, _, value = noise.rpartition("_")
+        if kind not in ("normal", "adaptive-param") or not value:
+            raise ValueError(f"unknown noise type {noise!r} (normal_X, adaptive-param_X, none)")
+        extra = {"noise_stddev": float(value)}
+        if kind == "adaptive-param":
+            extra["param_noise_desired_stddev"] = float(value)
+        extra.update(kwargs)
+        return cls(noise_type=kind, **extra)
+
+
+class RunningMeanStd(NamedTuple):
+    """Running mean/variance of the network input (parallel-combination form of Baselines'
+    sum/sumsq/count statistics, which start at count = sumsq = 1e-2)."""
+
+    mean: jax.Array
+    var: jax.Array
+    count: jax.Array
+
+
+@struct.dataclass
+class DDPGState:
+    actor_params: Any
+    critic_params: Any
+    target_actor_params: Any
+    target_critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    perturbed_actor_params: Any  # used by act(explore=True) with adaptive-param noise
+    param_noise_stddev: jax.Array
+    obs_rms: RunningMeanStd
+    step: jax.Array  # number of update() calls
+    config: DDPGConfig
+    obs_size: int = struct.field(pytree_node=False, default=0)
+    action_size: int = struct.field(pytree_node=False, default=0)
+
+
+# -- networks ---------------------------------------------------------------------------------
+def _actor(config: DDPGConfig, action_size: int) -> Actor:
+    return Actor(tuple(config.hidden), action_size, config.activation, config.layer_norm)
+
+
+def _critic(config: DDPGConfig) -> Critic:
+    return Critic(tuple(config.hidden), config.activation, config.layer_norm)
+
+
+def _adam() -> optax.GradientTransformation:
+    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
+
+
+def _as_leaves(config: DDPGConfig) -> DDPGConfig:
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), config)
+
+
+def init(key: jax.Array, config: DDPGConfig, obs_size: int, action_size: int) -> DDPGState:
+    """Fresh learner; ``obs_size`` is the network input size (env obs + U)."""
+    config = _as_leaves(config)
+    k_actor, k_critic, k_perturb = jax.random.split(key, 3)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    act = jnp.zeros((1, action_size), jnp.float32)
+    actor_params = _actor(config, action_size).init(k_actor, obs)
+    critic_params = _critic(config).init(k_critic, obs, act)
+    adam = _adam()
+    state = DDPGState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=actor_params,
+        target_critic_params=critic_params,
+        actor_opt_state=adam.init(actor_params),
+        critic_opt_state=adam.init(critic_params),
+        perturbed_actor_params=actor_params,
+        param_noise_stddev=jnp.asarray(config.noise_stddev, jnp.float32),
+        obs_rms=RunningMeanStd(mean=jnp.zeros((obs_size,), jnp.float32),
+                               var=jnp.ones((obs_size,), jnp.float32),
+                               count=jnp.asarray(1e-2, jnp.float32)),
+        step=jnp.asarray(0, jnp.int32),
+        config=config,
+        obs_size=obs_size,
+        action_size=action_size,
+    )
+    if config.noise_type == "adaptive-param":
+        state = perturb_actor(state, k_perturb)
+    return state
+
+
+# -- observation normalisation ------------------------------------------------------------------
+def normalize_obs(state: DDPGState, obs: jax.Array) -> jax.Array:
+    cfg = state.config
+    if not cfg.normalize_obs:
+        return obs
+    rms = state.obs_rms
+    std = jnp.sqrt(jnp.maximum(rms.var, 1e-2))
+    return jnp.clip((obs - rms.mean) / std, -cfg.obs_clip, cfg.obs_clip)
+
+
+def update_obs_normaliser(state: DDPGState, obs: jax.Array) -> DDPGState:
+    """Fold a batch of network inputs ``[..., obs_size]`` into the running statistics."""
+    if not state.config.normalize_obs:
+        return state
+    x = jnp.reshape(obs, (-1, state.obs_size)).astype(jnp.float32)
+    n = jnp.asarray(x.shape[0], jnp.float32)
+    b_mean = jnp.mean(x, axis=0)
+    b_var = jnp.var(x, axis=0)
+    rms = state.obs_rms
+    total = rms.count + n
+    delta = b_mean - rms.mean
+    mean = rms.mean + delta * n / total
+    m2 = rms.var * rms.count + b_var * n + jnp.square(delta) * rms.count * n / total
+    return state.replace(obs_rms=RunningMeanStd(mean=mean, var=m2 / total, count=total))
+
+
+# -- acting -----------------------------------------------------------------------------------
+def policy(state: DDPGState, obs: jax.Array, params=None) -> jax.Array:
+    """``mu(s)`` for network inputs ``obs`` (normalised inside), no noise."""
+    params = state.actor_params if params is None else params
+    return _actor(state.config, state.action_size).apply(params, normalize_obs(state, obs))
+
+
+def q_value(state: DDPGState, obs: jax.Array, action: jax.Array, params=None) -> jax.Array:
+    params = state.critic_params if params is None else params
+    return _critic(state.config).apply(params, normalize_obs(state, obs), action)
+
+
+def act(state: DDPGState, obs: jax.Array, key: jax.Array, explore: bool | jax.Array) -> jax.Array:
+    """Action in ``[-1, 1]^A`` for network inputs ``obs`` (``[..., obs_size]``).
+
+    ``explore`` may be a Python bool (static) or a traced bool. Exploration uses the
+    configured noise: Gaussian action noise, or the perturbed actor (adaptive-param).
+    """
+    cfg = state.config
+    greedy = policy(state, obs)
+    if cfg.noise_type == "none" or explore is False:
+        return greedy
+    if cfg.noise_type == "normal":
+        noisy = greedy + cfg.noise_stddev * jax.random.normal(key, greedy.shape, greedy.dtype)
+    else:  # adaptive-param
+        noisy = policy(state, obs, state.perturbed_actor_params)
+    noisy = jnp.clip(noisy, -1.0, 1.0)
+    if explore is True:
+        return noisy
+    return jnp.where(explore, noisy, greedy)
+
+
+# -- parameter noise --------------------------------------------------------------------------
+def _perturb(params, stddev: jax.Array, key: jax.Array):
+    """``params + N(0, stddev)`` on every leaf except layer norms (Baselines' perturbable vars)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
+    keys = jax.random.split(key, len(leaves))
+    out = []
+    for (path, leaf), k in zip(leaves, keys):
+        if any(name.startswith("layer_norm") for name in path_names(path)):
+            out.append(leaf)
+        else:
+            out.append(leaf + stddev * jax.random.normal(k, leaf.shape, leaf.dtype))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def perturb_actor(state: DDPGState, key: jax.Array) -> DDPGState:
+    """Resample the exploration actor from the current actor (Baselines' ``agent.reset()``)."""
+    return state.replace(
+        perturbed_actor_params=_perturb(state.actor_params, state.param_noise_stddev, key))
+
+
+def adapt_param_noise(state: DDPGState, obs_batch: jax.Array,
+                      key: jax.Array) -> tuple[DDPGState, jax.Array]:
+    """One Baselines ``adapt_param_noise``: perturb a copy with the current stddev, measure the
+    action-space distance on ``obs_batch`` (network inputs), scale the stddev by 1/1.01 when
+    the distance is above the desired stddev and by 1.01 otherwise. Returns the distance too.
+    """
+    cfg = state.config
+    adaptive = _perturb(state.actor_params, state.param_noise_stddev, key)
+    a = policy(state, obs_batch)
+    a_tilde = policy(state, obs_batch, adaptive)
+    distance = jnp.sqrt(jnp.mean(jnp.square(a - a_tilde)))
+    stddev = jnp.where(distance > cfg.param_noise_desired_stddev,
+                       state.param_noise_stddev / cfg.param_noise_adoption,
+                       state.param_noise_stddev * cfg.param_noise_adoption)
+    return state.replace(param_noise_stddev=stddev.astype(jnp.float32)), distance
+
+
+# -- learning ---------------------------------------------------------------------------------
+def critic_l2_penalty(critic_params, coefficient) -> jax.Array:
+    """``coefficient * sum ||w||^2 / 2`` over the hidden-layer kernels (tf l2_regularizer)."""
+    total = jnp.float32(0)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(critic_params)[0]:
+        names = path_names(path)
+        if names[-1] == "kernel" and any(n.startswith("hidden_") for n in names):
+            total = total + jnp.sum(jnp.square(leaf))
+    return coefficient * 0.5 * total
+
+
+def soft_update(target, online, tau):
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def td_target(state: DDPGState, reward, next_obs, terminal) -> jax.Array:
+    """``y = r * reward_scale + gamma * (1 - terminal) * Q'(s', mu'(s'))`` (optionally clipped)."""
+    cfg = state.config
+    next_action = policy(state, next_obs, state.target_actor_params)
+    q_next = q_value(state, next_obs, next_action, state.target_critic_params)
+    y = reward * cfg.reward_scale + cfg.gamma * (1.0 - terminal.astype(jnp.float32)) * q_next
+    if cfg.clip_returns:
+        y = jnp.clip(y, cfg.return_min, cfg.return_max)
+    return jax.lax.stop_gradient(y)
+
+
+def update(state: DDPGState, batch: Batch, key: jax.Array,
+           num_rm_states: int) -> tuple[DDPGState, dict[str, jax.Array]]:
+    """One Baselines ``train()`` + ``update_target_net()`` on ``batch`` (rows of any leading
+    size). ``num_rm_states`` (static) builds the one-hot part of the network input."""
+    del key  # deterministic; kept for the common learner signature
+    cfg = state.config
+    obs = network_input(batch.rm_state, batch.obs_env.astype(jnp.float32), num_rm_states)
+    next_obs = network_input(batch.next_rm_state, batch.next_obs_env.astype(jnp.float32),
+                             num_rm_states)
+    action = batch.action.astype(jnp.float32)
+    y = td_target(state, batch.reward.astype(jnp.float32), next_obs, batch.terminal)
+
+    def critic_loss_fn(critic_params):
+        q = q_value(state, obs, action, critic_params)
+        td = jnp.mean(jnp.square(q - y))
+        return td + critic_l2_penalty(critic_params, cfg.critic_l2), (td, q)
+
+    def actor_loss_fn(actor_params):
+        return -jnp.mean(q_value(state, obs, policy(state, obs, actor_params)))
+
+    (critic_loss, (td_loss, q)), critic_grads = jax.value_and_grad(
+        critic_loss_fn, has_aux=True)(state.critic_params)
+    actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
+
+    adam = _adam()
+    c_upd, critic_opt_state = adam.update(critic_grads, state.critic_opt_state)
+    a_upd, actor_opt_state = adam.update(actor_grads, state.actor_opt_state)
+    critic_params = jax.tree.map(lambda p, u: p - cfg.critic_lr * u, state.critic_params, c_upd)
+    actor_params = jax.tree.map(lambda p, u: p - cfg.actor_lr * u, state.actor_params, a_upd)
+
+    new_state = state.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=soft_update(state.target_actor_params, actor_params, cfg.tau),
+        target_critic_params=soft_update(state.target_critic_params, critic_params, cfg.tau),
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        step=state.step + 1,
+    )
+    metrics = {
+        "critic_loss": critic_loss,
+        "td_loss": td_loss,
+        "actor_loss": actor_loss,
+        "q_mean": jnp.mean(q),
+        "target_mean": jnp.mean(y),
+        "param_noise_stddev": state.param_noise_stddev,
+    }
+    return new_state, metrics

@@ -1,0 +1,238 @@
+"""Replay buffers for CPB and CRM: a ring buffer pytree sampled uniformly inside jit.
+
+Two storage modes give the same sampling distribution:
+
+- ``rows``: the rows a learner trains on are stored as :class:`~rmjax.agents.experience.Batch`
+  rows. Under CRM each environment step stores its U counterfactual rows (what the original
+  code does: ``info["crm-experience"]``); under CPB the real row only.
+- ``ground``: each ground transition is stored once (``obs_env``, ``action``,
+  ``next_obs_env``, ``label``, ``features``, ``env_terminated`` and the visited ``rm_state``).
+  At sample time CRM draws an RM state per sample uniformly in ``0..U-1`` and rebuilds the row
+  with :func:`~rmjax.agents.experience.expand_ground` (one gather); CPB uses the stored visited
+  state, which rebuilds the real row exactly (the product wrapper's reward *is*
+  ``rm.step(rm_state, label, features).reward``). 1/U of the memory of ``rows``.
+
+Why the distributions agree: in ``rows`` mode every add writes U rows per step into a ring of
+``U * capacity_steps`` slots, so the ring always holds whole steps and a uniform slot is a
+uniform step times a uniform RM state, which is what ``ground`` draws.
+
+Sizes. The original code multiplies the replay capacity and the batch size by U under CRM
+(``limit = U * 1e6``, ``batch_size = U * 64``), so a CRM batch holds as many distinct real
+transitions as a CPB batch. :class:`ReplayConfig` gives both sizes *per real transition*;
+with ``scale_with_rm_states=True`` (the default, for reproductions) CRM keeps
+``capacity`` environment steps and samples ``U * batch_size`` rows; with ``False`` the
+sizes are counted in rows (CRM keeps ``capacity // U`` steps and samples ``batch_size``
+rows). :func:`effective_sizes` computes them; report which one a result used.
+
+RS shaping is not applied here unless asked: ``sample(..., shaping_gamma=g)`` returns
+``experience.shape_rewards(batch, rm.potential, g)`` (the potential is fixed, so shaping at
+sample time equals shaping at insertion).
+
+Sampling an empty buffer returns garbage rows; start updating once ``buffer.size > 0`` (the
+loop's warm-up).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rmjax.agents.experience import Batch, counterfactual_rows, expand_ground, real_row, \
+    shape_rewards
+from rmjax.rm.compiled import CompiledRM
+
+MODES = ("rows", "ground")
+ALGOS = ("cpb", "crm")
+GROUND_FIELDS = ("obs_env", "action", "next_obs_env", "label", "features", "env_terminated",
+                 "rm_state")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    """Replay settings. ``capacity`` and ``batch_size`` count real transitions (see module doc)."""
+
+    mode: str = "ground"
+    capacity: int = 1_000_000
+    batch_size: int = 64
+    scale_with_rm_states: bool = True
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"replay mode must be one of {MODES}, got {self.mode!r}")
+
+
+def effective_sizes(config: ReplayConfig, num_rm_states: int, algo: str) -> dict[str, int]:
+    """``capacity_steps`` (environment steps held), ``slots`` (stored rows: ``U *`` steps in
+    ``rows`` mode under CRM, else steps), ``batch_size`` (rows per sampled batch), and
+    ``rows_per_step`` (rows stored per environment step)."""
+    _check_algo(algo)
+    U = num_rm_states
+    if algo == "crm":
+        if config.scale_with_rm_states:
+            steps, batch = config.capacity, U * config.batch_size
+        else:
+            steps, batch = max(1, config.capacity // U), config.batch_size
+    else:
+        steps, batch = config.capacity, config.batch_size
+    rows_per_step = U if (config.mode == "rows" and algo == "crm") else 1
+    return {"capacity_steps": int(steps), "slots": int(steps * rows_per_step),
+            "batch_size": int(batch), "rows_per_step": int(rows_per_step)}
+
+
+@struct.dataclass
+class ReplayBuffer:
+    data: Any  # Batch (rows mode) or dict of GROUND_FIELDS (ground mode), leaves [slots, ...]
+    index: jax.Array  # int32: next slot to write
+    size: jax.Array  # int32: filled slots
+    mode: str = struct.field(pytree_node=False, default="ground")
+    algo: str = struct.field(pytree_node=False, default="crm")
+    rows_per_step: int = struct.field(pytree_node=False, default=1)
+
+    @property
+    def slots(self) -> int:
+        return jax.tree.leaves(self.data)[0].shape[0]
+
+    @property
+    def capacity_steps(self) -> int:
+        return self.slots // self.rows_per_step
+
+
+def _check_algo(algo: str) -> None:
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+
+
+def _zeros(slots: int, example) -> jax.Array:
+    example = jnp.asarray(example) if not hasattr(example, "dtype") else example
+    return jnp.zeros((slots,) + tuple(example.shape), example.dtype)
+
+
+def init(mode: str, capacity: int, example_transition: dict, rm: CompiledRM, *,
+         example_action, algo: str = "crm") -> ReplayBuffer:
+    """Empty buffer holding ``capacity`` environment steps.
+
+    ``example_transition`` is one step's ``info["transition"]`` (no batch axes; arrays or
+    ``jax.ShapeDtypeStruct``), ``example_action`` one action. ``algo`` fixes what ``rows``
+    mode stores (U counterfactual rows for ``crm``, the real row for ``cpb``); a ``ground``
+    buffer serves both.
+    """
+    if mode not in MODES:
+        raise ValueError(f"replay mode must be one of {MODES}, got {mode!r}")
+    _check_algo(algo)
+    t = example_transition
+    if mode == "ground":
+        data = {k: _zeros(capacity, t[k]) for k in GROUND_FIELDS if k != "action"}
+        data["action"] = _zeros(capacity, example_action)
+        data = {k: data[k] for k in GROUND_FIELDS}
+        rows_per_step = 1
+    else:
+        rows_per_step = rm.num_states if algo == "crm" else 1
+        slots = capacity * rows_per_step
+        f32 = jax.ShapeDtypeStruct((), jnp.float32)
+        i32 = jax.ShapeDtypeStruct((), jnp.int32)
+        data = Batch(
+            obs_env=_zeros(slots, t["obs_env"]),
+            rm_state=_zeros(slots, i32),
+            action=_zeros(slots, example_action),
+            reward=_zeros(slots, f32),
+            next_obs_env=_zeros(slots, t["next_obs_env"]),
+            next_rm_state=_zeros(slots, i32),
+            terminal=_zeros(slots, jax.ShapeDtypeStruct((), jnp.bool_)),
+        )
+    return ReplayBuffer(data=data, index=jnp.int32(0), size=jnp.int32(0), mode=mode, algo=algo,
+                        rows_per_step=rows_per_step)
+
+
+def from_config(config: ReplayConfig, algo: str, example_transition: dict,
+                example_action, rm: CompiledRM) -> tuple[ReplayBuffer, int]:
+    """``init`` with :func:`effective_sizes`; returns the buffer and the batch size to sample."""
+    sizes = effective_sizes(config, rm.num_states, algo)
+    buf = init(config.mode, sizes["capacity_steps"], example_transition, rm,
+               example_action=example_action, algo=algo)
+    return buf, sizes["batch_size"]
+
+
+def add(buffer: ReplayBuffer, rows) -> ReplayBuffer:
+    """Write ``rows`` (same structure as ``buffer.data``, leading size n <= slots) at the ring
+    position; n must be a fixed (static) size per call."""
+    n = jax.tree.leaves(rows)[0].shape[0]
+    slots = buffer.slots
+    if n > slots:
+        raise ValueError(f"adding {n} rows to a buffer of {slots} slots")
+    idx = (buffer.index + jnp.arange(n, dtype=jnp.int32)) % slots
+    data = jax.tree.map(lambda d, r: d.at[idx].set(r.astype(d.dtype)), buffer.data, rows)
+    return buffer.replace(data=data, index=(buffer.index + n) % slots,
+                          size=jnp.minimum(buffer.size + n, slots).astype(jnp.int32))
+
+
+def _flatten_steps(tree, batch_shape: tuple[int, ...]):
+    k = len(batch_shape)
+    n = int(np.prod(batch_shape)) if batch_shape else 1
+    return jax.tree.map(lambda x: jnp.reshape(x, (n,) + jnp.shape(x)[k:]), tree)
+
+
+def add_steps(buffer: ReplayBuffer, transitions: dict, crm: dict, actions: jax.Array,
+              rm: CompiledRM) -> ReplayBuffer:
+    """Store a batch of environment steps recorded by the product wrapper.
+
+    ``transitions`` = ``info["transition"]``, ``crm`` = ``info["crm"]``, ``actions`` the actions
+    taken, all with the same leading batch axes (e.g. ``[K, num_envs]``; any number, taken
+    from ``transitions["label"]``'s shape). Rows are written step-major (step ``i``'s U
+    counterfactual rows are contiguous).
+    """
+    batch_shape = tuple(jnp.shape(transitions["label"]))
+    t = _flatten_steps(transitions, batch_shape)
+    c = _flatten_steps(crm, batch_shape)
+    a = _flatten_steps(actions, batch_shape)
+    if buffer.mode == "ground":
+        rows = {k: (a if k == "action" else t[k]) for k in GROUND_FIELDS}
+        return add(buffer, rows)
+    if buffer.algo == "crm":
+        rows = jax.vmap(counterfactual_rows)(t, c, a)  # [n, U, ...]
+        rows = jax.tree.map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), rows)
+    else:
+        reward = rm.step(t["rm_state"], t["label"], t["features"]).reward
+        rows = real_row(t, a, reward)
+    return add(buffer, rows)
+
+
+def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: str, *,
+           shaping_gamma: float | jax.Array | None = None) -> Batch:
+    """``n`` rows drawn uniformly with replacement (``n`` static). See the module doc."""
+    _check_algo(algo)
+    k_idx, k_u = jax.random.split(key)
+    idx = jax.random.randint(k_idx, (n,), 0, jnp.maximum(buffer.size, 1))
+    if buffer.mode == "rows":
+        if algo != buffer.algo:
+            raise ValueError(f"a rows-mode buffer filled for {buffer.algo!r} cannot serve "
+                             f"{algo!r}; use ground mode to share one buffer")
+        batch = jax.tree.map(lambda d: d[idx], buffer.data)
+    else:
+        g = jax.tree.map(lambda d: d[idx], buffer.data)
+        if algo == "crm":
+            u = jax.random.randint(k_u, (n,), 0, rm.num_states, dtype=jnp.int32)
+        else:
+            u = g["rm_state"]
+        batch = expand_ground(rm, u, g["obs_env"], g["action"], g["next_obs_env"], g["label"],
+                              g["features"], g["env_terminated"])
+    if shaping_gamma is not None:
+        batch = shape_rewards(batch, rm.potential, shaping_gamma)
+    return batch
+
+
+def bytes_per_env_step(buffer: ReplayBuffer) -> int:
+    """Bytes of storage one environment step occupies (works on ``jax.eval_shape`` output)."""
+    per_slot = sum(math.prod(x.shape[1:]) * jnp.dtype(x.dtype).itemsize
+                   for x in jax.tree.leaves(buffer.data))
+    return int(per_slot * buffer.rows_per_step)
+
+
+def total_bytes(buffer: ReplayBuffer) -> int:
+    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
+                   for x in jax.tree.leaves(buffer.data)))

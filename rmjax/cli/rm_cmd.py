@@ -1,0 +1,183 @@
+"""``rmjax rm ...``: inspect reward machine files (show, transition table, Graphviz).
+
+``FILE`` is a path to a ``.txt`` (original format) or ``.rm`` (native) file, or the name of
+a built-in RM (``office_t3``, ``swimmer_circle``, ... as listed by ``rmjax.rm.builtin_names``)
+when no such file exists.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from rmjax.cli import cli
+from rmjax.errors import UserError
+from rmjax.rm import RewardMachine, builtin, builtin_names, load, potentials, transition_rows
+
+IMAGE_FORMATS = ("png", "svg", "pdf")
+DOT_SUFFIXES = (".dot", ".gv")
+
+
+def load_rm_arg(file: str) -> RewardMachine:
+    """A file path, or a built-in RM's name when no such file exists."""
+    if not os.path.exists(file):
+        if file in builtin_names():
+            return builtin(file)
+        if not pathlib.Path(file).suffix:
+            raise UserError(f"no such file or built-in reward machine (built-in: "
+                            f"{', '.join(builtin_names())})", path=file)
+    return load(file)
+
+
+def _fmt_number(x: float) -> str:
+    return f"{x:g}"
+
+
+def _state(u) -> str:
+    return str(u)
+
+
+@cli.group("rm")
+def rm_group() -> None:
+    """Inspect reward machine files (.txt original format, .rm native format)."""
+
+
+@rm_group.command("show")
+@click.argument("file")
+@click.option("--gamma", "gamma_rs", type=float, default=0.9, show_default=True,
+              help="Discount of the RS value iteration that gives the potentials.")
+def show(file: str, gamma_rs: float) -> None:
+    """Readable summary: states, propositions, edges, terminal states, RS potentials."""
+    rm = load_rm_arg(file)
+    phi = potentials(rm, gamma_rs)
+    console = Console(soft_wrap=False)
+    fmt = {"original": "original text format", "native": "native format"}.get(
+        rm.source_format, rm.source_format)
+    console.print(f"[bold]{rm.name}[/bold] ({fmt}, {rm.path})")
+    matching = ("first matching edge in file order wins" if rm.matching == "first"
+                else "guards out of a state are disjoint")
+    unmatched = {"fall-off": "falls off (episode ends, reward 0)",
+                 "stay": "stays (reward 0)",
+                 "error": "impossible (guards cover every label)"}[rm.unmatched]
+    info = Table(show_header=False, box=None)
+    info.add_row("initial", _state(rm.initial))
+    info.add_row("terminal", ", ".join(map(_state, rm.terminal)) or "(none)")
+    info.add_row("props", " ".join(rm.props) or "(none)")
+    info.add_row("features", " ".join(rm.feature_names) or "(none: constant rewards)")
+    info.add_row("matching", matching)
+    info.add_row("unmatched label", unmatched)
+    console.print(info)
+
+    states = Table(title="States", title_justify="left")
+    states.add_column("index", justify="right")
+    states.add_column("state")
+    states.add_column("role")
+    states.add_column(f"Phi (gamma_rs={gamma_rs:g})", justify="right")
+    for i, u in enumerate(rm.states):
+        states.add_row(str(i), _state(u), "initial" if u == rm.initial else "",
+                       f"{phi[u]:.6g}")
+    for u in rm.terminal:
+        states.add_row(str(len(rm.states)), _state(u), "terminal", "0")
+    console.print(states)
+
+    edges = Table(title="Edges", title_justify="left")
+    for col in ("line", "from", "to", "guard", "reward"):
+        edges.add_column(col, justify="right" if col == "line" else "left")
+    for e in rm.edges:
+        to = _state(e.target) + (" (terminal)" if rm.is_terminal(e.target) else "")
+        reward = e.reward.function or e.reward.to_text()
+        if e.reward.function and e.reward.constant:
+            reward += f" + {_fmt_number(e.reward.constant)}"
+        edges.add_row("" if e.line is None else str(e.line), _state(e.source), to,
+                      e.formula_text, reward)
+    console.print(edges)
+
+
+@rm_group.command("table")
+@click.argument("file")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print one JSON object (props, initial, states, terminal, transitions).")
+def table(file: str, as_json: bool) -> None:
+    """The full transition table: one row per non-terminal state and label."""
+    rm = load_rm_arg(file)
+    rows = transition_rows(rm)
+    if as_json:
+        doc = {"props": list(rm.props), "initial": rm.initial, "states": list(rm.states),
+               "terminal": list(rm.terminal), "transitions": rows}
+        click.echo(json.dumps(doc))
+        return
+    out = Table(title=f"{rm.name}: transitions (props {' '.join(rm.props) or '(none)'})",
+                title_justify="left")
+    for col in ("u", "label", "next", "reward", "reward_fn", "done"):
+        out.add_column(col)
+    for r in rows:
+        out.add_row(_state(r["u"]), r["label"] or "-",
+                    "fall-off" if r["next"] is None else _state(r["next"]),
+                    _fmt_number(r["reward"]), r["reward_fn"] or "", "yes" if r["done"] else "")
+    Console(soft_wrap=False).print(out)
+
+
+def dot_source(rm: RewardMachine) -> str:
+    """Graphviz DOT of the RM: one node per state (terminal: double circle), labelled edges."""
+    import graphviz
+
+    g = graphviz.Digraph(rm.name, graph_attr={"rankdir": "LR"}, node_attr={"shape": "circle"})
+    g.node("__start__", label="", shape="point")
+    for u in rm.states:
+        g.node(f"s_{u}", label=_state(u))
+    for u in rm.terminal:
+        g.node(f"s_{u}", label=_state(u), shape="doublecircle")
+    g.edge("__start__", f"s_{rm.initial}")
+    for e in rm.edges:
+        reward = e.reward.function or e.reward.to_text()
+        g.edge(f"s_{e.source}", f"s_{e.target}", label=f"{e.formula_text} / {reward}")
+    return g.source
+
+
+@rm_group.command("dot")
+@click.argument("file")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Write to this file: .dot/.gv (DOT) or .png/.svg/.pdf (needs Graphviz's "
+                   "`dot` program). Without it, DOT goes to stdout.")
+def dot(file: str, output: str | None) -> None:
+    """Graphviz rendering of the RM."""
+    rm = load_rm_arg(file)
+    source = dot_source(rm)
+    if output is None:
+        click.echo(source, nl=False)
+        return
+    suffix = pathlib.Path(output).suffix.lower()
+    if suffix in DOT_SUFFIXES:
+        _write(output, source)
+        return
+    if suffix.lstrip(".") not in IMAGE_FORMATS:
+        raise UserError(f"unknown output type {suffix or '(none)'!r}: expected .dot, .gv, "
+                        + ", ".join("." + f for f in IMAGE_FORMATS), path=output)
+    dot_exe = shutil.which("dot")
+    if dot_exe is None:
+        raise UserError("Graphviz is not installed (no `dot` program on PATH), so no image "
+                        "can be rendered; .dot output works without it (-o out.dot, or no -o)",
+                        path=output)
+    try:
+        subprocess.run([dot_exe, f"-T{suffix[1:]}", "-o", output], input=source.encode(),
+                       check=True, capture_output=True, timeout=60)
+    except subprocess.CalledProcessError as exc:
+        msg = exc.stderr.decode(errors="replace").strip().splitlines()
+        raise UserError(f"Graphviz failed: {msg[0] if msg else exc}", path=output) from None
+    except subprocess.TimeoutExpired:
+        raise UserError("Graphviz took more than 60 s", path=output) from None
+
+
+def _write(path: str, text: str) -> None:
+    try:
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(text)
+    except OSError as exc:
+        raise UserError(f"cannot write: {exc.strerror}", path=path) from None

@@ -1,0 +1,116 @@
+"""``rmjax sweep FILE`` (run an experiment) and ``rmjax plot DIR`` (report from stored results)."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import pathlib
+
+import click
+
+from rmjax.cli import cli
+
+
+def _fmt(x) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.4g}"
+
+
+def _final_table(result, console) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"experiment {result.experiment.name} -> {result.directory}")
+    for col in ("run", "status", "seeds", "steps", "final median", "metric", "time"):
+        table.add_column(col, justify="left" if col in ("run", "status", "metric") else "right")
+    spec = result.experiment.report
+    for o in result.outcomes:
+        run = result.experiment.run(o.name)
+        metric = spec.metric_for(run.config.env)
+        s = o.summary or {}
+        value = s.get(metric, {}).get("median") if isinstance(s.get(metric), dict) else None
+        status = o.status if o.error is None else f"failed: {o.error}"
+        table.add_row(o.name, status, str(run.config.seeds), f"{s.get('steps', 0):,}",
+                      _fmt(value), metric.replace("normalized_", "norm. ").replace(
+                          "reward_per_step", "reward/step"), f"{o.seconds:.1f} s")
+    console.print(table)
+
+
+@cli.command("sweep")
+@click.argument("experiment_file", type=click.Path(dir_okay=False))
+@click.option("--results", "results", type=click.Path(file_okay=False), default="results",
+              show_default=True, help="result store root; runs go to RESULTS/<experiment>/<run>")
+@click.option("--only", multiple=True, metavar="RUN",
+              help="run only the runs matching this name or shell pattern (repeatable)")
+@click.option("--launcher", type=click.Choice(["local", "ray"]), default="local",
+              show_default=True, help="run here, one run after another, or as Ray tasks")
+@click.option("--address", default="local", show_default=True,
+              help="Ray: 'local' starts a local Ray instance, else a cluster address")
+@click.option("--ray-cpus-per-run", type=float, default=1.0, show_default=True,
+              help="Ray: CPUs reserved by each run's task")
+@click.option("--no-progress", is_flag=True, help="no progress bars")
+@click.option("--no-report", is_flag=True, help="do not write report.md and plots at the end")
+@click.option("--list", "list_runs", is_flag=True, help="list the runs and their state; train nothing")
+def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_per_run,
+                  no_progress, no_report, list_runs):
+    """Run every run of EXPERIMENT_FILE (TOML) into the result store, then write the report.
+
+    Finished runs are skipped and unfinished ones resume from their checkpoint, so an
+    interrupted sweep continues where it stopped when run again.
+    """
+    from rich.console import Console
+
+    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.sweep.experiment import load_experiment
+    from rmjax.sweep.sweep import check_existing, experiment_dir, run_sweep
+
+    experiment = load_experiment(experiment_file)
+    console = Console(stderr=True)
+    if list_runs:
+        exp_dir = experiment_dir(experiment, results)
+        for run in experiment.select(only):
+            state = check_existing(run, exp_dir / run.name)
+            c = run.config
+            click.echo(f"{run.name}\t{state}\t{c.seeds} seeds x {c.steps:,} steps")
+        return
+    enable_compilation_cache()
+
+    def progress(run):
+        if no_progress:
+            return contextlib.nullcontext(None)
+        from rmjax.cli.progress import training_progress
+
+        return training_progress(f"{run.name} x{run.config.seeds}", run.config.steps)
+
+    def on_outcome(o):
+        if o.status == "skipped":
+            console.print(f"[dim]{o.name}: already complete, skipped[/dim]")
+        elif o.status == "failed":
+            console.print(f"[red]{o.name}: failed: {o.error}[/red]")
+
+    result = run_sweep(experiment, results, only=only, progress=progress, on_outcome=on_outcome,
+                       launcher=None if launcher == "local" else launcher, address=address,
+                       ray_options={"cpus_per_run": ray_cpus_per_run},
+                       write_report=not no_report)
+    _final_table(result, console)
+    if not no_report:
+        click.echo(f"report: {result.directory / 'report.md'}")
+    if result.failed:
+        raise SystemExit(1)
+
+
+@cli.command("plot")
+@click.argument("results_dir", type=click.Path(file_okay=False))
+@click.option("--no-swimmer-path", is_flag=True,
+              help="skip the swimmer rollout (it loads the checkpoint and compiles the env)")
+def plot_command(results_dir, no_swimmer_path):
+    """Regenerate RESULTS_DIR/report.md and RESULTS_DIR/plots/ from stored results."""
+    from rmjax.sweep.report import write_report
+
+    path = pathlib.Path(results_dir)
+    if not no_swimmer_path:
+        from rmjax.cli.cache import enable_compilation_cache
+
+        enable_compilation_cache()
+    report = write_report(path, swimmer_path=False if no_swimmer_path else None)
+    click.echo(f"report: {report}")

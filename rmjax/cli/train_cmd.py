@@ -1,0 +1,49 @@
+"""``rmjax train ENV --algo ... --seeds N --steps S --out DIR [--set key=value ...]``."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import click
+
+from rmjax.cli import cli
+from rmjax.cli.cache import enable_compilation_cache
+from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
+
+
+@cli.command("train")
+@click.argument("env")
+@click.option("--algo", type=click.Choice(ALGOS), default="crm", show_default=True)
+@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="environment steps per seed (default: the task's default)")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="output directory (default results/train/<env>-<algo>)")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="override a config key, e.g. --set ddpg.actor_lr=1e-3 (repeatable)")
+@click.option("--no-progress", is_flag=True, help="no progress bar")
+def train_command(env, algo, seeds, steps, out_dir, overrides, no_progress):
+    """Train ALGO on ENV for several seeds in parallel; write config, metrics and summary."""
+    import rmjax.envs
+    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.defaults import task_defaults
+
+    enable_compilation_cache()
+    rmjax.envs.make_task(env)  # validates the name with a clear error
+    values = merge(task_defaults(env), {"env": env, "algo": algo, "seeds": seeds})
+    if steps is not None:
+        values["steps"] = steps
+    values = merge(values, parse_set_options(overrides))
+    config = resolve_config(values, source="--set")
+    out = pathlib.Path(out_dir or f"results/train/{env}-{algo}")
+
+    if no_progress:
+        result = run_to_dir(config, out)
+    else:
+        from rmjax.cli.progress import training_progress
+
+        with training_progress(f"{env} {algo} x{seeds}", config.steps) as progress_fn:
+            result = run_to_dir(config, out, progress_fn)
+    click.echo(json.dumps({"out": str(out), **{k: result.summary[k] for k in
+                                             ("steps", "complete") if k in result.summary}}))

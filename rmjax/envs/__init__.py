@@ -1,0 +1,15 @@
+"""Environments: brax base envs, tasks (env + labels + features + RM), the RM product wrapper.
+
+- :func:`make` ``(name, **overrides) -> RMProductEnv``, :func:`make_task` ``-> Task``,
+  :func:`names` (``swimmer-circle``, ``cheetah-rm1``, ``cheetah-rm2``, ``office-t1`` ..
+  ``office-t4``, ``office``), :func:`register` for more.
+- :class:`Task`, :class:`RMProductEnv`; modules ``swimmer``, ``cheetah``, ``office``.
+"""
+
+from __future__ import annotations
+
+from rmjax.envs.base import Task
+from rmjax.envs.product import RMProductEnv
+from rmjax.envs.registry import make, make_task, names, register
+
+__all__ = ["RMProductEnv", "Task", "make", "make_task", "names", "register"]

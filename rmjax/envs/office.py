@@ -1,0 +1,216 @@
+"""The office world of Toro Icarte et al. (SPEC 2.3) as a pure-JAX brax ``Env``.
+
+Layout: a 12 x 9 grid (``x`` in 0..11, ``y`` in 0..8) of 4 x 3 rooms of 3 x 3 cells, walls
+on every room border and on the outer boundary. Doors: between horizontally adjacent rooms
+at ``y = 1`` and ``y = 7``; between the middle and top room rows at ``x = 1, 4, 7, 10``;
+between the bottom and middle rows at ``x = 1`` and ``x = 10`` only. The agent starts at
+``(2, 1)``; moves are deterministic and a move into a wall leaves the agent where it is.
+
+Conventions (the rest of the code base relies on them):
+
+- **Cells**: ``cell = y * WIDTH + x`` (row-major, ``WIDTH = 12``), ``NUM_CELLS = 108``.
+  :func:`cell_of` / :func:`xy_of` convert.
+- **State**: ``State.pipeline_state`` is the int32 cell index (a scalar).
+- **Observation**: ``obs`` is ``float32`` one-hot of the cell, shape ``[108]``, so that the
+  product wrapper can append the RM one-hot and network learners can use it as-is. Tabular
+  learners recover the cell with ``argmax`` (see :func:`cell_from_obs`, which also accepts an
+  integer cell index).
+- **Actions**: discrete, an int32 scalar in ``0..3`` (0 up ``y+1``, 1 right ``x+1``, 2 down,
+  3 left). ``num_actions = 4``; ``action_size = 1`` (one integer component, brax's size
+  attribute); ``discrete_actions = True``. ``step`` also accepts a shape-``[1]`` action.
+  Out-of-range values are clipped.
+- **Labels**: the letter of the object on the agent's *new* cell (``label_fn`` returns
+  ``bool[8]`` over :data:`PROP_NAMES` = ``a b c d e f g n``); no object -> all false.
+- The environment's own reward is 0 and it never terminates: the RM decides (product wrapper).
+
+Tasks: ``office-t1`` .. ``office-t4`` (builtin RMs ``office_t1`` .. ``office_t4``) and
+``office``, the round robin: the disjoint union ``compile_rm([t1, t2, t3, t4])``, the product
+wrapper moving to the next task at every reset. Episodes last at most 1000 steps.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+
+from rmjax import rm as rm_lib
+from rmjax.envs.base import Task
+from rmjax.errors import UserError
+
+WIDTH, HEIGHT = 12, 9
+NUM_CELLS = WIDTH * HEIGHT
+NUM_ACTIONS = 4
+UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
+START_XY = (2, 1)
+EPISODE_LENGTH = 1000
+GAMMA = 0.9
+
+PROP_NAMES = ("a", "b", "c", "d", "e", "f", "g", "n")
+OBJECTS: dict[str, tuple[tuple[int, int], ...]] = {
+    "a": ((1, 1),),
+    "b": ((1, 7),),
+    "c": ((10, 7),),
+    "d": ((10, 1),),
+    "e": ((7, 4),),  # mail
+    "f": ((8, 2), (3, 6)),  # coffee
+    "g": ((4, 4),),  # office
+    "n": ((4, 1), (7, 1), (4, 7), (7, 7), (1, 4), (10, 4)),  # plants
+}
+
+# Doors, as in SPEC 2.3.
+HORIZONTAL_DOOR_YS = (1, 7)  # crossing x = 2|3, 5|6, 8|9
+TOP_DOOR_XS = (1, 4, 7, 10)  # middle row <-> top row (crossing y = 5|6)
+BOTTOM_DOOR_XS = (1, 10)  # bottom row <-> middle row (crossing y = 2|3)
+
+TASK_RMS = {
+    "office-t1": ("office_t1",),
+    "office-t2": ("office_t2",),
+    "office-t3": ("office_t3",),
+    "office-t4": ("office_t4",),
+    "office": ("office_t1", "office_t2", "office_t3", "office_t4"),
+}
+TASK_NAMES = tuple(TASK_RMS)
+
+
+def cell_of(x: int, y: int) -> int:
+    return y * WIDTH + x
+
+
+def xy_of(cell: int) -> tuple[int, int]:
+    return cell % WIDTH, cell // WIDTH
+
+
+START_CELL = cell_of(*START_XY)
+_DELTAS = {UP: (0, 1), RIGHT: (1, 0), DOWN: (0, -1), LEFT: (-1, 0)}
+
+
+def _open(x: int, y: int, action: int) -> bool:
+    """Whether the move ``action`` from ``(x, y)`` is not blocked by a wall."""
+    dx, dy = _DELTAS[action]
+    nx, ny = x + dx, y + dy
+    if not (0 <= nx < WIDTH and 0 <= ny < HEIGHT):
+        return False
+    if dx != 0 and x // 3 != nx // 3:  # crossing a vertical room border
+        return y in HORIZONTAL_DOOR_YS
+    if dy != 0 and y // 3 != ny // 3:  # crossing a horizontal room border
+        lower = min(y, ny) // 3  # 0: bottom|middle, 1: middle|top
+        return x in (BOTTOM_DOOR_XS if lower == 0 else TOP_DOOR_XS)
+    return True
+
+
+@functools.lru_cache(maxsize=None)
+def transition_table() -> np.ndarray:
+    """int32[NUM_CELLS, 4]: the next cell of every (cell, action)."""
+    table = np.zeros((NUM_CELLS, NUM_ACTIONS), np.int32)
+    for cell in range(NUM_CELLS):
+        x, y = xy_of(cell)
+        for a, (dx, dy) in _DELTAS.items():
+            table[cell, a] = cell_of(x + dx, y + dy) if _open(x, y, a) else cell
+    table.setflags(write=False)
+    return table
+
+
+@functools.lru_cache(maxsize=None)
+def label_table() -> np.ndarray:
+    """bool[NUM_CELLS, len(PROP_NAMES)]: the propositions true on each cell."""
+    table = np.zeros((NUM_CELLS, len(PROP_NAMES)), bool)
+    for letter, places in OBJECTS.items():
+        for x, y in places:
+            table[cell_of(x, y), PROP_NAMES.index(letter)] = True
+    table.setflags(write=False)
+    return table
+
+
+def label_bits_table(props: tuple[str, ...]) -> np.ndarray:
+    """int32[NUM_CELLS]: each cell's label as a bitmask over ``props`` (an RM's props)."""
+    labels = label_table()
+    bits = np.zeros(NUM_CELLS, np.int64)
+    for i, p in enumerate(props):
+        if p in PROP_NAMES:
+            bits |= labels[:, PROP_NAMES.index(p)].astype(np.int64) << i
+    return bits.astype(np.int32)
+
+
+def cell_from_obs(obs_env: jax.Array) -> jax.Array:
+    """The int32 cell of an office observation: argmax of the one-hot, or the index itself."""
+    obs_env = jnp.asarray(obs_env)
+    if jnp.issubdtype(obs_env.dtype, jnp.integer):
+        return obs_env.astype(jnp.int32)
+    return jnp.argmax(obs_env, axis=-1).astype(jnp.int32)
+
+
+class OfficeEnv(Env):
+    """The office grid; see the module docstring for the conventions."""
+
+    num_actions = NUM_ACTIONS
+    discrete_actions = True
+    num_cells = NUM_CELLS
+
+    def __init__(self):
+        self._next = jnp.asarray(transition_table())
+
+    def _obs(self, cell: jax.Array) -> jax.Array:
+        return jax.nn.one_hot(cell, NUM_CELLS, dtype=jnp.float32)
+
+    def reset(self, rng: jax.Array) -> State:
+        del rng  # deterministic start
+        cell = jnp.int32(START_CELL)
+        return State(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
+                     done=jnp.float32(0), metrics={}, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        a = jnp.clip(jnp.reshape(jnp.asarray(action), ()).astype(jnp.int32), 0, NUM_ACTIONS - 1)
+        cell = self._next[state.pipeline_state, a]
+        return state.replace(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
+                             done=jnp.float32(0))
+
+    @property
+    def observation_size(self) -> int:
+        return NUM_CELLS
+
+    @property
+    def action_size(self) -> int:
+        return 1
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+
+def make_label_fn():
+    labels = jnp.asarray(label_table())
+
+    def label_fn(state: State, action: jax.Array, next_state: State) -> jax.Array:
+        return labels[next_state.pipeline_state]
+
+    return label_fn
+
+
+def _no_features(state, action, next_state):
+    return {}
+
+
+def make_office_task(name: str, *, episode_length: int = EPISODE_LENGTH,
+                     gamma_rs: float = GAMMA) -> Task:
+    """The office task ``name`` (``office-t1`` .. ``office-t4`` or ``office``)."""
+    if name not in TASK_RMS:
+        raise UserError(f"unknown office task '{name}': expected one of {list(TASK_NAMES)}")
+    machines = [rm_lib.builtin(n) for n in TASK_RMS[name]]
+    compiled = rm_lib.compile_rm(machines[0] if len(machines) == 1 else machines,
+                                 gamma_rs=gamma_rs)
+    desc = ("office world, round robin of tasks t1..t4 (next task at every reset)"
+            if name == "office" else f"office world, task {name[-2:]}")
+    return Task(
+        name=name,
+        env=OfficeEnv(),
+        prop_names=PROP_NAMES,
+        label_fn=make_label_fn(),
+        feature_fn=_no_features,
+        rm=compiled,
+        episode_length=episode_length,
+        description=desc,
+    )

@@ -1,0 +1,247 @@
+"""Exact oracle for the office tasks: value iteration on the product MDP (grid x RM).
+
+Everything here is host-side numpy in float64 (108 cells x at most a dozen RM states).
+
+The product MDP: state ``(cell, u)`` with ``u`` a non-terminal RM state; action ``a`` moves
+to ``cell' = T[cell, a]``, the RM reads the label of ``cell'`` and moves to
+``u' = delta_u(u, L(cell'))`` paying ``delta_r``; ``u' == U`` (goal or fall-off) is absorbing
+and ends the episode. Value iteration with ``gamma = 0.9`` gives ``Q*``.
+
+Numbers reported by :func:`office_oracle` (SPEC 2.3, normalisations (a) and (b)):
+
+- ``optimal_steps``: length of the shortest successful episode from the start (breadth-first
+  search on the product graph to a terminal transition paying > 0). For the round robin
+  ``office`` it is the length of one cycle t1, t2, t3, t4 (the sum of the four).
+- ``optimal_reward_per_step`` = ``num_tasks / optimal_steps`` (``1 / steps`` for one task):
+  normalisation (a), the greedy optimum.
+- ``epsilon_reward_per_step``: normalisation (b), the expected reward per step of a training
+  episode of the optimal policy run epsilon-greedy (``epsilon = 0.1`` as in the original
+  code: with probability epsilon a uniformly random action among all four, otherwise an
+  optimal action, ties between optimal actions split uniformly as the tabular learner's
+  random tie-breaking does), episodes restarting at the start after a goal, a fall-off or
+  the 1000-step time limit. It is the exact per-episode mean ``E[R / L]`` (R the episode's
+  reward, L its length, the 1000-step cap included), computed by propagating the state
+  distribution step by step, so the matching training curve is the running mean over the
+  last 100 episodes of each episode's reward / length. For the round robin it is the mean of
+  the four tasks' values (each task is one episode in four; window 400 episodes). On t3 it
+  is 0.646 of the greedy optimum (SPEC 2.3: "about 0.65").
+- ``epsilon_renewal_reward_per_step``: the other reading, the renewal-reward rate
+  ``E[R] / E[L]`` (long-run total reward over total steps; over the cycle of four episodes
+  for the round robin), 0.736 of the optimum on t3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+
+from rmjax.envs.base import Task
+from rmjax.envs.office import (EPISODE_LENGTH, GAMMA, NUM_ACTIONS, NUM_CELLS, START_CELL,
+                               label_bits_table, make_office_task, transition_table)
+
+EPSILON = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleResult:
+    task_name: str
+    policy: np.ndarray  # int32[NUM_CELLS, U]: an optimal action (the first argmax of Q*)
+    q_values: np.ndarray  # float64[NUM_CELLS, U, 4]: Q* of the product MDP
+    values: np.ndarray  # float64[NUM_CELLS, U]
+    optimal_steps: int  # shortest successful episode (sum over the cycle for the round robin)
+    optimal_reward_per_step: float  # num_tasks / optimal_steps
+    epsilon: float
+    epsilon_reward_per_step: float  # E[R/L] of epsilon-greedy Q*, mean over the cycle's tasks
+    epsilon_renewal_reward_per_step: float  # E[R]/E[L] over the cycle
+    task_optimal_steps: tuple[int, ...]  # per task of the cycle (one entry for a single task)
+    task_epsilon_reward_per_step: tuple[float, ...]  # E[R/L] per task
+    optimal_paths: tuple[tuple[int, ...], ...]  # per task: the actions of a shortest episode
+    gamma: float = GAMMA
+
+
+@dataclasses.dataclass(frozen=True)
+class ProductMDP:
+    """Tabular product of the office grid and a compiled RM (flat tables, numpy)."""
+
+    next_cell: np.ndarray  # int32[C, 4]
+    next_u: np.ndarray  # int32[C, U, 4] (U = terminal)
+    reward: np.ndarray  # float64[C, U, 4]
+    done: np.ndarray  # bool[C, U, 4]
+    initial_states: np.ndarray  # int32[T]
+    num_rm_states: int
+
+
+def product_mdp(task: Task) -> ProductMDP:
+    rm = task.rm
+    if rm.reward_weights.shape[-1] and np.any(np.asarray(rm.reward_weights) != 0):
+        raise ValueError("the office oracle handles constant RM rewards only")
+    U = rm.num_states
+    nxt_cell = transition_table()
+    bits = label_bits_table(tuple(rm.props))
+    ns = np.asarray(rm.next_state)
+    rc = np.asarray(rm.reward_const, np.float64)
+    term = np.asarray(rm.is_terminal)
+    lab = bits[nxt_cell]  # [C, 4]
+    us = np.arange(U)[None, :, None]
+    next_u = ns[us, lab[:, None, :]]  # [C, U, 4]
+    reward = rc[us, lab[:, None, :]]
+    done = term[next_u]
+    return ProductMDP(nxt_cell, next_u.astype(np.int32), reward, done,
+                      np.asarray(rm.initial_states, np.int32), U)
+
+
+def value_iteration(mdp: ProductMDP, gamma: float = GAMMA, tol: float = 1e-13,
+                    max_iter: int = 100_000) -> np.ndarray:
+    """Q* of the product MDP, float64[C, U, 4]."""
+    C, U = NUM_CELLS, mdp.num_rm_states
+    V = np.zeros((C, U + 1))  # column U: the absorbing terminal, value 0
+    cont = (~mdp.done).astype(np.float64)
+    for _ in range(max_iter):
+        Q = mdp.reward + gamma * cont * V[mdp.next_cell[:, None, :], mdp.next_u]
+        newV = Q.max(-1)
+        delta = np.max(np.abs(newV - V[:, :U]))
+        V[:, :U] = newV
+        if delta <= tol:
+            break
+    return Q
+
+
+def shortest_path(mdp: ProductMDP, u0: int, start: int = START_CELL) -> tuple[int, ...] | None:
+    """Actions of a shortest episode from ``(start, u0)`` ending with a positive reward."""
+    from collections import deque
+
+    parent = {(start, u0): None}
+    queue = deque([(start, u0)])
+    while queue:
+        c, u = queue.popleft()
+        for a in range(NUM_ACTIONS):
+            c2, u2 = int(mdp.next_cell[c, a]), int(mdp.next_u[c, u, a])
+            if mdp.done[c, u, a]:
+                if mdp.reward[c, u, a] > 0:
+                    path = [a]
+                    node = (c, u)
+                    while parent[node] is not None:
+                        node, act = parent[node]
+                        path.append(act)
+                    return tuple(reversed(path))
+                continue
+            if (c2, u2) not in parent:
+                parent[(c2, u2)] = ((c, u), a)
+                queue.append((c2, u2))
+    return None
+
+
+def action_probabilities(q: np.ndarray, epsilon: float, atol: float = 1e-12) -> np.ndarray:
+    """Epsilon-greedy over ``q`` [C, U, 4], ties between maximal actions split evenly."""
+    best = q >= q.max(-1, keepdims=True) - atol
+    greedy = best / best.sum(-1, keepdims=True)
+    return epsilon / NUM_ACTIONS + (1.0 - epsilon) * greedy
+
+
+def episode_statistics(mdp: ProductMDP, probs: np.ndarray, u0: int,
+                       horizon: int = EPISODE_LENGTH, start: int = START_CELL):
+    """Exact ``(E[R], E[L], E[R/L])`` of one episode under the stochastic policy ``probs``.
+
+    ``probs`` is float[C, U, 4] (or int[C, U] for a deterministic policy); the episode ends
+    at an RM terminal or after ``horizon`` steps. ``E[R/L]`` assumes rewards are paid only on
+    terminal transitions (true of the office RMs).
+    """
+    C, U = NUM_CELLS, mdp.num_rm_states
+    if probs.ndim == 2:
+        probs = np.eye(NUM_ACTIONS)[probs]
+    flat_next = (mdp.next_cell[:, None, :] * U + np.minimum(mdp.next_u, U - 1)).reshape(-1)
+    alive = (~mdp.done).reshape(-1)
+    rew = mdp.reward.reshape(-1)
+    p = np.zeros(C * U)
+    p[start * U + u0] = 1.0
+    exp_r = exp_l = exp_ratio = 0.0
+    for t in range(1, horizon + 1):
+        if p.sum() < 1e-15:
+            break
+        flow = (p[:, None] * probs.reshape(C * U, NUM_ACTIONS)).reshape(-1)
+        exp_l += p.sum()  # every live episode takes step t
+        r_t = float(flow @ rew)
+        exp_r += r_t
+        exp_ratio += float(flow[~alive] @ rew[~alive]) / t
+        p = np.bincount(flat_next[alive], weights=flow[alive], minlength=C * U)
+    return exp_r, exp_l, exp_ratio
+
+
+def greedy_steps(mdp: ProductMDP, policy: np.ndarray, u0: int, horizon: int = EPISODE_LENGTH,
+                 start: int = START_CELL) -> tuple[int, float]:
+    """Run a deterministic policy int[C, U] from the start: ``(steps, episode reward)``."""
+    c, u, total = start, u0, 0.0
+    for t in range(1, horizon + 1):
+        a = int(policy[c, u])
+        total += float(mdp.reward[c, u, a])
+        done = bool(mdp.done[c, u, a])
+        c, u = int(mdp.next_cell[c, a]), int(mdp.next_u[c, u, a])
+        if done:
+            return t, total
+    return horizon, total
+
+
+def policy_reward_per_step(task: Task | str, policy: np.ndarray, epsilon: float = 0.0,
+                           horizon: int = EPISODE_LENGTH) -> float:
+    """Exact long-run reward per step of ``policy`` (int[C, U], or Q values float[C, U, 4]
+    whose ties are split evenly) run ``epsilon``-greedy, over the task cycle (renewal rate).
+
+    With ``epsilon = 0`` and a deterministic policy this is normalisation (a)'s numerator.
+    """
+    task = make_office_task(task) if isinstance(task, str) else task
+    mdp = product_mdp(task)
+    policy = np.asarray(policy)
+    if policy.ndim == 3:
+        probs = action_probabilities(policy.astype(np.float64), epsilon)
+    else:
+        probs = epsilon / NUM_ACTIONS + (1 - epsilon) * np.eye(NUM_ACTIONS)[policy]
+    tot_r = tot_l = 0.0
+    for u0 in mdp.initial_states:
+        r, l, _ = episode_statistics(mdp, probs, int(u0), horizon)
+        tot_r, tot_l = tot_r + r, tot_l + l
+    return tot_r / tot_l
+
+
+def oracle_for_task(task: Task, *, gamma: float = GAMMA, epsilon: float = EPSILON,
+                    horizon: int | None = None) -> OracleResult:
+    horizon = task.episode_length if horizon is None else horizon
+    mdp = product_mdp(task)
+    q = value_iteration(mdp, gamma)
+    policy = np.argmax(q, axis=-1).astype(np.int32)
+    paths = []
+    for u0 in mdp.initial_states:
+        path = shortest_path(mdp, int(u0))
+        if path is None:
+            raise ValueError(f"task '{task.name}': no successful episode exists")
+        paths.append(path)
+    steps = tuple(len(p) for p in paths)
+    probs = action_probabilities(q, epsilon)
+    stats = [episode_statistics(mdp, probs, int(u0), horizon) for u0 in mdp.initial_states]
+    task_eps = tuple(float(s[2]) for s in stats)
+    for arr in (policy, q):
+        arr.setflags(write=False)
+    values = q.max(-1)
+    values.setflags(write=False)
+    return OracleResult(
+        task_name=task.name,
+        policy=policy,
+        q_values=q,
+        values=values,
+        optimal_steps=int(sum(steps)),
+        optimal_reward_per_step=len(steps) / sum(steps),
+        epsilon=epsilon,
+        epsilon_reward_per_step=float(np.mean(task_eps)),
+        epsilon_renewal_reward_per_step=sum(s[0] for s in stats) / sum(s[1] for s in stats),
+        task_optimal_steps=steps,
+        task_epsilon_reward_per_step=task_eps,
+        optimal_paths=tuple(paths),
+        gamma=gamma,
+    )
+
+
+@functools.lru_cache(maxsize=None)
+def office_oracle(task_name: str, epsilon: float = EPSILON) -> OracleResult:
+    """The (cached) oracle of ``office-t1`` .. ``office-t4`` or ``office``; see the module doc."""
+    return oracle_for_task(make_office_task(task_name), epsilon=epsilon)

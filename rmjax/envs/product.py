@@ -1,0 +1,208 @@
+"""The RM product wrapper: environment x reward machine as one brax-style environment.
+
+The wrapped environment's observation gets ``one_hot(rm_state, U)`` appended, its reward is
+replaced by the RM's, and episodes end when the RM reaches its terminal, when the
+environment terminates, or at the time limit (a *truncation*, recorded separately in
+``info["truncation"]`` because the learner must still bootstrap through it). The wrapper
+auto-resets both the environment and the RM state.
+
+Every step also records, under ``info["transition"]``, the ground transition a learner needs
+to build counterfactual experiences (``obs_env``, ``next_obs_env`` before the auto-reset,
+``label``, ``features``, ``env_terminated``, ``truncated``) and, under ``info["crm"]``, the RM's
+``step_all`` for this step's label: next state, reward and done of every RM state at once.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from rmjax.envs.base import Task
+from rmjax.errors import UserError
+
+
+class RMProductEnv(Env):
+    """Product of ``task.env`` and ``task.rm``; see the module docstring."""
+
+    def __init__(self, task: Task):
+        self.task = task
+        self.env = task.env
+        self.rm = task.rm
+        missing = [p for p in self.rm.props if p not in task.prop_names]
+        if missing:
+            raise UserError(
+                f"task '{task.name}': the reward machine uses propositions {missing} that the "
+                f"labelling function does not produce (it produces {list(task.prop_names)})"
+            )
+        # Bit i of the RM label is the env proposition at _prop_index[i].
+        self._prop_index = jnp.array([task.prop_names.index(p) for p in self.rm.props], jnp.int32)
+        self._prop_bits = jnp.left_shift(1, jnp.arange(len(self.rm.props), dtype=jnp.int32))
+
+    # -- sizes -------------------------------------------------------------------------------
+    @property
+    def num_rm_states(self) -> int:
+        return self.rm.num_states
+
+    @property
+    def env_observation_size(self) -> int:
+        return int(self.env.observation_size)
+
+    @property
+    def observation_size(self) -> int:
+        return self.env_observation_size + self.rm.num_states
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    @property
+    def backend(self) -> str:
+        return self.env.backend
+
+    @property
+    def unwrapped(self) -> Env:
+        return self.env.unwrapped
+
+    # -- pieces ------------------------------------------------------------------------------
+    def pack_label(self, props_true: jax.Array) -> jax.Array:
+        """bool[len(task.prop_names)] -> int32 bitmask over ``rm.props``."""
+        bits = jnp.where(props_true[self._prop_index], self._prop_bits, 0)
+        return jnp.sum(bits).astype(jnp.int32)
+
+    def feature_vector(self, features) -> jax.Array:
+        names = self.rm.feature_names
+        missing = [n for n in names if n not in features]
+        if missing:
+            raise UserError(
+                f"task '{self.task.name}': the reward machine uses reward terms {missing} that "
+                f"the environment does not provide (it provides {sorted(features)})"
+            )
+        if not names:
+            return jnp.zeros((0,), jnp.float32)
+        return jnp.stack([jnp.asarray(features[n], jnp.float32) for n in names])
+
+    def observe(self, obs_env: jax.Array, rm_state: jax.Array) -> jax.Array:
+        return jnp.concatenate([obs_env, self.rm.one_hot(rm_state)], axis=-1)
+
+    def _empty_transition(self, obs_env: jax.Array, rm_state: jax.Array) -> dict:
+        U = self.rm.num_states
+        zero_f = jnp.zeros((len(self.rm.feature_names),), jnp.float32)
+        return {
+            "obs_env": obs_env,
+            "next_obs_env": obs_env,
+            "label": jnp.int32(0),
+            "features": zero_f,
+            "env_terminated": jnp.bool_(False),
+            "truncated": jnp.bool_(False),
+            "terminated": jnp.bool_(False),
+            "fell_off": jnp.bool_(False),
+            "rm_state": rm_state,
+            "next_rm_state": rm_state,
+            "events": {k: jnp.float32(0) for k in self._event_names()},
+        }, {
+            "next_state": jnp.zeros((U,), jnp.int32),
+            "reward": jnp.zeros((U,), jnp.float32),
+            "done": jnp.zeros((U,), bool),
+        }
+
+    def _event_names(self) -> tuple[str, ...]:
+        z = jnp.int32(0)
+        return tuple(sorted(jax.eval_shape(self.task.event_fn, z, z, z).keys()))
+
+    # -- env API -----------------------------------------------------------------------------
+    def _reset_env(self, key: jax.Array, task_index: jax.Array) -> tuple[State, jax.Array]:
+        inner = self.env.reset(key)
+        rm_state = self.rm.initial_states[task_index]
+        return inner, rm_state
+
+    def reset(self, rng: jax.Array) -> State:
+        key_env, key_next = jax.random.split(rng)
+        task_index = jnp.int32(0)
+        inner, rm_state = self._reset_env(key_env, task_index)
+        transition, crm = self._empty_transition(inner.obs, rm_state)
+        info = dict(inner.info)
+        info.update(
+            rm_state=rm_state,
+            label=jnp.int32(0),
+            truncation=jnp.float32(0),
+            steps=jnp.int32(0),
+            task_index=task_index,
+            obs_env=inner.obs,
+            rng=key_next,
+            transition=transition,
+            crm=crm,
+        )
+        return inner.replace(obs=self.observe(inner.obs, rm_state), reward=jnp.float32(0),
+                             done=jnp.float32(0), info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = state.info
+        rm_state = info["rm_state"]
+        # The inner env sees its own observation and a fresh done/reward: brax envs that never
+        # terminate leave ``done`` as they receive it, so passing the product's ``done`` (1 on
+        # the step that ended the previous episode) would end every new episode at once.
+        inner = state.replace(obs=info["obs_env"], reward=jnp.zeros_like(state.reward),
+                              done=jnp.zeros_like(state.done))
+        nxt = self.env.step(inner, action)
+
+        label = self.pack_label(self.task.label_fn(inner, action, nxt))
+        features = self.feature_vector(self.task.feature_fn(inner, action, nxt))
+        rm_step = self.rm.step(rm_state, label, features)
+        crm = self.rm.step_all(label, features)._asdict()
+        crm.pop("fell_off")
+
+        env_terminated = nxt.done > 0
+        terminated = rm_step.done | env_terminated
+        steps = info["steps"] + 1
+        truncated = (steps >= self.task.episode_length) & ~terminated
+        ended = terminated | truncated
+        events = {k: jnp.asarray(v, jnp.float32) for k, v in
+                  self.task.event_fn(rm_state, rm_step.next_state, label).items()}
+
+        transition = {
+            "obs_env": info["obs_env"],
+            "next_obs_env": nxt.obs,
+            "label": label,
+            "features": features,
+            "env_terminated": env_terminated,
+            "truncated": truncated,
+            "terminated": terminated,
+            "fell_off": rm_step.fell_off,
+            "rm_state": rm_state,
+            "next_rm_state": rm_step.next_state,
+            "events": events,
+        }
+
+        # Auto-reset (computed always, selected where the episode ended: vmap-friendly).
+        key_reset, key_next = jax.random.split(info["rng"])
+        next_task = jnp.where(ended, (info["task_index"] + 1) % self.rm.initial_states.shape[0],
+                              info["task_index"])
+        fresh, fresh_rm_state = self._reset_env(key_reset, next_task)
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(ended, x, y), a, b)  # noqa: E731
+        pipeline_state = pick(fresh.pipeline_state, nxt.pipeline_state)
+        obs_env = jnp.where(ended, fresh.obs, nxt.obs)
+        new_rm_state = jnp.where(ended, fresh_rm_state, rm_step.next_state)
+        inner_info = {k: v for k, v in nxt.info.items() if k in fresh.info}
+        inner_info = pick({k: fresh.info[k] for k in inner_info}, inner_info)
+
+        new_info = dict(info)
+        new_info.update(inner_info)
+        new_info.update(
+            rm_state=new_rm_state,
+            label=label,
+            truncation=truncated.astype(jnp.float32),
+            steps=jnp.where(ended, 0, steps),
+            task_index=next_task,
+            obs_env=obs_env,
+            rng=key_next,
+            transition=transition,
+            crm=crm,
+        )
+        return nxt.replace(
+            pipeline_state=pipeline_state,
+            obs=self.observe(obs_env, new_rm_state),
+            reward=rm_step.reward,
+            done=ended.astype(jnp.float32),
+            info=new_info,
+        )

@@ -1,0 +1,81 @@
+"""Task registry: names -> :class:`~rmjax.envs.base.Task` factories -> product environments.
+
+``make_task(name, **overrides)`` builds the task (environment, labels, features, compiled RM,
+episode length); ``make(name, **overrides)`` wraps it in :class:`RMProductEnv`; ``names()``
+lists the registered names. Factories are imported lazily, so listing names (or building an
+office task) never imports MJX. ``overrides`` go to the task's factory (e.g.
+``episode_length=200``; for the swimmer also ``iterations=None`` to keep MuJoCo's solver
+defaults; for the cheetah any brax ``halfcheetah`` keyword).
+
+Other tasks (e.g. a brax environment with a user-written label function) can be added with
+:func:`register`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from typing import Callable
+
+from rmjax.envs.base import Task
+from rmjax.errors import UserError
+
+TaskFactory = Callable[..., Task]
+
+# name -> ("module:function", fixed args); resolved on first use.
+_LAZY: dict[str, tuple[str, tuple]] = {
+    "swimmer-circle": ("rmjax.envs.swimmer:make_task", ()),
+    "cheetah-rm1": ("rmjax.envs.cheetah:make_task", (1,)),
+    "cheetah-rm2": ("rmjax.envs.cheetah:make_task", (2,)),
+    **{f"office-t{i}": ("rmjax.envs.office:make_office_task", (f"office-t{i}",))
+       for i in range(1, 5)},
+    "office": ("rmjax.envs.office:make_office_task", ("office",)),
+}
+_FACTORIES: dict[str, TaskFactory] = {}
+
+
+def register(name: str, factory: TaskFactory, *, overwrite: bool = False) -> None:
+    """Register ``factory(**overrides) -> Task`` under ``name``."""
+    if not overwrite and (name in _FACTORIES or name in _LAZY):
+        raise ValueError(f"task '{name}' is already registered")
+    _LAZY.pop(name, None)
+    _FACTORIES[name] = factory
+
+
+def names() -> tuple[str, ...]:
+    """Every registered task name, in registration order."""
+    return tuple(dict.fromkeys([*_LAZY, *_FACTORIES]))
+
+
+def _unknown(name: str) -> UserError:
+    close = difflib.get_close_matches(str(name), names(), n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    return UserError(f"unknown environment '{name}'{hint}: expected one of {', '.join(names())}")
+
+
+def _factory(name: str) -> TaskFactory:
+    if name in _FACTORIES:
+        return _FACTORIES[name]
+    if name not in _LAZY:
+        raise _unknown(name)
+    target, args = _LAZY[name]
+    module, func = target.split(":")
+    fn = getattr(importlib.import_module(module), func)
+    return lambda **kw: fn(*args, **kw)
+
+
+def make_task(name: str, **overrides) -> Task:
+    """The task registered as ``name``; unknown names raise :class:`UserError`."""
+    try:
+        return _factory(name)(**overrides)
+    except TypeError as exc:
+        if overrides and "unexpected keyword" in str(exc):
+            raise UserError(f"environment '{name}': {exc}") from None
+        raise
+
+
+def make(name: str, **overrides):
+    """The product environment (env x RM) of task ``name``."""
+    from rmjax.envs.product import RMProductEnv
+
+    return RMProductEnv(make_task(name, **overrides))

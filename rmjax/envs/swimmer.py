@@ -1,0 +1,217 @@
+"""The 2D Swimmer circling task (SPEC 2.1): the standard MuJoCo Swimmer on MJX + an RM.
+
+Base environment :class:`SwimmerEnv` (a plain brax ``Env`` driving ``mujoco.mjx`` directly):
+
+- Model: ``assets/swimmer.xml``, the standard Gymnasium Swimmer (capsules of radius 0.1,
+  viscosity 0.1, density 4000, RK4, timestep 0.01, collisions off), frame skip 4, actions
+  clipped to ``[-1, 1]^2``. ``State.pipeline_state`` is the ``mjx.Data``.
+- Observation (10): ``qpos[2]`` (head angle), ``qpos[3:5]`` (joint angles), ``qvel[0:2]``
+  (head velocity), ``qvel[2]`` (head angular velocity), ``qvel[3:5]`` (joint velocities),
+  ``qpos[0:2]`` (head x, y).
+- Start: ``qpos[0:2] = (-0.5, 0.5)`` plus Gymnasium's reset noise, uniform in
+  ``[-0.1, 0.1]`` on every ``qpos`` and ``qvel`` entry.
+- Its own reward (ignored by the RM product) is Gymnasium's: forward x velocity minus
+  ``1e-4 * sum(a^2)``; ``done`` is set only when the physics state holds a NaN
+  (:class:`rmjax.envs.cheetah.NanGuard`, metric ``nan_resets``).
+
+Task ``swimmer-circle``: labels on the head position after the step, ``quad_a`` (x<0, y>=0),
+``quad_b`` (x<0, y<0), ``quad_c`` (x>=0, y<0), ``quad_d`` (x>=0, y>=0) and ``kill_zone``
+(``|head| < 0.25``, a disc of diameter 0.5); reward feature ``control = -1e-4 * sum(a^2)``;
+RM ``rmjax.rm.builtin("swimmer_circle")``; events ``laps`` (the RM moved wait_a -> wait_b)
+and ``killed``; 1000-step episodes.
+
+Solver settings. The only constraints of this model are the two joint limits. MJX's
+default solver settings copy MuJoCo's (Newton, 100 iterations, 50 line-search steps, tolerance
+1e-8); the while loops stop at convergence, but under ``vmap`` a batch runs until its slowest
+member converges. This module uses ``opt.iterations = 2`` and ``opt.ls_iterations = 6``
+(:data:`SOLVER_ITERATIONS`, :data:`SOLVER_LS_ITERATIONS`), after checking against MuJoCo C at
+its default settings (``tests/test_env_swimmer.py``, 200 env steps = 800 physics steps of
+random bang-bang actions that drive the joints into their limits): see
+:data:`MEASURED_AGREEMENT` for the numbers. ``SwimmerEnv(iterations=None,
+ls_iterations=None)`` keeps MuJoCo's defaults.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+ASSET = pathlib.Path(__file__).resolve().parent / "assets" / "swimmer.xml"
+FRAME_SKIP = 4
+START_XY = (-0.5, 0.5)
+RESET_NOISE_SCALE = 0.1
+CTRL_COST_WEIGHT = 1e-4
+KILL_RADIUS = 0.25  # the kill zone is a disc of diameter 0.5 at the origin
+EPISODE_LENGTH = 1000
+SOLVER_ITERATIONS = 2
+SOLVER_LS_ITERATIONS = 6
+PROP_NAMES = ("kill_zone", "quad_a", "quad_b", "quad_c", "quad_d")
+
+MEASURED_AGREEMENT = {
+    # max |qpos, qvel| difference vs MuJoCo C (default solver settings), 200 env steps of
+    # random bang-bang actions (joints at their limits), same start state.
+    "float64, default iterations": "< 1e-12",
+    "float64, 2 / 6 iterations": "< 1e-12",
+    "float32, 2 / 6 iterations": "< 1e-4",
+}
+
+
+def load_mj_model(iterations: int | None = SOLVER_ITERATIONS,
+                  ls_iterations: int | None = SOLVER_LS_ITERATIONS) -> mujoco.MjModel:
+    """The Swimmer as a MuJoCo C model (``None`` keeps MuJoCo's default for that setting)."""
+    m = mujoco.MjModel.from_xml_path(str(ASSET))
+    if iterations is not None:
+        m.opt.iterations = int(iterations)
+    if ls_iterations is not None:
+        m.opt.ls_iterations = int(ls_iterations)
+    return m
+
+
+def _put_model(m: mujoco.MjModel):
+    try:
+        return mjx.put_model(m, impl="jax")
+    except TypeError:  # older MJX without the impl argument
+        return mjx.put_model(m)
+
+
+class SwimmerEnv(Env):
+    """The standard Swimmer on MJX, started at ``START_XY``; see the module docstring."""
+
+    def __init__(self, *, frame_skip: int = FRAME_SKIP, start_xy=START_XY,
+                 reset_noise_scale: float = RESET_NOISE_SCALE,
+                 ctrl_cost_weight: float = CTRL_COST_WEIGHT,
+                 iterations: int | None = SOLVER_ITERATIONS,
+                 ls_iterations: int | None = SOLVER_LS_ITERATIONS):
+        self.mj_model = load_mj_model(iterations, ls_iterations)
+        self.sys = _put_model(self.mj_model)
+        self._frame_skip = int(frame_skip)
+        self._start_xy = tuple(float(v) for v in start_xy)
+        self._noise = float(reset_noise_scale)
+        self._ctrl_cost_weight = float(ctrl_cost_weight)
+
+    # -- sizes -------------------------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        return 10
+
+    @property
+    def action_size(self) -> int:
+        return int(self.mj_model.nu)
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        return float(self.mj_model.opt.timestep) * self._frame_skip
+
+    # -- physics -----------------------------------------------------------------------------
+    def init_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
+        """An ``mjx.Data`` at ``(qpos, qvel)`` with its derived quantities computed."""
+        d = mjx.make_data(self.sys)
+        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
+        return mjx.forward(self.sys, d)
+
+    def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        """``frame_skip`` MJX steps with the (clipped) action held."""
+        ctrl = jnp.clip(jnp.asarray(action, data.ctrl.dtype), -1.0, 1.0)
+        data = data.replace(ctrl=ctrl)
+
+        def body(d, _):
+            return mjx.step(self.sys, d), None
+
+        return jax.lax.scan(body, data, (), self._frame_skip)[0]
+
+    def get_obs(self, d: mjx.Data) -> jax.Array:
+        q, v = d.qpos, d.qvel
+        return jnp.concatenate([q[2:5], v[0:5], q[0:2]]).astype(jnp.float32)
+
+    # -- brax Env ----------------------------------------------------------------------------
+    def reset(self, rng: jax.Array) -> State:
+        k1, k2 = jax.random.split(rng)
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        s = self._noise
+        qpos = jnp.asarray(self.mj_model.qpos0) + jax.random.uniform(k1, (nq,), minval=-s, maxval=s)
+        qpos = qpos.at[0:2].add(jnp.asarray(self._start_xy))
+        qvel = jax.random.uniform(k2, (nv,), minval=-s, maxval=s)
+        d = self.init_data(qpos, qvel)
+        zero = jnp.float32(0)
+        metrics = {"x_position": d.qpos[0].astype(jnp.float32),
+                   "y_position": d.qpos[1].astype(jnp.float32),
+                   "x_velocity": zero, "reward_ctrl": zero}
+        return State(pipeline_state=d, obs=self.get_obs(d), reward=zero, done=zero,
+                     metrics=metrics, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        d0 = state.pipeline_state
+        d = self.physics_step(d0, action)
+        a = jnp.clip(action, -1.0, 1.0)
+        x_vel = ((d.qpos[0] - d0.qpos[0]) / self.dt).astype(jnp.float32)
+        ctrl = (-self._ctrl_cost_weight * jnp.sum(jnp.square(a))).astype(jnp.float32)
+        metrics = dict(state.metrics)
+        metrics.update(x_position=d.qpos[0].astype(jnp.float32),
+                       y_position=d.qpos[1].astype(jnp.float32),
+                       x_velocity=x_vel, reward_ctrl=ctrl)
+        return state.replace(pipeline_state=d, obs=self.get_obs(d), reward=x_vel + ctrl,
+                             metrics=metrics)
+
+
+# -- the task ---------------------------------------------------------------------------------
+def head_xy(state: State) -> jax.Array:
+    return state.pipeline_state.qpos[0:2]
+
+
+def label_fn(state: State, action: jax.Array, next_state: State) -> jax.Array:
+    """bool[5] in the order of :data:`PROP_NAMES`, from the head position after the step."""
+    x, y = head_xy(next_state)[0], head_xy(next_state)[1]
+    kill = x * x + y * y < KILL_RADIUS**2
+    return jnp.stack([kill, (x < 0) & (y >= 0), (x < 0) & (y < 0), (x >= 0) & (y < 0),
+                      (x >= 0) & (y >= 0)])
+
+
+def feature_fn(state: State, action: jax.Array, next_state: State):
+    a = jnp.clip(action, -1.0, 1.0)
+    return {"control": (-CTRL_COST_WEIGHT * jnp.sum(jnp.square(a))).astype(jnp.float32)}
+
+
+def _event_fn(lap_from: int, lap_to: int, terminal: int):
+    def event_fn(rm_state, next_rm_state, label):
+        return {"laps": ((rm_state == lap_from) & (next_rm_state == lap_to)).astype(jnp.float32),
+                "killed": ((next_rm_state == terminal) & (rm_state != terminal)).astype(
+                    jnp.float32)}
+
+    return event_fn
+
+
+def make_task(rm=None, *, episode_length: int = EPISODE_LENGTH, **env_kwargs):
+    """The ``swimmer-circle`` task. ``rm``: a ``CompiledRM`` (default: the builtin one)."""
+    from rmjax.envs.base import Task
+    from rmjax.envs.cheetah import NanGuard
+
+    if rm is None:
+        import rmjax.rm as rmlib
+
+        rm = rmlib.compile_rm(rmlib.builtin("swimmer_circle"))
+    names = tuple(rm.state_names)
+    try:
+        lap_from, lap_to = names.index("wait_a"), names.index("wait_b")
+    except ValueError:  # an RM without the standard state names: no lap counting
+        lap_from, lap_to = -1, -1
+    return Task(
+        name="swimmer-circle",
+        env=NanGuard(SwimmerEnv(**env_kwargs)),
+        prop_names=PROP_NAMES,
+        label_fn=label_fn,
+        feature_fn=feature_fn,
+        rm=rm,
+        episode_length=int(episode_length),
+        event_fn=_event_fn(lap_from, lap_to, rm.terminal_index),
+        description="2D Swimmer circling the origin A->B->C->D->A (+1000 a lap), "
+                    "kill zone |head|<0.25 (-1000, ends)",
+    )

@@ -1,0 +1,26 @@
+"""User-facing errors: bad files, configs and arguments.
+
+Every error a user can cause is raised as a :class:`UserError` whose message is one line
+naming where the problem is (file, line and column, or config key) and what was expected.
+The CLI prints it as ``rmjax: error: <message>`` and exits with status 2; no traceback.
+"""
+
+from __future__ import annotations
+
+
+class UserError(Exception):
+    """A problem with the user's input, reported as one line without a traceback."""
+
+    def __init__(self, message: str, *, path: str | None = None, line: int | None = None,
+                 column: int | None = None):
+        self.path, self.line, self.column = path, line, column
+        where = ""
+        if path is not None:
+            where = str(path)
+            if line is not None:
+                where += f":{line}"
+                if column is not None:
+                    where += f":{column}"
+            where += ": "
+        self.bare_message = message
+        super().__init__((where + message).replace("\n", " "))

@@ -1,0 +1,354 @@
+"""Experiment files: a TOML description of a set of runs, validated on load.
+
+Format (see ``docs/experiments.md``)::
+
+    name = "office"                       # results go to <results>/<name>/ (default: file stem)
+    description = "..."
+
+    [defaults]                            # any TrainConfig keys; lists here are plain values
+    seeds = 60
+    steps = 100_000
+
+    [[grid]]                              # one or more; list-valued keys expand as a product
+    env = ["office", "office-t3"]
+    algo = ["cpb", "crm", "rs", "crm-rs"]
+    # tag = "lr"                          # optional: appended to the run names of this table
+
+    [report]
+    metric = "auto"                       # or a metric column, or a table env -> column
+    threshold = 0.9                       # or a table env -> value; "steps to reach threshold"
+
+Every run's settings are ``task_defaults(env)`` <- ``[defaults]`` <- the grid point, validated
+through :func:`rmjax.train.config.resolve_config`. Run names are derived deterministically:
+``<env>__<algo>`` plus ``__<key>=<value>`` for every other key that takes several values in its
+``[[grid]]`` table, plus ``__<tag>``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import pathlib
+import re
+import tomllib
+from typing import Any
+
+import pydantic
+
+from rmjax.errors import UserError
+from rmjax.train.config import TrainConfig, config_keys, merge, resolve_config
+from rmjax.train.defaults import learner_for, task_defaults
+
+GRID_META_KEYS = ("tag",)
+LEARNER_TABLES = ("ddpg", "qlearning")
+EXTRA_LEARNER_KEYS = {"ddpg": ("noise",)}
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+class ReportSpec(pydantic.BaseModel):
+    """The ``[report]`` table."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+
+    metric: str | dict[str, str] = pydantic.Field(
+        "auto", description="metric column for curves/report; 'auto': normalised for office")
+    threshold: float | dict[str, float] | None = pydantic.Field(
+        None, description="'steps to reach threshold' (a number or a table env -> number)")
+    bootstrap_reps: int = pydantic.Field(2000, ge=10, description="bootstrap resamples (IQM CIs)")
+    swimmer_path: bool = pydantic.Field(True, description="roll out a trained swimmer policy")
+
+    def metric_for(self, env: str) -> str:
+        m = self.metric.get(env, "auto") if isinstance(self.metric, dict) else self.metric
+        if m == "auto":
+            return "normalized_reward_per_step" if env.startswith("office") else "reward_per_step"
+        return m
+
+    def threshold_for(self, env: str) -> float | None:
+        if isinstance(self.threshold, dict):
+            return self.threshold.get(env)
+        return self.threshold
+
+
+class ExperimentFile(pydantic.BaseModel):
+    """The top level of an experiment file (run-level keys are checked separately)."""
+
+    model_config = pydantic.ConfigDict(extra="forbid")
+
+    name: str | None = None
+    description: str = ""
+    defaults: dict[str, Any] = pydantic.Field(default_factory=dict)
+    grid: list[dict[str, Any]] = pydantic.Field(min_length=1)
+    report: dict[str, Any] = pydantic.Field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    name: str
+    config: TrainConfig
+    grid_index: int  # 0-based index of the [[grid]] table it came from
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    name: str
+    description: str
+    runs: tuple[Run, ...]
+    report: ReportSpec
+    source: str  # path of the file
+    text: str  # the file's text (copied next to the results)
+
+    def run(self, name: str) -> Run:
+        for r in self.runs:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+    @property
+    def envs(self) -> list[str]:
+        return list(dict.fromkeys(r.config.env for r in self.runs))
+
+    def select(self, patterns: list[str] | tuple[str, ...] | None) -> list[Run]:
+        """Runs whose names match any of the shell patterns (all runs when none given)."""
+        import fnmatch
+
+        if not patterns:
+            return list(self.runs)
+        chosen = [r for r in self.runs if any(fnmatch.fnmatchcase(r.name, p) for p in patterns)]
+        unmatched = [p for p in patterns
+                     if not any(fnmatch.fnmatchcase(r.name, p) for r in self.runs)]
+        if unmatched:
+            raise UserError(f"--only {unmatched[0]!r} matches no run of experiment '{self.name}' "
+                            f"(runs: {', '.join(r.name for r in self.runs)})")
+        return chosen
+
+
+# -- validation helpers ------------------------------------------------------------------------
+
+def _valid_list(keys) -> str:
+    return ", ".join(sorted(keys))
+
+
+def _pydantic_message(exc: pydantic.ValidationError, where: str, valid: list[str]) -> str:
+    err = exc.errors()[0]
+    # Flat tables: the first location part is the key (later parts name union members).
+    key = str(err["loc"][0]) if err["loc"] else "<root>"
+    if err["type"] == "extra_forbidden":
+        return f"{where}: unknown key '{key}' (valid keys: {_valid_list(valid)})"
+    if err["type"] == "missing":
+        return f"{where}: missing required key '{key}'"
+    return f"{where}: key '{key}': {err['msg']} (got {err.get('input')!r})"
+
+
+def learner_keys(learner: str) -> list[str] | None:
+    """Valid keys of a learner sub-table (``ddpg`` / ``qlearning``), None if unknown."""
+    try:
+        if learner == "ddpg":
+            from rmjax.agents.ddpg import DDPGConfig as cls
+        else:
+            from rmjax.agents.qlearning import QConfig as cls
+    except ImportError:  # pragma: no cover - learner module not importable
+        return None
+    keys = [f.name for f in dataclasses.fields(cls)]
+    # rmjax.train.learners also accepts Baselines' noise string ("normal_0.2", ...).
+    keys += list(EXTRA_LEARNER_KEYS.get(learner, ()))
+    return sorted(set(keys))
+
+
+def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
+    valid = config_keys() + (list(GRID_META_KEYS) if allow_meta else [])
+    for key, value in table.items():
+        if key not in valid:
+            raise UserError(f"{where}: unknown key '{key}' (valid keys: {_valid_list(valid)})")
+        if key in LEARNER_TABLES or key == "env_options":
+            if not isinstance(value, dict):
+                raise UserError(f"{where}: key '{key}' must be a table, got {value!r}")
+        if key in LEARNER_TABLES:
+            lk = learner_keys(key)
+            if lk is None:
+                continue
+            for sub in value:
+                if sub not in lk:
+                    raise UserError(f"{where}: unknown key '{key}.{sub}' "
+                                    f"(valid {key} keys: {_valid_list(lk)})")
+
+
+def _other_learner_table(env: str) -> str:
+    return "ddpg" if learner_for(env) == "qlearning" else "qlearning"
+
+
+def _check_learner_table_matches(values: dict, grid_table: dict, where: str) -> dict:
+    """The other learner's table is an error in a [[grid]] table; from [defaults] it is
+    dropped (a [defaults] table may serve tasks with different learners)."""
+    env = values["env"]
+    other = _other_learner_table(env)
+    if grid_table.get(other):
+        raise UserError(f"{where}: key '{other}' is set but env '{env}' uses "
+                        f"{learner_for(env)}")
+    return {k: v for k, v in values.items() if k != other}
+
+
+def _check_env(env: Any, where: str) -> None:
+    if not isinstance(env, str):
+        raise UserError(f"{where}: key 'env': expected a task name, got {env!r}")
+    names = known_env_names()
+    if names is not None and env not in names:
+        raise UserError(f"{where}: unknown env '{env}' (valid: {', '.join(names)})")
+
+
+def known_env_names() -> list[str] | None:
+    """The task names ``rmjax.envs.make`` accepts, when the env layer lists them."""
+    try:
+        import rmjax.envs as envs
+    except ImportError:  # pragma: no cover
+        return None
+    for attr in ("TASK_NAMES", "ENV_NAMES", "NAMES"):
+        names = getattr(envs, attr, None)
+        if names:
+            return list(names)
+    fn = getattr(envs, "task_names", None) or getattr(envs, "names", None)
+    if callable(fn):
+        try:
+            return list(fn())
+        except Exception:  # pragma: no cover
+            return None
+    return None
+
+
+# -- grid expansion ----------------------------------------------------------------------------
+
+def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _unflatten(flat: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, v in flat.items():
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = v
+    return out
+
+
+def _slug(value: Any) -> str:
+    s = str(value).lower() if isinstance(value, bool) else str(value)
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", s).strip("-") or "x"
+
+
+def expand_grid(table: dict[str, Any]) -> list[tuple[dict[str, Any], list[str]]]:
+    """Cartesian product of the list-valued leaves of one ``[[grid]]`` table.
+
+    Returns ``(values, name_parts)`` per point; ``name_parts`` are ``key=value`` for the axes
+    with more than one value (``env`` and ``algo`` are named by value only, in front).
+    """
+    flat = _flatten({k: v for k, v in table.items() if k not in GRID_META_KEYS})
+    axes = [(k, v) for k, v in flat.items() if isinstance(v, list)]
+    fixed = {k: v for k, v in flat.items() if not isinstance(v, list)}
+    for k, v in axes:
+        if not v:
+            raise ValueError(f"key '{k}' is an empty list")
+    points = []
+    for combo in itertools.product(*[v for _, v in axes]):
+        values = dict(fixed)
+        parts = []
+        for (k, vals), val in zip(axes, combo):
+            values[k] = val
+            if len(vals) > 1 and k not in ("env", "algo"):
+                parts.append(f"{k}={_slug(val)}")
+        points.append((_unflatten(values), parts))
+    return points
+
+
+def run_name(config: TrainConfig, parts: list[str], tag: str | None) -> str:
+    name = "__".join([config.env, config.algo, *parts])
+    return f"{name}__{_slug(tag)}" if tag else name
+
+
+# -- loading -----------------------------------------------------------------------------------
+
+def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Experiment:
+    try:
+        spec = ExperimentFile(**data)
+    except pydantic.ValidationError as exc:
+        err = exc.errors()[0]
+        loc = err["loc"]
+        if loc == ("grid",) and err["type"] == "missing":
+            raise UserError(f"{source}: missing [[grid]] table (at least one is needed)") from None
+        if loc and loc[0] == "grid" and err["type"] in ("too_short", "list_type", "dict_type"):
+            raise UserError(f"{source}: 'grid' must be one or more [[grid]] tables") from None
+        if loc and loc[0] in ("defaults", "report") and err["type"] == "dict_type":
+            raise UserError(f"{source}: '{loc[0]}' must be a table ([{loc[0]}])") from None
+        raise UserError(_pydantic_message(exc, source, list(ExperimentFile.model_fields))) \
+            from None
+    try:
+        report = ReportSpec(**spec.report)
+    except pydantic.ValidationError as exc:
+        raise UserError(_pydantic_message(exc, f"{source}: [report]",
+                                          list(ReportSpec.model_fields))) from None
+
+    name = spec.name or pathlib.Path(source).stem
+    if not _NAME_RE.match(name):
+        raise UserError(f"{source}: key 'name': {name!r} is not a valid directory name "
+                        "(letters, digits, '.', '_', '-')")
+    _check_run_keys(spec.defaults, f"{source}: [defaults]", allow_meta=False)
+
+    runs: list[Run] = []
+    origin: dict[str, int] = {}
+    for gi, table in enumerate(spec.grid):
+        where = f"{source}: [[grid]] #{gi + 1}"
+        _check_run_keys(table, where, allow_meta=True)
+        tag = table.get("tag")
+        if tag is not None and not isinstance(tag, str):
+            raise UserError(f"{where}: key 'tag' must be a string, got {tag!r}")
+        try:
+            points = expand_grid(table)
+        except ValueError as exc:
+            raise UserError(f"{where}: {exc}") from None
+        for values, parts in points:
+            merged = merge(spec.defaults, values)
+            env = merged.get("env")
+            if env is None:
+                raise UserError(f"{where}: missing required key 'env' "
+                                "(set it in [defaults] or in the [[grid]] table)")
+            _check_env(env, where)
+            merged = _check_learner_table_matches(merged, table, where)
+            full = merge(task_defaults(env), merged)
+            cfg = resolve_config(full, source=f"{where} ({env}, {merged.get('algo', 'crm')})")
+            rname = run_name(cfg, parts, tag)
+            if rname in origin:
+                other = origin[rname]
+                raise UserError(
+                    f"{where}: run name '{rname}' is also produced by [[grid]] #{other + 1}; "
+                    "give one of the tables a distinct 'tag'")
+            origin[rname] = gi
+            runs.append(Run(rname, cfg, gi))
+    return Experiment(name, spec.description, tuple(runs), report, source, text)
+
+
+def load_experiment(path: str | pathlib.Path) -> Experiment:
+    """Read and validate an experiment file; every problem is a one-line UserError."""
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such experiment file") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+        if m:
+            raise UserError(msg[:m.start()].strip(), path=str(path), line=int(m.group(1)),
+                            column=int(m.group(2))) from None
+        raise UserError(f"{path}: invalid TOML: {msg}") from None
+    return parse_experiment(data, str(path), text)

@@ -1,0 +1,261 @@
+"""Figures from stored results (matplotlib, Agg backend, PNG files).
+
+- :func:`learning_curves`: the metric (running average of reward per step, normalised for
+  office) against environment steps; mean over seeds with the 25th-75th percentile band, one
+  line per algorithm, one figure per task.
+- :func:`final_comparison`: IQM of the final-point metric with stratified-bootstrap 95%
+  confidence intervals (rliable), one panel per task (plus an aggregate over tasks sharing a
+  normalised metric).
+- :func:`swimmer_path`: the head's path of a trained swimmer policy (one greedy episode from
+  the run's checkpoint) over the quadrant map and the kill zone.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ALGO_COLORS = {"cpb": "tab:blue", "crm": "tab:orange", "rs": "tab:green", "crm-rs": "tab:red"}
+
+
+def _pyplot():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _color(algo: str, i: int) -> str:
+    return ALGO_COLORS.get(algo, f"C{(i + 4) % 10}")
+
+
+# -- learning curves ---------------------------------------------------------------------------
+
+def curve_stats(df, metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """steps, mean, q25, q75 over seeds of ``metric`` (NaN where no seed has a value yet)."""
+    table = df.pivot_table(index="step", columns="seed", values=metric, aggfunc="last",
+                           dropna=False)
+    vals = table.to_numpy(dtype=float)
+    steps = table.index.to_numpy()
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean = np.nanmean(vals, axis=1)
+            q25, q75 = np.nanpercentile(vals, [25, 75], axis=1)
+    return steps, mean, q25, q75
+
+
+def learning_curves(curves: list[tuple[str, Any]], metric: str, path: str | pathlib.Path, *,
+                    title: str, threshold: float | None = None) -> pathlib.Path:
+    """``curves``: ``(label, metrics DataFrame)`` per line (label = algorithm or run name)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    for i, (label, df) in enumerate(curves):
+        if df is None or metric not in df.columns or df.empty:
+            continue
+        steps, mean, q25, q75 = curve_stats(df, metric)
+        color = _color(label.split(" ")[0], i)
+        nseeds = df["seed"].nunique()
+        ax.plot(steps, mean, color=color, lw=1.8, label=f"{label} ({nseeds} seeds)")
+        ax.fill_between(steps, q25, q75, color=color, alpha=0.2, lw=0)
+    if threshold is not None:
+        ax.axhline(threshold, color="0.4", ls="--", lw=1, label=f"threshold {threshold:g}")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(metric.replace("_", " "))
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# -- IQM and stratified bootstrap ----------------------------------------------------------------
+
+def iqm(scores: np.ndarray) -> float:
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(scores, dtype=float), 0.25, axis=None))
+
+
+def _numpy_interval(scores: np.ndarray, reps: int, seed: int) -> tuple[float, float, float]:
+    """Stratified bootstrap (resample runs within each task column), percentile 95% CI."""
+    from scipy.stats import trim_mean
+
+    rng = np.random.default_rng(seed)
+    n, m = scores.shape
+    idx = rng.integers(0, n, size=(reps, n, m))
+    samples = scores[idx, np.arange(m)[None, None, :]].reshape(reps, n * m)
+    stats = trim_mean(samples, 0.25, axis=1)
+    lo, hi = np.percentile(stats, [2.5, 97.5])
+    return iqm(scores), float(lo), float(hi)
+
+
+def interval_estimates(score_dict: dict[str, np.ndarray], reps: int = 2000,
+                       seed: int = 0) -> tuple[dict[str, tuple[float, float, float]], str]:
+    """IQM with stratified-bootstrap 95% CIs per algorithm: ``{algo: (iqm, lo, hi)}``.
+
+    ``score_dict[algo]`` is ``[num_runs, num_tasks]``. Uses ``rliable.library`` when it imports
+    (it needs ``arch``, which breaks with some pandas versions); otherwise the same procedure
+    in numpy with rliable's IQM. Returns the estimates and the name of the method used.
+    """
+    scores = {k: np.asarray(v, dtype=float).reshape(len(v), -1) for k, v in score_dict.items()}
+    try:
+        from rliable import library as rly
+        from rliable import metrics as rmetrics
+
+        np.random.seed(seed)
+        point, ci = rly.get_interval_estimates(
+            scores, lambda x: np.array([rmetrics.aggregate_iqm(x)]), reps=reps)
+        out = {k: (float(point[k][0]), float(ci[k][0][0]), float(ci[k][1][0])) for k in scores}
+        return out, "rliable stratified bootstrap"
+    except Exception:  # noqa: BLE001 - rliable.library import or API failure: numpy fallback
+        out = {k: _numpy_interval(v, reps, seed) for k, v in scores.items()}
+        return out, "stratified bootstrap (numpy; rliable.library unavailable)"
+
+
+def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Path:
+    """One panel per entry ``{"title", "metric", "estimates": {algo: (iqm, lo, hi)}}``."""
+    plt = _pyplot()
+    n = max(1, len(panels))
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 0.5 + 0.55 * max(
+        [len(p["estimates"]) for p in panels] + [2])), dpi=110, squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        algos = list(panel["estimates"])
+        for i, algo in enumerate(algos):
+            m, lo, hi = panel["estimates"][algo]
+            color = _color(algo, i)
+            ax.barh(i, hi - lo, left=lo, height=0.6, color=color, alpha=0.35)
+            ax.plot([m, m], [i - 0.3, i + 0.3], color=color, lw=2.5)
+        ax.set_yticks(range(len(algos)), algos)
+        ax.margins(x=0.15)
+        ax.invert_yaxis()
+        ax.set_title(panel["title"], fontsize=9)
+        ax.set_xlabel(f"IQM {panel['metric'].replace('_', ' ')}", fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# -- swimmer: the head's path of a trained policy ----------------------------------------------
+
+def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 0,
+                   config=None) -> dict[str, np.ndarray]:
+    """Load the run's checkpoint and roll out one greedy episode of seed ``seed_index``.
+
+    Returns ``obs_env`` (the environment observations from the reset through the episode's
+    last step, ``[T + 1, obs]``), ``rm_state`` (``[T + 1]``), ``reward`` and ``done``
+    (``[T]``), where T is the episode's length.
+    """
+    import json
+
+    import jax
+    import jax.numpy as jnp
+
+    from rmjax.train import checkpoint
+    from rmjax.train.config import resolve_config
+    from rmjax.train.loop import make_train
+
+    run_dir = pathlib.Path(run_dir)
+    if config is None:
+        record = json.loads((run_dir / "config.json").read_text())
+        config = resolve_config(record["config"], source=str(run_dir / "config.json"))
+    if not checkpoint.exists(run_dir):
+        raise FileNotFoundError(f"{run_dir}: no checkpoint")
+    trainer = make_train(config)
+    # A one-seed template: restoring keeps the stored (all-seed) leading axis.
+    template = jax.jit(jax.vmap(trainer.init))(jnp.stack([jax.random.PRNGKey(0)]))
+    carry, _ = checkpoint.restore(run_dir, template)
+    lstate = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), carry.learner)
+    env, learner = trainer.env, trainer.learner
+    length = env.task.episode_length
+
+    @jax.jit
+    def episode(lstate, key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(k_reset[None])
+
+        def body(state, k):
+            info = state.info
+            action = learner.act(lstate, info["obs_env"], info["rm_state"], k, False)
+            nxt = jax.vmap(env.step)(state, action)
+            tr = nxt.info["transition"]
+            out = {"next_obs_env": tr["next_obs_env"][0], "next_rm_state": tr["next_rm_state"][0],
+                   "reward": nxt.reward[0], "done": nxt.done[0]}
+            return nxt, out
+
+        _, traj = jax.lax.scan(body, state, jax.random.split(k_act, length))
+        return state.info["obs_env"][0], state.info["rm_state"][0], traj
+
+    obs0, u0, traj = jax.device_get(episode(lstate, jax.random.PRNGKey(key)))
+    done = np.asarray(traj["done"]) > 0
+    T = int(np.argmax(done)) + 1 if done.any() else len(done)
+    return {"obs_env": np.concatenate([np.asarray(obs0)[None], traj["next_obs_env"][:T]]),
+            "rm_state": np.concatenate([np.asarray(u0).reshape(1), traj["next_rm_state"][:T]]),
+            "reward": np.asarray(traj["reward"][:T]), "done": done[:T]}
+
+
+def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
+                 title: str) -> pathlib.Path:
+    """Head path (obs_env[..., 8:10]) over the quadrant map A..D and the kill zone E."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle
+
+    plt = _pyplot()
+    xy = np.asarray(rollout["obs_env"])[:, 8:10]
+    reward = np.asarray(rollout["reward"])
+    lim = max(1.5, float(np.abs(xy).max()) * 1.1)
+    fig, ax = plt.subplots(figsize=(5.0, 5.0), dpi=110)
+    ax.axhline(0, color="0.5", lw=0.8)
+    ax.axvline(0, color="0.5", lw=0.8)
+    for label, (qx, qy) in {"A": (-1, 1), "B": (-1, -1), "C": (1, -1), "D": (1, 1)}.items():
+        ax.text(qx * lim * 0.85, qy * lim * 0.85, label, fontsize=16, color="0.5",
+                ha="center", va="center")
+    ax.add_patch(Circle((0, 0), 0.25, color="tab:red", alpha=0.3, lw=0))
+    ax.text(0, 0, "E", color="tab:red", ha="center", va="center", fontsize=12)
+    if len(xy) > 1:
+        segs = np.stack([xy[:-1], xy[1:]], axis=1)
+        lc = LineCollection(segs, cmap="viridis", lw=1.5)
+        lc.set_array(np.arange(len(segs)))
+        ax.add_collection(lc)
+        fig.colorbar(lc, ax=ax, fraction=0.046, pad=0.04, label="step")
+    ax.plot(*xy[0], "ko", ms=5, label="start")
+    laps = np.flatnonzero(reward > 500)
+    if laps.size:
+        ax.plot(xy[laps + 1, 0], xy[laps + 1, 1], "*", color="gold", mec="k", ms=11,
+                label=f"lap ({laps.size})")
+    kills = np.flatnonzero(reward < -500)
+    if kills.size:
+        ax.plot(xy[kills + 1, 0], xy[kills + 1, 1], "x", color="tab:red", ms=10, mew=2,
+                label="kill zone")
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("head x")
+    ax.set_ylabel("head y")
+    ax.set_title(f"{title}\n{len(reward)} steps, return {reward.sum():.4g}", fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,321 @@
+"""``<results>/<experiment>/report.md`` and ``plots/`` from the stored results alone.
+
+For every task: a table per algorithm (seeds, steps, final metric median and 25th/75th
+percentiles, steps to reach the threshold, wall time, device), the learning curves, and for
+the swimmer the path of a trained policy; then the IQM comparison of the final point.
+``rmjax plot DIR`` calls :func:`write_report` without training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import math
+import pathlib
+import tomllib
+from typing import Any
+
+import numpy as np
+
+from rmjax.errors import UserError
+from rmjax.sweep import store
+from rmjax.sweep.experiment import ReportSpec
+from rmjax.train.checkpoint import atomic_write_text
+
+PLOTS_DIR = "plots"
+
+
+@dataclasses.dataclass
+class RunData:
+    name: str
+    directory: pathlib.Path
+    record: dict  # config.json
+    summary: dict
+    metrics: Any  # pandas DataFrame or None
+
+    @property
+    def config(self) -> dict:
+        return self.record.get("config", {})
+
+    @property
+    def env(self) -> str:
+        return self.config.get("env", "?")
+
+    @property
+    def algo(self) -> str:
+        return self.config.get("algo", "?")
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.summary.get("complete"))
+
+
+def _experiment_order(exp_dir: pathlib.Path) -> list[str]:
+    try:
+        from rmjax.sweep.experiment import load_experiment
+
+        exp = load_experiment(exp_dir / "experiment.toml")
+        return [r.name for r in exp.runs]
+    except (UserError, OSError):
+        return []
+
+
+def collect_runs(exp_dir: str | pathlib.Path) -> list[RunData]:
+    """Every run directory under ``exp_dir`` that has a config and metrics."""
+    exp_dir = pathlib.Path(exp_dir)
+    found = []
+    for d in sorted(p for p in exp_dir.iterdir() if p.is_dir()):
+        cfg = d / "config.json"
+        if not cfg.is_file() or not (d / "metrics.csv").is_file():
+            continue
+        try:
+            record = json.loads(cfg.read_text())
+            metrics = store.read_metrics(d)
+        except (json.JSONDecodeError, OSError, ValueError):
+            continue
+        found.append(RunData(d.name, d, record, store.read_summary(d) or {}, metrics))
+    order = {n: i for i, n in enumerate(_experiment_order(exp_dir))}
+    found.sort(key=lambda r: (order.get(r.name, len(order)), r.name))
+    return found
+
+
+def load_report_spec(exp_dir: str | pathlib.Path) -> ReportSpec:
+    """The ``[report]`` table of the experiment file copied into ``exp_dir`` (defaults if none)."""
+    path = pathlib.Path(exp_dir) / "experiment.toml"
+    if not path.is_file():
+        return ReportSpec()
+    try:
+        data = tomllib.loads(path.read_text())
+        return ReportSpec(**data.get("report", {}))
+    except Exception as exc:  # noqa: BLE001
+        raise UserError(f"{path}: cannot read [report]: {exc}".splitlines()[0]) from None
+
+
+# -- statistics --------------------------------------------------------------------------------
+
+def final_values(df, metric: str) -> np.ndarray:
+    """The metric at each seed's last evaluation point (NaNs dropped)."""
+    if df is None or metric not in df.columns or df.empty:
+        return np.array([])
+    last = df.sort_values("step").groupby("seed").tail(1)
+    vals = last[metric].to_numpy(dtype=float)
+    return vals[np.isfinite(vals)]
+
+
+def steps_to_threshold(df, metric: str, threshold: float) -> tuple[float, int, int]:
+    """(median over seeds of the first step with metric >= threshold (inf: never), reached, n)."""
+    if df is None or metric not in df.columns or df.empty:
+        return math.inf, 0, 0
+    firsts = []
+    for _, g in df.sort_values("step").groupby("seed"):
+        hit = g.loc[g[metric].to_numpy(dtype=float) >= threshold, "step"]
+        firsts.append(float(hit.iloc[0]) if len(hit) else math.inf)
+    arr = np.array(firsts)
+    return float(np.median(arr)), int(np.isfinite(arr).sum()), len(arr)
+
+
+def _fmt(x: float | None, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{digits}g}"
+
+
+def _fmt_steps(x: float) -> str:
+    if not math.isfinite(x):
+        return "never"
+    return f"{int(x):,}"
+
+
+def _fmt_time(s: float | None) -> str:
+    if s is None or not math.isfinite(s):
+        return "-"
+    if s < 120:
+        return f"{s:.1f} s"
+    if s < 7200:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.2f} h"
+
+
+def _replay_desc(run: RunData) -> str:
+    cfg = run.config
+    if cfg.get("env", "").startswith("office"):
+        return "tabular"
+    scaled = cfg.get("scale_with_rm_states", True) and cfg.get("algo") in ("crm", "crm-rs")
+    return f"{cfg.get('replay_mode', '?')}" + (", x U (original)" if scaled else "")
+
+
+def run_row(run: RunData, metric: str, threshold: float | None) -> dict[str, Any]:
+    vals = final_values(run.metrics, metric)
+    if vals.size:
+        q25, q50, q75 = np.percentile(vals, [25, 50, 75])
+    else:
+        q25 = q50 = q75 = math.nan
+    steps = int(run.metrics["step"].max()) if run.metrics is not None and len(run.metrics) else 0
+    seeds = int(run.metrics["seed"].nunique()) if run.metrics is not None and len(run.metrics) \
+        else run.config.get("seeds", 0)
+    row = {"algo": run.algo, "run": run.name, "seeds": seeds, "steps": steps,
+           "target_steps": run.config.get("steps"), "complete": run.complete,
+           "median": float(q50), "q25": float(q25), "q75": float(q75),
+           "wall_time_s": run.summary.get("wall_time_s"), "device": run.record.get("device", "?"),
+           "replay": _replay_desc(run)}
+    if threshold is not None:
+        med, reached, n = steps_to_threshold(run.metrics, metric, threshold)
+        row.update(threshold_steps=med, reached=reached, reached_of=n)
+    return row
+
+
+# -- the report --------------------------------------------------------------------------------
+
+def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _swimmer_rollout_plot(run: RunData, metric: str, path: pathlib.Path) -> str | None:
+    from rmjax.sweep import plots
+
+    vals = run.metrics.sort_values("step").groupby("seed").tail(1) \
+        if run.metrics is not None and metric in run.metrics.columns else None
+    seeds = sorted(run.metrics["seed"].unique()) if run.metrics is not None else [0]
+    best = 0
+    if vals is not None and len(vals):
+        v = vals.set_index("seed")[metric].astype(float).fillna(-math.inf)
+        best = seeds.index(v.idxmax()) if v.idxmax() in seeds else 0
+    rollout = plots.rollout_greedy(run.directory, seed_index=best)
+    plots.swimmer_path(rollout, path, title=f"{run.name}, seed {seeds[best]} (best final "
+                                            f"{metric.replace('_', ' ')})")
+    return None
+
+
+def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
+                 swimmer_path: bool | None = None) -> pathlib.Path:
+    """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
+    from rmjax.sweep import plots
+
+    exp_dir = pathlib.Path(exp_dir)
+    if not exp_dir.is_dir():
+        raise UserError(f"{exp_dir}: no such results directory")
+    spec = spec or load_report_spec(exp_dir)
+    runs = collect_runs(exp_dir)
+    if not runs:
+        raise UserError(f"{exp_dir}: no runs with results (expected <run>/config.json and "
+                        "<run>/metrics.csv)")
+    do_path = spec.swimmer_path if swimmer_path is None else swimmer_path
+    plot_dir = exp_dir / PLOTS_DIR
+    plot_dir.mkdir(exist_ok=True)
+
+    name = exp_dir.name
+    description = ""
+    exp_file = exp_dir / "experiment.toml"
+    if exp_file.is_file():
+        try:
+            data = tomllib.loads(exp_file.read_text())
+            name = data.get("name", name)
+            description = data.get("description", "")
+        except tomllib.TOMLDecodeError:
+            pass
+
+    envs = list(dict.fromkeys(r.env for r in runs))
+    out = [f"# Experiment `{name}`", ""]
+    if description:
+        out += [description.strip(), ""]
+    devices = sorted({r.record.get("device", "?") for r in runs})
+    commits = sorted({str(r.record.get("git_commit")) for r in runs})
+    out += [f"Generated {datetime.datetime.now().isoformat(timespec='seconds')} from "
+            f"`{exp_dir}` ({len(runs)} runs; device: {', '.join(devices)}; "
+            f"git commit: {', '.join(c[:12] for c in commits)}).", "",
+            "Each run trains all its seeds in one vmapped call; runs execute one after the "
+            "other (or as Ray tasks). Final values are each seed's metric at its last "
+            "evaluation point; *steps to threshold* is the median over seeds of the first "
+            "evaluation point whose metric reaches the threshold (*never* when the median "
+            "seed does not reach it).", ""]
+
+    comparison_panels = []
+    by_metric: dict[str, list[tuple[str, dict[str, np.ndarray]]]] = {}
+    notes = []
+    for env in envs:
+        env_runs = [r for r in runs if r.env == env]
+        metric = spec.metric_for(env)
+        threshold = spec.threshold_for(env)
+        out += [f"## {env}", "", f"Metric: `{metric}`" +
+                (f"; threshold {threshold:g}." if threshold is not None else "."), ""]
+        header = ["algo", "run", "seeds", "steps", f"final median", "q25", "q75"]
+        if threshold is not None:
+            header += [f"steps to {threshold:g}", "seeds reaching"]
+        header += ["wall time", "device", "replay"]
+        rows = []
+        for r in env_runs:
+            row = run_row(r, metric, threshold)
+            steps = f"{row['steps']:,}" + ("" if row["complete"] else
+                                          f" of {row['target_steps']:,} (incomplete)")
+            cells = [row["algo"], f"`{row['run']}`", str(row["seeds"]), steps,
+                     _fmt(row["median"]), _fmt(row["q25"]), _fmt(row["q75"])]
+            if threshold is not None:
+                cells += [_fmt_steps(row["threshold_steps"]),
+                          f"{row['reached']}/{row['reached_of']}"]
+            cells += [_fmt_time(row["wall_time_s"]), row["device"], row["replay"]]
+            rows.append(cells)
+        out += [_markdown_table(header, rows), ""]
+
+        curve_path = plot_dir / f"curves_{env}.png"
+        labels = [r.algo if sum(x.algo == r.algo for x in env_runs) == 1 else r.name
+                  for r in env_runs]
+        plots.learning_curves([(lab, r.metrics) for lab, r in zip(labels, env_runs)], metric,
+                              curve_path, title=f"{env}: {metric.replace('_', ' ')}",
+                              threshold=threshold)
+        out += [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})", ""]
+
+        if env.startswith("swimmer") and do_path:
+            for r in env_runs:
+                p = plot_dir / f"path_{r.name}.png"
+                try:
+                    _swimmer_rollout_plot(r, metric, p)
+                except Exception as exc:  # noqa: BLE001 - a plot must not lose the report
+                    notes.append(f"swimmer path for `{r.name}` skipped: "
+                                 f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+                    continue
+                out += [f"![head path, {r.name}]({PLOTS_DIR}/{p.name})", ""]
+
+        scores = {lab: final_values(r.metrics, metric) for lab, r in zip(labels, env_runs)}
+        scores = {k: v for k, v in scores.items() if v.size}
+        if scores:
+            by_metric.setdefault(metric, []).append((env, scores))
+
+    # IQM comparison at the final point.
+    method = None
+    iqm_rows = []
+    for metric, items in by_metric.items():
+        for env, scores in items:
+            est, method = plots.interval_estimates({k: v[:, None] for k, v in scores.items()},
+                                                   reps=spec.bootstrap_reps)
+            comparison_panels.append({"title": env, "metric": metric, "estimates": est})
+            iqm_rows += [[env, algo, _fmt(m), f"[{_fmt(lo)}, {_fmt(hi)}]", str(scores[algo].size)]
+                         for algo, (m, lo, hi) in est.items()]
+        # Aggregate over tasks that share a (normalised) metric, as rliable's stratified bootstrap.
+        if len(items) > 1 and metric.startswith("normalized"):
+            common = set.intersection(*[set(s) for _, s in items])
+            agg = {}
+            for algo in sorted(common, key=lambda a: list(items[0][1]).index(a)):
+                cols = [s[algo] for _, s in items]
+                n = min(c.size for c in cols)
+                agg[algo] = np.stack([c[:n] for c in cols], axis=1)
+            if agg:
+                est, method = plots.interval_estimates(agg, reps=spec.bootstrap_reps)
+                title = "all of " + ", ".join(e for e, _ in items)
+                comparison_panels.append({"title": title, "metric": metric, "estimates": est})
+                iqm_rows += [[title, algo, _fmt(m), f"[{_fmt(lo)}, {_fmt(hi)}]",
+                              str(agg[algo].size)] for algo, (m, lo, hi) in est.items()]
+    if comparison_panels:
+        cmp_path = plots.final_comparison(comparison_panels, plot_dir / "final_iqm.png")
+        out += ["## Final-point comparison", "",
+                f"Interquartile mean over seeds of each task's metric at the final point, with "
+                f"95% confidence intervals ({method}, {spec.bootstrap_reps} resamples).", "",
+                _markdown_table(["task", "algo", "IQM", "95% CI", "scores"], iqm_rows), "",
+                f"![final-point IQM]({PLOTS_DIR}/{cmp_path.name})", ""]
+    if notes:
+        out += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+    path = exp_dir / "report.md"
+    atomic_write_text(path, "\n".join(out))
+    return path

@@ -1,0 +1,37 @@
+"""Run one training configuration into a result-store directory, resumably."""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Callable
+
+from rmjax.sweep import store
+from rmjax.train.config import TrainConfig
+from rmjax.train.run import TrainResult, summarize_rows, train
+
+
+def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
+               progress_fn: Callable[[dict], None] | None = None, *,
+               extra_record: dict | None = None,
+               stop_after_chunks: int | None = None) -> TrainResult:
+    """Train ``config`` writing config/metrics/summary/checkpoint under ``run_dir``.
+
+    Metrics and a partial summary (``"complete": false``) are rewritten after every chunk, so
+    an interrupted run shows what it had done; rerunning resumes from the checkpoint.
+    """
+    run_dir = pathlib.Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    store.write_config(run_dir, config, extra_record)
+
+    def on_chunk(info: dict) -> None:
+        partial = summarize_rows(info["rows_so_far"], config)
+        partial.update(chunks_done=info["chunk"], num_chunks=info["num_chunks"],
+                       complete=info["chunk"] == info["num_chunks"])
+        store.write_results(run_dir, info["rows_so_far"], partial)
+        if progress_fn is not None:
+            progress_fn(info)
+
+    result = train(config, out_dir=str(run_dir), progress_fn=on_chunk,
+                   stop_after_chunks=stop_after_chunks)
+    store.write_results(run_dir, result.rows, result.summary)
+    return result

@@ -1,0 +1,188 @@
+"""Run every run of an experiment into the result store, resumably.
+
+Layout: ``<results>/<experiment>/<run>/`` (see :mod:`rmjax.sweep.store`), plus
+``<results>/<experiment>/experiment.toml`` (a copy of the file that made it),
+``report.md`` and ``plots/``.
+
+Each run trains all its seeds in one vmapped, device-sharded call
+(:func:`rmjax.sweep.runner.run_to_dir`); runs execute one after the other (or as Ray tasks with
+the Ray launcher). A finished run (``summary.json`` with ``"complete": true``) is skipped; an
+unfinished one resumes from its checkpoint, so killing a sweep at any moment loses at most the
+work since the last checkpoint of the run in progress and nothing that had finished.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import pathlib
+import time
+from typing import Any, Callable, ContextManager
+
+from rmjax.errors import UserError
+from rmjax.sweep import store
+from rmjax.sweep.experiment import Experiment, Run
+from rmjax.train import checkpoint
+from rmjax.train.checkpoint import atomic_write_text
+
+EXPERIMENT_COPY = "experiment.toml"
+ERROR_FILE = "error.txt"
+
+
+@dataclasses.dataclass
+class RunOutcome:
+    name: str
+    status: str  # "skipped" (already complete), "done", "resumed", "failed"
+    summary: dict | None
+    seconds: float = 0.0
+    error: str | None = None
+
+
+@dataclasses.dataclass
+class SweepResult:
+    experiment: Experiment
+    directory: pathlib.Path
+    outcomes: list[RunOutcome]
+
+    @property
+    def failed(self) -> list[RunOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+
+def experiment_dir(experiment: Experiment, results: str | pathlib.Path) -> pathlib.Path:
+    return pathlib.Path(results) / experiment.name
+
+
+def _config_diff(stored: dict, new: dict) -> str:
+    diffs = []
+    for k in sorted(set(stored) | set(new)):
+        if stored.get(k) != new.get(k):
+            diffs.append(f"{k}: {stored.get(k)!r} -> {new.get(k)!r}")
+    return "; ".join(diffs[:3]) + ("; ..." if len(diffs) > 3 else "")
+
+
+def check_existing(run: Run, run_dir: pathlib.Path) -> str:
+    """``"new"``, ``"complete"`` or ``"partial"``; UserError if the stored run has another config.
+
+    A directory with neither checkpoint nor finished summary holds nothing worth keeping and
+    counts as new.
+    """
+    has_ckpt = checkpoint.exists(run_dir)
+    complete = store.is_complete(run_dir)
+    if not (has_ckpt or complete):
+        return "new"
+    cfg_path = run_dir / "config.json"
+    if cfg_path.is_file():
+        try:
+            stored = json.loads(cfg_path.read_text()).get("config", {})
+        except json.JSONDecodeError:
+            stored = None
+        new = run.config.model_dump(mode="json")
+        if stored is not None and stored != new:
+            raise UserError(
+                f"{run_dir}: stored run '{run.name}' was made with a different config "
+                f"({_config_diff(stored, new)}); delete the directory or use another --results")
+    return "complete" if complete else "partial"
+
+
+def prepare(experiment: Experiment, results: str | pathlib.Path,
+            only: list[str] | tuple[str, ...] | None = None) -> tuple[pathlib.Path, list[Run], dict]:
+    """Create the experiment directory, copy the file, and classify the selected runs."""
+    runs = experiment.select(only)
+    exp_dir = experiment_dir(experiment, results)
+    states = {r.name: check_existing(r, exp_dir / r.name) for r in runs}
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    if experiment.text:
+        atomic_write_text(exp_dir / EXPERIMENT_COPY, experiment.text)
+    return exp_dir, runs, states
+
+
+ProgressFactory = Callable[[Run], ContextManager[Callable[[dict], None] | None]]
+
+
+def _no_progress(run: Run):
+    return contextlib.nullcontext(None)
+
+
+def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *,
+              only: list[str] | tuple[str, ...] | None = None,
+              progress: ProgressFactory | None = None,
+              on_outcome: Callable[[RunOutcome], None] | None = None,
+              launcher: str | None = None, address: str | None = None,
+              ray_options: dict | None = None,
+              write_report: bool = True, keep_going: bool = True) -> SweepResult:
+    """Run the selected runs of ``experiment`` (skipping finished ones) and write the report.
+
+    ``progress(run)`` returns a context manager yielding a ``progress_fn`` for that run (or
+    None). ``launcher="ray"`` runs each run as a Ray task (``address``: ``"local"`` or a
+    cluster address); otherwise runs execute here, one after the other.
+    """
+    exp_dir, runs, states = prepare(experiment, results, only)
+    progress = progress or _no_progress
+    outcomes: list[RunOutcome] = []
+
+    def record(o: RunOutcome) -> None:
+        outcomes.append(o)
+        if on_outcome is not None:
+            on_outcome(o)
+
+    todo = []
+    for run in runs:
+        if states[run.name] == "complete":
+            record(RunOutcome(run.name, "skipped", store.read_summary(exp_dir / run.name)))
+        else:
+            todo.append(run)
+
+    if launcher == "ray":
+        from rmjax.sweep.ray_launcher import run_with_ray
+
+        run_with_ray(todo, exp_dir, address or "local", states=states,
+                     records={r.name: run_record(experiment, r) for r in todo},
+                     progress=progress, on_outcome=record, **(ray_options or {}))
+    elif launcher is not None:
+        raise UserError(f"unknown launcher {launcher!r} (valid: ray)")
+    else:
+        from rmjax.sweep.runner import run_to_dir
+
+        for run in todo:
+            status = "resumed" if states[run.name] == "partial" else "done"
+            t0 = time.perf_counter()
+            try:
+                with progress(run) as progress_fn:
+                    result = run_to_dir(run.config, exp_dir / run.name, progress_fn,
+                                        extra_record=run_record(experiment, run))
+            except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
+                if not keep_going:
+                    raise
+                msg = str(exc) if isinstance(exc, UserError) else \
+                    f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                _write_error(exp_dir / run.name, exc)
+                record(RunOutcome(run.name, "failed", store.read_summary(exp_dir / run.name),
+                                  time.perf_counter() - t0, msg))
+                continue
+            (exp_dir / run.name / ERROR_FILE).unlink(missing_ok=True)
+            record(RunOutcome(run.name, status, result.summary, time.perf_counter() - t0))
+
+    order = {r.name: i for i, r in enumerate(runs)}
+    outcomes.sort(key=lambda o: order[o.name])
+    if write_report:
+        from rmjax.sweep.report import write_report as _write
+
+        _write(exp_dir, experiment.report)
+    return SweepResult(experiment, exp_dir, outcomes)
+
+
+def _write_error(run_dir: pathlib.Path, exc: BaseException) -> None:
+    """Keep the traceback of a failed run in ``<run>/error.txt`` (removed when it succeeds)."""
+    import traceback
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / ERROR_FILE,
+                      "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
+
+
+def run_record(experiment: Experiment, run: Run) -> dict[str, Any]:
+    """Extra fields stored in the run's config.json."""
+    return {"experiment": experiment.name, "run": run.name, "grid_index": run.grid_index,
+            "grouping": "per-run: all seeds of the run in one vmapped call"}

@@ -1,0 +1,113 @@
+"""Training configuration: one validated, frozen description of a run.
+
+Unknown or mistyped keys are errors that name the key and list the valid ones (the CLI's
+``--set key=value`` and the experiment files go through :func:`resolve_config`). Learner
+settings live in ``ddpg`` / ``qlearning`` sub-tables whose keys are checked against the
+learner's own config dataclass.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import pydantic
+
+from rmjax.errors import UserError
+
+ALGOS = ("cpb", "crm", "rs", "crm-rs")
+
+
+class TrainConfig(pydantic.BaseModel):
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+
+    env: str
+    algo: Literal["cpb", "crm", "rs", "crm-rs"] = "crm"
+    seeds: int = pydantic.Field(1, ge=1)
+    seed: int = pydantic.Field(0, ge=0, description="base seed; run i uses seed + i")
+    steps: int = pydantic.Field(100_000, ge=1, description="environment steps per seed")
+    num_envs: int = pydantic.Field(1, ge=1, description="parallel environments per seed")
+    steps_per_iteration: int | None = pydantic.Field(
+        None, ge=1, description="env steps per env between learner phases (DDPG 100, Q 1)")
+    updates_per_iteration: int | None = pydantic.Field(
+        None, ge=0, description="gradient steps per iteration (DDPG 50, Q 1)")
+    eval_points: int = pydantic.Field(20, ge=1, description="evaluation points over the run")
+    eval_episodes: int = pydantic.Field(1, ge=1)
+    stats_window: int = pydantic.Field(
+        10, ge=1, description="episodes in the running average of reward per step")
+    replay_mode: Literal["rows", "ground"] = "ground"
+    replay_capacity: int = pydantic.Field(1_000_000, ge=1, description="real transitions")
+    scale_with_rm_states: bool = pydantic.Field(
+        True, description="CRM: multiply capacity and batch by U, as the original code")
+    gamma_rs: float = pydantic.Field(0.9, ge=0, lt=1, description="RS value-iteration discount")
+    ddpg: dict[str, Any] = pydantic.Field(default_factory=dict)
+    qlearning: dict[str, Any] = pydantic.Field(default_factory=dict)
+    env_options: dict[str, Any] = pydantic.Field(default_factory=dict)
+
+    @property
+    def uses_crm(self) -> bool:
+        return self.algo in ("crm", "crm-rs")
+
+    @property
+    def uses_shaping(self) -> bool:
+        return self.algo in ("rs", "crm-rs")
+
+
+def config_keys() -> list[str]:
+    return sorted(TrainConfig.model_fields)
+
+
+def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
+    err = exc.errors()[0]
+    key = ".".join(str(p) for p in err["loc"]) or "<root>"
+    if err["type"] == "extra_forbidden":
+        return (f"{source}: unknown key '{key}' (valid keys: {', '.join(config_keys())})")
+    if err["type"] == "missing":
+        return f"{source}: missing required key '{key}'"
+    return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
+
+
+def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainConfig:
+    """Validate ``values`` into a :class:`TrainConfig`; one-line UserError on bad input."""
+    try:
+        cfg = TrainConfig(**values)
+    except pydantic.ValidationError as exc:
+        raise UserError(_format_validation_error(exc, source)) from None
+    except TypeError as exc:  # e.g. a non-string key
+        raise UserError(f"{source}: {exc}") from None
+    return cfg
+
+
+def parse_set_options(pairs: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """``["ddpg.actor_lr=1e-3", "steps=5000"]`` -> nested dict (values parsed as JSON if possible)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise UserError(f"--set {pair!r}: expected key=value")
+        key, raw = pair.split("=", 1)
+        key = key.strip()
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        parts = key.split(".")
+        if not all(parts):
+            raise UserError(f"--set {pair!r}: empty key")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise UserError(f"--set {pair!r}: '{p}' is not a table")
+        node[parts[-1]] = value
+    return out
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in override.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,42 @@
+"""Per-task defaults: what a reproduction of the paper's setting uses unless overridden."""
+
+from __future__ import annotations
+
+from typing import Any
+
+# SPEC 2.1: DDPG, 2 x 256, gamma 0.99, batch 64, Baselines defaults, 50 updates / 100 steps.
+_DDPG_TASK = {
+    "steps": 3_000_000,
+    "steps_per_iteration": 100,
+    "updates_per_iteration": 50,
+    "eval_points": 30,
+    "eval_episodes": 1,
+    "stats_window": 10,
+    "ddpg": {},
+}
+
+# SPEC 2.3: tabular Q-learning, lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps;
+# training curves use a running mean over the last 100 episodes (400 for the round robin).
+_OFFICE_TASK = {
+    "steps": 100_000,
+    "steps_per_iteration": 1,
+    "updates_per_iteration": 1,
+    "eval_points": 50,
+    "eval_episodes": 1,
+    "stats_window": 100,
+    "replay_capacity": 1,
+    "qlearning": {},
+}
+
+
+def learner_for(env_name: str) -> str:
+    return "qlearning" if env_name.startswith("office") else "ddpg"
+
+
+def task_defaults(env_name: str) -> dict[str, Any]:
+    if learner_for(env_name) == "qlearning":
+        out = dict(_OFFICE_TASK)
+        if env_name == "office":
+            out["stats_window"] = 400
+        return out
+    return dict(_DDPG_TASK)

@@ -1,0 +1,172 @@
+"""The training run: one jitted chunk built from ``lax.scan``, vmapped over seeds.
+
+One *iteration* collects ``steps_per_iteration`` steps from each of ``num_envs``
+environments, then lets the learner learn from them (replay add + gradient steps for DDPG,
+direct updates for tabular Q-learning). A *chunk* scans a fixed number of iterations; it is
+jitted once and vmapped over seeds, with the seed axis sharded over the available devices.
+The carry holds everything (learner, replay, environment states, RNG, episode statistics),
+so a run resumed from a checkpoint continues bit-identically.
+
+The host side (:mod:`rmjax.train.run`) calls the chunk repeatedly, evaluates, records
+metrics, checkpoints and reports progress.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from rmjax.train.config import TrainConfig
+from rmjax.train.learners import LearnerAdapter, make_learner
+from rmjax.train.stats import EpisodeStats, init_stats, summarize, update_stats
+
+
+class Carry(NamedTuple):
+    learner: Any
+    env_state: Any  # product-env State, batched over num_envs
+    key: jax.Array
+    stats: EpisodeStats
+    iteration: jax.Array  # i32: iterations done
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    steps_per_iteration: int
+    num_envs: int
+    iterations_per_chunk: int
+    num_chunks: int
+
+    @property
+    def steps_per_chunk(self) -> int:
+        return self.steps_per_iteration * self.num_envs * self.iterations_per_chunk
+
+    @property
+    def total_steps(self) -> int:
+        return self.steps_per_chunk * self.num_chunks
+
+
+def make_schedule(config: TrainConfig, steps_per_iteration: int) -> Schedule:
+    per_iteration = steps_per_iteration * config.num_envs
+    total_iterations = max(1, math.ceil(config.steps / per_iteration))
+    per_chunk = max(1, math.ceil(total_iterations / config.eval_points))
+    return Schedule(steps_per_iteration, config.num_envs, per_chunk,
+                    math.ceil(total_iterations / per_chunk))
+
+
+@dataclasses.dataclass
+class Trainer:
+    """What :func:`make_train` builds: pure functions plus the static facts about the run."""
+
+    config: TrainConfig
+    env: Any
+    learner: LearnerAdapter
+    schedule: Schedule
+    init: Callable[[jax.Array], Carry]  # per-seed key -> carry
+    chunk: Callable[[Carry], Carry]  # per seed
+    evaluate: Callable[[Carry, jax.Array], dict]  # per seed
+    summary: Callable[[Carry], dict]  # per seed
+
+    # -- vmapped, sharded versions over the seed axis -----------------------------------------
+    def seed_sharding(self, num_seeds: int):
+        devices = jax.devices()
+        n = len(devices)
+        while n > 1 and num_seeds % n:
+            n -= 1
+        mesh = Mesh(np.array(devices[:n]), ("seeds",))
+        return NamedSharding(mesh, PartitionSpec("seeds"))
+
+    def batched(self, num_seeds: int):
+        """jitted (init, chunk, evaluate, summary) over a leading seed axis."""
+        sharding = self.seed_sharding(num_seeds)
+        init = jax.jit(jax.vmap(self.init), in_shardings=sharding, out_shardings=sharding)
+        chunk = jax.jit(jax.vmap(self.chunk), in_shardings=sharding, out_shardings=sharding,
+                        donate_argnums=0)
+        evaluate = jax.jit(jax.vmap(self.evaluate), in_shardings=(sharding, sharding))
+        summary = jax.jit(jax.vmap(self.summary), in_shardings=sharding)
+        return init, chunk, evaluate, summary, sharding
+
+
+def make_train(config: TrainConfig, env=None) -> Trainer:
+    """Build the per-seed pure functions of a training run (PureJaxRL's ``make_train``)."""
+    import rmjax.envs
+
+    env = env if env is not None else rmjax.envs.make(config.env, **config.env_options)
+    rm = env.rm
+    learner = make_learner(config, env)
+    K = config.steps_per_iteration or learner.steps_per_iteration
+    schedule = make_schedule(config, K)
+    N = config.num_envs
+    event_names = env._event_names()
+    episode_length = env.task.episode_length
+
+    def init(key: jax.Array) -> Carry:
+        k_learn, k_env, k_run = jax.random.split(key, 3)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
+        return Carry(
+            learner=learner.init(k_learn),
+            env_state=env_state,
+            key=k_run,
+            stats=init_stats(N, config.stats_window, event_names),
+            iteration=jnp.int32(0),
+        )
+
+    def env_step(state_and_stats, key, lstate):
+        env_state, stats = state_and_stats
+        info = env_state.info
+        action = learner.act(lstate, info["obs_env"], info["rm_state"], key, True)
+        nxt = jax.vmap(env.step)(env_state, action)
+        tr = nxt.info["transition"]
+        stats = update_stats(stats, nxt.reward, nxt.done > 0, tr)
+        record = {"transition": tr, "crm": nxt.info["crm"], "action": action,
+                  "reward": nxt.reward}
+        return (nxt, stats), record
+
+    def iteration(carry: Carry, _):
+        key, k_collect, k_learn = jax.random.split(carry.key, 3)
+        keys = jax.random.split(k_collect, K)
+        (env_state, stats), steps = jax.lax.scan(
+            lambda c, k: env_step(c, k, carry.learner), (carry.env_state, carry.stats), keys)
+        lstate, metrics = learner.learn(carry.learner, steps, k_learn)
+        return Carry(lstate, env_state, key, stats, carry.iteration + 1), metrics
+
+    def chunk(carry: Carry) -> Carry:
+        carry, _ = jax.lax.scan(iteration, carry, None, length=schedule.iterations_per_chunk)
+        return carry
+
+    def evaluate(carry: Carry, key: jax.Array) -> dict:
+        """Greedy episodes from fresh resets: mean return and reward per step."""
+        E = config.eval_episodes
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+
+        def body(c, k):
+            state, ret, length, alive = c
+            info = state.info
+            action = learner.act(carry.learner, info["obs_env"], info["rm_state"], k, False)
+            nxt = jax.vmap(env.step)(state, action)
+            ret = ret + jnp.where(alive, nxt.reward, 0.0)
+            length = length + alive.astype(jnp.int32)
+            alive = alive & (nxt.done == 0)
+            return (nxt, ret, length, alive), None
+
+        init_c = (state, jnp.zeros(E), jnp.zeros(E, jnp.int32), jnp.ones(E, bool))
+        (_, ret, length, _), _ = jax.lax.scan(
+            body, init_c, jax.random.split(k_act, episode_length))
+        return {
+            "eval_return": jnp.mean(ret),
+            "eval_reward_per_step": jnp.mean(ret / jnp.maximum(length, 1)),
+            "eval_length": jnp.mean(length.astype(jnp.float32)),
+        }
+
+    def summary(carry: Carry) -> dict:
+        out = summarize(carry.stats)
+        out["learner_finite"] = learner.is_finite(carry.learner)
+        return out
+
+    return Trainer(config, env, learner, schedule, init, chunk, evaluate, summary)

@@ -1,0 +1,157 @@
+"""The host loop: run the jitted chunks, evaluate, record metrics, checkpoint, resume.
+
+``train(config, ...)`` is the library entry point. It never prints: progress goes to an
+optional ``progress_fn(dict)`` (the CLI draws a progress bar from it). With ``out_dir`` it
+checkpoints after every chunk and resumes from the last checkpoint when one exists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rmjax.errors import UserError
+from rmjax.train import checkpoint
+from rmjax.train.config import TrainConfig
+from rmjax.train.loop import Trainer, make_train
+
+
+class TrainingDiverged(UserError):
+    """NaN or inf in the learner's parameters; the last good checkpoint is kept."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    config: TrainConfig
+    rows: list[dict]  # one per seed and evaluation point
+    summary: dict
+    carry: Any
+    resumed_from_chunk: int
+
+
+def seed_keys(config: TrainConfig) -> jax.Array:
+    return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
+
+
+def reference_rates(env_name: str) -> dict | None:
+    """Oracle reward rates used to normalise office metrics (None for other tasks)."""
+    if not env_name.startswith("office"):
+        return None
+    from rmjax.envs.office_oracle import office_oracle
+
+    oracle = office_oracle(env_name)
+    return {"optimal_reward_per_step": float(oracle.optimal_reward_per_step),
+            "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step)}
+
+
+def _rows_for_chunk(config, steps, summary, evals, elapsed, reference) -> list[dict]:
+    rows = []
+    summary = jax.device_get(summary)
+    evals = jax.device_get(evals)
+    for i in range(config.seeds):
+        row = {"seed": config.seed + i, "step": int(steps)}
+        for k, v in summary.items():
+            if k == "learner_finite":
+                continue
+            val = np.asarray(v[i]).item()
+            row[k] = int(val) if isinstance(val, (bool, np.bool_)) else val
+        for k, v in evals.items():
+            row[k] = float(np.asarray(v[i]))
+        if reference is not None:
+            rps = row["reward_per_step"]
+            row["normalized_reward_per_step"] = (
+                rps / reference["epsilon_reward_per_step"] if rps == rps else float("nan"))
+            row["normalized_eval_reward_per_step"] = (
+                row["eval_reward_per_step"] / reference["optimal_reward_per_step"])
+        row["wall_time_s"] = elapsed
+        rows.append(row)
+    return rows
+
+
+def train(config: TrainConfig, keys: jax.Array | None = None, *,
+          out_dir: str | None = None,
+          progress_fn: Callable[[dict], None] | None = None,
+          trainer: Trainer | None = None,
+          stop_after_chunks: int | None = None) -> TrainResult:
+    """Train ``config.seeds`` seeds in parallel; see the module docstring.
+
+    ``stop_after_chunks`` ends the call early (as if killed) after that many chunks in this
+    call; the checkpoint lets a later call resume.
+    """
+    trainer = trainer or make_train(config)
+    keys = seed_keys(config) if keys is None else keys
+    num_seeds = keys.shape[0]
+    init, chunk, evaluate, summarize, sharding = trainer.batched(num_seeds)
+    schedule = trainer.schedule
+    reference = reference_rates(config.env)
+
+    carry = init(jax.device_put(keys, sharding))
+    rows: list[dict] = []
+    start_chunk = 0
+    elapsed_before = 0.0
+    if out_dir is not None and checkpoint.exists(out_dir):
+        host_carry, progress = checkpoint.restore(out_dir, carry)
+        carry = jax.device_put(host_carry, sharding)
+        rows = progress["rows"]
+        start_chunk = progress["chunks_done"]
+        elapsed_before = progress.get("wall_time_s", 0.0)
+
+    t0 = time.perf_counter()
+    chunks_this_call = 0
+    for c in range(start_chunk, schedule.num_chunks):
+        if stop_after_chunks is not None and chunks_this_call >= stop_after_chunks:
+            break
+        carry = chunk(carry)
+        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, c))(keys)
+        evals = evaluate(carry, jax.device_put(eval_keys, sharding))
+        summary = summarize(carry)
+        finite = np.asarray(jax.device_get(summary["learner_finite"]))
+        if not finite.all():
+            bad = [config.seed + i for i in np.flatnonzero(~finite)]
+            raise TrainingDiverged(
+                f"training diverged: NaN/inf in the learner parameters of seed(s) {bad} during "
+                f"chunk {c + 1}/{schedule.num_chunks}; the last good checkpoint "
+                f"({'in ' + str(out_dir) if out_dir else 'none: no out_dir'}) was kept")
+        steps = (c + 1) * schedule.steps_per_chunk
+        elapsed = elapsed_before + time.perf_counter() - t0
+        new_rows = _rows_for_chunk(config, steps, summary, evals, elapsed, reference)
+        rows.extend(new_rows)
+        chunks_this_call += 1
+        if out_dir is not None:
+            checkpoint.save(out_dir, carry, {"rows": rows, "chunks_done": c + 1,
+                                             "wall_time_s": elapsed})
+        if progress_fn is not None:
+            progress_fn({"rows_so_far": rows, "config": config,
+                         "chunk": c + 1, "num_chunks": schedule.num_chunks, "step": steps,
+                         "total_steps": schedule.total_steps, "elapsed_s": elapsed,
+                         "rows": new_rows})
+    summary = summarize_rows(rows, config)
+    summary["chunks_done"] = start_chunk + chunks_this_call
+    summary["num_chunks"] = schedule.num_chunks
+    summary["complete"] = summary["chunks_done"] == schedule.num_chunks
+    return TrainResult(config, rows, summary, carry, start_chunk)
+
+
+def summarize_rows(rows: list[dict], config: TrainConfig) -> dict:
+    """Final-point statistics over seeds (median and quartiles of the last row per seed)."""
+    if not rows:
+        return {"complete": False}
+    last_step = max(r["step"] for r in rows)
+    last = [r for r in rows if r["step"] == last_step]
+    out: dict[str, Any] = {"env": config.env, "algo": config.algo, "seeds": config.seeds,
+                           "steps": last_step, "wall_time_s": max(r["wall_time_s"] for r in rows)}
+    keys = [k for k in last[0] if k not in ("seed", "step", "wall_time_s")]
+    for k in keys:
+        vals = np.array([r[k] for r in last], dtype=float)
+        vals = vals[np.isfinite(vals)]
+        if vals.size == 0:
+            continue
+        q25, q50, q75 = np.percentile(vals, [25, 50, 75])
+        out[k] = {"median": float(q50), "q25": float(q25), "q75": float(q75),
+                  "mean": float(vals.mean())}
+    return out

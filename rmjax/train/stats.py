@@ -1,0 +1,89 @@
+"""Running episode statistics kept inside the jitted carry (one set per seed)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class EpisodeStats(NamedTuple):
+    episode_return: jax.Array  # f32[num_envs]: running return of the current episodes
+    episode_length: jax.Array  # i32[num_envs]
+    episodes: jax.Array  # i32: episodes completed
+    recent_returns: jax.Array  # f32[W]: ring of the last W completed episodes
+    recent_lengths: jax.Array  # i32[W]
+    recent_count: jax.Array  # i32: how many of the W slots are filled
+    recent_next: jax.Array  # i32: next slot to write
+    total_reward: jax.Array  # f32
+    rm_terminals: jax.Array  # i32: episodes ended by the RM terminal (goal), not fall-offs
+    fall_offs: jax.Array  # i32
+    env_terminations: jax.Array  # i32: the environment's own ends (e.g. NaN physics)
+    events: dict  # name -> f32 totals (e.g. laps)
+
+
+def init_stats(num_envs: int, window: int, event_names: tuple[str, ...]) -> EpisodeStats:
+    z = jnp.int32(0)
+    return EpisodeStats(
+        episode_return=jnp.zeros((num_envs,), jnp.float32),
+        episode_length=jnp.zeros((num_envs,), jnp.int32),
+        episodes=z, recent_returns=jnp.zeros((window,), jnp.float32),
+        recent_lengths=jnp.zeros((window,), jnp.int32), recent_count=z, recent_next=z,
+        total_reward=jnp.float32(0), rm_terminals=z, fall_offs=z, env_terminations=z,
+        events={k: jnp.float32(0) for k in event_names},
+    )
+
+
+def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
+                 transition: dict) -> EpisodeStats:
+    """Fold one step of ``num_envs`` environments into the statistics."""
+    ret = stats.episode_return + reward
+    length = stats.episode_length + 1
+    window = stats.recent_returns.shape[0]
+    # Write finished episodes into the ring in env order (few envs end on the same step).
+    order = jnp.cumsum(ended.astype(jnp.int32)) - 1
+    slots = (stats.recent_next + order) % window
+    slots = jnp.where(ended, slots, window)  # out of range -> dropped
+    recent_returns = stats.recent_returns.at[slots].set(ret, mode="drop")
+    recent_lengths = stats.recent_lengths.at[slots].set(length, mode="drop")
+    n_ended = jnp.sum(ended.astype(jnp.int32))
+    env_term = transition["env_terminated"]
+    goal = transition["terminated"] & ~transition["fell_off"] & ~env_term
+    return EpisodeStats(
+        episode_return=jnp.where(ended, 0.0, ret),
+        episode_length=jnp.where(ended, 0, length),
+        episodes=stats.episodes + n_ended,
+        recent_returns=recent_returns,
+        recent_lengths=recent_lengths,
+        recent_count=jnp.minimum(stats.recent_count + n_ended, window),
+        recent_next=(stats.recent_next + n_ended) % window,
+        total_reward=stats.total_reward + jnp.sum(reward),
+        rm_terminals=stats.rm_terminals + jnp.sum(goal.astype(jnp.int32)),
+        fall_offs=stats.fall_offs + jnp.sum(transition["fell_off"].astype(jnp.int32)),
+        env_terminations=stats.env_terminations + jnp.sum(env_term.astype(jnp.int32)),
+        events={k: v + jnp.sum(transition["events"][k]) for k, v in stats.events.items()},
+    )
+
+
+def summarize(stats: EpisodeStats) -> dict[str, jax.Array]:
+    """Scalars per seed: mean return and reward per step over the recent window."""
+    window = stats.recent_returns.shape[0]
+    filled = jnp.arange(window) < stats.recent_count
+    n = jnp.maximum(stats.recent_count, 1)
+    ret_sum = jnp.sum(jnp.where(filled, stats.recent_returns, 0.0))
+    # Each episode's reward per step, averaged over the window (how SPEC 2.1/2.3 and the
+    # original code plot it; the office normaliser is the same per-episode mean).
+    per_step = stats.recent_returns / jnp.maximum(stats.recent_lengths, 1)
+    per_step_sum = jnp.sum(jnp.where(filled, per_step, 0.0))
+    has = stats.recent_count > 0
+    out = {
+        "episodes": stats.episodes,
+        "episode_return": jnp.where(has, ret_sum / n, jnp.nan),
+        "reward_per_step": jnp.where(has, per_step_sum / n, jnp.nan),
+        "rm_terminals": stats.rm_terminals,
+        "fall_offs": stats.fall_offs,
+        "env_terminations": stats.env_terminations,
+    }
+    out.update({k: v for k, v in stats.events.items()})
+    return out

@@ -1,0 +1,36 @@
+"""Test configuration shared by the whole suite.
+
+- JAX's persistent compilation cache lives in ``.jax_cache`` at the repository root, so a
+  second run of the suite skips most XLA compilation (MJX functions take 10-40 s each).
+- Two CPU devices are exposed (as on the 2-core target machine), like the library does.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+os.environ.setdefault("RMJAX_CPU_DEVICES", "2")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+
+import rmjax  # noqa: E402,F401  (sets jax_num_cpu_devices before any backend starts)
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+import pytest  # noqa: E402
+
+SHARED = ROOT.parent / "shared"
+SHARED_ICARTE_RMS = SHARED / "data" / "rms" / "icarte"  # the project's source copies
+PACKAGED_RMS = ROOT / "rmjax" / "rm" / "data"  # shipped with the package (same files)
+
+
+@pytest.fixture(scope="session")
+def icarte_dir() -> pathlib.Path:
+    """The original-format RM files; the shared copies when present, else the packaged ones."""
+    return SHARED_ICARTE_RMS if SHARED_ICARTE_RMS.is_dir() else PACKAGED_RMS

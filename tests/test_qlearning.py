@@ -1,0 +1,150 @@
+"""Tabular Q-learning (rmjax.agents.qlearning): the update rule, acting, and short office runs."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rmjax.agents import qlearning as ql
+from rmjax.agents.experience import Batch, counterfactual_rows, real_row, shape_rewards
+from rmjax.envs.office import make_office_task
+from rmjax.envs.office_oracle import greedy_steps, office_oracle, product_mdp
+from rmjax.envs.product import RMProductEnv
+
+
+def _rows(s, u, a, r, s2, u2, term):
+    i = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+    return Batch(obs_env=i(s), rm_state=i(u), action=i(a), reward=jnp.asarray(r, jnp.float32),
+                 next_obs_env=i(s2), next_rm_state=i(u2), terminal=jnp.asarray(term, bool))
+
+
+SPEC = ql.TabularSpec(num_obs=3, num_rm_states=2, num_actions=4)
+
+
+def test_update_matches_hand_computation():
+    st = ql.init(jax.random.key(0), SPEC)
+    assert st.q.shape == (3, 2, 4) and float(st.q.min()) == float(st.q.max()) == 2.0
+    # Bootstrapping row: 2 + 0.5 * (0 + 0.9 * 2 - 2) = 1.9; terminal row: 2 + 0.5 * (1 - 2).
+    st1, m = ql.update(st, _rows([0, 1], [0, 1], [1, 3], [0.0, 1.0], [1, 2], [1, 2],
+                                 [False, True]))
+    q = np.asarray(st1.q)
+    assert q[0, 0, 1] == pytest.approx(1.9) and q[1, 1, 3] == pytest.approx(1.5)
+    assert (q != 2.0).sum() == 2 and int(st1.updates) == 2
+    # Truncation is not terminal: the target bootstraps (terminal=False).
+    # Sequential semantics: a second row on the same entry sees the first's result, and a
+    # row bootstrapping from an entry an earlier row changed sees the new value.
+    st2, _ = ql.update(st, _rows([0, 0], [0, 0], [1, 1], [0.0, 0.0], [1, 1], [1, 1],
+                                 [False, False]))
+    assert float(st2.q[0, 0, 1]) == pytest.approx(1.9 + 0.5 * (1.8 - 1.9))
+    q0 = st.q.at[1, 1, :].set(1.0)
+    st3, _ = ql.update(st.replace(q=q0), _rows([1, 0], [1, 0], [0, 2], [0.0, 0.0],
+                                               [1, 1], [1, 1], [False, False]))
+    # Row 1: Q[1,1,0] = 1 + 0.5 * (0.9 * 1 - 1) = 0.95; row 2 bootstraps from max Q[1,1] = 1
+    assert float(st3.q[1, 1, 0]) == pytest.approx(0.95)
+    assert float(st3.q[0, 0, 2]) == pytest.approx(2 + 0.5 * (0.9 - 2))
+
+
+def test_one_hot_obs_and_parallel_mode_agree_on_distinct_rows():
+    rows = _rows([0, 1, 2], [0, 1, 0], [0, 1, 2], [0.0, 1.0, 0.5], [1, 2, 0], [1, 0, 1],
+                 [False, True, False])
+    one_hot = rows._replace(obs_env=jax.nn.one_hot(rows.obs_env, 3),
+                            next_obs_env=jax.nn.one_hot(rows.next_obs_env, 3))
+    a, _ = ql.update(ql.init(jax.random.key(0), SPEC), rows)
+    b, _ = ql.update(ql.init(jax.random.key(0), SPEC), one_hot)
+    par = ql.TabularSpec(num_obs=3, num_rm_states=2, num_actions=4, sequential=False)
+    c, _ = ql.update(ql.init(jax.random.key(0), par), rows)
+    np.testing.assert_allclose(a.q, b.q)
+    np.testing.assert_allclose(a.q, c.q)
+
+
+def test_act_epsilon_greedy_and_ties():
+    st = ql.init(jax.random.key(0), SPEC)
+    st = st.replace(q=st.q.at[0, 0].set(jnp.array([0.0, 3.0, 3.0, 1.0])))
+    keys = jax.random.split(jax.random.key(1), 4000)
+    greedy = jax.vmap(lambda k: ql.act(st, jnp.int32(0), jnp.int32(0), k, False))(keys)
+    counts = np.bincount(np.asarray(greedy), minlength=4)
+    assert counts[0] == counts[3] == 0 and min(counts[1], counts[2]) > 1500  # random ties
+    explore = jax.vmap(lambda k: ql.act(st, jax.nn.one_hot(0, 3), jnp.int32(0), k, True))(keys)
+    freq = np.bincount(np.asarray(explore), minlength=4) / 4000
+    assert freq[0] == pytest.approx(0.025, abs=0.012) and freq[3] == pytest.approx(0.025, abs=0.012)
+    # Batched observations.
+    acts = ql.act(st, jnp.array([0, 1, 2]), jnp.array([0, 1, 0]), jax.random.key(2), True)
+    assert acts.shape == (3,) and acts.dtype == jnp.int32
+    assert ql.greedy_policy(st)[0, 0] == 1 and ql.greedy_policy(st).shape == (3, 2)
+
+
+def test_make_rows_uses_experience_builders():
+    env = RMProductEnv(make_office_task("office-t3"))
+    s = env.step(env.reset(jax.random.key(0)), jnp.int32(0))
+    tr, crm = s.info["transition"], s.info["crm"]
+    a = jnp.int32(0)
+    cpb = ql.make_rows("cpb", tr, crm, a, s.reward, env.rm)
+    assert cpb.rm_state.shape == ()
+    crm_rows = ql.make_rows("crm", tr, crm, a, s.reward, env.rm)
+    assert crm_rows.rm_state.shape == (env.rm.num_states,)
+    rs = ql.make_rows("rs", tr, crm, a, s.reward, env.rm, 0.9)
+    want = shape_rewards(real_row(tr, a, s.reward), env.rm.potential, 0.9)
+    np.testing.assert_allclose(rs.reward, want.reward)
+    crs = ql.make_rows("crm-rs", tr, crm, a, s.reward, env.rm, 0.9)
+    want = shape_rewards(counterfactual_rows(tr, crm, a), env.rm.potential, 0.9)
+    np.testing.assert_allclose(crs.reward, want.reward)
+    with pytest.raises(Exception, match="unknown algorithm"):
+        ql.make_rows("hrm", tr, crm, a, s.reward, env.rm)
+
+
+# -- short training runs on the office world ----------------------------------------------
+@functools.lru_cache(maxsize=None)
+def _runner(name: str, algorithm: str, steps: int):
+    env = RMProductEnv(make_office_task(name))
+    spec = ql.TabularSpec.from_env(env)
+
+    def run(key):
+        k_init, k_run = jax.random.split(key)
+        qs, es = ql.init(k_init, spec), env.reset(k_init)
+
+        def body(carry, k):
+            qs, es = carry
+            a = ql.act(qs, es.info["obs_env"], es.info["rm_state"], k, True)
+            nxt = env.step(es, a)
+            rows = ql.make_rows(algorithm, nxt.info["transition"], nxt.info["crm"], a,
+                                nxt.reward, env.rm, qs.config.gamma)
+            qs, _ = ql.update(qs, rows)
+            return (qs, nxt), nxt.reward
+
+        (qs, _), rewards = jax.lax.scan(body, (qs, es), jax.random.split(k_run, steps))
+        return ql.greedy_policy(qs), rewards.sum()
+
+    return jax.jit(jax.vmap(run))
+
+
+def _greedy_lengths(name, policies):
+    mdp = product_mdp(make_office_task(name))
+    out = []
+    for p in np.asarray(policies):
+        steps, reward = greedy_steps(mdp, p, int(mdp.initial_states[0]))
+        out.append(steps if reward > 0 else 10**6)
+    return np.array(out)
+
+
+def test_crm_learns_optimal_policy_on_t1_and_beats_cpb():
+    keys = jax.random.split(jax.random.key(0), 4)
+    steps = 20_000
+    pol_crm, ret_crm = _runner("office-t1", "crm", steps)(keys)
+    pol_cpb, ret_cpb = _runner("office-t1", "cpb", steps)(keys)
+    crm_len = _greedy_lengths("office-t1", pol_crm)
+    assert (crm_len == office_oracle("office-t1").optimal_steps).all(), crm_len
+    # At this budget CRM finishes far more episodes than CPB and CPB is not yet optimal.
+    assert np.median(np.asarray(ret_crm)) > 2 * np.median(np.asarray(ret_cpb))
+    assert np.median(_greedy_lengths("office-t1", pol_cpb)) > np.median(crm_len)
+
+
+def test_vmap_over_hyperparameters():
+    cfgs = jax.vmap(lambda lr: ql.QConfig.make(lr=lr))(jnp.array([0.1, 0.5]))
+    states = jax.vmap(lambda c: ql.init(jax.random.key(0), SPEC, c))(cfgs)
+    rows = _rows([0], [0], [1], [1.0], [1], [1], [True])
+    new, _ = jax.vmap(ql.update, in_axes=(0, None))(states, rows)
+    np.testing.assert_allclose(new.q[:, 0, 0, 1], [2 + 0.1 * (1 - 2), 2 + 0.5 * (1 - 2)])

@@ -1,0 +1,149 @@
+"""Sweeps: resume after a SIGKILL (real subprocess), skipping finished runs, the Ray launcher."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import pandas as pd
+import pytest
+
+from rmjax.sweep import store
+from rmjax.sweep.experiment import load_experiment
+from rmjax.sweep.sweep import run_sweep
+from rmjax.train import checkpoint
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# Two office runs with many short chunks, so the second is caught mid-way.
+RESUME_EXP = """
+name = "resume"
+[defaults]
+seeds = 2
+steps = 20_000
+eval_points = 40
+stats_window = 10
+[[grid]]
+env = "office-t3"
+algo = ["cpb", "crm"]
+[report]
+threshold = 0.5
+bootstrap_reps = 100
+"""
+
+
+def _sweep_cmd(exp_file, results, *extra):
+    return [sys.executable, "-m", "rmjax", "sweep", str(exp_file), "--results", str(results),
+            "--no-progress", *extra]
+
+
+def _env():
+    env = dict(os.environ)
+    env.setdefault("RMJAX_CPU_DEVICES", "2")
+    return env
+
+
+def _metrics(run_dir):
+    return pd.read_csv(run_dir / "metrics.csv").drop(columns=["wall_time_s"])
+
+
+def test_resume_after_kill(tmp_path):
+    exp_file = tmp_path / "resume.toml"
+    exp_file.write_text(RESUME_EXP)
+    results = tmp_path / "killed"
+    first, second = results / "resume" / "office-t3__cpb", results / "resume" / "office-t3__crm"
+
+    proc = subprocess.Popen(_sweep_cmd(exp_file, results, "--no-report"), env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
+    deadline = time.monotonic() + 240
+    killed_at = None
+    try:
+        while time.monotonic() < deadline:
+            if store.is_complete(first) and checkpoint.exists(second) \
+                    and not store.is_complete(second):
+                proc.send_signal(signal.SIGKILL)
+                killed_at = store.read_summary(second)
+                break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.01)
+    finally:
+        if proc.poll() is None and killed_at is None:
+            proc.kill()
+        out = proc.communicate(timeout=60)[0].decode()
+    assert killed_at is not None, f"never caught the second run mid-way:\n{out[-2000:]}"
+    assert proc.returncode == -signal.SIGKILL
+    assert not store.is_complete(second)
+    first_mtime = (first / "metrics.csv").stat().st_mtime_ns
+
+    rerun = subprocess.run(_sweep_cmd(exp_file, results), env=_env(), cwd=ROOT,
+                           capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "office-t3__cpb: already complete, skipped" in rerun.stderr
+    assert "resumed" in rerun.stderr
+    assert (first / "metrics.csv").stat().st_mtime_ns == first_mtime
+    assert store.is_complete(second)
+    assert (results / "resume" / "report.md").is_file()
+
+    # The same results as an uninterrupted sweep (training resumes bit-identically).
+    exp = load_experiment(exp_file)
+    clean = run_sweep(exp, tmp_path / "clean", write_report=False)
+    assert [o.status for o in clean.outcomes] == ["done", "done"]
+    for name in ("office-t3__cpb", "office-t3__crm"):
+        pd.testing.assert_frame_equal(_metrics(results / "resume" / name),
+                                      _metrics(clean.directory / name))
+
+    # A third call does nothing but report.
+    again = run_sweep(exp, results, write_report=False)
+    assert [o.status for o in again.outcomes] == ["skipped", "skipped"]
+
+
+def test_changed_config_is_refused(tmp_path):
+    from rmjax.errors import UserError
+
+    exp_file = tmp_path / "resume.toml"
+    exp_file.write_text(RESUME_EXP.replace("20_000", "1_000").replace("eval_points = 40",
+                                                                       "eval_points = 2"))
+    exp = load_experiment(exp_file)
+    run_sweep(exp, tmp_path, only=["*__crm"], write_report=False)
+    exp_file.write_text(exp_file.read_text().replace("1_000", "1_500"))
+    with pytest.raises(UserError, match="different config .*steps: 1000 -> 1500"):
+        run_sweep(load_experiment(exp_file), tmp_path, only=["office-t3__crm"])
+    with pytest.raises(UserError, match="matches no run"):
+        run_sweep(exp, tmp_path, only=["nope"])
+
+
+def test_ray_launcher(tmp_path):
+    ray = pytest.importorskip("ray")
+    exp_file = tmp_path / "ray.toml"
+    exp_file.write_text(RESUME_EXP.replace('name = "resume"', 'name = "ray"')
+                        .replace("20_000", "2_000").replace("eval_points = 40", "eval_points = 2")
+                        .replace('algo = ["cpb", "crm"]', 'algo = ["crm"]'))
+    exp = load_experiment(exp_file)
+    seen = []
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        result = run_sweep(exp, tmp_path / "results", launcher="ray", address="local",
+                           on_outcome=seen.append, write_report=False)
+    finally:
+        ray.shutdown()
+    assert [(o.name, o.status) for o in result.outcomes] == [("office-t3__crm", "done")], \
+        [o.error for o in result.outcomes]
+    run_dir = result.directory / "office-t3__crm"
+    assert store.is_complete(run_dir)
+    record = store.read_summary(run_dir)
+    assert record["steps"] == 2000 and record["seeds"] == 2
+    import json
+
+    assert json.loads((run_dir / "config.json").read_text())["launcher"] == "ray"
+    assert len(pd.read_csv(run_dir / "metrics.csv")) == 2 * 2
+
+
+def test_no_ray_import_without_launcher():
+    code = ("import sys, rmjax.cli.sweep_cmd, rmjax.sweep.sweep, rmjax.sweep.report; "
+            "assert 'ray' not in sys.modules, 'ray imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, env=_env())
