@@ -66,7 +66,7 @@ def test_resume_after_kill(tmp_path):
             if store.is_complete(first) and checkpoint.exists(second) \
                     and not store.is_complete(second):
                 proc.send_signal(signal.SIGKILL)
-                killed_at = store.read_summary(second)
+                killed_at = time.monotonic()
                 break
             if proc.poll() is not None:
                 break
@@ -75,7 +75,8 @@ def test_resume_after_kill(tmp_path):
         if proc.poll() is None and killed_at is None:
             proc.kill()
         out = proc.communicate(timeout=60)[0].decode()
-    assert killed_at is not None, f"never caught the second run mid-way:\n{out[-2000:]}"
+    assert killed_at is not None, (f"never caught the second run mid-way "
+                                   f"(rc {proc.returncode}):\n{out[-2000:]}")
     assert proc.returncode == -signal.SIGKILL
     assert not store.is_complete(second)
     first_mtime = (first / "metrics.csv").stat().st_mtime_ns

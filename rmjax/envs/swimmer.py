@@ -33,6 +33,7 @@ ls_iterations=None)`` keeps MuJoCo's defaults.
 
 from __future__ import annotations
 
+import functools
 import pathlib
 
 import jax
@@ -79,6 +80,53 @@ def _put_model(m: mujoco.MjModel):
         return mjx.put_model(m)
 
 
+try:  # MJX internals for the rolled RK4 step (mujoco-mjx 3.17); mjx.step is the fallback.
+    from mujoco.mjx._src import forward as _mjx_forward
+    from mujoco.mjx._src import scan as _mjx_scan
+
+    _RK4_A, _RK4_B = _mjx_forward._RK4_A, _mjx_forward._RK4_B
+    _mjx_advance, _mjx_integrate_pos = _mjx_forward._advance, _mjx_forward._integrate_pos
+    _HAVE_RK4_INTERNALS = True
+except (ImportError, AttributeError):  # pragma: no cover - other MJX versions
+    _HAVE_RK4_INTERNALS = False
+
+
+def rk4_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``mjx.step`` for an RK4 model, with the four ``forward`` passes in one rolled scan.
+
+    MJX's ``step`` runs ``forward`` and then ``rungekutta4``, whose three stage ``forward``
+    calls are an unrolled scan: four copies of the forward dynamics in the XLA program, which
+    makes the swimmer's step take ~35 s to compile on CPU. This function computes the same
+    thing with one copy: stage 0 is the first ``forward`` (tableau entry ``a = 0``, so the
+    stage state is exactly ``d``), stages 1-3 are MJX's. Same arithmetic in the same order;
+    the tests check it against MuJoCo C.
+    """
+    dt = m.opt.timestep
+    a = jnp.concatenate([jnp.zeros(1), jnp.diag(jnp.asarray(_RK4_A))]).astype(d.qpos.dtype)
+    b = jnp.asarray(_RK4_B, d.qpos.dtype)
+    c = jnp.concatenate([jnp.zeros(1), jnp.tril(jnp.asarray(_RK4_A)).sum(axis=0)])
+    t = (d.time + c.astype(d.qpos.dtype) * dt)
+    d0 = d
+    integrate_fn = lambda *args: _mjx_integrate_pos(*args, dt=dt)  # noqa: E731
+
+    def stage(carry, x):
+        qvel, qacc, act_dot, kqvel, dk = carry
+        ai, bi, ti = x
+        dqvel, dqacc, dact_dot = ai * kqvel, ai * dk.qacc, ai * dk.act_dot
+        kqpos = _mjx_scan.flat(m, integrate_fn, "jqv", "q", m.jnt_type, d0.qpos, dqvel)
+        kact = d0.act + dact_dot * dt
+        kqvel = d0.qvel + dqacc * dt
+        dk = dk.replace(qpos=kqpos, qvel=kqvel, act=kact, time=ti)
+        dk = mjx.forward(m, dk)
+        return (qvel + bi * kqvel, qacc + bi * dk.qacc, act_dot + bi * dk.act_dot, kqvel,
+                dk), None
+
+    zero = (jnp.zeros_like(d.qvel), jnp.zeros_like(d.qacc), jnp.zeros_like(d.act_dot))
+    (qvel, qacc, act_dot, _, d1), _ = jax.lax.scan(stage, (*zero, d.qvel, d), (a, b, t))
+    d = d1.replace(qpos=d0.qpos, qvel=d0.qvel, act=d0.act, time=d0.time)
+    return _mjx_advance(m, d, act_dot, qacc, qvel)
+
+
 class SwimmerEnv(Env):
     """The standard Swimmer on MJX, started at ``START_XY``; see the module docstring."""
 
@@ -86,13 +134,17 @@ class SwimmerEnv(Env):
                  reset_noise_scale: float = RESET_NOISE_SCALE,
                  ctrl_cost_weight: float = CTRL_COST_WEIGHT,
                  iterations: int | None = SOLVER_ITERATIONS,
-                 ls_iterations: int | None = SOLVER_LS_ITERATIONS):
+                 ls_iterations: int | None = SOLVER_LS_ITERATIONS,
+                 rolled_rk4: bool = True, reset_forward: bool = False):
         self.mj_model = load_mj_model(iterations, ls_iterations)
         self.sys = _put_model(self.mj_model)
         self._frame_skip = int(frame_skip)
         self._start_xy = tuple(float(v) for v in start_xy)
         self._noise = float(reset_noise_scale)
         self._ctrl_cost_weight = float(ctrl_cost_weight)
+        self._reset_forward = bool(reset_forward)
+        self._rolled_rk4 = bool(rolled_rk4) and _HAVE_RK4_INTERNALS and (
+            self.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4)
 
     # -- sizes -------------------------------------------------------------------------------
     @property
@@ -112,19 +164,21 @@ class SwimmerEnv(Env):
         return float(self.mj_model.opt.timestep) * self._frame_skip
 
     # -- physics -----------------------------------------------------------------------------
-    def init_data(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
-        """An ``mjx.Data`` at ``(qpos, qvel)`` with its derived quantities computed."""
+    def init_data(self, qpos: jax.Array, qvel: jax.Array, forward: bool = True) -> mjx.Data:
+        """An ``mjx.Data`` at ``(qpos, qvel)``, with its derived quantities if ``forward``."""
         d = mjx.make_data(self.sys)
         d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
-        return mjx.forward(self.sys, d)
+        return mjx.forward(self.sys, d) if forward else d
 
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         """``frame_skip`` MJX steps with the (clipped) action held."""
         ctrl = jnp.clip(jnp.asarray(action, data.ctrl.dtype), -1.0, 1.0)
         data = data.replace(ctrl=ctrl)
+        step = functools.partial(rk4_step, self.sys) if self._rolled_rk4 else functools.partial(
+            mjx.step, self.sys)
 
         def body(d, _):
-            return mjx.step(self.sys, d), None
+            return step(d), None
 
         return jax.lax.scan(body, data, (), self._frame_skip)[0]
 
@@ -140,7 +194,7 @@ class SwimmerEnv(Env):
         qpos = jnp.asarray(self.mj_model.qpos0) + jax.random.uniform(k1, (nq,), minval=-s, maxval=s)
         qpos = qpos.at[0:2].add(jnp.asarray(self._start_xy))
         qvel = jax.random.uniform(k2, (nv,), minval=-s, maxval=s)
-        d = self.init_data(qpos, qvel)
+        d = self.init_data(qpos, qvel, forward=self._reset_forward)
         zero = jnp.float32(0)
         metrics = {"x_position": d.qpos[0].astype(jnp.float32),
                    "y_position": d.qpos[1].astype(jnp.float32),

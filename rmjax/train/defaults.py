@@ -12,7 +12,9 @@ _DDPG_TASK = {
     "eval_points": 30,
     "eval_episodes": 1,
     "stats_window": 10,
-    "ddpg": {},
+    # The reward_machines code runs Baselines' DDPG with its defaults: adaptive parameter
+    # noise 0.2 and observation normalisation.
+    "ddpg": {"noise": "adaptive-param_0.2"},
 }
 
 # SPEC 2.3: tabular Q-learning, lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps;

@@ -112,11 +112,14 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
         summary = summarize(carry)
         finite = np.asarray(jax.device_get(summary["learner_finite"]))
         if not finite.all():
-            bad = [config.seed + i for i in np.flatnonzero(~finite)]
+            bad = [config.seed + int(i) for i in np.flatnonzero(~finite)]
+            if out_dir is not None and checkpoint.exists(out_dir):
+                kept = f"the last good checkpoint in {out_dir} was kept"
+            else:
+                kept = "no checkpoint had been written yet"
             raise TrainingDiverged(
                 f"training diverged: NaN/inf in the learner parameters of seed(s) {bad} during "
-                f"chunk {c + 1}/{schedule.num_chunks}; the last good checkpoint "
-                f"({'in ' + str(out_dir) if out_dir else 'none: no out_dir'}) was kept")
+                f"chunk {c + 1}/{schedule.num_chunks}; {kept}")
         steps = (c + 1) * schedule.steps_per_chunk
         elapsed = elapsed_before + time.perf_counter() - t0
         new_rows = _rows_for_chunk(config, steps, summary, evals, elapsed, reference)

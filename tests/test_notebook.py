@@ -1,0 +1,47 @@
+"""notebooks/explore.ipynb runs headless top to bottom (small budgets) and is stored clean."""
+
+from __future__ import annotations
+
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+NOTEBOOK = ROOT / "notebooks" / "explore.ipynb"
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+
+def test_notebook_is_stored_without_outputs():
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code and all(not c.outputs and c.execution_count is None for c in code)
+
+
+def test_notebook_matches_its_generator():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_explore",
+                                                  ROOT / "notebooks" / "make_explore.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    stored = nbformat.read(NOTEBOOK, as_version=4)
+    assert [c.source for c in stored.cells] == [c.source for c in mod.build().cells], \
+        "regenerate with: python notebooks/make_explore.py"
+
+
+def test_notebook_executes(monkeypatch, tmp_path):
+    monkeypatch.setenv("RMJAX_NOTEBOOK_STEPS", "2000")
+    monkeypatch.setenv("RMJAX_NOTEBOOK_SEEDS", "2")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()  # raises CellExecutionError (with the cell and traceback) on failure
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
+              if o.output_type == "error"]
+    assert not errors
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                   for o in c.outputs)
+    assert "shortest episode: 29 steps" in text and "crm:" in text and "cpb:" in text

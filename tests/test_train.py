@@ -1,0 +1,179 @@
+"""The training loop: learning on office, determinism, resume, divergence, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rmjax.errors import UserError
+from rmjax.sweep.runner import run_to_dir
+from rmjax.train import checkpoint
+from rmjax.train.config import merge, resolve_config
+from rmjax.train.defaults import task_defaults
+from rmjax.train.loop import make_train
+from rmjax.train.run import TrainingDiverged, seed_keys, train
+
+
+def office_config(**values):
+    env = values.pop("env", "office-t3")
+    return resolve_config(merge(task_defaults(env), {"env": env, **values}))
+
+
+def steps_to_optimum(rows, seeds) -> float:
+    """Median over seeds of the first step whose greedy policy is optimal (inf if never)."""
+    df = pd.DataFrame(rows)
+    firsts = []
+    for seed in seeds:
+        d = df[(df.seed == seed) & (df.normalized_eval_reward_per_step >= 1.0 - 1e-4)]
+        firsts.append(d.step.min() if len(d) else np.inf)
+    return float(np.median(firsts))
+
+
+@pytest.fixture(scope="module")
+def office_t3_runs():
+    out = {}
+    for algo in ("crm", "cpb"):
+        cfg = office_config(algo=algo, seeds=10, steps=100_000, eval_points=50)
+        out[algo] = train(cfg)
+    return out
+
+
+def test_office_t3_crm_reaches_optimum_before_cpb(office_t3_runs):
+    crm, cpb = office_t3_runs["crm"], office_t3_runs["cpb"]
+    seeds = range(10)
+    crm_steps = steps_to_optimum(crm.rows, seeds)
+    cpb_steps = steps_to_optimum(cpb.rows, seeds)
+    # The median CRM greedy policy is optimal long before the end of the 1e5 steps...
+    assert crm_steps <= 50_000, crm_steps
+    final = pd.DataFrame(crm.rows).query("step == step.max()")
+    assert np.median(final.normalized_eval_reward_per_step) == pytest.approx(1.0, rel=1e-4)
+    # ... and sooner than CPB's (SPEC 2.3: about 25k vs 67k steps).
+    assert crm_steps < cpb_steps, (crm_steps, cpb_steps)
+    assert crm.summary["complete"] and crm.summary["steps"] == 100_000
+
+
+def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
+    from rmjax.envs.office_oracle import office_oracle
+
+    oracle = office_oracle("office-t3")
+    for row in office_t3_runs["crm"].rows[-10:]:
+        assert row["normalized_eval_reward_per_step"] == pytest.approx(
+            row["eval_reward_per_step"] / oracle.optimal_reward_per_step)
+        assert row["normalized_reward_per_step"] == pytest.approx(
+            row["reward_per_step"] / oracle.epsilon_reward_per_step)
+
+
+@pytest.fixture(scope="module")
+def small_office_trainer():
+    cfg = office_config(algo="crm", seeds=2, steps=2_000, eval_points=4)
+    return cfg, make_train(cfg)
+
+
+def strip_time(rows):
+    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+
+
+def test_identical_reruns(small_office_trainer):
+    cfg, trainer = small_office_trainer
+    a = train(cfg, trainer=trainer)
+    b = train(cfg, trainer=trainer)
+    assert strip_time(a.rows) == strip_time(b.rows)
+    assert len(a.rows) == 2 * 4
+
+
+def test_resume_equals_uninterrupted(tmp_path, small_office_trainer):
+    cfg, trainer = small_office_trainer
+    whole = train(cfg, trainer=trainer)
+    part = train(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=1)
+    assert not part.summary["complete"] and checkpoint.exists(tmp_path)
+    rest = train(cfg, trainer=trainer, out_dir=str(tmp_path))
+    assert rest.resumed_from_chunk == 1 and rest.summary["complete"]
+    assert strip_time(rest.rows) == strip_time(whole.rows)
+
+
+def test_divergence_stops_and_keeps_the_last_good_checkpoint(tmp_path, small_office_trainer):
+    cfg, trainer = small_office_trainer
+    # A fresh run that diverges in its first chunk stops with a clear message, writing nothing.
+    bad = office_config(algo="crm", seeds=2, steps=2_000, eval_points=4,
+                        qlearning={"lr": float("nan")})
+    with pytest.raises(TrainingDiverged, match=r"NaN/inf.*seed\(s\) \[0, 1\].*no checkpoint"):
+        train(bad, out_dir=str(tmp_path / "fresh"))
+    assert not checkpoint.exists(tmp_path / "fresh")
+
+    # A run that diverges later keeps the checkpoint of its last good chunk. The learning rate
+    # is part of the carry (scalar hyperparameters are array leaves), so poison it there.
+    train(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=1)
+    template = trainer.batched(2)[0](seed_keys(cfg))
+    carry, progress = checkpoint.restore(tmp_path, template)
+    carry = carry._replace(learner=carry.learner.replace(
+        config=carry.learner.config.replace(lr=np.full(2, np.nan, np.float32))))
+    checkpoint.save(tmp_path, carry, progress)
+    before = (tmp_path / checkpoint.CHECKPOINT_NAME).read_bytes()
+    with pytest.raises(TrainingDiverged, match="chunk 2/4.*last good checkpoint"):
+        train(cfg, trainer=trainer, out_dir=str(tmp_path))
+    assert (tmp_path / checkpoint.CHECKPOINT_NAME).read_bytes() == before
+
+
+def test_checkpoint_from_another_config_is_refused(tmp_path, small_office_trainer):
+    cfg, trainer = small_office_trainer
+    train(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=1)
+    other = office_config(env="office-t1", algo="crm", seeds=2, steps=2_000, eval_points=4)
+    with pytest.raises(UserError, match="another config"):
+        train(other, out_dir=str(tmp_path))
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(UserError, match="unknown key 'bogus'.*valid keys: .*algo"):
+        resolve_config({"env": "office-t3", "bogus": 1})
+    with pytest.raises(UserError, match="key 'seeds'"):
+        resolve_config({"env": "office-t3", "seeds": 0})
+    with pytest.raises(UserError, match="unknown key 'qlearning.alpha'.*qlearning.lr"):
+        make_train(office_config(qlearning={"alpha": 0.1}))
+    with pytest.raises(UserError, match="ddpg"):
+        make_train(office_config(ddpg={"actor_lr": 0.1}))
+
+
+def rmjax_cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "rmjax", *args], capture_output=True,
+                          text=True, timeout=300, **kw)
+
+
+def test_train_cli_writes_config_metrics_summary(tmp_path):
+    out = tmp_path / "run"
+    proc = rmjax_cli("train", "office-t3", "--algo", "crm", "--seeds", "2", "--steps", "1000",
+                     "--out", str(out), "--set", "eval_points=2", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((out / "config.json").read_text())
+    assert record["config"]["algo"] == "crm" and record["config"]["seeds"] == 2
+    assert record["versions"]["jax"] and "git_commit" in record
+    metrics = pd.read_csv(out / "metrics.csv")
+    for col in ("seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
+                "normalized_reward_per_step", "normalized_eval_reward_per_step"):
+        assert col in metrics.columns
+    assert sorted(metrics.seed.unique()) == [0, 1] and metrics.step.max() == 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "bogus=1"], "unknown key 'bogus'"),
+    (["--set", "nokey"], "expected key=value"),
+    (["--algo", "xyz"], "Invalid value for '--algo'"),
+])
+def test_train_cli_user_errors(tmp_path, args, message):
+    proc = rmjax_cli("train", "office-t3", "--steps", "10", "--out", str(tmp_path / "x"),
+                     "--no-progress", *args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_train_cli_unknown_env(tmp_path):
+    proc = rmjax_cli("train", "no-such-env", "--out", str(tmp_path / "x"))
+    assert proc.returncode == 2 and "office-t3" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
