@@ -87,7 +87,8 @@ tag = "fast"
     assert "office-t1__crm__qlearning.lr=0.1" in names
     assert names[-1] == "swimmer-circle__crm__fast"
     swim = exp.runs[-1].config
-    assert swim.ddpg == {"hidden": [64, 64], "actor_lr": 0.001}  # defaults merged, not expanded
+    # [defaults] merged under the grid point, lists there not expanded
+    assert swim.ddpg["hidden"] == [64, 64] and swim.ddpg["actor_lr"] == 0.001
     assert swim.steps == 1000 and swim.steps_per_iteration == 100  # task defaults underneath
     lr = exp.run("office-t1__crm__qlearning.lr=0.1").config
     assert lr.qlearning == {"lr": 0.1} and lr.seeds == 3 and lr.eval_points == 50

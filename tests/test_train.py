@@ -75,7 +75,9 @@ def small_office_trainer():
 
 
 def strip_time(rows):
-    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+    """Rows without wall time, NaN made comparable (NaN != NaN)."""
+    return [{k: ("nan" if v != v else v) for k, v in r.items() if k != "wall_time_s"}
+            for r in rows]
 
 
 def test_identical_reruns(small_office_trainer):

@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "rmjax.cli.rm_cmd",
     "rmjax.cli.train_cmd",
     "rmjax.cli.sweep_cmd",
+    "rmjax.cli.env_cmd",
 ]
 
 for _name in COMMAND_MODULES:

@@ -10,6 +10,11 @@ Base environment :class:`SwimmerEnv` (a plain brax ``Env`` driving ``mujoco.mjx`
   ``qpos[0:2]`` (head x, y).
 - Start: ``qpos[0:2] = (-0.5, 0.5)`` plus Gymnasium's reset noise, uniform in
   ``[-0.1, 0.1]`` on every ``qpos`` and ``qvel`` entry.
+- ``reset`` does not run ``mjx.forward`` (it would add ~10 s to the compile time of every
+  product step, whose auto-reset computes a fresh state): the reset ``Data`` holds
+  ``qpos``/``qvel`` and zeros for derived quantities (``xpos``, ...), which the first
+  ``mjx.step`` computes from them before use, so trajectories are unaffected. Use
+  ``SwimmerEnv(reset_forward=True)`` or ``mjx.forward(env.sys, d)`` when you need them.
 - Its own reward (ignored by the RM product) is Gymnasium's: forward x velocity minus
   ``1e-4 * sum(a^2)``; ``done`` is set only when the physics state holds a NaN
   (:class:`rmjax.envs.cheetah.NanGuard`, metric ``nan_resets``).

@@ -252,7 +252,7 @@ def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
     ax.set_xlabel("head x")
     ax.set_ylabel("head y")
     ax.set_title(f"{title}\n{len(reward)} steps, return {reward.sum():.4g}", fontsize=9)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="lower center")
     fig.tight_layout()
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -71,6 +71,7 @@ class Trainer:
     chunk: Callable[[Carry], Carry]  # per seed
     evaluate: Callable[[Carry, jax.Array], dict]  # per seed
     summary: Callable[[Carry], dict]  # per seed
+    _batched: dict = dataclasses.field(default_factory=dict, repr=False)
 
     # -- vmapped, sharded versions over the seed axis -----------------------------------------
     def seed_sharding(self, num_seeds: int):
@@ -82,7 +83,13 @@ class Trainer:
         return NamedSharding(mesh, PartitionSpec("seeds"))
 
     def batched(self, num_seeds: int):
-        """jitted (init, chunk, evaluate, summary) over a leading seed axis."""
+        """jitted (init, chunk, evaluate, summary) over a leading seed axis (built once per
+        seed count, so repeated ``train`` calls on one Trainer reuse the compiled code)."""
+        if num_seeds not in self._batched:
+            self._batched[num_seeds] = self._build_batched(num_seeds)
+        return self._batched[num_seeds]
+
+    def _build_batched(self, num_seeds: int):
         sharding = self.seed_sharding(num_seeds)
         init = jax.jit(jax.vmap(self.init), in_shardings=sharding, out_shardings=sharding)
         chunk = jax.jit(jax.vmap(self.chunk), in_shardings=sharding, out_shardings=sharding,

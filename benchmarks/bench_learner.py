@@ -1,0 +1,140 @@
+"""Learner efficiency: DDPG updates/s and the fraction of the machine's float32 matmul peak.
+
+The learner alone (``rmjax.agents.ddpg.update``, no environment or replay), with the swimmer's
+shapes: network input 10 + 4 (observation ++ one-hot RM state), 2 actions, actor and critic
+2 x 256 ReLU, at batch 64 (CPB, and CRM without scaling) and 256 (CRM with the original
+code's ``U * 64`` scaling, U = 4). One timed call is a ``lax.scan`` of 50 updates on a fixed
+batch (one DDPG iteration's worth), after compiling and one warm-up call; one JAX device.
+
+FLOPs per update are counted analytically over the dense layers (2 * rows * in * out per
+matmul): the target ``Q'(s', mu'(s'))``; the critic loss forward and its backward (weight
+gradients of every layer, input gradients of all but the first); the actor loss forward
+through actor and critic, the critic's input gradients (every layer, down to the action) and
+the actor's backward. Elementwise work (activations, Adam, the L2 penalty, soft updates) is
+left out, so the fraction is a slight underestimate.
+
+Peak: the best median rate of large square float32 ``jnp.matmul`` (2048 and 4096 in full mode)
+measured in the same process; also the rate of a matmul of the learner's own hidden-layer
+shape (``rows x 256 @ 256 x 256``), the best a layer of that size can do here.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+OBS, RM_STATES, ACTIONS, HIDDEN = 10, 4, 2, (256, 256)
+UPDATES_PER_CALL = 50
+BATCHES = (64, 256)
+
+
+def layer_dims(inputs: int, hidden: tuple[int, ...], outputs: int) -> list[tuple[int, int]]:
+    sizes = [inputs, *hidden, outputs]
+    return list(zip(sizes[:-1], sizes[1:]))
+
+
+def ddpg_update_flops(rows: int, obs: int, actions: int, hidden=HIDDEN) -> int:
+    """Matmul FLOPs of one DDPG update on ``rows`` rows (see the module docstring)."""
+    def total(dims, skip_first=False):
+        return sum(2 * rows * i * o for n, (i, o) in enumerate(dims) if not (skip_first and n == 0))
+
+    actor = layer_dims(obs, hidden, actions)
+    critic = layer_dims(obs + actions, hidden, 1)
+    target = total(actor) + total(critic)
+    critic_loss = total(critic) + total(critic) + total(critic, skip_first=True)
+    actor_loss = (total(actor) + total(critic) + total(critic)  # forward, critic input grads
+                  + total(actor) + total(actor, skip_first=True))  # actor weight + input grads
+    return target + critic_loss + actor_loss
+
+
+def matmul_rate(shape_a, shape_b, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), shape_a, jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), shape_b, jnp.float32)
+    fn = jax.jit(jnp.matmul).lower(a, b).compile()
+    common.block(fn(a, b))
+    t = common.time_calls(lambda: common.block(fn(a, b)), repeats)
+    flops = 2 * shape_a[0] * shape_a[1] * shape_b[1]
+    return {"shape": [list(shape_a), list(shape_b)], "call_s": t,
+            "flops_per_s": common.rate(flops, t)}
+
+
+def update_rate(batch: int, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from rmjax.agents import ddpg
+    from rmjax.agents.experience import Batch
+
+    key = jax.random.PRNGKey(0)
+    state = ddpg.init(key, ddpg.DDPGConfig(hidden=HIDDEN), OBS + RM_STATES, ACTIONS)
+    k = jax.random.split(key, 4)
+    rows = Batch(obs_env=jax.random.normal(k[0], (batch, OBS)),
+                 rm_state=jax.random.randint(k[1], (batch,), 0, RM_STATES),
+                 action=jax.random.uniform(k[2], (batch, ACTIONS), minval=-1, maxval=1),
+                 reward=jnp.zeros((batch,)), next_obs_env=jax.random.normal(k[3], (batch, OBS)),
+                 next_rm_state=jax.random.randint(k[1], (batch,), 0, RM_STATES),
+                 terminal=jnp.zeros((batch,), bool))
+
+    def many(state, keys):
+        return jax.lax.scan(lambda s, kk: (ddpg.update(s, rows, kk, RM_STATES)[0], None),
+                            state, keys)[0]
+
+    keys = jax.random.split(key, UPDATES_PER_CALL)
+    with common.Stopwatch() as t_compile:
+        fn = jax.jit(many, donate_argnums=0).lower(state, keys).compile()
+    box = {"state": common.block(fn(state, keys))}
+
+    def call():
+        box["state"] = common.block(fn(box["state"], keys))
+
+    t = common.time_calls(call, repeats)
+    flops = ddpg_update_flops(batch, OBS + RM_STATES, ACTIONS)
+    return {"compile_s": t_compile.seconds, "call_s": t, "updates_per_call": UPDATES_PER_CALL,
+            "updates_per_s": common.rate(UPDATES_PER_CALL, t),
+            "rows_per_s": common.rate(UPDATES_PER_CALL * batch, t),
+            "flops_per_update": flops,
+            "flops_per_s": common.rate(UPDATES_PER_CALL * flops, t)}
+
+
+def worker(opts: common.Options) -> list[dict]:
+    repeats = opts.pick(3, 7)
+    peaks = [matmul_rate((n, n), (n, n), repeats) for n in opts.pick((2048,), (2048, 4096))]
+    peak = max(p["flops_per_s"]["median"] for p in peaks)
+    common.log(f"learner: matmul peak {peak / 1e9:.1f} GFLOP/s")
+    records = [common.record(opts, f"matmul/{p['shape'][0][0]}", {"kind": "peak matmul"}, p)
+               for p in peaks]
+    for batch in BATCHES:
+        m = update_rate(batch, repeats)
+        m["peak_flops_per_s"] = peak
+        m["fraction_of_peak"] = m["flops_per_s"]["median"] / peak
+        layer = matmul_rate((batch, HIDDEN[0]), (HIDDEN[0], HIDDEN[1]), repeats)
+        m["layer_matmul_flops_per_s"] = layer["flops_per_s"]
+        m["fraction_of_layer_matmul"] = (m["flops_per_s"]["median"]
+                                         / layer["flops_per_s"]["median"])
+        common.log(f"learner batch {batch}: {m['updates_per_s']['median']:.0f} updates/s, "
+                   f"{m['flops_per_s']['median'] / 1e9:.1f} GFLOP/s = "
+                   f"{100 * m['fraction_of_peak']:.0f}% of peak")
+        records.append(common.record(
+            opts, f"ddpg/batch={batch}",
+            {"kind": "ddpg update", "batch_rows": batch, "hidden": list(HIDDEN),
+             "network_input": OBS + RM_STATES, "actions": ACTIONS}, m))
+    return records
+
+
+def main(argv=None) -> None:
+    started = time.perf_counter()
+    opts = common.parse_args("learner", __doc__, argv=argv)
+    common.configure(devices=opts.devices or 1, cache_dir=opts.cache_dir)
+    common.finish(opts, worker(opts), started, notes={
+        "flops": "analytic, dense-layer matmuls only (see bench_learner.py)"})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,318 @@
+"""Shared machinery of the benchmarks: process setup, timing, records, JSON, sub-processes.
+
+Every benchmark script (``bench_*.py``) is a plain program that ``run_all.py`` starts in its own
+process, so each one chooses its JAX device count and compilation cache before JAX starts:
+
+    import common
+    opts = common.parse_args("training", __doc__)       # --quick --results --cache-dir ...
+    common.configure(devices=1, cache_dir=opts.cache_dir)  # before anything imports jax
+
+Timings are medians of ``repeats`` calls with their min and max (:func:`timing`); a rate
+``count / seconds`` turns the slowest call into the minimum rate (:func:`rate`). Compilation is
+never inside a timed call: the benchmarks lower and compile explicitly, then run one untimed
+warm-up call, then the timed ones (:func:`measure_chunk`).
+
+Records: one dict per measured case, ``{"benchmark", "case", "params", "metrics", "machine",
+"date", "mode"}``; ``machine`` is :func:`rmjax.sweep.store.environment_record` of the process
+that measured it (device count, CPU model, cores, versions, git commit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, Callable, Iterable
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+BENCH_DIR = ROOT / "benchmarks"
+RESULTS_DIR = BENCH_DIR / "results"
+WORKER_FLAG = "--worker-out"
+
+
+# -- options ----------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Options:
+    name: str
+    quick: bool
+    results: pathlib.Path
+    cache_dir: str | None
+    worker_out: pathlib.Path | None  # set in a worker sub-process: write records here
+    devices: int | None  # the worker's RMJAX_CPU_DEVICES
+    extra: dict
+
+    @property
+    def mode(self) -> str:
+        return "quick" if self.quick else "full"
+
+    def pick(self, quick, full):
+        return quick if self.quick else full
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true",
+                        help="tiny step counts and few repeats (a smoke run)")
+    parser.add_argument("--results", type=pathlib.Path, default=RESULTS_DIR,
+                        help="directory for <name>.json (default benchmarks/results)")
+    parser.add_argument("--cache-dir", default=None,
+                        help="persistent JAX compilation cache (default: rmjax's, "
+                             "$JAX_COMPILATION_CACHE_DIR or ~/.cache/rmjax/jax)")
+    parser.add_argument(WORKER_FLAG, type=pathlib.Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--devices", type=int, default=None, help=argparse.SUPPRESS)
+
+
+def parse_args(name: str, description: str | None = None,
+               extend: Callable[[argparse.ArgumentParser], None] | None = None,
+               argv: list[str] | None = None) -> Options:
+    parser = argparse.ArgumentParser(description=description,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(parser)
+    if extend is not None:
+        extend(parser)
+    ns = vars(parser.parse_args(argv))
+    common = {k: ns.pop(k) for k in ("quick", "results", "cache_dir", "worker_out", "devices")}
+    return Options(name=name, **common, extra=ns)
+
+
+def forwarded_args(opts: Options) -> list[str]:
+    """The common flags to pass on to a worker sub-process."""
+    out = ["--results", str(opts.results)]
+    if opts.quick:
+        out.append("--quick")
+    if opts.cache_dir:
+        out += ["--cache-dir", str(opts.cache_dir)]
+    return out
+
+
+# -- process setup ----------------------------------------------------------------------------
+def configure(devices: int | None = None, cache_dir: str | None = None) -> None:
+    """Fix the JAX CPU device count and the persistent compilation cache for this process.
+
+    Must run before anything imports jax: the device count is read once, at start-up
+    (``rmjax/__init__.py`` reads ``RMJAX_CPU_DEVICES``)."""
+    if "jax" in sys.modules and devices is not None:
+        raise RuntimeError("configure() must run before jax is imported")
+    if devices is not None:
+        os.environ["RMJAX_CPU_DEVICES"] = str(int(devices))
+    if cache_dir:
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import rmjax  # noqa: F401  (sets jax_num_cpu_devices)
+    from rmjax.cli.cache import enable_compilation_cache
+
+    enable_compilation_cache()
+
+
+def log(message: str) -> None:
+    stamp = time.strftime("%H:%M:%S")
+    print(f"[{stamp}] {message}", file=sys.stderr, flush=True)
+
+
+# -- timing -----------------------------------------------------------------------------------
+def block(tree):
+    import jax
+
+    return jax.block_until_ready(tree)
+
+
+def timing(samples: Iterable[float]) -> dict:
+    """``{"median", "min", "max", "n", "samples"}`` of wall-clock seconds."""
+    samples = [float(s) for s in samples]
+    return {"median": statistics.median(samples), "min": min(samples), "max": max(samples),
+            "n": len(samples), "samples": samples}
+
+
+def rate(count: float, t: dict) -> dict:
+    """``count`` per second from a :func:`timing`: median, and min/max from the slowest/fastest."""
+    return {"median": count / t["median"], "min": count / t["max"], "max": count / t["min"]}
+
+
+def time_calls(fn: Callable[[], Any], repeats: int) -> dict:
+    """Time ``repeats`` calls of ``fn`` (which must return once its work is done)."""
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return timing(samples)
+
+
+class Stopwatch:
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.seconds = time.perf_counter() - self.t0
+
+
+# -- training-loop helpers ----------------------------------------------------------------------
+BENCH_REPLAY_CAPACITY = 100_000  # real transitions; small so benchmarks stay light on memory
+
+
+def train_config(env: str, algo: str, seeds: int, *, iterations: int, **overrides):
+    """The task's default config, sized so one chunk is ``iterations`` learner iterations.
+
+    ``steps = iterations * steps_per_iteration`` and ``eval_points = 1`` make the schedule one
+    chunk of exactly ``iterations`` iterations; a run of the same chunk with more steps (more
+    evaluation points) compiles to the same program."""
+    from rmjax.train.config import merge, resolve_config
+    from rmjax.train.defaults import task_defaults
+
+    base = task_defaults(env)
+    k = int(overrides.get("steps_per_iteration") or base.get("steps_per_iteration") or 1)
+    values = merge(base, {"env": env, "algo": algo, "seeds": seeds,
+                          "steps": iterations * k, "eval_points": 1})
+    values.setdefault("replay_capacity", BENCH_REPLAY_CAPACITY)  # DDPG's default is 1M
+    return resolve_config(merge(values, overrides), source=f"benchmark {env}/{algo}")
+
+
+def measure_chunk(trainer, repeats: int) -> dict:
+    """Time the jitted, vmapped, sharded chunk of ``trainer`` over its ``config.seeds`` seeds.
+
+    Returns the compile-side timings (``init_first_call_s`` includes compiling the init,
+    ``trace_s`` / ``compile_s`` the chunk's lowering and XLA compilation, or its load from the
+    persistent cache), one untimed warm-up call, then ``repeats`` timed calls: ``chunk_s``,
+    environment steps/s and learner updates/s (totals over the seeds), and the devices the
+    seed axis was actually sharded over."""
+    import jax
+
+    from rmjax.train.run import seed_keys
+
+    seeds = trainer.config.seeds
+    init, chunk, _, _, sharding = trainer.batched(seeds)
+    keys = jax.device_put(seed_keys(trainer.config), sharding)
+    with Stopwatch() as t_init:
+        carry = block(init(keys))
+    with Stopwatch() as t_trace:
+        lowered = chunk.lower(carry)
+    with Stopwatch() as t_compile:
+        compiled = lowered.compile()
+    state = {"carry": carry}
+
+    def call():
+        state["carry"] = block(compiled(state["carry"]))
+
+    with Stopwatch() as t_first:
+        call()
+    t = time_calls(call, repeats)
+    sched = trainer.schedule
+    steps = sched.steps_per_chunk * seeds
+    updates = sched.iterations_per_chunk * trainer.learner.updates_per_iteration * seeds
+    return {
+        "devices_used": int(sharding.mesh.devices.size),
+        "steps_per_call": steps,
+        "updates_per_call": updates,
+        "init_first_call_s": t_init.seconds,
+        "trace_s": t_trace.seconds,
+        "compile_s": t_compile.seconds,
+        "first_call_s": t_first.seconds,
+        "chunk_s": t,
+        "env_steps_per_s": rate(steps, t),
+        "env_steps_per_s_per_seed": rate(steps / seeds, t),
+        "updates_per_s": rate(updates, t),
+        "_carry": state["carry"],
+    }
+
+
+def public(metrics: dict) -> dict:
+    """Drop private entries (``_carry``) before a dict goes into a record."""
+    return {k: v for k, v in metrics.items() if not k.startswith("_")}
+
+
+# -- records and files --------------------------------------------------------------------------
+_MACHINE: dict | None = None
+
+
+def machine() -> dict:
+    global _MACHINE
+    if _MACHINE is None:
+        from rmjax.sweep.store import environment_record
+
+        _MACHINE = environment_record()
+        _MACHINE["jax_devices"] = _device_count()
+    return _MACHINE
+
+
+def _device_count() -> int:
+    import jax
+
+    return len(jax.devices())
+
+
+def now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def record(opts: Options, case: str, params: dict, metrics: dict) -> dict:
+    return {"benchmark": opts.name, "case": case, "mode": opts.mode, "params": params,
+            "metrics": public(metrics), "machine": machine(), "date": now()}
+
+
+def write_json(path: pathlib.Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=_jsonable) + "\n")
+    os.replace(tmp, path)
+
+
+def _jsonable(x):
+    try:
+        import numpy as np
+
+        if isinstance(x, np.generic):
+            return x.item()
+        if isinstance(x, np.ndarray):
+            return x.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(x, pathlib.Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def finish(opts: Options, records: list[dict], started: float, notes: dict | None = None):
+    """Worker: hand the records to the parent. Benchmark: write ``<results>/<name>.json``."""
+    if opts.worker_out is not None:
+        write_json(opts.worker_out, records)
+        return
+    doc = {"benchmark": opts.name, "mode": opts.mode, "command": command_line(),
+           "date": now(), "wall_time_s": time.perf_counter() - started,
+           "notes": notes or {}, "records": records}
+    write_json(opts.results / f"{opts.name}.json", doc)
+    log(f"{opts.name}: {len(records)} records -> {opts.results / (opts.name + '.json')} "
+        f"({doc['wall_time_s']:.0f} s)")
+
+
+def command_line() -> str:
+    return os.environ.get("RMJAX_BENCH_COMMAND") or " ".join(
+        [pathlib.Path(sys.executable).name, *sys.argv])
+
+
+def run_worker(script: str, args: list[str], *, devices: int | None = None,
+               cache_dir: str | None = None, timeout: float | None = None) -> list[dict]:
+    """Run ``benchmarks/<script> args`` in a fresh process (own device count and cache) and
+    return the records it wrote. The worker's stderr (its progress log) passes through."""
+    with tempfile.TemporaryDirectory(prefix="rmjax-bench-") as tmp:
+        out = pathlib.Path(tmp) / "records.json"
+        cmd = [sys.executable, str(BENCH_DIR / script), *args, WORKER_FLAG, str(out)]
+        env = dict(os.environ)
+        if devices is not None:
+            cmd += ["--devices", str(devices)]
+            env["RMJAX_CPU_DEVICES"] = str(devices)
+        if cache_dir:
+            env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+        proc = subprocess.run(cmd, env=env, cwd=ROOT, timeout=timeout,
+                              stdout=subprocess.PIPE, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"benchmark worker failed (rc {proc.returncode}): "
+                               f"{' '.join(cmd)}\n{proc.stdout[-2000:]}")
+        return json.loads(out.read_text())

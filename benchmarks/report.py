@@ -1,0 +1,371 @@
+"""Reports from the benchmark results: ``summary.md``, ``docs/performance.md``, README section.
+
+    .venv/bin/python benchmarks/report.py [--results DIR] [--docs]
+
+Reads every ``<results>/<name>.json`` that ``run_all.py`` (or a single ``bench_*.py``) wrote
+and renders markdown tables; missing benchmarks are left out. ``write_reports`` writes
+``<results>/summary.md`` and, with ``docs=True``, ``docs/performance.md`` and the text between
+``<!-- performance:start -->`` and ``<!-- performance:end -->`` in ``README.md`` (markers
+appended at the end when absent; nothing else in the README changes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+README = common.ROOT / "README.md"
+PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
+START, END = "<!-- performance:start -->", "<!-- performance:end -->"
+NAMES = ("training", "crm_scaling", "learner", "compile", "physics", "sample_efficiency")
+
+
+# -- loading and formatting ---------------------------------------------------------------------
+def load(results: pathlib.Path) -> dict[str, dict]:
+    out = {}
+    for name in (*NAMES, "run_all"):
+        path = results / f"{name}.json"
+        if path.is_file():
+            out[name] = json.loads(path.read_text())
+    return out
+
+
+def num(x, digits: int = 3) -> str:
+    """A number with ``digits`` significant figures (thousands separated), or a dash."""
+    if x is None:
+        return "–"
+    x = float(x)
+    if x == 0:
+        return "0"
+    if abs(x) >= 10 ** (digits - 1):
+        return f"{x:,.0f}"
+    return f"{x:.{digits}g}"
+
+
+def spread(r: dict | None) -> str:
+    """``median (min–max)`` of a rate or timing dict."""
+    if not r:
+        return "–"
+    return f"{num(r['median'])} ({num(r['min'])}–{num(r['max'])})"
+
+
+def size(n: float | None) -> str:
+    if n is None:
+        return "–"
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024 or unit == "GiB":
+            return f"{num(n)} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return str(n)
+
+
+def table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def median_of(rec: dict, key: str):
+    v = rec["metrics"].get(key)
+    return v["median"] if isinstance(v, dict) else v
+
+
+def provenance(doc: dict) -> str:
+    recs = doc.get("records") or [{}]
+    mach = recs[0].get("machine", {})
+    return (f"_{doc['benchmark']}: `{doc.get('command', '?')}` ({doc.get('mode')}), "
+            f"{doc.get('date', '?')}, {num(doc.get('wall_time_s'))} s; "
+            f"commit {str(mach.get('git_commit'))[:10]}_")
+
+
+# -- sections -------------------------------------------------------------------------------------
+def training_section(doc: dict) -> str:
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        rows.append([p["env"], p["algo"].upper(), p["seeds"],
+                     f"{p['devices_used']} of {p['devices_available']}",
+                     spread(m["env_steps_per_s"]), num(m["env_steps_per_s_per_seed"]["median"]),
+                     spread(m["updates_per_s"]), p.get("batch_rows") or "–",
+                     num(m["compile_s"])])
+    out = [table(["task", "algo", "seeds", "devices used", "env steps/s", "per seed",
+                  "updates/s", "batch rows", "compile s"], rows)]
+    ratios = crm_cpb_ratios(doc)
+    if ratios:
+        out.append("CRM / CPB environment steps/s (same task, seeds, devices): "
+                   + "; ".join(f"{k} {v:.2f}" for k, v in ratios.items()) + ".")
+    return "\n\n".join(out)
+
+
+def crm_cpb_ratios(doc: dict) -> dict[str, float]:
+    by = {}
+    for r in doc["records"]:
+        p = r["params"]
+        by[(p["env"], p["seeds"], p["devices_available"], p["algo"])] = median_of(
+            r, "env_steps_per_s")
+    out = {}
+    for (env, seeds, dev, algo), v in sorted(by.items()):
+        if algo == "crm" and (env, seeds, dev, "cpb") in by:
+            out[f"{env} x{seeds} seeds/{dev} dev"] = v / by[(env, seeds, dev, "cpb")]
+    return out
+
+
+def scaling_section(doc: dict) -> str:
+    base = {}
+    for r in doc["records"]:
+        if r["params"]["timed"]:
+            key = r["params"]["replay_mode"]
+            base.setdefault(key, (r["params"]["rm_states"], median_of(r, "env_steps_per_s")))
+    rows = []
+    for r in sorted(doc["records"], key=lambda r: (r["params"]["replay_mode"],
+                                                   r["params"]["rm_states"])):
+        p, m = r["params"], r["metrics"]
+        timed = p["timed"]
+        rel = "–"
+        if timed and p["replay_mode"] in base:
+            u0, v0 = base[p["replay_mode"]]
+            rel = f"{median_of(r, 'env_steps_per_s') / v0:.2f} (vs U={u0})"
+        rows.append([p["rm_states"], p["laps"], p["replay_mode"],
+                     size(m["replay_bytes_per_env_step"]), size(m["replay_total_bytes"]),
+                     spread(m.get("env_steps_per_s")) if timed else "not timed", rel,
+                     num(m.get("compile_s")) if timed else "–"])
+    note = doc.get("notes", {})
+    return (table(["RM states U", "laps k", "replay", "bytes / env step",
+                   "replay total", "env steps/s", "relative", "compile s"], rows)
+            + f"\n\nBatch: {note.get('batch', '?')}; replay: {note.get('replay', '?')}.")
+
+
+def learner_section(doc: dict) -> str:
+    peak = [r for r in doc["records"] if r["params"]["kind"] == "peak matmul"]
+    rows = []
+    for r in doc["records"]:
+        if r["params"]["kind"] != "ddpg update":
+            continue
+        m = r["metrics"]
+        rows.append([r["params"]["batch_rows"], spread(m["updates_per_s"]),
+                     num(m["flops_per_update"] / 1e6), num(m["flops_per_s"]["median"] / 1e9),
+                     f"{100 * m['fraction_of_peak']:.0f}%",
+                     num(m["layer_matmul_flops_per_s"]["median"] / 1e9),
+                     f"{100 * m['fraction_of_layer_matmul']:.0f}%"])
+    peaks = ", ".join(f"{p['metrics']['shape'][0][0]}² matmul "
+                      f"{num(p['metrics']['flops_per_s']['median'] / 1e9)} GFLOP/s" for p in peak)
+    return (table(["batch rows", "updates/s", "MFLOP / update", "GFLOP/s", "of peak",
+                   "layer matmul GFLOP/s", "of layer matmul"], rows)
+            + f"\n\nPeak float32 matmul, same process: {peaks}.")
+
+
+def compile_section(doc: dict) -> str:
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        rows.append([p["env"], p["cache"], num(m["init_first_call_s"]), num(m["chunk_trace_s"]),
+                     num(m["chunk_compile_s"]), num(m["time_to_first_chunk_s"])])
+    return table(["task", "cache", "init (1st call) s", "chunk trace s", "chunk compile s",
+                  "to first chunk s"], rows)
+
+
+def physics_section(doc: dict) -> str:
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        if "env_steps_per_s" not in m:
+            continue
+        rows.append([p.get("engine", r["case"]), p.get("num_envs", "–"),
+                     spread(m["env_steps_per_s"]), num(m.get("physics_steps_per_s",
+                                                            {}).get("median")),
+                     f"{m['speedup_vs_mujoco_c']:.2f}" if "speedup_vs_mujoco_c" in m else "1"])
+    return table(["engine", "envs", "env steps/s", "physics steps/s", "x MuJoCo C"], rows)
+
+
+def sample_section(doc: dict) -> str:
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        for name, v in m.items():
+            if not isinstance(v, dict) or "median_steps" not in v:
+                continue
+            med = num(v["median_steps"]) if v["median_steps"] is not None \
+                else f"> {num(p['steps'])}"
+            rows.append([p["env"], p["algo"].upper(), name, med,
+                         f"{v['reached']} / {v['seeds']}", num(p["steps"])])
+    finals = []
+    for r in doc["records"]:
+        f = r["metrics"].get("final", {})
+        finals.append(f"{r['params']['env']} {r['params']['algo'].upper()}: "
+                      + ", ".join(f"{k} {num(v)}" for k, v in f.items()))
+    return (table(["task", "algo", "milestone", "median steps", "seeds reached", "budget"], rows)
+            + "\n\nFinal point (median over seeds): " + "; ".join(finals) + ".")
+
+
+SECTIONS = {
+    "training": ("Whole training loop", training_section),
+    "crm_scaling": ("CRM cost against the number of RM states (swimmer, CRM, 1 seed)",
+                    scaling_section),
+    "learner": ("Learner: DDPG updates (2 x 256, swimmer shapes)", learner_section),
+    "compile": ("Compile time of the training chunk", compile_section),
+    "physics": ("Physics: MJX swimmer against MuJoCo C", physics_section),
+    "sample_efficiency": ("Sample efficiency: CPB against CRM", sample_section),
+}
+
+
+def machine_line(docs: dict) -> str:
+    for name in NAMES:
+        if name in docs and docs[name].get("records"):
+            m = docs[name]["records"][0]["machine"]
+            v = m.get("versions", {})
+            return (f"{m.get('cpu_model')}, {m.get('cpu_count')} cores, Python {m.get('python')}, "
+                    f"jax {v.get('jax')}, mujoco-mjx {v.get('mujoco-mjx')}, "
+                    f"commit {str(m.get('git_commit'))[:10]}")
+    return "unknown"
+
+
+def summary_markdown(docs: dict) -> str:
+    parts = ["# Benchmark results", "", f"Machine: {machine_line(docs)}."]
+    run = docs.get("run_all")
+    if run:
+        parts.append(f"Last `run_all`: `{run['command']}` ({run['mode']}), {run['date']}, "
+                     f"{num(run['wall_time_s'])} s"
+                     + (f"; failed: {', '.join(run['failed'])}" if run["failed"] else "") + ".")
+    for name, (title, fn) in SECTIONS.items():
+        if name in docs:
+            parts += ["", f"## {title}", "", fn(docs[name]), "", provenance(docs[name])]
+    return "\n".join(parts) + "\n"
+
+
+# -- docs/performance.md and the README section ----------------------------------------------------
+DOC_INTRO = """# Performance
+
+Generated by `benchmarks/report.py` from `benchmarks/results/*.json` (written by
+`make bench` / `make bench-quick`, i.e. `benchmarks/run_all.py [--quick]`); do not edit by
+hand. What each benchmark measures and how is described in `benchmarks/README.md`.
+
+Method: every timing is the median of repeated calls of an already compiled function, shown
+as `median (min–max)`; rates are work / time, so the minimum rate comes from the slowest call.
+Compilation is excluded from rates and reported on its own. The machine is a shared 2-core
+CPU unless stated otherwise, so expect noise of tens of percent between runs.
+"""
+
+
+def readme_section(docs: dict) -> str:
+    lines = ["## Performance", ""]
+    run = docs.get("run_all")
+    how = f"`{run['command']}` ({run['mode']} mode, {num(run['wall_time_s'])} s)" if run \
+        else "`make bench`"
+    lines.append(f"Measured by {how} on {machine_line(docs)}; full tables and method in "
+                 "[docs/performance.md](docs/performance.md).")
+    lines.append("")
+    bullets = []
+    if "training" in docs:
+        t = docs["training"]
+        for env in ("swimmer-circle", "office-t3"):
+            recs = [r for r in t["records"] if r["params"]["env"] == env
+                    and r["params"]["seeds"] == 1]
+            if not recs:
+                continue
+            dev = max(r["params"]["devices_available"] for r in recs)
+            rates = {r["params"]["algo"]: median_of(r, "env_steps_per_s") for r in recs
+                     if r["params"]["devices_available"] == dev}
+            if {"cpb", "crm"} <= set(rates):
+                bullets.append(f"Whole loop, {env}, 1 seed: CPB {num(rates['cpb'])} and CRM "
+                               f"{num(rates['crm'])} env steps/s (CRM / CPB "
+                               f"{rates['crm'] / rates['cpb']:.2f}).")
+        multi = [r for r in t["records"] if r["params"]["seeds"] > 1
+                 and r["params"]["env"] == "swimmer-circle"]
+        for r in multi:
+            p = r["params"]
+            bullets.append(f"swimmer-circle {p['algo'].upper()} x{p['seeds']} seeds on "
+                           f"{p['devices_used']} device(s) ({p['devices_available']} exposed): "
+                           f"{num(median_of(r, 'env_steps_per_s'))} env steps/s in total.")
+    if "crm_scaling" in docs:
+        recs = docs["crm_scaling"]["records"]
+        timed = sorted((r for r in recs if r["params"]["timed"]),
+                       key=lambda r: r["params"]["rm_states"])
+        ground = [r for r in timed if r["params"]["replay_mode"] == "ground"]
+        if len(ground) >= 2:
+            a, b = ground[0], ground[-1]
+            bullets.append(
+                f"CRM with {b['params']['rm_states']} RM states runs at "
+                f"{median_of(b, 'env_steps_per_s') / median_of(a, 'env_steps_per_s'):.2f} x the "
+                f"steps/s of {a['params']['rm_states']} states (ground replay, fixed batch).")
+        big = max(r["params"]["rm_states"] for r in recs)
+        mem = {r["params"]["replay_mode"]: r["metrics"]["replay_bytes_per_env_step"]
+               for r in recs if r["params"]["rm_states"] == big}
+        if {"rows", "ground"} <= set(mem):
+            bullets.append(f"Replay memory per environment step at U={big}: rows "
+                           f"{size(mem['rows'])}, ground {size(mem['ground'])}.")
+    if "learner" in docs:
+        for r in docs["learner"]["records"]:
+            if r["params"]["kind"] == "ddpg update":
+                m = r["metrics"]
+                bullets.append(f"DDPG batch {r['params']['batch_rows']}: "
+                               f"{num(m['updates_per_s']['median'])} updates/s, "
+                               f"{100 * m['fraction_of_peak']:.0f}% of the measured float32 "
+                               "matmul peak.")
+    if "compile" in docs:
+        by = {(r["params"]["env"], r["params"]["cache"]): r["metrics"]["time_to_first_chunk_s"]
+              for r in docs["compile"]["records"]}
+        for env in ("swimmer-circle", "office-t3"):
+            if (env, "cold") in by and (env, "warm") in by:
+                bullets.append(f"Time to the first training chunk, {env}: "
+                               f"{num(by[(env, 'cold')])} s cold, {num(by[(env, 'warm')])} s with "
+                               "the persistent compilation cache warm.")
+    if "physics" in docs:
+        for r in docs["physics"]["records"]:
+            if r["params"].get("engine") == "mjx" and "speedup_vs_mujoco_c" in r["metrics"]:
+                bullets.append(f"MJX swimmer x{r['params']['num_envs']} envs: "
+                               f"{num(median_of(r, 'env_steps_per_s'))} env steps/s = "
+                               f"{r['metrics']['speedup_vs_mujoco_c']:.2f} x MuJoCo C "
+                               "(one env, one thread).")
+    if "sample_efficiency" in docs:
+        for r in docs["sample_efficiency"]["records"]:
+            p, m = r["params"], r["metrics"]
+            name = "optimal_greedy" if p["env"] == "office-t3" else "first_lap"
+            v = m.get(name)
+            if v:
+                med = num(v["median_steps"]) if v["median_steps"] is not None \
+                    else f"not within {num(p['steps'])}"
+                bullets.append(f"{p['env']} {p['algo'].upper()}: {name.replace('_', ' ')} "
+                               f"after {med} steps (median, {v['reached']}/{v['seeds']} seeds).")
+    lines += [f"- {b}" for b in bullets]
+    return "\n".join(lines)
+
+
+def replace_section(text: str, body: str) -> str:
+    block = f"{START}\n{body}\n{END}"
+    if START in text and END in text and text.index(START) < text.index(END):
+        before, rest = text.split(START, 1)
+        after = rest.split(END, 1)[1]
+        return before + block + after
+    return text.rstrip("\n") + "\n\n" + block + "\n"
+
+
+def write_reports(results: pathlib.Path, docs: bool) -> list[pathlib.Path]:
+    data = load(results)
+    summary = summary_markdown(data)
+    written = [results / "summary.md"]
+    (results / "summary.md").write_text(summary)
+    if docs:
+        body = summary.split("\n", 1)[1]  # drop the "# Benchmark results" title
+        PERFORMANCE_DOC.write_text(DOC_INTRO + body.replace("\n## ", "\n## "))
+        README.write_text(replace_section(README.read_text(), readme_section(data)))
+        written += [PERFORMANCE_DOC, README]
+    return written
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--results", type=pathlib.Path, default=common.RESULTS_DIR)
+    parser.add_argument("--docs", action="store_true",
+                        help="also write docs/performance.md and the README section")
+    args = parser.parse_args(argv)
+    for path in write_reports(args.results, args.docs):
+        print(path)
+
+
+if __name__ == "__main__":
+    main()

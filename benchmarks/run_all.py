@@ -1,0 +1,91 @@
+"""Run the benchmarks (``make bench``, ``make bench-quick``) and write the reports.
+
+    .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME[,NAME...]] [--results DIR]
+
+Each benchmark runs as its own process (``benchmarks/bench_*.py``; some start further
+processes for other device counts or cache states) and writes ``<results>/<name>.json``.
+Afterwards ``report.py`` writes ``<results>/summary.md`` and, when the results go to the
+default ``benchmarks/results``, ``docs/performance.md`` and the "Performance" section of
+``README.md``. A failing benchmark is reported and the others still run; the exit status is
+non-zero if any failed. Budgets on a 2-core CPU, cold compilation cache: full < 20 min,
+``--quick`` about 5 min (compilation dominates; a warm persistent cache makes reruns faster).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import shlex
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import common  # noqa: E402
+import report  # noqa: E402
+
+# name -> (script, extra arguments). Order matters: sample_efficiency reuses the compiled
+# swimmer chunk that training put in the persistent cache.
+BENCHMARKS: dict[str, tuple[str, list[str]]] = {
+    "learner": ("bench_learner.py", []),
+    "training": ("bench_training.py", []),
+    "sample_efficiency": ("bench_sample_efficiency.py", []),
+    "crm_scaling": ("bench_crm_scaling.py", []),
+    "physics": ("bench_training.py", ["--physics"]),
+    "compile": ("bench_compile.py", []),
+}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    common.add_common_args(parser)
+    parser.add_argument("--only", type=lambda s: [x for x in s.split(",") if x], default=None,
+                        metavar="NAME[,NAME]", help=f"run only these ({', '.join(BENCHMARKS)})")
+    parser.add_argument("--docs", choices=("auto", "yes", "no"), default="auto",
+                        help="update docs/performance.md and README.md (auto: only when "
+                             "--results is the default directory)")
+    args = parser.parse_args(argv)
+    unknown = [n for n in args.only or [] if n not in BENCHMARKS]
+    if unknown:
+        parser.error(f"unknown benchmark(s) {unknown}; expected some of {list(BENCHMARKS)}")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    names = args.only or list(BENCHMARKS)
+    results = args.results.resolve()
+    results.mkdir(parents=True, exist_ok=True)
+    command = "benchmarks/run_all.py" + "".join(f" {shlex.quote(a)}"
+                                                for a in (sys.argv[1:] if argv is None else argv))
+    env = dict(os.environ, RMJAX_BENCH_COMMAND=command)
+    started = time.perf_counter()
+    runs, failed = [], []
+    for name in names:
+        script, extra = BENCHMARKS[name]
+        cmd = [sys.executable, str(common.BENCH_DIR / script), *extra, "--results", str(results)]
+        cmd += ["--quick"] if args.quick else []
+        cmd += ["--cache-dir", args.cache_dir] if args.cache_dir else []
+        common.log(f"run_all: {name} ...")
+        t0 = time.perf_counter()
+        rc = subprocess.run(cmd, env=env, cwd=common.ROOT).returncode
+        seconds = time.perf_counter() - t0
+        runs.append({"benchmark": name, "returncode": rc, "wall_time_s": seconds})
+        common.log(f"run_all: {name} {'ok' if rc == 0 else f'FAILED (rc {rc})'} in {seconds:.0f} s")
+        if rc != 0:
+            failed.append(name)
+    total = time.perf_counter() - started
+    common.write_json(results / "run_all.json", {
+        "command": command, "mode": "quick" if args.quick else "full", "date": common.now(),
+        "wall_time_s": total, "benchmarks": runs, "failed": failed})
+    docs = args.docs == "yes" or (args.docs == "auto" and results == common.RESULTS_DIR.resolve())
+    written = report.write_reports(results, docs=docs)
+    common.log(f"run_all: done in {total:.0f} s; wrote {', '.join(str(p) for p in written)}"
+               + (f"; FAILED: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""``rmjax env ...``: list the registered environments and show one (sizes, episode, RM)."""
+
+from __future__ import annotations
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from rmjax.cli import cli
+
+# Registered task -> the built-in RM file(s) it uses, for the readable edge table.
+_RM_SOURCES = {
+    "swimmer-circle": ("swimmer_circle",),
+    "cheetah-rm1": ("cheetah_t1",),
+    "cheetah-rm2": ("cheetah_t2",),
+    **{f"office-t{i}": (f"office_t{i}",) for i in range(1, 5)},
+    "office": tuple(f"office_t{i}" for i in range(1, 5)),
+}
+
+
+@cli.group("env")
+def env_group() -> None:
+    """Inspect the registered environments (tasks = environment + reward machine)."""
+
+
+@env_group.command("list")
+def list_command() -> None:
+    """The registered environment names."""
+    import rmjax.envs
+
+    for name in rmjax.envs.names():
+        click.echo(name)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def compact_rm_table(rm) -> Table:
+    """Edges of a compiled RM: one row per (state, next state, reward) with its label count."""
+    import numpy as np
+
+    ns = np.asarray(rm.next_state)
+    rc = np.asarray(rm.reward_const)
+    rw = np.asarray(rm.reward_weights)
+    fo = np.asarray(rm.falls_off)
+    U, L = rm.num_states, rm.num_labels
+    names = list(rm.state_names) + ["(terminal)"]
+    t = Table(title="RM transitions (compiled)", title_justify="left")
+    for col in ("from", "to", "reward", "labels"):
+        t.add_column(col)
+    for u in range(U):
+        groups: dict[tuple, list[int]] = {}
+        for lab in range(L):
+            terms = [_fmt(rc[u, lab])] if rc[u, lab] or not rw[u, lab].any() else []
+            terms += [f"{_fmt(w)}*{f}" for w, f in zip(rw[u, lab], rm.feature_names) if w]
+            to = "fall-off" if fo[u, lab] else names[int(ns[u, lab])]
+            groups.setdefault((to, " + ".join(terms)), []).append(lab)
+        for (to, reward), labs in groups.items():
+            t.add_row(names[u], to, reward, f"{len(labs)} of {L}")
+    return t
+
+
+def _show_rm(console: Console, name: str, task) -> None:
+    sources = _RM_SOURCES.get(name)
+    try:
+        from rmjax.cli import rm_cmd
+    except ImportError:  # pragma: no cover
+        rm_cmd = None
+    show = getattr(rm_cmd, "show", None)
+    if sources and show is not None and getattr(show, "callback", None) is not None:
+        for src in sources:
+            show.callback(src, 0.9)
+        return
+    console.print(f"props: {' '.join(task.rm.props) or '(none)'}")
+    console.print(compact_rm_table(task.rm))
+
+
+def _office_oracle(name: str):
+    try:
+        from rmjax.envs import office_oracle as mod
+    except ImportError:
+        try:
+            from rmjax.envs import office as mod
+        except ImportError:
+            return None
+    fn = getattr(mod, "office_oracle", None)
+    return fn(name) if fn is not None else None
+
+
+@env_group.command("show")
+@click.argument("name")
+def show_command(name: str) -> None:
+    """Observation / action sizes, episode length, labels and the reward machine of NAME."""
+    import rmjax.envs
+
+    env = rmjax.envs.make(name)
+    task = env.task
+    console = Console(soft_wrap=False)
+    console.print(f"[bold]{task.name}[/bold]" + (f": {task.description}" if task.description
+                                                    else ""))
+    info = Table(show_header=False, box=None)
+    info.add_row("observation (env)", str(env.env_observation_size))
+    info.add_row("observation (env + RM one-hot)",
+                 f"{env.observation_size} (= {env.env_observation_size} + "
+                 f"{env.num_rm_states})")
+    info.add_row("action size", str(env.action_size))
+    info.add_row("episode length", str(task.episode_length))
+    info.add_row("base env", f"{type(env.unwrapped).__name__} (backend {env.backend})")
+    info.add_row("propositions (labels)", " ".join(task.prop_names) or "(none)")
+    info.add_row("RM states", f"{env.num_rm_states} ({', '.join(task.rm.state_names)}) "
+                 "+ 1 absorbing terminal")
+    info.add_row("RM props", " ".join(task.rm.props) or "(none)")
+    info.add_row("reward features", " ".join(task.rm.feature_names) or "(none)")
+    info.add_row("tasks (round robin)", str(int(task.rm.initial_states.shape[0])))
+    if name.startswith("office"):
+        oracle = _office_oracle(name)
+        if oracle is not None:
+            if hasattr(oracle, "optimal_steps"):
+                info.add_row("oracle: optimal steps", str(oracle.optimal_steps))
+            if hasattr(oracle, "optimal_reward_per_step"):
+                info.add_row("oracle: optimal reward / step",
+                             f"{oracle.optimal_reward_per_step:.6g}")
+    console.print(info)
+    _show_rm(console, name, task)
