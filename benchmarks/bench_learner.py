@@ -13,8 +13,9 @@ through actor and critic, the critic's input gradients (every layer, down to the
 the actor's backward. Elementwise work (activations, Adam, the L2 penalty, soft updates) is
 left out, so the fraction is a slight underestimate.
 
-Peak: the best median rate of large square float32 ``jnp.matmul`` (2048 and 4096 in full mode)
-measured in the same process; also the rate of a matmul of the learner's own hidden-layer
+Peak: the best median rate of square float32 ``jnp.matmul`` (1024, 2048, and 4096 in full
+mode), measured in the same process before and after the learner (the load of a shared machine
+drifts); also the rate of a matmul of the learner's own hidden-layer
 shape (``rows x 256 @ 256 x 256``), the best a layer of that size can do here.
 """
 
@@ -88,7 +89,7 @@ def update_rate(batch: int, repeats: int) -> dict:
 
     keys = jax.random.split(key, UPDATES_PER_CALL)
     with common.Stopwatch() as t_compile:
-        fn = jax.jit(many, donate_argnums=0).lower(state, keys).compile()
+        fn = jax.jit(many).lower(state, keys).compile()
     box = {"state": common.block(fn(state, keys))}
 
     def call():
@@ -103,21 +104,31 @@ def update_rate(batch: int, repeats: int) -> dict:
             "flops_per_s": common.rate(UPDATES_PER_CALL * flops, t)}
 
 
+def peak_rates(opts: common.Options, repeats: int) -> list[dict]:
+    return [matmul_rate((n, n), (n, n), repeats) for n in opts.pick((1024, 2048),
+                                                                   (1024, 2048, 4096))]
+
+
 def worker(opts: common.Options) -> list[dict]:
     repeats = opts.pick(3, 7)
-    peaks = [matmul_rate((n, n), (n, n), repeats) for n in opts.pick((2048,), (2048, 4096))]
-    peak = max(p["flops_per_s"]["median"] for p in peaks)
-    common.log(f"learner: matmul peak {peak / 1e9:.1f} GFLOP/s")
-    records = [common.record(opts, f"matmul/{p['shape'][0][0]}", {"kind": "peak matmul"}, p)
-               for p in peaks]
+    before = peak_rates(opts, repeats)
+    updates = []
     for batch in BATCHES:
         m = update_rate(batch, repeats)
-        m["peak_flops_per_s"] = peak
-        m["fraction_of_peak"] = m["flops_per_s"]["median"] / peak
         layer = matmul_rate((batch, HIDDEN[0]), (HIDDEN[0], HIDDEN[1]), repeats)
         m["layer_matmul_flops_per_s"] = layer["flops_per_s"]
         m["fraction_of_layer_matmul"] = (m["flops_per_s"]["median"]
                                          / layer["flops_per_s"]["median"])
+        updates.append((batch, m))
+    after = peak_rates(opts, repeats)  # measured on both sides: the machine's load drifts
+    peak = max(p["flops_per_s"]["median"] for p in before + after)
+    common.log(f"learner: matmul peak {peak / 1e9:.1f} GFLOP/s")
+    records = [common.record(opts, f"matmul/{p['shape'][0][0]}/{when}",
+                             {"kind": "peak matmul", "when": when}, p)
+               for when, ps in (("before", before), ("after", after)) for p in ps]
+    for batch, m in updates:
+        m["peak_flops_per_s"] = peak
+        m["fraction_of_peak"] = m["flops_per_s"]["median"] / peak
         common.log(f"learner batch {batch}: {m['updates_per_s']['median']:.0f} updates/s, "
                    f"{m['flops_per_s']['median'] / 1e9:.1f} GFLOP/s = "
                    f"{100 * m['fraction_of_peak']:.0f}% of peak")

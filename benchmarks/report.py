@@ -152,11 +152,11 @@ def learner_section(doc: dict) -> str:
                      f"{100 * m['fraction_of_peak']:.0f}%",
                      num(m["layer_matmul_flops_per_s"]["median"] / 1e9),
                      f"{100 * m['fraction_of_layer_matmul']:.0f}%"])
-    peaks = ", ".join(f"{p['metrics']['shape'][0][0]}² matmul "
-                      f"{num(p['metrics']['flops_per_s']['median'] / 1e9)} GFLOP/s" for p in peak)
+    peaks = ", ".join(f"{p['metrics']['shape'][0][0]}² {p['params'].get('when', '')} "
+                      f"{num(p['metrics']['flops_per_s']['median'] / 1e9)}" for p in peak)
     return (table(["batch rows", "updates/s", "MFLOP / update", "GFLOP/s", "of peak",
                    "layer matmul GFLOP/s", "of layer matmul"], rows)
-            + f"\n\nPeak float32 matmul, same process: {peaks}.")
+            + f"\n\nFloat32 matmul GFLOP/s in the same process (peak = best): {peaks}.")
 
 
 def compile_section(doc: dict) -> str:

@@ -179,3 +179,13 @@ def test_train_cli_unknown_env(tmp_path):
     proc = rmjax_cli("train", "no-such-env", "--out", str(tmp_path / "x"))
     assert proc.returncode == 2 and "office-t3" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_run_dir_with_another_config_is_refused(tmp_path, small_office_trainer):
+    cfg, _ = small_office_trainer
+    run_to_dir(cfg, tmp_path, stop_after_chunks=1)
+    other = office_config(algo="crm", seeds=2, steps=4_000, eval_points=4)
+    with pytest.raises(UserError, match="another configuration \\(steps: 2000 there, 4000 now"):
+        run_to_dir(other, tmp_path)
+    # The same config resumes and completes.
+    assert run_to_dir(cfg, tmp_path).summary["complete"]

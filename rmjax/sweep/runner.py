@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pathlib
 from typing import Callable
 
@@ -21,6 +22,7 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     """
     run_dir = pathlib.Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    _refuse_other_config(run_dir, config)
     store.write_config(run_dir, config, extra_record)
 
     def on_chunk(info: dict) -> None:
@@ -35,3 +37,24 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
                    stop_after_chunks=stop_after_chunks)
     store.write_results(run_dir, result.rows, result.summary)
     return result
+
+
+def _refuse_other_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
+    """Never resume (or overwrite) a run directory that holds a different configuration."""
+    from rmjax.errors import UserError
+    from rmjax.train import checkpoint
+
+    path = run_dir / "config.json"
+    if not path.is_file() or not checkpoint.exists(run_dir):
+        return
+    try:
+        stored = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        return
+    current = config.model_dump(mode="json")
+    differing = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+    if differing:
+        k = differing[0]
+        raise UserError(f"{run_dir} holds a run with another configuration ({k}: "
+                        f"{stored.get(k)!r} there, {current.get(k)!r} now); choose another "
+                        f"output directory or delete that one to start over")
