@@ -12,6 +12,7 @@ Cases: swimmer-circle CRM (MJX physics + DDPG, the expensive one) and office-t3 
 
 from __future__ import annotations
 
+import argparse
 import pathlib
 import sys
 import tempfile
@@ -59,7 +60,7 @@ def main(argv=None) -> None:
     started = time.perf_counter()
 
     def extend(parser):
-        parser.add_argument("--cache-state", choices=("cold", "warm"), help=argparse_hidden())
+        parser.add_argument("--cache-state", choices=("cold", "warm"), help=argparse.SUPPRESS)
 
     opts = common.parse_args("compile", __doc__, extend, argv)
     if opts.worker_out is not None:
@@ -75,12 +76,6 @@ def main(argv=None) -> None:
             records += common.run_worker("bench_compile.py", args, cache_dir=cache_dir)
     common.finish(opts, records, started, notes={
         "cache": "cold = new empty persistent cache dir; warm = second process, same dir"})
-
-
-def argparse_hidden():
-    import argparse
-
-    return argparse.SUPPRESS
 
 
 if __name__ == "__main__":

@@ -72,6 +72,13 @@ def final_values(rows: list[dict], keys: tuple[str, ...]) -> dict:
     return out
 
 
+def without_evaluation(trainer):
+    """The trainer with a no-op greedy evaluation (and its own jit cache)."""
+    fields = {f.name for f in dataclasses.fields(trainer) if f.init}
+    fresh = {"_batched": {}} if "_batched" in fields else {}
+    return dataclasses.replace(trainer, evaluate=lambda carry, key: {}, **fresh)
+
+
 def swimmer(opts: common.Options, algo: str, p: dict) -> dict:
     from rmjax.train.loop import make_train
     from rmjax.train.run import train
@@ -80,7 +87,7 @@ def swimmer(opts: common.Options, algo: str, p: dict) -> dict:
     config = common.train_config("swimmer-circle", algo, p["swimmer_seeds"],
                                  iterations=SWIMMER_CHUNK_ITERATIONS * chunks)
     config = config.model_copy(update={"eval_points": chunks})
-    trainer = dataclasses.replace(make_train(config), evaluate=lambda carry, key: {})
+    trainer = without_evaluation(make_train(config))
     with common.Stopwatch() as t:
         result = train(config, trainer=trainer)
     seeds = sorted({r["seed"] for r in result.rows})

@@ -124,7 +124,7 @@ def physics_worker(opts: common.Options) -> list[dict]:
     common.log(f"physics MuJoCo C: {c['env_steps_per_s']['median']:.0f} env steps/s")
     records = [common.record(opts, "mujoco-c/1 env/1 thread",
                              {"engine": "mujoco C", "num_envs": 1, "threads": 1}, c)]
-    for n in opts.pick((1, 32), (1, 32, 256)):
+    for n in opts.pick((1,), (1, 32, 256)):
         m = mjx_rate(n, opts.pick(100, 200), repeats)
         m["speedup_vs_mujoco_c"] = (m["env_steps_per_s"]["median"]
                                     / c["env_steps_per_s"]["median"])

@@ -224,6 +224,33 @@ def machine_line(docs: dict) -> str:
     return "unknown"
 
 
+def time_split(docs: dict) -> list[str]:
+    """Swimmer, 1 seed: the loop's time per env step against physics and learner alone."""
+    if not {"training", "physics", "learner"} <= set(docs):
+        return []
+    mjx = [r for r in docs["physics"]["records"] if r["params"].get("engine") == "mjx"
+           and r["params"].get("num_envs") == 1]
+    learner = {r["params"]["batch_rows"]: median_of(r, "updates_per_s")
+               for r in docs["learner"]["records"] if r["params"]["kind"] == "ddpg update"}
+    if not mjx:
+        return []
+    physics_s = 1.0 / median_of(mjx[0], "env_steps_per_s")
+    out = []
+    for r in docs["training"]["records"]:
+        p = r["params"]
+        if p["env"] != "swimmer-circle" or p["seeds"] != 1 or p.get("batch_rows") not in learner:
+            continue
+        loop_s = 1.0 / median_of(r, "env_steps_per_s")
+        learn_s = p["updates_per_iteration"] / p["steps_per_iteration"] / learner[p["batch_rows"]]
+        out.append(f"{p['algo'].upper()} ({p['devices_available']}-device process): "
+                   f"{1e3 * loop_s:.2f} ms per env step = physics {1e3 * physics_s:.2f} ms "
+                   f"({100 * physics_s / loop_s:.0f}%) + learner {1e3 * learn_s:.2f} ms "
+                   f"({100 * learn_s / loop_s:.0f}%, {p['updates_per_iteration']} updates of "
+                   f"{p['batch_rows']} rows per {p['steps_per_iteration']} steps) + the rest "
+                   f"(RM, replay, acting) {1e3 * max(loop_s - physics_s - learn_s, 0):.2f} ms")
+    return out
+
+
 def summary_markdown(docs: dict) -> str:
     parts = ["# Benchmark results", "", f"Machine: {machine_line(docs)}."]
     run = docs.get("run_all")
@@ -234,6 +261,11 @@ def summary_markdown(docs: dict) -> str:
     for name, (title, fn) in SECTIONS.items():
         if name in docs:
             parts += ["", f"## {title}", "", fn(docs[name]), "", provenance(docs[name])]
+    split = time_split(docs)
+    if split:
+        parts += ["", "## Where the swimmer loop's time goes (1 seed)", "",
+                  "From the benchmarks above, each part measured alone (so only roughly "
+                  "additive):", ""] + [f"- {line}" for line in split]
     return "\n".join(parts) + "\n"
 
 
@@ -351,7 +383,7 @@ def write_reports(results: pathlib.Path, docs: bool) -> list[pathlib.Path]:
     (results / "summary.md").write_text(summary)
     if docs:
         body = summary.split("\n", 1)[1]  # drop the "# Benchmark results" title
-        PERFORMANCE_DOC.write_text(DOC_INTRO + body.replace("\n## ", "\n## "))
+        PERFORMANCE_DOC.write_text(DOC_INTRO + body)
         README.write_text(replace_section(README.read_text(), readme_section(data)))
         written += [PERFORMANCE_DOC, README]
     return written

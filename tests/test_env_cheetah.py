@@ -57,10 +57,30 @@ def test_tasks_build():
     assert env.observation_size == 20
 
 
+# Tests only: XLA's cheapest CPU pipeline halves the MJX compile time (it runs slower).
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def reset_via_step(env, step, keys):
+    """Fresh states from the product step's auto-reset (saves compiling ``reset`` too).
+
+    A placeholder state at the last step of its episode is truncated by ``step``, which
+    returns the auto-reset state drawn from ``info["rng"]``: the same distribution as
+    ``env.reset``.
+    """
+    shape = jax.eval_shape(jax.vmap(env.reset), keys)
+    s = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+    info = dict(s.info, rng=keys, steps=jnp.full(len(keys), env.task.episode_length - 1))
+    s = step(s.replace(info=info), jnp.zeros((len(keys), env.action_size)))
+    assert np.asarray(s.done).all()
+    return s
+
+
 @pytest.fixture(scope="module")
 def product():
     env = rmjax.envs.make("cheetah-rm1")
-    return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    step = jax.jit(jax.vmap(env.step), compiler_options=FAST_COMPILE)
+    return env, lambda keys: reset_via_step(env, step, keys), step
 
 
 def _teleport(s, xs, nan_rows=()):
@@ -77,6 +97,9 @@ def test_scripted_positions_rm_and_nan(product):
     s = reset(jax.random.split(jax.random.PRNGKey(0), B))
     assert s.obs.shape == (B, 20)
     np.testing.assert_allclose(s.obs[:, 0], s.pipeline_state.qpos[:, 0])  # root x observed
+    assert np.abs(np.asarray(s.pipeline_state.qpos[:, 0])).max() <= 0.1  # brax's reset noise
+    assert np.isfinite(np.asarray(s.obs)).all() and (np.asarray(s.info["steps"]) == 0).all()
+    np.testing.assert_array_equal(s.obs[:, 18:], np.tile([1.0, 0.0], (B, 1)))
     act = jnp.full((B, 6), 0.5)
     control = -0.1 * 6 * 0.25
 
@@ -130,8 +153,8 @@ def test_another_brax_mjx_env_through_the_wrapper():
                 label_fn=lambda s, a, n: jnp.stack([jnp.abs(n.pipeline_state.qpos[1]) > 0.2]),
                 feature_fn=lambda s, a, n: {}, rm=rm, episode_length=50)
     env = RMProductEnv(task)
-    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
-    s = reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    step = jax.jit(jax.vmap(env.step), compiler_options=FAST_COMPILE)
+    s = reset_via_step(env, step, jax.random.split(jax.random.PRNGKey(0), 2))
     total = 0.0
     for _ in range(60):
         s = step(s, jnp.ones((2, 1)))

@@ -20,10 +20,15 @@ from rmjax.envs import swimmer
 B = 4  # batch of the shared jitted product step
 
 
+# Tests only: XLA's cheapest CPU pipeline halves the MJX compile time (it runs slower).
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
 @pytest.fixture(scope="module")
 def product():
     env = rmjax.envs.make("swimmer-circle")
-    return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    return (env, jax.jit(jax.vmap(env.reset), compiler_options=FAST_COMPILE),
+            jax.jit(jax.vmap(env.step), compiler_options=FAST_COMPILE))
 
 
 def c_rollout(q0, v0, actions, frame_skip=swimmer.FRAME_SKIP):
@@ -115,10 +120,10 @@ def test_mjx_float32_matches_mujoco_c(product):
 
 
 X64_SCRIPT = r"""
-import json, sys
+import functools, json, sys
 import rmjax, jax, jax.numpy as jnp, numpy as np, mujoco
 sys.path.insert(0, sys.argv[1])
-from test_env_swimmer import c_rollout, bang_bang
+from test_env_swimmer import c_rollout, bang_bang, FAST_COMPILE
 from rmjax.envs.swimmer import SwimmerEnv
 assert jnp.zeros(1).dtype == jnp.float64
 out = {}
@@ -127,7 +132,7 @@ for label, it, ls in [("lowered", 2, 6)] + ([("default", None, None)] if len(sys
     env = SwimmerEnv(iterations=it, ls_iterations=ls)
     d = env.reset(jax.random.PRNGKey(3)).pipeline_state
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
     def roll(d, acts):
         def f(d, a):
             d = env.physics_step(d, a)

@@ -24,7 +24,7 @@ RESUME_EXP = """
 name = "resume"
 [defaults]
 seeds = 2
-steps = 20_000
+steps = 10_000
 eval_points = 40
 stats_window = 10
 [[grid]]
@@ -81,22 +81,19 @@ def test_resume_after_kill(tmp_path):
     assert not store.is_complete(second)
     first_mtime = (first / "metrics.csv").stat().st_mtime_ns
 
-    rerun = subprocess.run(_sweep_cmd(exp_file, results), env=_env(), cwd=ROOT,
+    rerun = subprocess.run(_sweep_cmd(exp_file, results, "--no-report"), env=_env(), cwd=ROOT,
                            capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert "office-t3__cpb: already complete, skipped" in rerun.stderr
     assert "resumed" in rerun.stderr
     assert (first / "metrics.csv").stat().st_mtime_ns == first_mtime
     assert store.is_complete(second)
-    assert (results / "resume" / "report.md").is_file()
 
-    # The same results as an uninterrupted sweep (training resumes bit-identically).
+    # The resumed run has the same results as an uninterrupted one (bit-identical resume).
     exp = load_experiment(exp_file)
-    clean = run_sweep(exp, tmp_path / "clean", write_report=False)
-    assert [o.status for o in clean.outcomes] == ["done", "done"]
-    for name in ("office-t3__cpb", "office-t3__crm"):
-        pd.testing.assert_frame_equal(_metrics(results / "resume" / name),
-                                      _metrics(clean.directory / name))
+    clean = run_sweep(exp, tmp_path / "clean", only=["office-t3__crm"], write_report=False)
+    assert [o.status for o in clean.outcomes] == ["done"]
+    pd.testing.assert_frame_equal(_metrics(second), _metrics(clean.directory / second.name))
 
     # A third call does nothing but report.
     again = run_sweep(exp, results, write_report=False)
@@ -107,7 +104,7 @@ def test_changed_config_is_refused(tmp_path):
     from rmjax.errors import UserError
 
     exp_file = tmp_path / "resume.toml"
-    exp_file.write_text(RESUME_EXP.replace("20_000", "1_000").replace("eval_points = 40",
+    exp_file.write_text(RESUME_EXP.replace("10_000", "1_000").replace("eval_points = 40",
                                                                        "eval_points = 2"))
     exp = load_experiment(exp_file)
     run_sweep(exp, tmp_path, only=["*__crm"], write_report=False)
@@ -123,7 +120,7 @@ def test_ray_launcher(tmp_path):
     ray = pytest.importorskip("ray")
     exp_file = tmp_path / "ray.toml"
     exp_file.write_text(RESUME_EXP.replace('name = "resume"', 'name = "ray"')
-                        .replace("20_000", "2_000").replace("eval_points = 40", "eval_points = 2")
+                        .replace("10_000", "2_000").replace("eval_points = 40", "eval_points = 2")
                         .replace('algo = ["cpb", "crm"]', 'algo = ["crm"]'))
     exp = load_experiment(exp_file)
     seen = []

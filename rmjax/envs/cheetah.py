@@ -35,6 +35,12 @@ class NanGuard(Wrapper):
     wrapper's auto-reset then starts a fresh episode (``env_terminated`` is True).
     """
 
+    @property
+    def observation_size(self) -> int:
+        # brax's PipelineEnv runs an eager (slow, ~1 min for MJX) reset for this; trace instead.
+        obs = jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)).obs
+        return int(obs.shape[-1])
+
     def reset(self, rng: jax.Array) -> State:
         s = self.env.reset(rng)
         metrics = dict(s.metrics)

@@ -36,12 +36,11 @@ from typing import Any
 import pydantic
 
 from rmjax.errors import UserError
-from rmjax.train.config import TrainConfig, config_keys, merge, resolve_config
+from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_keys, config_keys,
+                                merge, resolve_config)
 from rmjax.train.defaults import learner_for, task_defaults
 
 GRID_META_KEYS = ("tag",)
-LEARNER_TABLES = ("ddpg", "qlearning")
-EXTRA_LEARNER_KEYS = {"ddpg": ("noise",)}
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -139,21 +138,6 @@ def _pydantic_message(exc: pydantic.ValidationError, where: str, valid: list[str
     return f"{where}: key '{key}': {err['msg']} (got {err.get('input')!r})"
 
 
-def learner_keys(learner: str) -> list[str] | None:
-    """Valid keys of a learner sub-table (``ddpg`` / ``qlearning``), None if unknown."""
-    try:
-        if learner == "ddpg":
-            from rmjax.agents.ddpg import DDPGConfig as cls
-        else:
-            from rmjax.agents.qlearning import QConfig as cls
-    except ImportError:  # pragma: no cover - learner module not importable
-        return None
-    keys = [f.name for f in dataclasses.fields(cls)]
-    # rmjax.train.learners also accepts Baselines' noise string ("normal_0.2", ...).
-    keys += list(EXTRA_LEARNER_KEYS.get(learner, ()))
-    return sorted(set(keys))
-
-
 def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
     valid = config_keys() + (list(GRID_META_KEYS) if allow_meta else [])
     for key, value in table.items():
@@ -163,13 +147,7 @@ def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
             if not isinstance(value, dict):
                 raise UserError(f"{where}: key '{key}' must be a table, got {value!r}")
         if key in LEARNER_TABLES:
-            lk = learner_keys(key)
-            if lk is None:
-                continue
-            for sub in value:
-                if sub not in lk:
-                    raise UserError(f"{where}: unknown key '{key}.{sub}' "
-                                    f"(valid {key} keys: {_valid_list(lk)})")
+            check_learner_keys(key, value, where)
 
 
 def _other_learner_table(env: str) -> str:

@@ -8,6 +8,7 @@ learner's own config dataclass.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Literal
 
 import pydantic
@@ -66,6 +67,33 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
 
 
+LEARNER_TABLES = ("ddpg", "qlearning")
+
+
+def learner_keys(table: str) -> list[str]:
+    """Valid keys of a learner sub-table: the learner config's fields (+ DDPG's ``noise``,
+    Baselines' noise string such as ``adaptive-param_0.2``)."""
+    if table == "ddpg":
+        from rmjax.agents.ddpg import DDPGConfig as cls
+
+        extra = {"noise"}
+    elif table == "qlearning":
+        from rmjax.agents.qlearning import QConfig as cls
+
+        extra = set()
+    else:
+        raise ValueError(f"unknown learner table {table!r}")
+    return sorted({f.name for f in dataclasses.fields(cls)} | extra)
+
+
+def check_learner_keys(table: str, values: dict[str, Any], source: str) -> None:
+    valid = learner_keys(table)
+    for key in values:
+        if key not in valid:
+            raise UserError(f"{source}: unknown key '{table}.{key}' (valid keys: "
+                            f"{', '.join(table + '.' + v for v in valid)})")
+
+
 def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainConfig:
     """Validate ``values`` into a :class:`TrainConfig`; one-line UserError on bad input."""
     try:
@@ -74,6 +102,8 @@ def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainCo
         raise UserError(_format_validation_error(exc, source)) from None
     except TypeError as exc:  # e.g. a non-string key
         raise UserError(f"{source}: {exc}") from None
+    for table in LEARNER_TABLES:
+        check_learner_keys(table, getattr(cfg, table), source)
     return cfg
 
 

@@ -27,7 +27,7 @@ from rmjax.agents import ddpg, qlearning, replay
 from rmjax.agents.experience import network_input
 from rmjax.errors import UserError
 from rmjax.rm.compile import RMTables, value_iteration
-from rmjax.train.config import TrainConfig
+from rmjax.train.config import TrainConfig, check_learner_keys
 from rmjax.train.defaults import learner_for
 
 
@@ -49,13 +49,10 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
 
 
-def _dataclass_kwargs(cls, values: dict, table: str) -> dict:
-    valid = {f.name for f in dataclasses.fields(cls)}
-    for key in values:
-        if key not in valid:
-            raise UserError(f"unknown key '{table}.{key}' (valid keys: "
-                            f"{', '.join(sorted(table + '.' + v for v in valid))})")
-    return dict(values)
+def _learner_options(config: TrainConfig, table: str) -> dict:
+    values = dict(getattr(config, table))
+    check_learner_keys(table, values, "config")  # also for configs built without resolve_config
+    return values
 
 
 def _base_algo(algo: str) -> str:
@@ -73,14 +70,14 @@ def rs_potential(env, config: TrainConfig) -> jax.Array:
 
 
 def make_ddpg(config: TrainConfig, env) -> LearnerAdapter:
-    opts = _dataclass_kwargs(ddpg.DDPGConfig, {k: v for k, v in config.ddpg.items()
-                                               if k != "noise"}, "ddpg")
+    opts = _learner_options(config, "ddpg")
+    noise = opts.pop("noise", None)
     for key in ("hidden",):
         if key in opts:
             opts[key] = tuple(opts[key])
-    if "noise" in config.ddpg:
+    if noise is not None:
         try:
-            dcfg = ddpg.DDPGConfig.from_noise_string(str(config.ddpg["noise"]), **opts)
+            dcfg = ddpg.DDPGConfig.from_noise_string(str(noise), **opts)
         except ValueError as exc:
             raise UserError(f"ddpg.noise: {exc}") from None
     else:
@@ -152,7 +149,7 @@ def make_ddpg(config: TrainConfig, env) -> LearnerAdapter:
 
 
 def make_qlearning(config: TrainConfig, env) -> LearnerAdapter:
-    opts = _dataclass_kwargs(qlearning.QConfig, config.qlearning, "qlearning")
+    opts = _learner_options(config, "qlearning")
     qcfg = qlearning.QConfig.make(**opts)
     spec = qlearning.TabularSpec.from_env(env)
     rm = env.rm.replace(potential=rs_potential(env, config))

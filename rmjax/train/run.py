@@ -38,13 +38,19 @@ def seed_keys(config: TrainConfig) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
 
 
-def reference_rates(env_name: str) -> dict | None:
-    """Oracle reward rates used to normalise office metrics (None for other tasks)."""
-    if not env_name.startswith("office"):
-        return None
-    from rmjax.envs.office_oracle import office_oracle
+def reference_rates(env) -> dict | None:
+    """Oracle reward rates used to normalise office-world metrics (None for other tasks).
 
-    oracle = office_oracle(env_name)
+    Built-in office tasks use the cached oracle; any other task on the office grid (e.g. a
+    user's own RM) gets an oracle computed for its task.
+    """
+    from rmjax.envs.office import TASK_NAMES, OfficeEnv
+    from rmjax.envs.office_oracle import office_oracle, oracle_for_task
+
+    if not isinstance(env.unwrapped, OfficeEnv):
+        return None
+    name = env.task.name
+    oracle = office_oracle(name) if name in TASK_NAMES else oracle_for_task(env.task)
     return {"optimal_reward_per_step": float(oracle.optimal_reward_per_step),
             "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step)}
 
@@ -88,7 +94,7 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
     num_seeds = keys.shape[0]
     init, chunk, evaluate, summarize, sharding = trainer.batched(num_seeds)
     schedule = trainer.schedule
-    reference = reference_rates(config.env)
+    reference = reference_rates(trainer.env)
 
     carry = init(jax.device_put(keys, sharding))
     rows: list[dict] = []
