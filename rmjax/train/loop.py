@@ -109,7 +109,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     K = config.steps_per_iteration or learner.steps_per_iteration
     schedule = make_schedule(config, K)
     N = config.num_envs
-    event_names = env._event_names()
+    event_names = env.event_names()
     episode_length = env.task.episode_length
 
     def init(key: jax.Array) -> Carry:
