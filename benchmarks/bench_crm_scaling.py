@@ -66,17 +66,12 @@ def case(opts: common.Options, env, laps: int, mode: str, timed: bool, repeats: 
                                  replay_capacity=KEEP_STEPS * U)
     trainer = make_train(config, env=env)
     buf = jax.eval_shape(trainer.init, jax.random.PRNGKey(0)).learner[1]
-    sizes = trainer.learner.info["replay"]
     metrics = {"replay_bytes_per_env_step": replay.bytes_per_env_step(buf),
                "replay_total_bytes": replay.total_bytes(buf),
                "replay_rows_per_env_step": buf.rows_per_step}
     if timed:
         metrics.update(common.measure_chunk(trainer, repeats))
-    params = {"laps": laps, "rm_states": U, "replay_mode": mode, "algo": "crm", "seeds": 1,
-              "batch_rows": sizes["batch_size"], "replay_capacity_steps": sizes["capacity_steps"],
-              "scale_with_rm_states": False, "timed": timed,
-              "updates_per_iteration": trainer.learner.updates_per_iteration,
-              "steps_per_iteration": trainer.schedule.steps_per_iteration}
+    params = {**common.trainer_params(trainer), "laps": laps, "timed": timed}
     rate = (f", {metrics['env_steps_per_s']['median']:.0f} steps/s "
             f"(compile {metrics['compile_s']:.1f} s)" if timed else "")
     common.log(f"crm_scaling k={laps} U={U} {mode}: "

@@ -11,10 +11,12 @@ Timed: the jitted chunk (a fixed number of learner iterations: 2 x (100 steps + 
 for DDPG, 2000 steps for Q-learning), after an explicit compile and one untimed warm-up call.
 Rates are totals over the seeds; ``*_per_seed`` divides by the seeds.
 
-The ``physics`` benchmark (``--physics``) lives here too: MJX swimmer environment steps/s,
-batched over environments, against MuJoCo C (``mujoco.mj_step``) on the same model and solver
-settings. If ``benchmarks/env_throughput.py`` defines ``bench_records(quick: bool) -> list of
-dicts``, its records are added.
+The ``physics`` benchmark (``--physics``) lives here too: MJX swimmer steps/s (the product
+env, as the loop steps it) at 1 env (quick) and 1, 32, 256 vmapped envs (full; two CPU devices,
+the batch sharded over both), against MuJoCo C on the same model and solver settings: a
+single-thread ``mj_step`` loop, and ``mujoco.rollout`` on two threads at the same batch. The
+measuring functions are ``benchmarks/env_throughput.py``'s (``mujoco_c_loop``,
+``mujoco_c_rollout``, ``product_case``) when that file provides them, else local fallbacks.
 """
 
 from __future__ import annotations
@@ -42,16 +44,8 @@ def training_case(opts: common.Options, env: str, algo: str, seeds: int, repeats
     config = common.train_config(env, algo, seeds, iterations=ITERATIONS[env])
     trainer = make_train(config)
     m = common.measure_chunk(trainer, repeats)
-    info = trainer.learner.info
-    replay = info.get("replay", {})
-    params = {"env": env, "algo": algo, "seeds": seeds, "devices_available": common.machine()[
-        "jax_devices"], "devices_used": m["devices_used"], "learner": trainer.learner.name,
-        "steps_per_iteration": trainer.schedule.steps_per_iteration,
-        "updates_per_iteration": trainer.learner.updates_per_iteration,
-        "iterations_per_call": trainer.schedule.iterations_per_chunk,
-        "rm_states": trainer.env.rm.num_states,
-        "batch_rows": replay.get("batch_size"), "replay_mode": replay.get("mode"),
-        "replay_capacity_steps": replay.get("capacity_steps")}
+    params = {**common.trainer_params(trainer), "devices_available": common.machine()[
+        "jax_devices"], "devices_used": m["devices_used"]}
     common.log(f"training {env} {algo} seeds={seeds} devices={m['devices_used']}/"
                f"{params['devices_available']}: {m['env_steps_per_s']['median']:.0f} steps/s, "
                f"{m['updates_per_s']['median']:.0f} updates/s (compile {m['compile_s']:.1f} s)")
@@ -66,8 +60,19 @@ def training_worker(opts: common.Options) -> list[dict]:
 
 
 # -- physics ------------------------------------------------------------------------------------
-def mujoco_c_rate(steps: int, repeats: int) -> dict:
-    """Single-threaded MuJoCo C: env steps (frame skip x mj_step) of the swimmer model."""
+def physics_functions():
+    """``(c_loop, c_rollout, product_case, source)``: the measuring functions of
+    ``benchmarks/env_throughput.py`` when it provides them, else the local fallbacks."""
+    try:
+        import env_throughput as et
+
+        return et.mujoco_c_loop, et.mujoco_c_rollout, et.product_case, "env_throughput.py"
+    except (ImportError, AttributeError):
+        return fallback_c_loop, lambda *args: None, fallback_product_case, "bench_training.py"
+
+
+def fallback_c_loop(work: int, repeats: int) -> dict:
+    """One swimmer, single-thread ``mujoco.mj_step`` loop (frame skip 4), same model."""
     import mujoco
     import numpy as np
 
@@ -75,33 +80,31 @@ def mujoco_c_rate(steps: int, repeats: int) -> dict:
 
     m = swimmer.load_mj_model()
     d = mujoco.MjData(m)
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, size=(steps, m.nu))
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(work, m.nu))
 
     def run():
         mujoco.mj_resetData(m, d)
+        d.qpos[0:2] = swimmer.START_XY
         for a in actions:
             d.ctrl[:] = a
             for _ in range(swimmer.FRAME_SKIP):
                 mujoco.mj_step(m, d)
 
-    run()  # warm-up
+    run()
     t = common.time_calls(run, repeats)
-    return {"env_steps_per_s": common.rate(steps, t),
-            "physics_steps_per_s": common.rate(steps * swimmer.FRAME_SKIP, t), "call_s": t,
-            "steps_per_call": steps}
+    return {"steps_per_call": work, "call_s": t, "env_steps_per_s": common.rate(work, t)}
 
 
-def mjx_rate(num_envs: int, steps: int, repeats: int) -> dict:
-    """MJX swimmer (the base env, no RM): ``steps`` env steps of ``num_envs`` vmapped envs."""
+def fallback_product_case(name: str, batch: int, work: int, repeats: int) -> dict:
+    """``batch`` vmapped product envs (one device), a jitted scan of ``work // batch`` steps."""
     import jax
-    import jax.numpy as jnp
 
-    from rmjax.envs import swimmer
+    import rmjax.envs
 
-    env = swimmer.SwimmerEnv()
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, num_envs, env.action_size),
+    env = rmjax.envs.make(name)
+    steps = max(4, work // batch)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, env.action_size),
                                  minval=-1, maxval=1)
 
     def rollout(state, actions):
@@ -111,45 +114,43 @@ def mjx_rate(num_envs: int, steps: int, repeats: int) -> dict:
         fn = jax.jit(rollout).lower(state, actions).compile()
     common.block(fn(state, actions))
     t = common.time_calls(lambda: common.block(fn(state, actions)), repeats)
-    n = steps * num_envs
-    return {"num_envs": num_envs, "steps_per_call": n, "compile_s": t_compile.seconds,
-            "call_s": t, "env_steps_per_s": common.rate(n, t),
-            "physics_steps_per_s": common.rate(n * swimmer.FRAME_SKIP, t),
-            "dtype": str(jnp.zeros(()).dtype)}
+    return {"batch": batch, "devices_used": 1, "steps_per_call": steps * batch,
+            "compile_s": t_compile.seconds, "call_s": t,
+            "env_steps_per_s": common.rate(steps * batch, t)}
 
 
 def physics_worker(opts: common.Options) -> list[dict]:
-    repeats = opts.pick(3, 5)
-    c = mujoco_c_rate(opts.pick(500, 2000), repeats)
-    common.log(f"physics MuJoCo C: {c['env_steps_per_s']['median']:.0f} env steps/s")
-    records = [common.record(opts, "mujoco-c/1 env/1 thread",
-                             {"engine": "mujoco C", "num_envs": 1, "threads": 1}, c)]
-    for n in opts.pick((1,), (1, 32, 256)):
-        m = mjx_rate(n, opts.pick(100, 200), repeats)
-        m["speedup_vs_mujoco_c"] = (m["env_steps_per_s"]["median"]
-                                    / c["env_steps_per_s"]["median"])
-        common.log(f"physics MJX x{n}: {m['env_steps_per_s']['median']:.0f} env steps/s "
-                   f"({m['speedup_vs_mujoco_c']:.2f} x C)")
-        records.append(common.record(opts, f"mjx/{n} envs", {"engine": "mjx", "num_envs": n}, m))
-    records += external_physics_records(opts)
+    c_loop, c_rollout, product_case, source = physics_functions()
+    repeats, work = opts.pick(3, 5), opts.pick(256, 2048)
+    batches = opts.pick((1,), (1, 32, 256))
+    c = c_loop(work, repeats)
+    base = c["env_steps_per_s"]["median"]
+    common.log(f"physics MuJoCo C loop: {base:.0f} env steps/s (functions of {source})")
+    records = [common.record(opts, "mujoco-c/loop/1", {"engine": "mujoco C mj_step loop",
+                                                       "num_envs": 1, "threads": 1,
+                                                       "source": source}, c)]
+    rollout_rates = {}
+    for batch in batches[1:]:
+        r = c_rollout(batch, 2, work, repeats)
+        if r is not None:
+            rollout_rates[batch] = r["env_steps_per_s"]["median"]
+            r["speedup_vs_mujoco_c"] = rollout_rates[batch] / base
+            records.append(common.record(opts, f"mujoco-c/rollout/{batch}", {
+                "engine": "mujoco.rollout", "num_envs": batch, "threads": 2, "source": source},
+                r))
+    for batch in batches:
+        m = product_case("swimmer-circle", batch, work, repeats)
+        m["speedup_vs_mujoco_c"] = m["env_steps_per_s"]["median"] / base
+        if batch in rollout_rates:
+            m["speedup_vs_mujoco_rollout"] = m["env_steps_per_s"]["median"] / rollout_rates[batch]
+        common.log(f"physics MJX swimmer x{batch} on {m['devices_used']} device(s): "
+                   f"{m['env_steps_per_s']['median']:.0f} env steps/s "
+                   f"({m['speedup_vs_mujoco_c']:.2f} x the C loop)")
+        records.append(common.record(opts, f"mjx/{batch}", {
+            "engine": "mjx", "num_envs": batch, "devices_used": m["devices_used"],
+            "devices_available": common.machine()["jax_devices"], "source": source,
+            "what": "RMProductEnv.step (swimmer + RM), vmapped, jitted scan"}, m))
     return records
-
-
-def external_physics_records(opts: common.Options) -> list[dict]:
-    """Records from ``benchmarks/env_throughput.py`` when it offers ``bench_records(quick)``."""
-    path = common.BENCH_DIR / "env_throughput.py"
-    if not path.is_file():
-        return []
-    import importlib
-
-    module = importlib.import_module("env_throughput")
-    fn = getattr(module, "bench_records", None)
-    if fn is None:
-        common.log("physics: env_throughput.py has no bench_records(quick); skipped")
-        return []
-    return [common.record(opts, f"env_throughput/{r.get('case', i)}",
-                          r.get("params", {}), r.get("metrics", r))
-            for i, r in enumerate(fn(opts.quick))]
 
 
 # -- entry point --------------------------------------------------------------------------------
@@ -165,7 +166,7 @@ def main(argv=None) -> None:
     opts = common.parse_args("training", __doc__, extend, argv)
     if opts.extra["physics"]:
         opts.name = "physics"
-        common.configure(devices=opts.devices or 1, cache_dir=opts.cache_dir)
+        common.configure(devices=opts.devices, cache_dir=opts.cache_dir)
         common.finish(opts, physics_worker(opts), started)
         return
     if opts.worker_out is not None:

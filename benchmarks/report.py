@@ -22,7 +22,8 @@ import common  # noqa: E402
 README = common.ROOT / "README.md"
 PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
 START, END = "<!-- performance:start -->", "<!-- performance:end -->"
-NAMES = ("training", "crm_scaling", "learner", "compile", "physics", "sample_efficiency")
+NAMES = ("training", "crm_scaling", "learner", "compile", "physics", "sample_efficiency",
+         "env_throughput")
 
 
 # -- loading and formatting ---------------------------------------------------------------------
@@ -173,13 +174,31 @@ def physics_section(doc: dict) -> str:
     rows = []
     for r in doc["records"]:
         p, m = r["params"], r["metrics"]
-        if "env_steps_per_s" not in m:
-            continue
-        rows.append([p.get("engine", r["case"]), p.get("num_envs", "–"),
-                     spread(m["env_steps_per_s"]), num(m.get("physics_steps_per_s",
-                                                            {}).get("median")),
-                     f"{m['speedup_vs_mujoco_c']:.2f}" if "speedup_vs_mujoco_c" in m else "1"])
-    return table(["engine", "envs", "env steps/s", "physics steps/s", "x MuJoCo C"], rows)
+        dev = f"{p['devices_used']} of {p['devices_available']}" if "devices_used" in p else "–"
+        rows.append([p.get("engine", r["case"]), p.get("num_envs", "–"), p.get("threads", "–"),
+                     dev, spread(m["env_steps_per_s"]),
+                     f"{m['speedup_vs_mujoco_c']:.2f}" if "speedup_vs_mujoco_c" in m else "1",
+                     f"{m['speedup_vs_mujoco_rollout']:.2f}"
+                     if "speedup_vs_mujoco_rollout" in m else "–"])
+    source = doc["records"][0]["params"].get("source", "?") if doc["records"] else "?"
+    return (table(["engine", "envs", "C threads", "JAX devices", "env steps/s",
+                   "x C loop", "x C rollout (same envs)"], rows)
+            + f"\n\nOne env step = 4 physics steps (frame skip). MJX rows step the product env "
+              f"(swimmer + RM) as the training loop does. Measuring functions: {source}.")
+
+
+def env_throughput_section(doc: dict) -> str:
+    """The MJX engineer's own benchmark (``env_throughput.py``), when its JSON is present."""
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        rows.append([p.get("env", "–"), p.get("engine", "–"), p.get("batch", "–"),
+                     p.get("threads", "–"),
+                     f"{m.get('devices_used', '–')} of {p.get('process_devices', '–')}"
+                     if "process_devices" in p else "–",
+                     p.get("partition", "–"), spread(m.get("env_steps_per_s"))])
+    return table(["env", "engine", "batch", "C threads", "JAX devices", "partition",
+                  "env steps/s"], rows)
 
 
 def sample_section(doc: dict) -> str:
@@ -209,6 +228,8 @@ SECTIONS = {
     "learner": ("Learner: DDPG updates (2 x 256, swimmer shapes)", learner_section),
     "compile": ("Compile time of the training chunk", compile_section),
     "physics": ("Physics: MJX swimmer against MuJoCo C", physics_section),
+    "env_throughput": ("Environment throughput (benchmarks/env_throughput.py)",
+                       env_throughput_section),
     "sample_efficiency": ("Sample efficiency: CPB against CRM", sample_section),
 }
 
@@ -256,11 +277,17 @@ def summary_markdown(docs: dict) -> str:
     run = docs.get("run_all")
     if run:
         parts.append(f"Last `run_all`: `{run['command']}` ({run['mode']}), {run['date']}, "
-                     f"{num(run['wall_time_s'])} s"
+                     f"{num(run['wall_time_s'])} s wall, {num(run.get('cpu_time_s'))} s CPU"
                      + (f"; failed: {', '.join(run['failed'])}" if run["failed"] else "") + ".")
     for name, (title, fn) in SECTIONS.items():
         if name in docs:
             parts += ["", f"## {title}", "", fn(docs[name]), "", provenance(docs[name])]
+    if run:
+        parts += ["", "## Run time of each benchmark", "",
+                  table(["benchmark", "wall s", "CPU s", "status"],
+                        [[b["benchmark"], num(b["wall_time_s"]), num(b.get("cpu_time_s")),
+                          "ok" if b["returncode"] == 0 else f"failed ({b['returncode']})"]
+                         for b in run["benchmarks"]])]
     split = time_split(docs)
     if split:
         parts += ["", "## Where the swimmer loop's time goes (1 seed)", "",
@@ -278,8 +305,20 @@ hand. What each benchmark measures and how is described in `benchmarks/README.md
 
 Method: every timing is the median of repeated calls of an already compiled function, shown
 as `median (min–max)`; rates are work / time, so the minimum rate comes from the slowest call.
-Compilation is excluded from rates and reported on its own. The machine is a shared 2-core
-CPU unless stated otherwise, so expect noise of tens of percent between runs.
+Compilation is excluded from rates and reported on its own (a "compile s" of a fraction of a
+second is a load from the persistent cache). `--quick` results are a smoke run (one seed, few
+repeats, tiny budgets). The reference machine is a 2-core CPU, often shared: expect tens of
+percent of noise between runs, more between the benchmarks of one run.
+
+How to read the tables:
+- Swimmer CRM trains on a batch of `U * 64` rows (the original code's scaling, U = 4), CPB on
+  64, with 50 updates per 100 steps, so on a CPU the CRM/CPB steps/s ratio is mostly the
+  learner's cost of 256 against 64 rows; the physics is the same.
+- Office is tabular: an "update" is one online Q-learning step (U rows under CRM).
+- The CRM scaling table keeps the batch at 64 rows, so it isolates what CRM itself costs as
+  the RM grows (RM step over all states, counterfactual rows, replay writes and sampling, the
+  wider one-hot input); with the original scaling the learner's work also grows as `U`.
+- `ground` replay stores one transition per step whatever U; `rows` stores U rows per step.
 """
 
 
@@ -351,8 +390,8 @@ def readme_section(docs: dict) -> str:
             if r["params"].get("engine") == "mjx" and "speedup_vs_mujoco_c" in r["metrics"]:
                 bullets.append(f"MJX swimmer x{r['params']['num_envs']} envs: "
                                f"{num(median_of(r, 'env_steps_per_s'))} env steps/s = "
-                               f"{r['metrics']['speedup_vs_mujoco_c']:.2f} x MuJoCo C "
-                               "(one env, one thread).")
+                               f"{r['metrics']['speedup_vs_mujoco_c']:.2f} x a MuJoCo C "
+                               "mj_step loop (one env, one thread).")
     if "sample_efficiency" in docs:
         for r in docs["sample_efficiency"]["records"]:
             p, m = r["params"], r["metrics"]

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import resource
 import shlex
 import subprocess
 import sys
@@ -53,6 +54,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def children_cpu_s() -> float:
+    """User + system CPU seconds of the finished child processes (a load-independent measure
+    of the work: on an idle 2-core machine the wall time lies between half of it and all)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     names = args.only or list(BENCHMARKS)
@@ -69,17 +77,19 @@ def main(argv=None) -> int:
         cmd += ["--quick"] if args.quick else []
         cmd += ["--cache-dir", args.cache_dir] if args.cache_dir else []
         common.log(f"run_all: {name} ...")
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), children_cpu_s()
         rc = subprocess.run(cmd, env=env, cwd=common.ROOT).returncode
         seconds = time.perf_counter() - t0
-        runs.append({"benchmark": name, "returncode": rc, "wall_time_s": seconds})
+        runs.append({"benchmark": name, "returncode": rc, "wall_time_s": seconds,
+                     "cpu_time_s": children_cpu_s() - cpu0})
         common.log(f"run_all: {name} {'ok' if rc == 0 else f'FAILED (rc {rc})'} in {seconds:.0f} s")
         if rc != 0:
             failed.append(name)
     total = time.perf_counter() - started
     common.write_json(results / "run_all.json", {
         "command": command, "mode": "quick" if args.quick else "full", "date": common.now(),
-        "wall_time_s": total, "benchmarks": runs, "failed": failed})
+        "wall_time_s": total, "cpu_time_s": children_cpu_s(), "benchmarks": runs,
+        "failed": failed})
     docs = args.docs == "yes" or (args.docs == "auto" and results == common.RESULTS_DIR.resolve())
     written = report.write_reports(results, docs=docs)
     common.log(f"run_all: done in {total:.0f} s; wrote {', '.join(str(p) for p in written)}"

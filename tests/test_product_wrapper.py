@@ -227,12 +227,20 @@ def test_registry_names_and_unknown():
 
 
 def test_register_custom_task():
+    from rmjax.envs import registry
+
     rmjax.envs.register("toy-test", lambda episode_length=6: make_toy(episode_length).task,
                         overwrite=True)
-    env = rmjax.envs.make("toy-test", episode_length=3)
-    assert isinstance(env, RMProductEnv) and env.task.episode_length == 3
-    with pytest.raises(UserError, match="toy-test"):
-        rmjax.envs.make_task("toy-test", no_such_option=1)
+    try:
+        assert "toy-test" in rmjax.envs.names()
+        env = rmjax.envs.make("toy-test", episode_length=3)
+        assert isinstance(env, RMProductEnv) and env.task.episode_length == 3
+        with pytest.raises(UserError, match="toy-test"):
+            rmjax.envs.make_task("toy-test", no_such_option=1)
+        with pytest.raises(ValueError):
+            rmjax.envs.register("swimmer-circle", lambda: None)
+    finally:
+        registry._FACTORIES.pop("toy-test", None)
 
 
 def test_swimmer_task_builds_without_compiling():

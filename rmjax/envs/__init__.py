@@ -3,13 +3,15 @@
 - :func:`make` ``(name, **overrides) -> RMProductEnv``, :func:`make_task` ``-> Task``,
   :func:`names` (``swimmer-circle``, ``cheetah-rm1``, ``cheetah-rm2``, ``office-t1`` ..
   ``office-t4``, ``office``), :func:`register` for more.
-- :class:`Task`, :class:`RMProductEnv`; modules ``swimmer``, ``cheetah``, ``office``.
+- :class:`Task`, :class:`RMProductEnv`, :class:`NanGuard` (NaN physics ends the episode);
+  modules ``swimmer``, ``cheetah``, ``office``.
 """
 
 from __future__ import annotations
 
 from rmjax.envs.base import Task
+from rmjax.envs.cheetah import NanGuard
 from rmjax.envs.product import RMProductEnv
 from rmjax.envs.registry import make, make_task, names, register
 
-__all__ = ["RMProductEnv", "Task", "make", "make_task", "names", "register"]
+__all__ = ["NanGuard", "RMProductEnv", "Task", "make", "make_task", "names", "register"]

@@ -99,14 +99,15 @@ class RMProductEnv(Env):
             "fell_off": jnp.bool_(False),
             "rm_state": rm_state,
             "next_rm_state": rm_state,
-            "events": {k: jnp.float32(0) for k in self._event_names()},
+            "events": {k: jnp.float32(0) for k in self.event_names()},
         }, {
             "next_state": jnp.zeros((U,), jnp.int32),
             "reward": jnp.zeros((U,), jnp.float32),
             "done": jnp.zeros((U,), bool),
         }
 
-    def _event_names(self) -> tuple[str, ...]:
+    def event_names(self) -> tuple[str, ...]:
+        """Names of the task-specific event counts (e.g. laps) recorded every step."""
         z = jnp.int32(0)
         return tuple(sorted(jax.eval_shape(self.task.event_fn, z, z, z).keys()))
 

@@ -25,6 +25,12 @@ Task ``swimmer-circle``: labels on the head position after the step, ``quad_a`` 
 RM ``rmjax.rm.builtin("swimmer_circle")``; events ``laps`` (the RM moved wait_a -> wait_b)
 and ``killed``; 1000-step episodes.
 
+Step. With RK4, ``mjx.step`` puts four copies of the forward dynamics into the XLA program
+(one, then an unrolled three-stage scan), so the swimmer's step took ~22 s to compile on CPU;
+:func:`rk4_step` computes the same step with one rolled copy (~7 s, and ~30 % faster to run
+on CPU). It matches ``mjx.step`` to float rounding (1e-15 in float64) and MuJoCo C as below;
+``SwimmerEnv(rolled_rk4=False)`` uses ``mjx.step``.
+
 Solver settings. The only constraints of this model are the two joint limits. MJX's
 default solver settings copy MuJoCo's (Newton, 100 iterations, 50 line-search steps, tolerance
 1e-8); the while loops stop at convergence, but under ``vmap`` a batch runs until its slowest
@@ -59,11 +65,12 @@ SOLVER_LS_ITERATIONS = 6
 PROP_NAMES = ("kill_zone", "quad_a", "quad_b", "quad_c", "quad_d")
 
 MEASURED_AGREEMENT = {
-    # max |qpos, qvel| difference vs MuJoCo C (default solver settings), 200 env steps of
-    # random bang-bang actions (joints at their limits), same start state.
-    "float64, default iterations": "< 1e-12",
-    "float64, 2 / 6 iterations": "< 1e-12",
-    "float32, 2 / 6 iterations": "< 1e-4",
+    # Max |difference| of qpos / qvel vs MuJoCo C (float64, default solver settings 100 / 50)
+    # over 200 env steps (800 physics steps) of random bang-bang actions from the same start
+    # state, the joint limits active on 40-110 of the physics steps (mujoco 3.17.0, CPU).
+    "float64, 2 / 6 iterations": (1.9e-14, 1.5e-13),
+    "float64, default 100 / 50 iterations": (1.9e-14, 1.5e-13),  # bit-identical to 2 / 6
+    "float32, 2 / 6 iterations": (6e-6, 3e-5),
 }
 
 

@@ -173,6 +173,7 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
     from rmjax.train import checkpoint
     from rmjax.train.config import resolve_config
     from rmjax.train.loop import make_train
+    from rmjax.train.run import seed_keys
 
     run_dir = pathlib.Path(run_dir)
     if config is None:
@@ -181,8 +182,7 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
     if not checkpoint.exists(run_dir):
         raise FileNotFoundError(f"{run_dir}: no checkpoint")
     trainer = make_train(config)
-    # A one-seed template: restoring keeps the stored (all-seed) leading axis.
-    template = jax.jit(jax.vmap(trainer.init))(jnp.stack([jax.random.PRNGKey(0)]))
+    template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))  # shapes only
     carry, _ = checkpoint.restore(run_dir, template)
     lstate = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), carry.learner)
     env, learner = trainer.env, trainer.learner

@@ -66,7 +66,8 @@ def exists(directory: str | os.PathLike) -> bool:
 
 
 def restore(directory: str | os.PathLike, carry_template: Any) -> tuple[Any, dict]:
-    """Load a checkpoint into the structure of ``carry_template``; UserError on a mismatch."""
+    """Load a checkpoint into the structure of ``carry_template`` (arrays, or shapes from
+    ``jax.eval_shape``); UserError on a mismatch."""
     path = pathlib.Path(directory) / CHECKPOINT_NAME
     try:
         state = serialization.msgpack_restore(path.read_bytes())
@@ -78,10 +79,10 @@ def restore(directory: str | os.PathLike, carry_template: Any) -> tuple[Any, dic
                         f"config needs {len(template)}; it was written by another config "
                         f"(delete it to start over)")
     leaves = []
-    for i, t in enumerate(template):
+    for i, t in enumerate(template):  # arrays or jax.ShapeDtypeStruct (from jax.eval_shape)
         x = np.asarray(state["leaves"][str(i)])
-        if x.shape != tuple(np.shape(t)):
+        if x.shape != tuple(t.shape):
             raise UserError(f"{path}: array {i} has shape {x.shape}, this config needs "
-                            f"{tuple(np.shape(t))} (written by another config?)")
-        leaves.append(x.astype(np.asarray(t).dtype) if hasattr(t, "dtype") else x)
+                            f"{tuple(t.shape)} (written by another config?)")
+        leaves.append(x.astype(t.dtype))
     return jax.tree.unflatten(treedef, leaves), json.loads(state["progress_json"])

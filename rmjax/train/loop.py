@@ -91,11 +91,20 @@ class Trainer:
 
     def _build_batched(self, num_seeds: int):
         sharding = self.seed_sharding(num_seeds)
-        init = jax.jit(jax.vmap(self.init), in_shardings=sharding, out_shardings=sharding)
-        chunk = jax.jit(jax.vmap(self.chunk), in_shardings=sharding, out_shardings=sharding,
-                        donate_argnums=0)
-        evaluate = jax.jit(jax.vmap(self.evaluate), in_shardings=(sharding, sharding))
-        summary = jax.jit(jax.vmap(self.summary), in_shardings=sharding)
+        seeds = PartitionSpec("seeds")
+
+        def per_device(fn, n_args=1):
+            # shard_map, not plain sharded jit: seeds are independent, so each device runs
+            # its own block with no cross-device traffic. (Under plain GSPMD sharding the
+            # vmapped MJX solver loops synchronise the devices every iteration: about half
+            # the swimmer throughput on two CPU devices.)
+            return jax.shard_map(jax.vmap(fn), mesh=sharding.mesh,
+                                 in_specs=(seeds,) * n_args, out_specs=seeds, check_vma=False)
+
+        init = jax.jit(per_device(self.init))
+        chunk = jax.jit(per_device(self.chunk), donate_argnums=0)
+        evaluate = jax.jit(per_device(self.evaluate, 2))
+        summary = jax.jit(per_device(self.summary))
         return init, chunk, evaluate, summary, sharding
 
 
