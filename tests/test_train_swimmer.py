@@ -17,6 +17,9 @@ def swimmer_trainer():
     cfg = resolve_config(merge(task_defaults("swimmer-circle"), {
         "env": "swimmer-circle", "algo": "crm", "seeds": 2, "steps": 120,
         "steps_per_iteration": 20, "updates_per_iteration": 4, "eval_points": 3,
+        # No greedy evaluation: it would compile a second MJX program (the sweep tests and
+        # `make sweep` cover evaluation on the swimmer).
+        "eval_episodes": 0,
         "replay_capacity": 1000, "ddpg": {"hidden": [16, 16], "batch_size": 8},
     }))
     return cfg, make_train(cfg)
@@ -32,7 +35,8 @@ def test_swimmer_crm_resume_equals_uninterrupted(tmp_path, swimmer_trainer):
     cfg, trainer = swimmer_trainer
     whole = train(cfg, trainer=trainer)
     assert [r["step"] for r in whole.rows] == [40, 40, 80, 80, 120, 120]
-    assert all(np.isfinite(r["eval_return"]) for r in whole.rows)
+    assert all(np.isnan(r["eval_return"]) for r in whole.rows)
+    assert all(np.isfinite(r["episode_return"]) or r["episodes"] == 0 for r in whole.rows)
     again = train(cfg, trainer=trainer)
     assert strip_time(again.rows) == strip_time(whole.rows)
 

@@ -32,7 +32,8 @@ class TrainConfig(pydantic.BaseModel):
     updates_per_iteration: int | None = pydantic.Field(
         None, ge=0, description="gradient steps per iteration (DDPG 50, Q 1)")
     eval_points: int = pydantic.Field(20, ge=1, description="evaluation points over the run")
-    eval_episodes: int = pydantic.Field(1, ge=1)
+    eval_episodes: int = pydantic.Field(
+        1, ge=0, description="greedy evaluation episodes per point (0: no evaluation)")
     stats_window: int = pydantic.Field(
         10, ge=1, description="episodes in the running average of reward per step")
     replay_mode: Literal["rows", "ground"] = "ground"

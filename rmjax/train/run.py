@@ -113,8 +113,12 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
         if stop_after_chunks is not None and chunks_this_call >= stop_after_chunks:
             break
         carry = chunk(carry)
-        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, c))(keys)
-        evals = evaluate(carry, jax.device_put(eval_keys, sharding))
+        if config.eval_episodes > 0:
+            eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, c))(keys)
+            evals = evaluate(carry, jax.device_put(eval_keys, sharding))
+        else:  # no evaluation (saves compiling and running the greedy episodes)
+            evals = {k: np.full(num_seeds, np.nan) for k in
+                     ("eval_return", "eval_reward_per_step", "eval_length")}
         summary = summarize(carry)
         finite = np.asarray(jax.device_get(summary["learner_finite"]))
         if not finite.all():
