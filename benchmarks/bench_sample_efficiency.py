@@ -93,7 +93,8 @@ def swimmer(opts: common.Options, algo: str, p: dict) -> dict:
     seeds = sorted({r["seed"] for r in result.rows})
     m = milestones(result.rows, seeds, {
         "first_lap": lambda r: r.get("laps", 0) > 0,
-        f"reward_per_step>={SWIMMER_THRESHOLD:g}": lambda r: r["reward_per_step"] >= SWIMMER_THRESHOLD,
+        f"reward_per_step>={SWIMMER_THRESHOLD:g}":
+            lambda r: r["reward_per_step"] >= SWIMMER_THRESHOLD,
     })
     m["final"] = final_values(result.rows, ("laps", "reward_per_step", "episodes", "killed"))
     m["wall_time_s"] = t.seconds

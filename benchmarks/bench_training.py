@@ -34,7 +34,8 @@ ITERATIONS = {"swimmer-circle": 2, "office-t3": 10_000}  # learner iterations pe
 
 
 def plan(opts: common.Options) -> dict:
-    return {"seeds": opts.pick((1,), (1, 5)), "devices": opts.pick((2,), (1, 2)),
+    return {"seeds": opts.extra.get("seeds") or opts.pick((1,), (1, 5)),
+            "devices": opts.extra.get("device_counts") or opts.pick((2,), (1, 2)),
             "repeats": opts.pick(3, 5)}
 
 
@@ -153,6 +154,10 @@ def physics_worker(opts: common.Options) -> list[dict]:
     return records
 
 
+def csv(cast):
+    return lambda text: tuple(cast(x) for x in text.split(",") if x)
+
+
 # -- entry point --------------------------------------------------------------------------------
 def main(argv=None) -> None:
     started = time.perf_counter()
@@ -160,8 +165,14 @@ def main(argv=None) -> None:
     def extend(parser):
         parser.add_argument("--physics", action="store_true",
                             help="run the physics benchmark (MJX vs MuJoCo C) instead")
-        parser.add_argument("--envs", type=lambda s: tuple(s.split(",")), default=ENVS,
+        parser.add_argument("--envs", type=csv(str), default=ENVS,
                             help="comma-separated tasks (default: %(default)s)")
+        parser.add_argument("--seeds", type=csv(int), default=None,
+                            help="comma-separated seed counts (default 1,5; quick 1), e.g. "
+                                 "2,6 to see two devices used")
+        parser.add_argument("--device-counts", type=csv(int), default=None,
+                            help="JAX CPU device counts, one process each (default 1,2; "
+                                 "quick 2)")
 
     opts = common.parse_args("training", __doc__, extend, argv)
     if opts.extra["physics"]:
@@ -176,6 +187,8 @@ def main(argv=None) -> None:
     records = []
     for devices in plan(opts)["devices"]:
         args = [*common.forwarded_args(opts), "--envs", ",".join(opts.extra["envs"])]
+        if opts.extra["seeds"]:
+            args += ["--seeds", ",".join(map(str, opts.extra["seeds"]))]
         records += common.run_worker("bench_training.py", args, devices=devices,
                                      cache_dir=opts.cache_dir)
     common.finish(opts, records, started, notes={

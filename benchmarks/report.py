@@ -94,7 +94,7 @@ def training_section(doc: dict) -> str:
                      spread(m["env_steps_per_s"]), num(m["env_steps_per_s_per_seed"]["median"]),
                      spread(m["updates_per_s"]), p.get("batch_rows") or "–",
                      num(m["compile_s"])])
-    out = [table(["task", "algo", "seeds", "devices used", "env steps/s", "per seed",
+    out = [table(["task", "algo", "seeds", "devices used / exposed", "env steps/s", "per seed",
                   "updates/s", "batch rows", "compile s"], rows)]
     ratios = crm_cpb_ratios(doc)
     if ratios:
@@ -323,87 +323,106 @@ How to read the tables:
 
 
 def readme_section(docs: dict) -> str:
+    """The short version for the top-level README: headline numbers and ratios."""
     lines = ["## Performance", ""]
     run = docs.get("run_all")
-    how = f"`{run['command']}` ({run['mode']} mode, {num(run['wall_time_s'])} s)" if run \
-        else "`make bench`"
-    lines.append(f"Measured by {how} on {machine_line(docs)}; full tables and method in "
-                 "[docs/performance.md](docs/performance.md).")
-    lines.append("")
-    bullets = []
+    how = (f"`{run['command']}` ({run['mode']} mode, {num(run['wall_time_s'])} s)" if run
+           else "`make bench`")
+    lines += [f"Measured by {how} on {machine_line(docs)}. Full tables, method and caveats: "
+              "[docs/performance.md](docs/performance.md) (regenerate with `make bench`).", ""]
     if "training" in docs:
-        t = docs["training"]
-        for env in ("swimmer-circle", "office-t3"):
-            recs = [r for r in t["records"] if r["params"]["env"] == env
-                    and r["params"]["seeds"] == 1]
-            if not recs:
+        lines += [readme_training_table(docs["training"]), ""]
+    bullets = readme_bullets(docs)
+    lines += [f"- {b}" for b in bullets]
+    return "\n".join(lines).rstrip()
+
+
+def readme_training_table(doc: dict) -> str:
+    by = {}
+    for r in doc["records"]:
+        p = r["params"]
+        key = (p["env"], p["seeds"], p["devices_available"], p["devices_used"])
+        by.setdefault(key, {})[p["algo"]] = median_of(r, "env_steps_per_s")
+    rows = []
+    for (env, seeds, avail, used), rates in by.items():
+        cpb, crm = rates.get("cpb"), rates.get("crm")
+        ratio = f"{crm / cpb:.2f}" if cpb and crm else "–"
+        rows.append([env, seeds, f"{used} of {avail}", num(cpb), num(crm), ratio])
+    return ("Whole training loop, environment steps/s (all seeds together):\n\n"
+            + table(["task", "seeds", "devices used / exposed", "CPB", "CRM", "CRM / CPB"],
+                    rows))
+
+
+def readme_bullets(docs: dict) -> list[str]:
+    bullets = []
+    if "sample_efficiency" in docs:
+        by = {(r["params"]["env"], r["params"]["algo"]): r for r in
+              docs["sample_efficiency"]["records"]}
+        for env, milestone, what in (("office-t3", "optimal_greedy", "an optimal greedy policy"),
+                                     ("swimmer-circle", "first_lap", "the first lap")):
+            got = {a: by[(env, a)] for a in ("cpb", "crm") if (env, a) in by}
+            if len(got) < 2:
                 continue
-            dev = max(r["params"]["devices_available"] for r in recs)
-            rates = {r["params"]["algo"]: median_of(r, "env_steps_per_s") for r in recs
-                     if r["params"]["devices_available"] == dev}
-            if {"cpb", "crm"} <= set(rates):
-                bullets.append(f"Whole loop, {env}, 1 seed: CPB {num(rates['cpb'])} and CRM "
-                               f"{num(rates['crm'])} env steps/s (CRM / CPB "
-                               f"{rates['crm'] / rates['cpb']:.2f}).")
-        multi = [r for r in t["records"] if r["params"]["seeds"] > 1
-                 and r["params"]["env"] == "swimmer-circle"]
-        for r in multi:
-            p = r["params"]
-            bullets.append(f"swimmer-circle {p['algo'].upper()} x{p['seeds']} seeds on "
-                           f"{p['devices_used']} device(s) ({p['devices_available']} exposed): "
-                           f"{num(median_of(r, 'env_steps_per_s'))} env steps/s in total.")
+            parts = []
+            for algo, r in got.items():
+                v = r["metrics"][milestone]
+                med = num(v["median_steps"]) if v["median_steps"] is not None \
+                    else f"> {num(r['params']['steps'])}"
+                parts.append(f"{algo.upper()} {med}")
+            n = got["crm"]["params"]["seeds"]
+            bullets.append(f"Sample efficiency, {env}: steps to {what} (median of {n} "
+                           f"seed{'s' if n != 1 else ''}): {', '.join(parts)}.")
     if "crm_scaling" in docs:
         recs = docs["crm_scaling"]["records"]
-        timed = sorted((r for r in recs if r["params"]["timed"]),
-                       key=lambda r: r["params"]["rm_states"])
-        ground = [r for r in timed if r["params"]["replay_mode"] == "ground"]
-        if len(ground) >= 2:
-            a, b = ground[0], ground[-1]
-            bullets.append(
-                f"CRM with {b['params']['rm_states']} RM states runs at "
-                f"{median_of(b, 'env_steps_per_s') / median_of(a, 'env_steps_per_s'):.2f} x the "
-                f"steps/s of {a['params']['rm_states']} states (ground replay, fixed batch).")
-        big = max(r["params"]["rm_states"] for r in recs)
-        mem = {r["params"]["replay_mode"]: r["metrics"]["replay_bytes_per_env_step"]
-               for r in recs if r["params"]["rm_states"] == big}
-        if {"rows", "ground"} <= set(mem):
-            bullets.append(f"Replay memory per environment step at U={big}: rows "
-                           f"{size(mem['rows'])}, ground {size(mem['ground'])}.")
+        by = {(r["params"]["replay_mode"], r["params"]["rm_states"]): r for r in recs}
+        states = sorted({r["params"]["rm_states"] for r in recs})
+        lo, hi = states[0], states[-1]
+        speed = []
+        for mode in ("ground", "rows"):
+            timed = sorted((r for r in recs if r["params"]["replay_mode"] == mode
+                            and r["params"]["timed"]), key=lambda r: r["params"]["rm_states"])
+            if len(timed) >= 2:
+                a, b = timed[0], timed[-1]
+                ratio = median_of(b, "env_steps_per_s") / median_of(a, "env_steps_per_s")
+                speed.append(f"{mode} x {ratio:.2f} from U={a['params']['rm_states']} to "
+                             f"U={b['params']['rm_states']}")
+        mem = [f"{mode} {size(by[(mode, lo)]['metrics']['replay_bytes_per_env_step'])} -> "
+               f"{size(by[(mode, hi)]['metrics']['replay_bytes_per_env_step'])}"
+               for mode in ("ground", "rows") if (mode, lo) in by and (mode, hi) in by]
+        text = "CRM against the number of RM states (swimmer_laps_rm, fixed 64-row batch): "
+        if speed:
+            text += f"steps/s {', '.join(speed)}; "
+        bullets.append(text + f"replay bytes per env step from U={lo} to U={hi}: "
+                       f"{'; '.join(mem)}.")
     if "learner" in docs:
+        parts = []
         for r in docs["learner"]["records"]:
             if r["params"]["kind"] == "ddpg update":
                 m = r["metrics"]
-                bullets.append(f"DDPG batch {r['params']['batch_rows']}: "
-                               f"{num(m['updates_per_s']['median'])} updates/s, "
-                               f"{100 * m['fraction_of_peak']:.0f}% of the measured float32 "
-                               "matmul peak.")
+                parts.append(f"batch {r['params']['batch_rows']}: "
+                             f"{num(m['updates_per_s']['median'])} updates/s = "
+                             f"{100 * m['fraction_of_peak']:.0f}%")
+                peak = m["peak_flops_per_s"]
+        if parts:
+            bullets.append(f"DDPG learner (2 x 256) against the measured float32 matmul peak "
+                           f"({num(peak / 1e9)} GFLOP/s): {'; '.join(parts)}.")
     if "compile" in docs:
         by = {(r["params"]["env"], r["params"]["cache"]): r["metrics"]["time_to_first_chunk_s"]
               for r in docs["compile"]["records"]}
-        for env in ("swimmer-circle", "office-t3"):
-            if (env, "cold") in by and (env, "warm") in by:
-                bullets.append(f"Time to the first training chunk, {env}: "
-                               f"{num(by[(env, 'cold')])} s cold, {num(by[(env, 'warm')])} s with "
-                               "the persistent compilation cache warm.")
+        parts = [f"{env} {num(by[(env, 'cold')])} s cold, {num(by[(env, 'warm')])} s warm"
+                 for env in ("swimmer-circle", "office-t3")
+                 if (env, "cold") in by and (env, "warm") in by]
+        if parts:
+            bullets.append("Time to the first training chunk (build, init, trace, compile), "
+                           "persistent compilation cache cold / warm: " + "; ".join(parts) + ".")
     if "physics" in docs:
-        for r in docs["physics"]["records"]:
-            if r["params"].get("engine") == "mjx" and "speedup_vs_mujoco_c" in r["metrics"]:
-                bullets.append(f"MJX swimmer x{r['params']['num_envs']} envs: "
-                               f"{num(median_of(r, 'env_steps_per_s'))} env steps/s = "
-                               f"{r['metrics']['speedup_vs_mujoco_c']:.2f} x a MuJoCo C "
-                               "mj_step loop (one env, one thread).")
-    if "sample_efficiency" in docs:
-        for r in docs["sample_efficiency"]["records"]:
-            p, m = r["params"], r["metrics"]
-            name = "optimal_greedy" if p["env"] == "office-t3" else "first_lap"
-            v = m.get(name)
-            if v:
-                med = num(v["median_steps"]) if v["median_steps"] is not None \
-                    else f"not within {num(p['steps'])}"
-                bullets.append(f"{p['env']} {p['algo'].upper()}: {name.replace('_', ' ')} "
-                               f"after {med} steps (median, {v['reached']}/{v['seeds']} seeds).")
-    lines += [f"- {b}" for b in bullets]
-    return "\n".join(lines)
+        parts = [f"{r['params']['num_envs']} env(s) {num(median_of(r, 'env_steps_per_s'))} "
+                 f"steps/s = {r['metrics']['speedup_vs_mujoco_c']:.2f} x"
+                 for r in docs["physics"]["records"] if r["params"].get("engine") == "mjx"]
+        if parts:
+            bullets.append("MJX swimmer against a single-thread MuJoCo C loop: "
+                           + "; ".join(parts) + ".")
+    return bullets
 
 
 def replace_section(text: str, body: str) -> str:

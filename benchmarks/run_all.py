@@ -8,7 +8,8 @@ Afterwards ``report.py`` writes ``<results>/summary.md`` and, when the results g
 default ``benchmarks/results``, ``docs/performance.md`` and the "Performance" section of
 ``README.md``. A failing benchmark is reported and the others still run; the exit status is
 non-zero if any failed. Budgets on a 2-core CPU, cold compilation cache: full < 20 min,
-``--quick`` about 5 min (compilation dominates; a warm persistent cache makes reruns faster).
+``--quick`` under 5 (measured: full 18.5 min on a shared, loaded machine, quick 3.7 min;
+compilation dominates, a warm persistent cache makes reruns faster).
 """
 
 from __future__ import annotations

@@ -13,6 +13,19 @@ import os
 __version__ = "0.1.0"
 
 
+# XLA's concurrency-optimised CPU scheduler (jaxlib 0.10.2) can deadlock: a jitted, vmapped
+# init of several orthogonal-initialised layers over >= 4 keys never returns (every XLA
+# thread waits). That is exactly DDPG's init for 4+ seeds. Turning that scheduler off fixes it
+# at no measured speed cost; tests/test_xla_workaround.py guards it.
+_XLA_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def _avoid_xla_cpu_scheduler_deadlock() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {_XLA_SCHEDULER_FLAG}".strip()
+
+
 def _expose_cpu_devices() -> None:
     import jax
 
@@ -24,4 +37,5 @@ def _expose_cpu_devices() -> None:
         pass
 
 
+_avoid_xla_cpu_scheduler_deadlock()
 _expose_cpu_devices()

@@ -29,7 +29,8 @@ def test_run_all_quick_learner(tmp_path):
     assert {r["params"]["batch_rows"] for r in updates} == {64, 256}
     for r in updates:
         m = r["metrics"]
-        assert m["updates_per_s"]["min"] <= m["updates_per_s"]["median"] <= m["updates_per_s"]["max"]
+        rate = m["updates_per_s"]
+        assert rate["min"] <= rate["median"] <= rate["max"]
         assert 0 < m["fraction_of_peak"] < 5
         for key in ("cpu_model", "cpu_count", "versions", "git_commit", "device"):
             assert key in r["machine"]
