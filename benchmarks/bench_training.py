@@ -63,61 +63,10 @@ def training_worker(opts: common.Options) -> list[dict]:
 # -- physics ------------------------------------------------------------------------------------
 def physics_functions():
     """``(c_loop, c_rollout, product_case, source)``: the measuring functions of
-    ``benchmarks/env_throughput.py`` when it provides them, else the local fallbacks."""
-    try:
-        import env_throughput as et
+    ``benchmarks/env_throughput.py`` (one implementation for both benchmarks)."""
+    import env_throughput as et
 
-        return et.mujoco_c_loop, et.mujoco_c_rollout, et.product_case, "env_throughput.py"
-    except (ImportError, AttributeError):
-        return fallback_c_loop, lambda *args: None, fallback_product_case, "bench_training.py"
-
-
-def fallback_c_loop(work: int, repeats: int) -> dict:
-    """One swimmer, single-thread ``mujoco.mj_step`` loop (frame skip 4), same model."""
-    import mujoco
-    import numpy as np
-
-    from rmjax.envs import swimmer
-
-    m = swimmer.load_mj_model()
-    d = mujoco.MjData(m)
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(work, m.nu))
-
-    def run():
-        mujoco.mj_resetData(m, d)
-        d.qpos[0:2] = swimmer.START_XY
-        for a in actions:
-            d.ctrl[:] = a
-            for _ in range(swimmer.FRAME_SKIP):
-                mujoco.mj_step(m, d)
-
-    run()
-    t = common.time_calls(run, repeats)
-    return {"steps_per_call": work, "call_s": t, "env_steps_per_s": common.rate(work, t)}
-
-
-def fallback_product_case(name: str, batch: int, work: int, repeats: int) -> dict:
-    """``batch`` vmapped product envs (one device), a jitted scan of ``work // batch`` steps."""
-    import jax
-
-    import rmjax.envs
-
-    env = rmjax.envs.make(name)
-    steps = max(4, work // batch)
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, batch, env.action_size),
-                                 minval=-1, maxval=1)
-
-    def rollout(state, actions):
-        return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), state, actions)[0]
-
-    with common.Stopwatch() as t_compile:
-        fn = jax.jit(rollout).lower(state, actions).compile()
-    common.block(fn(state, actions))
-    t = common.time_calls(lambda: common.block(fn(state, actions)), repeats)
-    return {"batch": batch, "devices_used": 1, "steps_per_call": steps * batch,
-            "compile_s": t_compile.seconds, "call_s": t,
-            "env_steps_per_s": common.rate(steps * batch, t)}
+    return et.mujoco_c_loop, et.mujoco_c_rollout, et.product_case, "env_throughput.py"
 
 
 def physics_worker(opts: common.Options) -> list[dict]:
