@@ -153,6 +153,7 @@ def test_train_cli_writes_config_metrics_summary(tmp_path):
     record = json.loads((out / "config.json").read_text())
     assert record["config"]["algo"] == "crm" and record["config"]["seeds"] == 2
     assert record["versions"]["jax"] and "git_commit" in record
+    assert record["learner"]["name"] == "qlearning" and record["schedule"]["num_chunks"] == 2
     metrics = pd.read_csv(out / "metrics.csv")
     for col in ("seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
                 "normalized_reward_per_step", "normalized_eval_reward_per_step"):

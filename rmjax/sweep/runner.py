@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 from typing import Callable
 
 from rmjax.sweep import store
 from rmjax.train.config import TrainConfig
+from rmjax.train.loop import make_train
 from rmjax.train.run import TrainResult, summarize_rows, train
 
 
@@ -23,7 +25,12 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     run_dir = pathlib.Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     _refuse_other_config(run_dir, config)
-    store.write_config(run_dir, config, extra_record)
+    trainer = make_train(config)
+    # What the run really used: effective replay sizes (CRM's x U scaling), learner settings
+    # and the chunk schedule, next to the config that produced them.
+    record = {"learner": {"name": trainer.learner.name, **trainer.learner.info},
+              "schedule": dataclasses.asdict(trainer.schedule), **(extra_record or {})}
+    store.write_config(run_dir, config, record)
 
     def on_chunk(info: dict) -> None:
         partial = summarize_rows(info["rows_so_far"], config)
@@ -33,7 +40,7 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
         if progress_fn is not None:
             progress_fn(info)
 
-    result = train(config, out_dir=str(run_dir), progress_fn=on_chunk,
+    result = train(config, out_dir=str(run_dir), progress_fn=on_chunk, trainer=trainer,
                    stop_after_chunks=stop_after_chunks)
     store.write_results(run_dir, result.rows, result.summary)
     return result

@@ -86,7 +86,8 @@ def metrics_csv(rows: list[dict]) -> str:
 
 def write_config(run_dir: str | os.PathLike, config: TrainConfig, extra: dict | None = None):
     record = {"config": config.model_dump(mode="json"), **environment_record(), **(extra or {})}
-    atomic_write_text(pathlib.Path(run_dir) / "config.json", json.dumps(record, indent=2) + "\n")
+    atomic_write_text(pathlib.Path(run_dir) / "config.json",
+                      json.dumps(record, indent=2, default=str) + "\n")
 
 
 def write_results(run_dir: str | os.PathLike, rows: list[dict], summary: dict) -> None:
