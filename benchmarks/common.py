@@ -93,33 +93,14 @@ def forwarded_args(opts: Options) -> list[str]:
 
 
 # -- process setup ----------------------------------------------------------------------------
-# jax/jaxlib 0.10.2 on CPU: the swimmer trainer's jitted init vmapped over >= 4 seeds (flax
-# orthogonal initialisers, i.e. batched QR decompositions) never finishes; every XLA thread
-# waits and block_until_ready blocks forever. Pure-JAX repro: jit(vmap(lambda k: (orth(k1,
-# (14, 256)), orth(k2, (256, 256)))))(8 keys). Turning off XLA CPU's concurrency-optimised
-# scheduler avoids it. RMJAX_BENCH_XLA_WORKAROUND=0 runs without (and may hang).
-XLA_WORKAROUND_FLAGS = ("--xla_cpu_enable_concurrency_optimized_scheduler=false",)
-
-
-def apply_xla_workaround() -> None:
-    if os.environ.get("RMJAX_BENCH_XLA_WORKAROUND", "1") == "0":
-        return
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    for flag in XLA_WORKAROUND_FLAGS:
-        if not any(f.split("=")[0] == flag.split("=")[0] for f in flags):
-            flags.append(flag)
-    os.environ["XLA_FLAGS"] = " ".join(flags)
-
-
 def configure(devices: int | None = None, cache_dir: str | None = None) -> None:
-    """Fix the JAX CPU device count, the XLA flags and the persistent compilation cache for
-    this process.
+    """Fix the JAX CPU device count and the persistent compilation cache for this process
+    (``import rmjax`` also sets the XLA flag that avoids the CPU scheduler deadlock).
 
     Must run before anything imports jax: the device count is read once, at start-up
     (``rmjax/__init__.py`` reads ``RMJAX_CPU_DEVICES``), the XLA flags when the backend starts."""
     if "jax" in sys.modules:
         raise RuntimeError("configure() must run before jax is imported")
-    apply_xla_workaround()
     if devices is not None:
         os.environ["RMJAX_CPU_DEVICES"] = str(int(devices))
     if cache_dir:
