@@ -182,6 +182,31 @@ def test_crm_info_equals_step_all_and_rewards(toy):
     assert float(s1.reward) == pytest.approx(-0.125)
 
 
+def test_crm_valid_marks_states_reachable_under_the_previous_label(toy):
+    env, reset, step = toy
+    s = reset(jax.random.PRNGKey(9))
+    assert np.asarray(s.info["transition"]["crm_valid"]).all()
+    # x ~ 2 (`a`), stay (`a`), back to ~0 (no prop), stay, then x < -1 (`b`): goal, auto-reset.
+    states = run(step, s, [2.0, 0.0, -2.0, 0.0, -5.0, 0.0])
+    valid = [np.asarray(st.info["transition"]["crm_valid"]).tolist() for st in states]
+    # First step: every state. After `a` only state 1 is reachable (0 -a-> 1, 1 -a-> 1); after
+    # no proposition both are (self-loops); the step after the auto-reset is a first step.
+    assert valid == [[True, True], [False, True], [False, True], [True, True], [True, True],
+                     [True, True]]
+    for st, v in zip(states, valid):
+        assert v[int(st.info["transition"]["rm_state"])]  # the real row is always kept
+
+
+def test_swimmer_never_keeps_the_wait_a_row_while_the_head_stays_in_a():
+    task = rmjax.envs.make_task("swimmer-circle")
+    env = RMProductEnv(task)
+    in_a = env.pack_label(jnp.array([p == "quad_a" for p in task.prop_names]))
+    wait_a = task.rm.state_names.index("wait_a")
+    assert float(task.rm.reward_of(wait_a, in_a, jnp.zeros(len(task.rm.feature_names)))) == 1000
+    np.testing.assert_array_equal(task.rm.reachable(in_a),
+                                  [name != "wait_a" for name in task.rm.state_names])
+
+
 def test_vmap_and_scan(toy):
     env, _, _ = toy
     keys = jax.random.split(jax.random.PRNGKey(8), 3)

@@ -41,7 +41,7 @@ def tiny_rm() -> CompiledRM:
 def synthetic_steps(rm: CompiledRM, start_id, batch_shape=(2, 2), seed=0):
     """Transitions as the product wrapper records them; obs_env[..., 0] is a unique id."""
     n = int(np.prod(batch_shape))
-    ks = jax.random.split(jax.random.PRNGKey(seed + start_id), 6)
+    ks = jax.random.split(jax.random.PRNGKey(seed + start_id), 8)
     ids = (start_id + jnp.arange(n)).astype(jnp.float32).reshape(batch_shape)
     obs = jnp.stack([ids, jax.random.normal(ks[0], batch_shape)], -1)
     label = jax.random.randint(ks[1], batch_shape, 0, 2 ** P)
@@ -49,11 +49,15 @@ def synthetic_steps(rm: CompiledRM, start_id, batch_shape=(2, 2), seed=0):
     env_term = jax.random.bernoulli(ks[3], 0.2, batch_shape)
     rm_state = jax.random.randint(ks[4], batch_shape, 0, U)
     step = rm.step(rm_state, label, features)
+    # The wrapper's reachability mask: from a previous label, or all states on a first step.
+    prev_label = jax.random.randint(ks[6], (n,), 0, 2 ** P)
+    first = jax.random.bernoulli(ks[7], 0.2, (n,))
+    valid = (first[:, None] | jax.vmap(rm.reachable)(prev_label)).reshape(batch_shape + (U,))
     transition = {
         "obs_env": obs, "next_obs_env": obs + 0.5, "label": label, "features": features,
         "env_terminated": env_term, "truncated": jnp.zeros(batch_shape, bool),
         "terminated": step.done | env_term, "fell_off": step.fell_off, "rm_state": rm_state,
-        "next_rm_state": step.next_state,
+        "next_rm_state": step.next_state, "crm_valid": valid,
     }
     flat = lambda x: x.reshape((n,) + x.shape[len(batch_shape):])  # noqa: E731
     crm = jax.vmap(lambda lab, f: rm.step_all(lab, f)._asdict())(flat(label), flat(features))
@@ -71,14 +75,18 @@ def _example(rm):
     return jax.tree.map(lambda x: x[0], t), a[0]
 
 
-def _make(rm, mode, capacity, algo):
+def _make(rm, mode, capacity, algo, reachable_only=True):
     ex_t, ex_a = _example(rm)
-    return replay.init(mode, capacity, ex_t, rm, example_action=ex_a, algo=algo)
+    return replay.init(mode, capacity, ex_t, rm, example_action=ex_a, algo=algo,
+                       crm_reachable_only=reachable_only)
 
 
 @functools.partial(jax.jit, static_argnames=("n", "algo"))
 def _sample(buf, key, rm, n, algo):
     return replay.sample(buf, key, n, rm, algo)
+
+
+_num_rows = jax.jit(replay.num_rows, static_argnums=2)
 
 
 _add_steps = jax.jit(replay.add_steps)
@@ -97,6 +105,11 @@ def _truth_table(rm, chunks):
     cf, real = jax.tree.map(cat, *cf), jax.tree.map(cat, *real)
     assert (cf.obs_env[:, 0, 0] == np.arange(len(cf.reward))).all()
     return cf, real
+
+
+def _valid_table(chunks):
+    """bool[N, U]: the wrapper's validity mask of every step (ids in chunk order)."""
+    return np.concatenate([np.asarray(t["crm_valid"]).reshape(-1, U) for t, _, _, _ in chunks])
 
 
 def _assert_rows_equal(batch, want):
@@ -126,7 +139,7 @@ def test_ring_wraps_and_size_saturates():
     assert ids_in == [4, 6, 6] and int(buf.index) == 12 % 6
     np.testing.assert_array_equal(np.sort(np.asarray(buf.data["obs_env"][:, 0])),
                                   [6, 7, 8, 9, 10, 11])
-    rows = _make(rm, "rows", 6, "crm")
+    rows = _make(rm, "rows", 6, "crm", reachable_only=False)
     assert rows.slots == 6 * U and rows.rows_per_step == U
     for start in (0, 4, 8):
         t, c, a, _ = synthetic_steps(rm, start)
@@ -137,31 +150,57 @@ def test_ring_wraps_and_size_saturates():
     np.testing.assert_array_equal(np.sort(ids[:, 0]), [6, 7, 8, 9, 10, 11])
 
 
+def test_rows_mode_stores_only_reachable_rows_contiguously():
+    rm = tiny_rm()
+    chunks = [synthetic_steps(rm, s) for s in (0, 4, 8)]
+    valid = _valid_table(chunks)
+    assert 0 < valid.sum() < valid.size  # the synthetic masks drop some rows
+    table, _ = _truth_table(rm, chunks)
+    buf = _make(rm, "rows", 12, "crm")
+    for t, c, a, _ in chunks:
+        buf = _add_steps(buf, t, c, a, rm)
+    n = int(valid.sum())
+    assert int(buf.size) == n and int(buf.index) == n
+    ids, us = np.nonzero(valid)  # step-major, as the original appends them
+    stored = jax.tree.map(lambda x: np.asarray(x)[:n], buf.data)
+    _assert_rows_equal(stored, jax.tree.map(lambda x: x[ids, us], table))
+
+
 def test_sampling_stays_inside_filled_part():
     rm = tiny_rm()
-    buf = _make(rm, "ground", 100, "crm")
-    t, c, a, _ = synthetic_steps(rm, 0, batch_shape=(5,))
-    buf = _add_steps(buf, t, c, a, rm)
-    b = _sample(buf, jax.random.PRNGKey(0), rm, n=2000, algo="crm")
-    ids = set(np.asarray(b.obs_env[:, 0]).astype(int).tolist())
-    assert ids == {0, 1, 2, 3, 4}
-    assert set(np.asarray(b.rm_state).tolist()) == {0, 1, 2}
+    for reachable_only in (False, True):
+        buf = _make(rm, "ground", 100, "crm", reachable_only)
+        t, c, a, _ = synthetic_steps(rm, 0, batch_shape=(5,))
+        buf = _add_steps(buf, t, c, a, rm)
+        b = _sample(buf, jax.random.PRNGKey(0), rm, n=2000, algo="crm")
+        ids, us = _ids(b), np.asarray(b.rm_state)
+        assert set(ids.tolist()) == {0, 1, 2, 3, 4}
+        valid = np.asarray(t["crm_valid"]) if reachable_only else np.ones((5, U), bool)
+        assert set(zip(ids.tolist(), us.tolist())) == set(zip(*np.nonzero(valid)))
 
 
+@pytest.mark.parametrize("reachable_only", [True, False])
 @pytest.mark.parametrize("wrap", [False, True])
-def test_crm_storage_modes_sample_the_same_rows(wrap):
+def test_crm_storage_modes_sample_the_same_rows(wrap, reachable_only):
     rm = tiny_rm()
     capacity = 10 if wrap else 12
     chunks = [synthetic_steps(rm, s) for s in (0, 4, 8)]  # 12 steps, ids 0..11
-    held = set(range(2, 12)) if wrap else set(range(12))
-    bufs = {m: _make(rm, m, capacity, "crm") for m in replay.MODES}
+    valid = _valid_table(chunks) if reachable_only else np.ones((12, U), bool)
+    pairs = list(zip(*np.nonzero(valid)))  # the rows the original stores, in order
+    # What each layout holds: ground the last `capacity` steps' valid pairs, rows the last
+    # U * capacity stored rows (the same until the ring wraps).
+    held = {"ground": [(i, u) for i, u in pairs if i >= 12 - capacity],
+            "rows": pairs[-U * capacity:]}
+    if not wrap:
+        assert held["ground"] == held["rows"] == pairs
+    bufs = {m: _make(rm, m, capacity, "crm", reachable_only) for m in replay.MODES}
     for t, c, a, _ in chunks:
         bufs = {m: _add_steps(b, t, c, a, rm) for m, b in bufs.items()}
     table, _ = _truth_table(rm, chunks)
-    cells = [(i, u) for i in sorted(held) for u in range(U)]
     n = 24000
-    expected = n / len(cells)
     for mode, buf in bufs.items():
+        cells = held[mode]
+        assert int(_num_rows(buf, rm, "crm")) == len(cells), mode
         batch = _sample(buf, jax.random.PRNGKey(1), rm, n=n, algo="crm")
         ids, us = _ids(batch), np.asarray(batch.rm_state)
         _assert_rows_equal(batch, jax.tree.map(lambda x: x[ids, us], table))
@@ -169,8 +208,9 @@ def test_crm_storage_modes_sample_the_same_rows(wrap):
         np.add.at(counts, (ids, us), 1)
         assert set(zip(*np.nonzero(counts))) == set(cells), mode
         counts = np.array([counts[cell] for cell in cells])
+        expected = n / len(cells)
         chi2 = float(np.sum((counts - expected) ** 2 / expected))
-        # dof = len(cells) - 1 (29 or 35); p(chi2 > 80) < 1e-6 for both
+        # dof = len(cells) - 1 <= 35; p(chi2 > 80) < 1e-6
         assert chi2 < 80, (mode, chi2)
 
 
@@ -219,7 +259,8 @@ def test_effective_sizes_and_bytes():
                                                         algo="crm")) for m in replay.MODES}
     # rows: obs, next obs (2 f32 each), action (2 f32), reward, rm states, terminal: U rows
     assert replay.bytes_per_env_step(shapes["rows"]) == U * (4 * (2 + 2 + 2 + 1) + 4 + 4 + 1)
-    # ground: obs, next obs, action, features (f32), label, rm_state (i32), env_terminated
-    assert replay.bytes_per_env_step(shapes["ground"]) == 4 * (2 + 2 + 2 + 1) + 4 + 4 + 1
+    # ground: obs, next obs, action, features (f32), label, rm_state (i32), env_terminated,
+    # and the U reachability flags
+    assert replay.bytes_per_env_step(shapes["ground"]) == 4 * (2 + 2 + 2 + 1) + 4 + 4 + 1 + U
     buf, batch = replay.from_config(cfg, "crm", ex_t, ex_a, rm)
     assert buf.slots == 1000 * U and batch == 64 * U

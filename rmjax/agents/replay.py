@@ -16,6 +16,19 @@ Why the distributions agree: in ``rows`` mode every add writes U rows per step i
 ``U * capacity_steps`` slots, so the ring always holds whole steps and a uniform slot is a
 uniform step times a uniform RM state, which is what ``ground`` draws.
 
+Reachable rows only (``crm_reachable_only=True``, the default: the original code). A step's
+counterfactual row for state ``u`` is kept only where ``transition["crm_valid"][u]`` (some RM
+state reaches ``u`` under the previous step's label; all states on an episode's first step).
+``rows`` stores just those rows, contiguously, in the ring of ``U * capacity_steps`` rows (the
+original's ``Memory(limit=U * 1e6)``), so it may hold more than ``capacity_steps`` steps.
+``ground`` stores the bool[U] mask with each step and draws uniformly over the valid
+``(step, state)`` pairs: a uniform integer below the number of valid pairs, located with a
+binary search in the running count of valid states over the slots (:func:`row_index`,
+computed once per buffer state), then the valid state of that rank within its step. Until the
+ring wraps both modes hold the same rows and draw from the same distribution; after it wraps
+``ground`` holds the last ``capacity_steps`` steps and ``rows`` the last ``U * capacity_steps``
+valid rows.
+
 Sizes. The original code multiplies the replay capacity and the batch size by U under CRM
 (``limit = U * 1e6``, ``batch_size = U * 64``), so a CRM batch holds as many distinct real
 transitions as a CPB batch. :class:`ReplayConfig` gives both sizes *per real transition*;
@@ -51,6 +64,7 @@ MODES = ("rows", "ground")
 ALGOS = ("cpb", "crm")
 GROUND_FIELDS = ("obs_env", "action", "next_obs_env", "label", "features", "env_terminated",
                  "rm_state")
+VALID = "crm_valid"  # ground field with crm_reachable_only: bool[U] valid counterfactual rows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +75,7 @@ class ReplayConfig:
     capacity: int = 1_000_000
     batch_size: int = 64
     scale_with_rm_states: bool = True
+    crm_reachable_only: bool = True  # CRM: keep only reachable counterfactual rows (module doc)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -92,7 +107,8 @@ class ReplayBuffer:
     size: jax.Array  # int32: filled slots
     mode: str = struct.field(pytree_node=False, default="ground")
     algo: str = struct.field(pytree_node=False, default="crm")
-    rows_per_step: int = struct.field(pytree_node=False, default=1)
+    rows_per_step: int = struct.field(pytree_node=False, default=1)  # at most, in rows mode
+    crm_reachable_only: bool = struct.field(pytree_node=False, default=True)
 
     @property
     def slots(self) -> int:
@@ -114,22 +130,21 @@ def _zeros(slots: int, example) -> jax.Array:
 
 
 def init(mode: str, capacity: int, example_transition: dict, rm: CompiledRM, *,
-         example_action, algo: str = "crm") -> ReplayBuffer:
+         example_action, algo: str = "crm", crm_reachable_only: bool = True) -> ReplayBuffer:
     """Empty buffer holding ``capacity`` environment steps.
 
     ``example_transition`` is one step's ``info["transition"]`` (no batch axes; arrays or
     ``jax.ShapeDtypeStruct``), ``example_action`` one action. ``algo`` fixes what ``rows``
     mode stores (U counterfactual rows for ``crm``, the real row for ``cpb``); a ``ground``
-    buffer serves both.
+    buffer serves both. ``crm_reachable_only``: see the module doc.
     """
     if mode not in MODES:
         raise ValueError(f"replay mode must be one of {MODES}, got {mode!r}")
     _check_algo(algo)
     t = example_transition
     if mode == "ground":
-        data = {k: _zeros(capacity, t[k]) for k in GROUND_FIELDS if k != "action"}
-        data["action"] = _zeros(capacity, example_action)
-        data = {k: data[k] for k in GROUND_FIELDS}
+        fields = GROUND_FIELDS + ((VALID,) if crm_reachable_only else ())
+        data = {k: _zeros(capacity, example_action if k == "action" else t[k]) for k in fields}
         rows_per_step = 1
     else:
         rows_per_step = rm.num_states if algo == "crm" else 1
@@ -146,7 +161,7 @@ def init(mode: str, capacity: int, example_transition: dict, rm: CompiledRM, *,
             terminal=_zeros(slots, jax.ShapeDtypeStruct((), jnp.bool_)),
         )
     return ReplayBuffer(data=data, index=jnp.int32(0), size=jnp.int32(0), mode=mode, algo=algo,
-                        rows_per_step=rows_per_step)
+                        rows_per_step=rows_per_step, crm_reachable_only=crm_reachable_only)
 
 
 def from_config(config: ReplayConfig, algo: str, example_transition: dict,
@@ -154,21 +169,31 @@ def from_config(config: ReplayConfig, algo: str, example_transition: dict,
     """``init`` with :func:`effective_sizes`; returns the buffer and the batch size to sample."""
     sizes = effective_sizes(config, rm.num_states, algo)
     buf = init(config.mode, sizes["capacity_steps"], example_transition, rm,
-               example_action=example_action, algo=algo)
+               example_action=example_action, algo=algo,
+               crm_reachable_only=config.crm_reachable_only)
     return buf, sizes["batch_size"]
 
 
-def add(buffer: ReplayBuffer, rows) -> ReplayBuffer:
+def add(buffer: ReplayBuffer, rows, keep: jax.Array | None = None) -> ReplayBuffer:
     """Write ``rows`` (same structure as ``buffer.data``, leading size n <= slots) at the ring
-    position; n must be a fixed (static) size per call."""
+    position; n must be a fixed (static) size per call. With ``keep`` (bool[n]) only the kept
+    rows are written, contiguously and in order."""
     n = jax.tree.leaves(rows)[0].shape[0]
     slots = buffer.slots
     if n > slots:
         raise ValueError(f"adding {n} rows to a buffer of {slots} slots")
-    idx = (buffer.index + jnp.arange(n, dtype=jnp.int32)) % slots
-    data = jax.tree.map(lambda d, r: d.at[idx].set(r.astype(d.dtype)), buffer.data, rows)
-    return buffer.replace(data=data, index=(buffer.index + n) % slots,
-                          size=jnp.minimum(buffer.size + n, slots).astype(jnp.int32))
+    if keep is None:
+        offsets, count = jnp.arange(n, dtype=jnp.int32), n
+    else:
+        offsets = jnp.cumsum(keep.astype(jnp.int32)) - 1
+        count = jnp.sum(keep.astype(jnp.int32))
+    idx = (buffer.index + offsets) % slots
+    if keep is not None:
+        idx = jnp.where(keep, idx, slots)  # out of range: dropped
+    data = jax.tree.map(lambda d, r: d.at[idx].set(r.astype(d.dtype), mode="drop"),
+                        buffer.data, rows)
+    return buffer.replace(data=data, index=((buffer.index + count) % slots).astype(jnp.int32),
+                          size=jnp.minimum(buffer.size + count, slots).astype(jnp.int32))
 
 
 def _flatten_steps(tree, batch_shape: tuple[int, ...]):
@@ -191,34 +216,75 @@ def add_steps(buffer: ReplayBuffer, transitions: dict, crm: dict, actions: jax.A
     c = _flatten_steps(crm, batch_shape)
     a = _flatten_steps(actions, batch_shape)
     if buffer.mode == "ground":
-        rows = {k: (a if k == "action" else t[k]) for k in GROUND_FIELDS}
+        rows = {k: (a if k == "action" else t[k]) for k in buffer.data}
         return add(buffer, rows)
     if buffer.algo == "crm":
         rows = jax.vmap(counterfactual_rows)(t, c, a)  # [n, U, ...]
         rows = jax.tree.map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), rows)
-    else:
-        reward = rm.step(t["rm_state"], t["label"], t["features"]).reward
-        rows = real_row(t, a, reward)
-    return add(buffer, rows)
+        keep = jnp.reshape(t[VALID], (-1,)) if buffer.crm_reachable_only else None
+        return add(buffer, rows, keep)
+    reward = rm.step(t["rm_state"], t["label"], t["features"]).reward
+    return add(buffer, real_row(t, a, reward))
+
+
+def _uses_valid_mask(buffer: ReplayBuffer, algo: str) -> bool:
+    return buffer.mode == "ground" and algo == "crm" and buffer.crm_reachable_only
+
+
+def row_index(buffer: ReplayBuffer) -> jax.Array:
+    """Ground mode with ``crm_reachable_only``: int32[slots], the number of valid CRM rows in
+    the filled slots up to and including each slot. Compute it once when drawing several
+    batches from one buffer state (``sample(..., index=...)``)."""
+    filled = jnp.arange(buffer.slots) < buffer.size
+    per_step = jnp.where(filled, jnp.sum(buffer.data[VALID], axis=-1, dtype=jnp.int32), 0)
+    return jnp.cumsum(per_step, dtype=jnp.int32)
+
+
+def num_rows(buffer: ReplayBuffer, rm: CompiledRM, algo: str, *,
+             index: jax.Array | None = None) -> jax.Array:
+    """Rows the buffer holds as the rows layout counts them (Baselines' ``memory.nb_entries``)."""
+    if buffer.mode == "rows" or algo == "cpb":
+        return buffer.size
+    if not buffer.crm_reachable_only:
+        return buffer.size * rm.num_states
+    return (row_index(buffer) if index is None else index)[-1]
+
+
+def _valid_pairs(buffer: ReplayBuffer, key: jax.Array, n: int, index: jax.Array):
+    """``n`` (slot, RM state) pairs uniform over the valid pairs of the filled slots."""
+    total = jnp.maximum(index[-1], 1)
+    r = jax.random.randint(key, (n,), 0, total, dtype=jnp.int32)
+    slot = jnp.searchsorted(index, r, side="right").astype(jnp.int32)
+    slot = jnp.minimum(slot, buffer.slots - 1)  # only an empty buffer reaches past the end
+    valid = buffer.data[VALID][slot]  # [n, U]
+    rank = r - (index[slot] - jnp.sum(valid, axis=-1, dtype=jnp.int32))  # among slot's valid
+    u = jnp.argmax(jnp.cumsum(valid, axis=-1, dtype=jnp.int32) > rank[:, None], axis=-1)
+    return slot, u.astype(jnp.int32)
 
 
 def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: str, *,
-           shaping_gamma: float | jax.Array | None = None) -> Batch:
-    """``n`` rows drawn uniformly with replacement (``n`` static). See the module doc."""
+           shaping_gamma: float | jax.Array | None = None,
+           index: jax.Array | None = None) -> Batch:
+    """``n`` rows drawn uniformly with replacement (``n`` static). See the module doc.
+    ``index``: :func:`row_index` of this buffer state (computed here when needed and absent)."""
     _check_algo(algo)
+    if buffer.mode == "rows" and algo != buffer.algo:
+        raise ValueError(f"a rows-mode buffer filled for {buffer.algo!r} cannot serve "
+                         f"{algo!r}; use ground mode to share one buffer")
     k_idx, k_u = jax.random.split(key)
-    idx = jax.random.randint(k_idx, (n,), 0, jnp.maximum(buffer.size, 1))
+    if _uses_valid_mask(buffer, algo):
+        idx, u = _valid_pairs(buffer, k_idx, n, row_index(buffer) if index is None else index)
+    else:
+        idx = jax.random.randint(k_idx, (n,), 0, jnp.maximum(buffer.size, 1))
+        u = None
     if buffer.mode == "rows":
-        if algo != buffer.algo:
-            raise ValueError(f"a rows-mode buffer filled for {buffer.algo!r} cannot serve "
-                             f"{algo!r}; use ground mode to share one buffer")
         batch = jax.tree.map(lambda d: d[idx], buffer.data)
     else:
         g = jax.tree.map(lambda d: d[idx], buffer.data)
-        if algo == "crm":
-            u = jax.random.randint(k_u, (n,), 0, rm.num_states, dtype=jnp.int32)
-        else:
+        if algo == "cpb":
             u = g["rm_state"]
+        elif u is None:
+            u = jax.random.randint(k_u, (n,), 0, rm.num_states, dtype=jnp.int32)
         batch = expand_ground(rm, u, g["obs_env"], g["action"], g["next_obs_env"], g["label"],
                               g["features"], g["env_terminated"])
     if shaping_gamma is not None:

@@ -10,6 +10,11 @@ Every step also records, under ``info["transition"]``, the ground transition a l
 to build counterfactual experiences (``obs_env``, ``next_obs_env`` before the auto-reset,
 ``label``, ``features``, ``env_terminated``, ``truncated``) and, under ``info["crm"]``, the RM's
 ``step_all`` for this step's label: next state, reward and done of every RM state at once.
+
+``transition["crm_valid"]`` (bool[U]) marks the counterfactual rows the original code keeps
+(reward_machines' ``RewardMachineWrapper``): the row for state ``u`` only if some RM state
+moves to ``u`` under the *previous* step's label, so that ``u`` could be the RM state now;
+every state on an episode's first step. The real row is always valid.
 """
 
 from __future__ import annotations
@@ -99,6 +104,7 @@ class RMProductEnv(Env):
             "fell_off": jnp.bool_(False),
             "rm_state": rm_state,
             "next_rm_state": rm_state,
+            "crm_valid": jnp.ones((U,), bool),
             "events": {k: jnp.float32(0) for k in self.event_names()},
         }, {
             "next_state": jnp.zeros((U,), jnp.int32),
@@ -152,6 +158,8 @@ class RMProductEnv(Env):
         rm_step = self.rm.step(rm_state, label, features)
         crm = self.rm.step_all(label, features)._asdict()
         crm.pop("fell_off")
+        # info["label"] is the previous step's label; steps == 0 on an episode's first step.
+        crm_valid = (info["steps"] == 0) | self.rm.reachable(info["label"])
 
         env_terminated = nxt.done > 0
         terminated = rm_step.done | env_terminated
@@ -172,6 +180,7 @@ class RMProductEnv(Env):
             "fell_off": rm_step.fell_off,
             "rm_state": rm_state,
             "next_rm_state": rm_step.next_state,
+            "crm_valid": crm_valid,
             "events": events,
         }
 

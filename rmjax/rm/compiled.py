@@ -87,6 +87,13 @@ class CompiledRM:
         us = jnp.arange(self.num_states)
         return self.step(us, jnp.broadcast_to(label, us.shape), features)
 
+    def reachable(self, label: jax.Array) -> jax.Array:
+        """bool[U]: the non-terminal states that some non-terminal state moves to under
+        ``label`` (scalar; vmap it for a batch). One gather plus a ``[U, U]`` comparison."""
+        U = self.num_states
+        successors = self.next_state[:U, label]
+        return jnp.any(successors[:, None] == jnp.arange(U), axis=0)
+
     def one_hot(self, u: jax.Array) -> jax.Array:
         """One-hot of ``u`` over the U non-terminal states (all zeros at the terminal)."""
         return jax.nn.one_hot(u, self.num_states, dtype=jnp.float32)
