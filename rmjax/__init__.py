@@ -1,8 +1,10 @@
 """rmjax: reward machines, counterfactual experiences and DDPG on MuJoCo MJX, in JAX.
 
-Importing the package exposes every CPU core as a JAX device (``jax_num_cpu_devices``) so
-that batched seeds can be sharded over them. Set ``RMJAX_CPU_DEVICES`` to override the
-count (``1`` disables the split). This must happen before JAX initialises its backends, so
+Importing the package fixes the number of JAX CPU devices (``jax_num_cpu_devices``) to
+``RMJAX_CPU_DEVICES``, default 1. Several CPU devices in one process hang at random under
+jaxlib 0.10.2 (two executions in flight at once deadlock XLA's CPU runtime), so the engine
+uses every core with one single-device *process* per core instead
+(:mod:`rmjax.train.processes`). This must happen before JAX initialises its backends, so
 import ``rmjax`` before running any JAX computation.
 """
 
@@ -29,7 +31,7 @@ def _avoid_xla_cpu_scheduler_deadlock() -> None:
 def _expose_cpu_devices() -> None:
     import jax
 
-    wanted = int(os.environ.get("RMJAX_CPU_DEVICES", str(os.cpu_count() or 1)))
+    wanted = int(os.environ.get("RMJAX_CPU_DEVICES", "1"))
     try:
         jax.config.update("jax_num_cpu_devices", max(1, wanted))
     except RuntimeError:

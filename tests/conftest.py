@@ -2,7 +2,8 @@
 
 - JAX's persistent compilation cache lives in ``.jax_cache`` at the repository root, so a
   second run of the suite skips most XLA compilation (MJX functions take 10-40 s each).
-- Two CPU devices are exposed (as on the 2-core target machine), like the library does.
+- One CPU device per process, as the library uses (several devices in one process hang
+  under jaxlib 0.10.2; the seeds use every core through worker processes instead).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import os
 import pathlib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-os.environ.setdefault("RMJAX_CPU_DEVICES", "2")
+os.environ.setdefault("RMJAX_CPU_DEVICES", "1")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")

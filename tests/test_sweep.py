@@ -43,7 +43,7 @@ def _sweep_cmd(exp_file, results, *extra):
 
 def _env():
     env = dict(os.environ)
-    env.setdefault("RMJAX_CPU_DEVICES", "2")
+    env.setdefault("RMJAX_CPU_DEVICES", "1")
     return env
 
 

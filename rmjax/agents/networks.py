@@ -8,6 +8,12 @@ hidden layer is ``dense -> layer norm (optional) -> activation``, as Baselines' 
 Parameter names matter to the learners: hidden layers are ``hidden_{i}``, layer norms
 ``layer_norm_{i}``, the last layer ``output``. DDPG's critic L2 penalty applies to the
 ``hidden_*`` kernels only and parameter noise skips ``layer_norm_*`` (both as Baselines).
+
+Reduced precision (``matmul_dtype="bfloat16"``): every dense layer multiplies bfloat16 copies
+of its input and kernel and accumulates in float32 (``preferred_element_type``); parameters,
+biases, activations, gradients and the optimiser state stay float32. XLA maps such matmuls to
+AMX on CPUs that have it and to tensor cores on GPUs. The backward pass differentiates the
+same bfloat16 products, so gradient matmuls are bfloat16 too.
 """
 
 from __future__ import annotations
@@ -28,6 +34,58 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+@jax.custom_vjp
+def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """``x @ w`` (``x [..., K]``, ``w [K, N]``) on bfloat16 operands, float32 accumulation.
+
+    A custom VJP keeps the backward products in the same fast form (bfloat16 operands, float32
+    result): plain autodiff would multiply the float32 cotangent by a bfloat16 operand (XLA
+    then runs a float32 matmul) and round the weight gradient to bfloat16.
+    """
+    return _bf16_dot(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16))
+
+
+def _bf16_dot(a, b):
+    return jnp.matmul(a, b, preferred_element_type=jnp.float32)
+
+
+def _bf16_matmul_fwd(x, w):
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    return _bf16_dot(xb, wb), (xb, wb)
+
+
+def _bf16_matmul_bwd(res, g):
+    xb, wb = res
+    gb = g.astype(jnp.bfloat16)
+    dx = _bf16_dot(gb, wb.T)
+    dw = _bf16_dot(xb.reshape(-1, xb.shape[-1]).T, gb.reshape(-1, gb.shape[-1]))
+    return dx, dw
+
+
+bf16_matmul.defvjp(_bf16_matmul_fwd, _bf16_matmul_bwd)
+
+
+def matmul_in(dtype_name: str):
+    """The ``dot_general`` ``nn.Dense`` should use for ``matmul_dtype`` ``dtype_name``."""
+    if dtype_name not in MATMUL_DTYPES:
+        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {dtype_name!r}")
+    if dtype_name == "float32":
+        return jax.lax.dot_general
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+        # nn.Dense contracts the last input axis with the kernel's first, no batch axes.
+        (lc, rc), (lb, rb) = dimension_numbers
+        if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
+            raise ValueError(f"bfloat16 matmul: unsupported dimension numbers "
+                             f"{dimension_numbers}")
+        return bf16_matmul(lhs, rhs)
+
+    return dot_general
+
+
 def symmetric_uniform(scale: float):
     """Kernel initialiser: uniform in ``[-scale, scale]``."""
 
@@ -45,18 +103,21 @@ class MLP(nn.Module):
     activation: str = "relu"
     layer_norm: bool = False
     out_init_scale: float = 3e-3
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
+        dot = matmul_in(self.matmul_dtype)
         for i, width in enumerate(self.hidden):
             x = nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)),
-                         bias_init=nn.initializers.zeros, name=f"hidden_{i}")(x)
+                         bias_init=nn.initializers.zeros, dot_general=dot,
+                         name=f"hidden_{i}")(x)
             if self.layer_norm:
                 x = nn.LayerNorm(name=f"layer_norm_{i}")(x)
             x = act(x)
         return nn.Dense(self.out, kernel_init=symmetric_uniform(self.out_init_scale),
-                        bias_init=nn.initializers.zeros, name="output")(x)
+                        bias_init=nn.initializers.zeros, dot_general=dot, name="output")(x)
 
 
 class Actor(nn.Module):
@@ -66,10 +127,12 @@ class Actor(nn.Module):
     action_size: int
     activation: str = "relu"
     layer_norm: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        x = MLP(self.hidden, self.action_size, self.activation, self.layer_norm, name="mlp")(obs)
+        x = MLP(self.hidden, self.action_size, self.activation, self.layer_norm,
+                matmul_dtype=self.matmul_dtype, name="mlp")(obs)
         return jnp.tanh(x)
 
 
@@ -84,11 +147,13 @@ class Critic(nn.Module):
     hidden: tuple[int, ...]
     activation: str = "relu"
     layer_norm: bool = False
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden, 1, self.activation, self.layer_norm, name="mlp")(x)[..., 0]
+        return MLP(self.hidden, 1, self.activation, self.layer_norm,
+                   matmul_dtype=self.matmul_dtype, name="mlp")(x)[..., 0]
 
 
 def path_names(path) -> tuple[str, ...]:

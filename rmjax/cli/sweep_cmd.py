@@ -9,6 +9,7 @@ import pathlib
 import click
 
 from rmjax.cli import cli
+from rmjax.cli.layout import layout_options, resolve_processes
 
 
 def _fmt(x) -> str:
@@ -48,11 +49,12 @@ def _final_table(result, console) -> None:
               help="Ray: 'local' starts a local Ray instance, else a cluster address")
 @click.option("--ray-cpus-per-run", type=float, default=1.0, show_default=True,
               help="Ray: CPUs reserved by each run's task")
+@layout_options
 @click.option("--no-progress", is_flag=True, help="no progress bars")
 @click.option("--no-report", is_flag=True, help="do not write report.md and plots at the end")
 @click.option("--list", "list_runs", is_flag=True, help="list the runs and their state; train nothing")
 def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_per_run,
-                  no_progress, no_report, list_runs):
+                  processes, watchdog, no_progress, no_report, list_runs):
     """Run every run of EXPERIMENT_FILE (TOML) into the result store, then write the report.
 
     Finished runs are skipped and unfinished ones resume from their checkpoint, so an
@@ -91,7 +93,8 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
     result = run_sweep(experiment, results, only=only, progress=progress, on_outcome=on_outcome,
                        launcher=None if launcher == "local" else launcher, address=address,
                        ray_options={"cpus_per_run": ray_cpus_per_run},
-                       write_report=not no_report)
+                       write_report=not no_report, processes=resolve_processes(processes),
+                       watchdog_s=watchdog)
     _final_table(result, console)
     if not no_report:
         click.echo(f"report: {result.directory / 'report.md'}")

@@ -9,6 +9,7 @@ import click
 
 from rmjax.cli import cli
 from rmjax.cli.cache import enable_compilation_cache
+from rmjax.cli.layout import layout_options, resolve_processes
 from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
 
 
@@ -22,8 +23,9 @@ from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
               help="output directory (default results/train/<env>-<algo>)")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="override a config key, e.g. --set ddpg.actor_lr=1e-3 (repeatable)")
+@layout_options
 @click.option("--no-progress", is_flag=True, help="no progress bar")
-def train_command(env, algo, seeds, steps, out_dir, overrides, no_progress):
+def train_command(env, algo, seeds, steps, out_dir, overrides, processes, watchdog, no_progress):
     """Train ALGO on ENV for several seeds in parallel; write config, metrics and summary."""
     import rmjax.envs
     from rmjax.sweep.runner import run_to_dir
@@ -38,12 +40,13 @@ def train_command(env, algo, seeds, steps, out_dir, overrides, no_progress):
     config = resolve_config(values, source="--set")
     out = pathlib.Path(out_dir or f"results/train/{env}-{algo}")
 
+    layout = {"processes": resolve_processes(processes), "watchdog_s": watchdog}
     if no_progress:
-        result = run_to_dir(config, out)
+        result = run_to_dir(config, out, **layout)
     else:
         from rmjax.cli.progress import training_progress
 
         with training_progress(f"{env} {algo} x{seeds}", config.steps) as progress_fn:
-            result = run_to_dir(config, out, progress_fn)
+            result = run_to_dir(config, out, progress_fn, **layout)
     click.echo(json.dumps({"out": str(out), **{k: result.summary[k] for k in
                                              ("steps", "complete") if k in result.summary}}))

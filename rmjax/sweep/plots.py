@@ -171,6 +171,7 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
     import jax.numpy as jnp
 
     from rmjax.train import checkpoint
+    from rmjax.train import processes as seed_processes
     from rmjax.train.config import resolve_config
     from rmjax.train.loop import make_train
     from rmjax.train.run import seed_keys
@@ -179,11 +180,12 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
     if config is None:
         record = json.loads((run_dir / "config.json").read_text())
         config = resolve_config(record["config"], source=str(run_dir / "config.json"))
-    if not checkpoint.exists(run_dir):
-        raise FileNotFoundError(f"{run_dir}: no checkpoint")
+    ckpt_dir, config, seed_index = seed_processes.locate_seed(run_dir, config, seed_index)
+    if not checkpoint.exists(ckpt_dir):
+        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
     trainer = make_train(config)
     template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))  # shapes only
-    carry, _ = checkpoint.restore(run_dir, template)
+    carry, _ = checkpoint.restore(ckpt_dir, template)
     lstate = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), carry.learner)
     env, learner = trainer.env, trainer.learner
     length = env.task.episode_length

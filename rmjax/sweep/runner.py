@@ -8,6 +8,7 @@ import pathlib
 from typing import Callable
 
 from rmjax.sweep import store
+from rmjax.train import checkpoint, processes as seed_processes
 from rmjax.train.config import TrainConfig
 from rmjax.train.loop import make_train
 from rmjax.train.run import TrainResult, summarize_rows, train
@@ -16,11 +17,17 @@ from rmjax.train.run import TrainResult, summarize_rows, train
 def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
                progress_fn: Callable[[dict], None] | None = None, *,
                extra_record: dict | None = None,
-               stop_after_chunks: int | None = None) -> TrainResult:
+               stop_after_chunks: int | None = None,
+               processes: int | None = None,
+               watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S) -> TrainResult:
     """Train ``config`` writing config/metrics/summary/checkpoint under ``run_dir``.
 
     Metrics and a partial summary (``"complete": false``) are rewritten after every chunk, so
     an interrupted run shows what it had done; rerunning resumes from the checkpoint.
+
+    ``processes``: None trains every seed in this process; a number spreads the seeds over
+    that many worker processes (:mod:`rmjax.train.processes`, with its no-progress watchdog).
+    A run directory resumes with the layout it was started with, whatever ``processes`` says.
     """
     run_dir = pathlib.Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -40,8 +47,15 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
         if progress_fn is not None:
             progress_fn(info)
 
-    result = train(config, out_dir=str(run_dir), progress_fn=on_chunk, trainer=trainer,
-                   stop_after_chunks=stop_after_chunks)
+    in_workers = seed_processes.uses_processes(run_dir) or (
+        processes is not None and not checkpoint.exists(run_dir))
+    if in_workers:
+        result = seed_processes.train_in_processes(
+            config, run_dir, processes=processes, progress_fn=on_chunk, watchdog_s=watchdog_s,
+            stop_after_chunks=stop_after_chunks)
+    else:
+        result = train(config, out_dir=str(run_dir), progress_fn=on_chunk, trainer=trainer,
+                       stop_after_chunks=stop_after_chunks)
     store.write_results(run_dir, result.rows, result.summary)
     return result
 
@@ -49,10 +63,9 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
 def _refuse_other_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
     """Never resume (or overwrite) a run directory that holds a different configuration."""
     from rmjax.errors import UserError
-    from rmjax.train import checkpoint
 
     path = run_dir / "config.json"
-    if not path.is_file() or not checkpoint.exists(run_dir):
+    if not path.is_file() or not seed_processes.has_checkpoint(run_dir):
         return
     try:
         stored = json.loads(path.read_text())["config"]

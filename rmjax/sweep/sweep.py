@@ -23,7 +23,7 @@ from typing import Any, Callable, ContextManager
 from rmjax.errors import UserError
 from rmjax.sweep import store
 from rmjax.sweep.experiment import Experiment, Run
-from rmjax.train import checkpoint
+from rmjax.train import processes as seed_processes
 from rmjax.train.checkpoint import atomic_write_text
 
 EXPERIMENT_COPY = "experiment.toml"
@@ -68,7 +68,7 @@ def check_existing(run: Run, run_dir: pathlib.Path) -> str:
     A directory with neither checkpoint nor finished summary holds nothing worth keeping and
     counts as new.
     """
-    has_ckpt = checkpoint.exists(run_dir)
+    has_ckpt = seed_processes.has_checkpoint(run_dir)
     complete = store.is_complete(run_dir)
     if not (has_ckpt or complete):
         return "new"
@@ -111,12 +111,16 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
               on_outcome: Callable[[RunOutcome], None] | None = None,
               launcher: str | None = None, address: str | None = None,
               ray_options: dict | None = None,
-              write_report: bool = True, keep_going: bool = True) -> SweepResult:
+              write_report: bool = True, keep_going: bool = True,
+              processes: int | None = None,
+              watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S) -> SweepResult:
     """Run the selected runs of ``experiment`` (skipping finished ones) and write the report.
 
     ``progress(run)`` returns a context manager yielding a ``progress_fn`` for that run (or
     None). ``launcher="ray"`` runs each run as a Ray task (``address``: ``"local"`` or a
-    cluster address); otherwise runs execute here, one after the other.
+    cluster address); otherwise runs execute here, one after the other, each with its seeds
+    spread over ``processes`` worker processes (None: in this process; see
+    :func:`rmjax.sweep.runner.run_to_dir`).
     """
     exp_dir, runs, states = prepare(experiment, results, only)
     progress = progress or _no_progress
@@ -151,7 +155,8 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
             try:
                 with progress(run) as progress_fn:
                     result = run_to_dir(run.config, exp_dir / run.name, progress_fn,
-                                        extra_record=run_record(experiment, run))
+                                        extra_record=run_record(experiment, run),
+                                        processes=processes, watchdog_s=watchdog_s)
             except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
                 if not keep_going:
                     raise

@@ -1,0 +1,133 @@
+"""Seeds over worker processes: layout, equality with one process, resume, watchdog."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import psutil
+import pytest
+
+from rmjax.train.config import merge, resolve_config
+from rmjax.train.defaults import task_defaults
+from rmjax.train.processes import (SeedGroup, TrainingStalled, plan_groups, train_in_processes,
+                                   worker_dirs)
+from rmjax.train.run import train
+
+
+def _office_config(seeds: int, steps: int = 6_000, eval_points: int = 3):
+    return resolve_config(merge(task_defaults("office-t3"), {
+        "env": "office-t3", "algo": "crm", "seeds": seeds, "steps": steps,
+        "eval_points": eval_points}))
+
+
+def _without_time(rows):
+    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+
+
+def test_plan_groups_pads_to_equal_groups():
+    assert plan_groups(8, 2) == [SeedGroup(0, 0, 4, 4), SeedGroup(1, 4, 4, 4)]
+    # 5 seeds on 2 cores: 3 + 3, the last seed of the second group is padding.
+    assert plan_groups(5, 2) == [SeedGroup(0, 0, 3, 3), SeedGroup(1, 3, 3, 2)]
+    assert plan_groups(1, 2) == [SeedGroup(0, 0, 1, 1)]
+    # Never a process with padding only: 5 seeds on 4 cores use 3 processes of 2.
+    assert [g.real for g in plan_groups(5, 4)] == [2, 2, 1]
+    assert sum(g.real for g in plan_groups(7, 3)) == 7
+
+
+def test_processes_give_the_rows_of_one_process(tmp_path):
+    config = _office_config(seeds=3)
+    seen = []
+    spread = train_in_processes(config, tmp_path / "run", processes=2,
+                                progress_fn=lambda info: seen.append(info["chunk"]))
+    alone = train(config)
+    assert spread.summary["complete"] and spread.summary["processes"] == 2
+    assert spread.summary["padding_seeds"] == 1
+    assert _without_time(spread.rows) == _without_time(alone.rows)  # padding seed dropped
+    assert seen == [1, 2, 3]
+    assert [p.name for p in worker_dirs(tmp_path / "run")] == ["0", "1"]
+
+
+def test_processes_resume_where_they_stopped(tmp_path):
+    config = _office_config(seeds=2, eval_points=4)
+    first = train_in_processes(config, tmp_path, processes=2, stop_after_chunks=2)
+    assert not first.summary["complete"] and first.summary["chunks_done"] == 2
+    rest = train_in_processes(config, tmp_path, processes=2)
+    assert rest.resumed_from_chunk == 2 and rest.summary["complete"]
+    assert _without_time(rest.rows) == _without_time(train(config).rows)
+
+
+def _worker_pids() -> list[int]:
+    return [p.pid for p in psutil.Process().children(recursive=True)
+            if "rmjax.train.worker" in " ".join(p.cmdline())]
+
+
+def _freeze_first_worker_after_a_chunk(run_dir, frozen: list):
+    """SIGSTOP worker 0 once it wrote its first rows: a process that makes no progress."""
+    deadline = time.monotonic() + 240
+    rows = run_dir / "workers" / "0" / "rows.json"
+    while time.monotonic() < deadline:
+        if rows.is_file():
+            for p in psutil.Process().children(recursive=True):
+                if "rmjax.train.worker" in " ".join(p.cmdline()) and \
+                        str(run_dir / "workers" / "0") in " ".join(p.cmdline()):
+                    os.kill(p.pid, signal.SIGSTOP)
+                    frozen.append(p.pid)
+                    return
+        time.sleep(0.05)
+
+
+def _run_with_a_frozen_worker(run_dir, max_restarts):
+    config = _office_config(seeds=2, steps=100_000, eval_points=100)
+    frozen: list[int] = []
+    watcher = threading.Thread(target=_freeze_first_worker_after_a_chunk,
+                               args=(run_dir, frozen), daemon=True)
+    watcher.start()
+    try:
+        return config, frozen, train_in_processes(
+            config, run_dir, processes=2, watchdog_s=3.0, startup_s=240.0,
+            max_restarts=max_restarts)
+    finally:
+        watcher.join(timeout=1)
+
+
+def test_watchdog_restarts_a_stalled_worker(tmp_path):
+    config, frozen, result = _run_with_a_frozen_worker(tmp_path, max_restarts=2)
+    assert frozen, "the worker was never frozen"
+    assert not psutil.pid_exists(frozen[0]) or \
+        psutil.Process(frozen[0]).status() == psutil.STATUS_ZOMBIE
+    assert result.summary["restarts"] >= 1 and result.summary["complete"]
+    assert _without_time(result.rows) == _without_time(train(config).rows)
+
+
+def test_watchdog_gives_up_with_a_clear_error(tmp_path):
+    with pytest.raises(TrainingStalled, match=r"no progress for \d+ s .*seeds 0\.\.0 .*resume"):
+        _run_with_a_frozen_worker(tmp_path, max_restarts=0)
+    assert not _worker_pids()  # every worker was stopped
+
+
+def test_cli_rejects_a_bad_process_count(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--processes",
+                          "0", "--out", str(tmp_path)], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2
+    err = [ln for ln in out.stderr.splitlines() if ln.startswith("rmjax:")]
+    assert err and "--processes" in err[0] and "positive integer" in err[0]
+    assert "Traceback" not in out.stderr
+
+
+def test_cli_trains_in_processes(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--seeds", "3",
+                          "--steps", "4000", "--processes", "2", "--no-progress", "--out",
+                          str(tmp_path / "run"), "--set", "eval_points=2"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["complete"] and summary["processes"] == 2
+    metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    assert len(metrics) == 1 + 3 * 2  # header + 3 seeds x 2 points
