@@ -183,19 +183,64 @@ def test_param_noise_adapts_in_right_direction_and_skips_layer_norm():
     small, dist = _adapt(small, obs, jax.random.PRNGKey(2))
     assert float(dist) < 0.2
     np.testing.assert_allclose(float(small.param_noise_stddev), 1e-4 * 1.01, rtol=1e-6)
-    # The perturbed actor differs from the actor everywhere but in the layer norms.
-    p, q = s.actor_params["params"]["mlp"], s.perturbed_actor_params["params"]["mlp"]
+    # A perturbed actor differs from the actor everywhere but in the layer norms.
+    perturbed = ddpg.perturbed_actor(s, jax.random.PRNGKey(4))
+    p, q = s.actor_params["params"]["mlp"], perturbed["params"]["mlp"]
     assert not np.allclose(p["hidden_0"]["kernel"], q["hidden_0"]["kernel"])
     assert not np.allclose(p["output"]["bias"], q["output"]["bias"])
     np.testing.assert_array_equal(p["layer_norm_0"]["scale"], q["layer_norm_0"]["scale"])
-    # Exploring acts with the perturbed actor.
-    np.testing.assert_allclose(ddpg.act(s, obs, jax.random.PRNGKey(3), True),
-                               jnp.clip(ddpg.policy(s, obs, s.perturbed_actor_params), -1, 1))
+    # Exploring acts with each row's own perturbed actor.
+    actors = ddpg.init_perturbed_actors(s, jax.random.PRNGKey(6), 64)
+    explored = ddpg.act(s, obs, jax.random.PRNGKey(3), True, actors)
+    for i in (0, 63):
+        row_actor = jax.tree.map(lambda x: x[i], actors.params)
+        np.testing.assert_allclose(explored[i], jnp.clip(
+            ddpg.policy(s, obs[i:i + 1], row_actor)[0], -1, 1), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(explored[0], explored[63])
+    with pytest.raises(ValueError, match="perturbed"):
+        ddpg.act(s, obs, jax.random.PRNGKey(3), True)
     # Repeated adaptation converges near the desired distance.
     s = s.replace(param_noise_stddev=jnp.float32(1.0))
     s, dists = jax.lax.scan(lambda s, k: ddpg.adapt_param_noise(s, obs, k), s,
                             jax.random.split(jax.random.PRNGKey(5), 400))
     assert 0.1 < float(jnp.mean(dists[-100:])) < 0.3
+
+
+def test_redraw_replaces_only_the_ended_envs_actors():
+    cfg = ddpg.DDPGConfig.from_noise_string("adaptive-param_0.2", hidden=(4,))
+    s = _init(jax.random.PRNGKey(0), cfg, 3, 1)
+    actors = ddpg.init_perturbed_actors(s, jax.random.PRNGKey(1), 3)
+    kernel = lambda a: np.asarray(a.params["params"]["mlp"]["hidden_0"]["kernel"])  # noqa
+    redraw = jax.jit(ddpg.redraw_perturbed_actors)
+    same = redraw(s, actors, jnp.array([False, False, False]))
+    np.testing.assert_array_equal(kernel(same), kernel(actors))
+    np.testing.assert_array_equal(same.key, actors.key)  # no draw, no key consumed
+    new = redraw(s, actors, jnp.array([True, False, True]))
+    changed = [not np.allclose(kernel(new)[i], kernel(actors)[i]) for i in range(3)]
+    assert changed == [True, False, True]
+    # Draws are of the current actor with the current stddev (batched over seeds too).
+    big = s.replace(param_noise_stddev=jnp.float32(10.0))
+    new = redraw(big, actors, jnp.array([True, False, False]))
+    base = np.asarray(s.actor_params["params"]["mlp"]["hidden_0"]["kernel"])
+    np.testing.assert_allclose(np.std(kernel(new)[0] - base), 10.0, rtol=0.6)
+    both = jax.jit(jax.vmap(ddpg.redraw_perturbed_actors, in_axes=(None, 0, 0)))(
+        s, jax.tree.map(lambda x: jnp.stack([x, x]), actors),
+        jnp.array([[False, False, False], [False, True, False]]))
+    np.testing.assert_array_equal(kernel(both)[0], kernel(actors))
+    assert not np.allclose(kernel(both)[1][1], kernel(actors)[1])
+
+
+def test_obs_normaliser_mask_ignores_rows():
+    s = _init(jax.random.PRNGKey(0), ddpg.DDPGConfig(hidden=(2,)), 3, 1)
+    x = np.random.default_rng(0).normal(2.0, 3.0, (40, 3)).astype(np.float32)
+    keep = np.arange(40) % 3 != 0
+    masked = ddpg.update_obs_normaliser(s, jnp.asarray(x), jnp.asarray(keep))
+    kept = ddpg.update_obs_normaliser(s, jnp.asarray(x[keep]))
+    for a, b in zip(masked.obs_rms, kept.obs_rms):
+        np.testing.assert_allclose(a, b, rtol=1e-5)
+    none = ddpg.update_obs_normaliser(s, jnp.asarray(x), jnp.zeros(40, bool))
+    for a, b in zip(none.obs_rms, s.obs_rms):
+        np.testing.assert_allclose(a, b)
 
 
 def test_noise_string_and_bad_values():

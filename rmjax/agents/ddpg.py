@@ -22,10 +22,11 @@ What follows Baselines (the code the RM paper ran, ``baselines.ddpg``):
   network input (environment observation ++ one-hot RM state) of actor, critic and targets;
 - exploration: ``"normal"`` Gaussian action noise of stddev ``noise_stddev``, or
   ``"adaptive-param"`` (Plappert et al. 2018): a perturbed actor copy (Gaussian noise of
-  stddev ``param_noise_stddev`` added to every actor parameter except layer norms); the
-  stddev is adapted by measuring ``sqrt(mean((mu(s) - mu~(s))^2))`` on a batch of observations
-  and dividing by ``param_noise_adoption`` (1.01) when it exceeds
-  ``param_noise_desired_stddev``, multiplying otherwise; actions are clipped to ``[-1, 1]``.
+  stddev ``param_noise_stddev`` added to every actor parameter except layer norms), one per
+  environment (:class:`PerturbedActors`); the stddev is adapted by measuring
+  ``sqrt(mean((mu(s) - mu~(s))^2))`` on a batch of observations and dividing by
+  ``param_noise_adoption`` (1.01) when it exceeds ``param_noise_desired_stddev``, multiplying
+  otherwise; actions are clipped to ``[-1, 1]``.
 
 Choices, documented:
 - Default exploration is ``noise_type="normal"``, stddev 0.2 (Baselines' ``normal_0.2``)
@@ -39,11 +40,11 @@ Choices, documented:
 
 Schedule the training loop owns (Baselines): per cycle of 100 environment steps, 50
 ``update`` calls; with ``adaptive-param``, ``adapt_param_noise`` every 50 updates (once a
-cycle, once the buffer holds a batch) on a sampled batch of network inputs, and
-``perturb_actor`` when an episode ends (Baselines with one env) or at the start of each cycle
-(Baselines with several envs, which share one perturbed actor). ``update_obs_normaliser`` is
-called with what is stored: Baselines updates the statistics in ``store_transition``, i.e.
-with every stored row's observation (all U counterfactual inputs under CRM).
+cycle, once the buffer holds a batch) on a sampled batch of network inputs, and a fresh
+perturbed actor for an environment whenever its episode ends (Baselines' ``agent.reset()``
+with one env; :func:`redraw_perturbed_actors`). ``update_obs_normaliser`` is called with
+what is stored: Baselines updates the statistics in ``store_transition``, i.e. with every
+stored row's observation (all stored counterfactual inputs under CRM).
 """
 
 from __future__ import annotations
@@ -129,8 +130,7 @@ class DDPGState:
     target_critic_params: Any
     actor_opt_state: Any
     critic_opt_state: Any
-    perturbed_actor_params: Any  # used by act(explore=True) with adaptive-param noise
-    param_noise_stddev: jax.Array
+    param_noise_stddev: jax.Array  # stddev the next perturbed actors are drawn with
     obs_rms: RunningMeanStd
     step: jax.Array  # number of update() calls
     config: DDPGConfig
@@ -158,7 +158,7 @@ def _as_leaves(config: DDPGConfig) -> DDPGConfig:
 def init(key: jax.Array, config: DDPGConfig, obs_size: int, action_size: int) -> DDPGState:
     """Fresh learner; ``obs_size`` is the network input size (env obs + U)."""
     config = _as_leaves(config)
-    k_actor, k_critic, k_perturb = jax.random.split(key, 3)
+    k_actor, k_critic = jax.random.split(key)
     obs = jnp.zeros((1, obs_size), jnp.float32)
     act = jnp.zeros((1, action_size), jnp.float32)
     actor_params = _actor(config, action_size).init(k_actor, obs)
@@ -171,7 +171,6 @@ def init(key: jax.Array, config: DDPGConfig, obs_size: int, action_size: int) ->
         target_critic_params=critic_params,
         actor_opt_state=adam.init(actor_params),
         critic_opt_state=adam.init(critic_params),
-        perturbed_actor_params=actor_params,
         param_noise_stddev=jnp.asarray(config.noise_stddev, jnp.float32),
         obs_rms=RunningMeanStd(mean=jnp.zeros((obs_size,), jnp.float32),
                                var=jnp.ones((obs_size,), jnp.float32),
@@ -181,8 +180,6 @@ def init(key: jax.Array, config: DDPGConfig, obs_size: int, action_size: int) ->
         obs_size=obs_size,
         action_size=action_size,
     )
-    if config.noise_type == "adaptive-param":
-        state = perturb_actor(state, k_perturb)
     return state
 
 
@@ -196,14 +193,17 @@ def normalize_obs(state: DDPGState, obs: jax.Array) -> jax.Array:
     return jnp.clip((obs - rms.mean) / std, -cfg.obs_clip, cfg.obs_clip)
 
 
-def update_obs_normaliser(state: DDPGState, obs: jax.Array) -> DDPGState:
-    """Fold a batch of network inputs ``[..., obs_size]`` into the running statistics."""
+def update_obs_normaliser(state: DDPGState, obs: jax.Array,
+                          mask: jax.Array | None = None) -> DDPGState:
+    """Fold a batch of network inputs ``[..., obs_size]`` into the running statistics; with
+    ``mask`` (bool ``[...]``) only the rows where it is true."""
     if not state.config.normalize_obs:
         return state
     x = jnp.reshape(obs, (-1, state.obs_size)).astype(jnp.float32)
-    n = jnp.asarray(x.shape[0], jnp.float32)
-    b_mean = jnp.mean(x, axis=0)
-    b_var = jnp.var(x, axis=0)
+    w = jnp.ones(x.shape[:1]) if mask is None else jnp.reshape(mask, (-1,)).astype(jnp.float32)
+    n = jnp.sum(w)
+    b_mean = jnp.sum(w[:, None] * x, axis=0) / jnp.maximum(n, 1.0)
+    b_var = jnp.sum(w[:, None] * jnp.square(x - b_mean), axis=0) / jnp.maximum(n, 1.0)
     rms = state.obs_rms
     total = rms.count + n
     delta = b_mean - rms.mean
@@ -224,11 +224,13 @@ def q_value(state: DDPGState, obs: jax.Array, action: jax.Array, params=None) ->
     return _critic(state.config).apply(params, normalize_obs(state, obs), action)
 
 
-def act(state: DDPGState, obs: jax.Array, key: jax.Array, explore: bool | jax.Array) -> jax.Array:
+def act(state: DDPGState, obs: jax.Array, key: jax.Array, explore: bool | jax.Array,
+        perturbed: "PerturbedActors | None" = None) -> jax.Array:
     """Action in ``[-1, 1]^A`` for network inputs ``obs`` (``[..., obs_size]``).
 
     ``explore`` may be a Python bool (static) or a traced bool. Exploration uses the
-    configured noise: Gaussian action noise, or the perturbed actor (adaptive-param).
+    configured noise: Gaussian action noise, or (adaptive-param) the perturbed actors
+    ``perturbed``, one per row of ``obs`` (``[N, obs_size]``).
     """
     cfg = state.config
     greedy = policy(state, obs)
@@ -237,7 +239,9 @@ def act(state: DDPGState, obs: jax.Array, key: jax.Array, explore: bool | jax.Ar
     if cfg.noise_type == "normal":
         noisy = greedy + cfg.noise_stddev * jax.random.normal(key, greedy.shape, greedy.dtype)
     else:  # adaptive-param
-        noisy = policy(state, obs, state.perturbed_actor_params)
+        if perturbed is None:
+            raise ValueError("adaptive-param exploration needs the perturbed actors")
+        noisy = jax.vmap(lambda p, x: policy(state, x, p))(perturbed.params, obs)
     noisy = jnp.clip(noisy, -1.0, 1.0)
     if explore is True:
         return noisy
@@ -258,10 +262,49 @@ def _perturb(params, stddev: jax.Array, key: jax.Array):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def perturb_actor(state: DDPGState, key: jax.Array) -> DDPGState:
-    """Resample the exploration actor from the current actor (Baselines' ``agent.reset()``)."""
-    return state.replace(
-        perturbed_actor_params=_perturb(state.actor_params, state.param_noise_stddev, key))
+def perturbed_actor(state: DDPGState, key: jax.Array):
+    """A fresh exploration actor's parameters: the current actor plus noise of the current
+    stddev (Baselines' ``agent.reset()``)."""
+    return _perturb(state.actor_params, state.param_noise_stddev, key)
+
+
+class PerturbedActors(NamedTuple):
+    """One exploration actor per environment, kept from the start of its episode to the end
+    (Baselines with one env resamples at every episode end). The parameters themselves are
+    kept, not a key to rebuild them: drawing ~70k Gaussians per step would cost more than the
+    actor's forward pass, and the perturbation is of the actor as it was at the episode start.
+    ``key`` feeds the redraws, so they need no key from the caller."""
+
+    params: Any  # actor parameters with a leading [num_envs] axis
+    key: jax.Array
+
+
+def _draw_actors(state: DDPGState, key: jax.Array, num_envs: int):
+    return jax.vmap(lambda k: perturbed_actor(state, k))(jax.random.split(key, num_envs))
+
+
+def init_perturbed_actors(state: DDPGState, key: jax.Array, num_envs: int) -> PerturbedActors:
+    k_draw, k_next = jax.random.split(key)
+    return PerturbedActors(_draw_actors(state, k_draw, num_envs), k_next)
+
+
+def redraw_perturbed_actors(state: DDPGState, actors: PerturbedActors,
+                            ended: jax.Array) -> PerturbedActors:
+    """A fresh perturbed actor for every environment whose episode ``ended`` (bool[N])."""
+    num_envs = ended.shape[0]
+
+    def redraw(carry):
+        params, key, _ = carry
+        key, k_draw = jax.random.split(key)
+        fresh = _draw_actors(state, k_draw, num_envs)
+        pick = lambda f, p: jnp.where(ended.reshape((-1,) + (1,) * (p.ndim - 1)), f, p)  # noqa
+        return jax.tree.map(pick, fresh, params), key, jnp.bool_(False)
+
+    # A loop of zero or one trips rather than a cond: under vmap (over seeds) a cond would
+    # draw on every step; a batched while loop only runs while some seed needs a draw.
+    params, key, _ = jax.lax.while_loop(lambda c: c[2], redraw,
+                                        (actors.params, actors.key, jnp.any(ended)))
+    return PerturbedActors(params, key)
 
 
 def adapt_param_noise(state: DDPGState, obs_batch: jax.Array,

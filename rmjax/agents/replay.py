@@ -227,7 +227,8 @@ def add_steps(buffer: ReplayBuffer, transitions: dict, crm: dict, actions: jax.A
     return add(buffer, real_row(t, a, reward))
 
 
-def _uses_valid_mask(buffer: ReplayBuffer, algo: str) -> bool:
+def uses_row_index(buffer: ReplayBuffer, algo: str) -> bool:
+    """Whether ``sample(buffer, ..., algo)`` draws through :func:`row_index`."""
     return buffer.mode == "ground" and algo == "crm" and buffer.crm_reachable_only
 
 
@@ -272,7 +273,7 @@ def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: s
         raise ValueError(f"a rows-mode buffer filled for {buffer.algo!r} cannot serve "
                          f"{algo!r}; use ground mode to share one buffer")
     k_idx, k_u = jax.random.split(key)
-    if _uses_valid_mask(buffer, algo):
+    if uses_row_index(buffer, algo):
         idx, u = _valid_pairs(buffer, k_idx, n, row_index(buffer) if index is None else index)
     else:
         idx = jax.random.randint(k_idx, (n,), 0, jnp.maximum(buffer.size, 1))

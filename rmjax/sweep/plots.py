@@ -197,7 +197,7 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
 
         def body(state, k):
             info = state.info
-            action = learner.act(lstate, info["obs_env"], info["rm_state"], k, False)
+            action, _ = learner.act(lstate, info["obs_env"], info["rm_state"], None, k, False)
             nxt = jax.vmap(env.step)(state, action)
             tr = nxt.info["transition"]
             out = {"next_obs_env": tr["next_obs_env"][0], "next_rm_state": tr["next_rm_state"][0],

@@ -40,6 +40,11 @@ class TrainConfig(pydantic.BaseModel):
     replay_capacity: int = pydantic.Field(1_000_000, ge=1, description="real transitions")
     scale_with_rm_states: bool = pydantic.Field(
         True, description="CRM: multiply capacity and batch by U, as the original code")
+    crm_reachable_only: bool = pydantic.Field(
+        True, description="DDPG CRM: keep the counterfactual row of RM state u only if some RM "
+        "state reaches u under the previous step's label (every state on an episode's first "
+        "step), as the original code; false keeps all U rows. Tabular Q-learning always uses "
+        "all U rows")
     gamma_rs: float = pydantic.Field(0.9, ge=0, lt=1, description="RS value-iteration discount")
     ddpg: dict[str, Any] = pydantic.Field(default_factory=dict)
     qlearning: dict[str, Any] = pydantic.Field(default_factory=dict)

@@ -4,7 +4,13 @@ An adapter owns the learner's data path (replay buffer for DDPG, the just-collec
 online tabular Q-learning) so the loop stays generic:
 
 - ``init(key) -> state``
-- ``act(state, obs_env [N, ...], rm_state [N], key, explore) -> actions [N, ...]``
+- ``init_actor_state(state, key, N) -> actor_state``: what acting keeps per environment
+  between steps (DDPG with parameter noise: each env's perturbed actor; ``()`` otherwise).
+- ``act(state, obs_env [N, ...], rm_state [N], actor_state, key, explore)
+  -> (actions [N, ...], actor_state)``; greedy acting (``explore=False``) needs no actor
+  state (pass ``None``).
+- ``end_episodes(state, actor_state, ended bool[N]) -> actor_state``: called after every step
+  with the environments whose episode just ended (DDPG: their next perturbed actor).
 - ``learn(state, steps, key) -> (state, metrics)`` where ``steps`` holds what the product
   wrapper recorded over one iteration (``transition``, ``crm``, ``action``, ``reward``; leading
   axes ``[K, N]``).
@@ -30,17 +36,30 @@ from rmjax.rm.compile import RMTables, value_iteration
 from rmjax.train.config import TrainConfig, check_learner_keys
 from rmjax.train.defaults import learner_for
 
+# Baselines' ``param_noise_adaption_interval``: adapt the noise before every 50th update.
+PARAM_NOISE_ADAPTION_INTERVAL = 50
+
+
+def _no_actor_state(state, key, num_envs):
+    return ()
+
+
+def _keep_actor_state(state, actor_state, ended):
+    return actor_state
+
 
 @dataclasses.dataclass(frozen=True)
 class LearnerAdapter:
     name: str
     init: Callable[[jax.Array], Any]
-    act: Callable[..., jax.Array]
+    act: Callable[..., tuple[jax.Array, Any]]
     learn: Callable[[Any, dict, jax.Array], tuple[Any, dict]]
     is_finite: Callable[[Any], jax.Array]
     steps_per_iteration: int
     updates_per_iteration: int
     info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
+    init_actor_state: Callable[[Any, jax.Array, int], Any] = _no_actor_state
+    end_episodes: Callable[[Any, Any, jax.Array], Any] = _keep_actor_state
 
 
 def _all_finite(tree) -> jax.Array:
@@ -88,10 +107,15 @@ def make_ddpg(config: TrainConfig, env) -> LearnerAdapter:
     rm = env.rm
     U = rm.num_states
     algo = _base_algo(config.algo)
+    # The reachability filter concerns counterfactual rows only (the real row is reachable).
+    reachable_only = config.crm_reachable_only and algo == "crm"
     rcfg = replay.ReplayConfig(mode=config.replay_mode, capacity=config.replay_capacity,
                                batch_size=dcfg.batch_size,
-                               scale_with_rm_states=config.scale_with_rm_states)
+                               scale_with_rm_states=config.scale_with_rm_states,
+                               crm_reachable_only=reachable_only)
     sizes = replay.effective_sizes(rcfg, U, algo)
+    batch_size = sizes["batch_size"]
+    param_noise = dcfg.noise_type == "adaptive-param"
     K = config.steps_per_iteration or 100
     M = 50 if config.updates_per_iteration is None else config.updates_per_iteration
     shaping_gamma = dcfg.gamma if config.uses_shaping else None
@@ -104,38 +128,83 @@ def make_ddpg(config: TrainConfig, env) -> LearnerAdapter:
     def init(key):
         state = ddpg.init(key, dcfg, env.observation_size, env.action_size)
         buf = replay.init(rcfg.mode, sizes["capacity_steps"], example, rm,
-                          example_action=example_action, algo=algo)
+                          example_action=example_action, algo=algo,
+                          crm_reachable_only=reachable_only)
         return state, buf
 
-    def act(lstate, obs_env, rm_state, key, explore):
+    def init_actor_state(lstate, key, num_envs):
+        if not param_noise:
+            return ()
+        return ddpg.init_perturbed_actors(lstate[0], key, num_envs)
+
+    def act(lstate, obs_env, rm_state, actor_state, key, explore):
         state, _ = lstate
-        return ddpg.act(state, network_input(rm_state, obs_env, U), key, explore)
+        perturbed = actor_state if (param_noise and explore is not False) else None
+        action = ddpg.act(state, network_input(rm_state, obs_env, U), key, explore, perturbed)
+        return action, actor_state
+
+    def end_episodes(lstate, actor_state, ended):
+        if not param_noise:
+            return actor_state
+        return ddpg.redraw_perturbed_actors(lstate[0], actor_state, ended)
+
+    def stored_inputs(tr):
+        """The network inputs of the rows the rows layout stores, and which of them count."""
+        if algo == "cpb":
+            return network_input(tr["rm_state"], tr["obs_env"], U), None
+        lead = tr["obs_env"].shape[:-1]
+        obs_env = jnp.broadcast_to(tr["obs_env"][..., None, :],
+                                   lead + (U, tr["obs_env"].shape[-1]))
+        states = jnp.broadcast_to(jnp.arange(U, dtype=jnp.int32), lead + (U,))
+        inputs = network_input(states, obs_env, U)  # [..., U, D]: every row u of every step
+        return inputs, (tr["crm_valid"] if reachable_only else None)
+
+    def adapt_param_noise(state, buf, index, key):
+        # Baselines: once the memory holds a batch (``nb_entries >= batch_size``).
+        k_probe, k_adapt = jax.random.split(key)
+        probe = replay.sample(buf, k_probe, batch_size, rm, algo, index=index)
+        adapted, _ = ddpg.adapt_param_noise(
+            state, network_input(probe.rm_state, probe.obs_env, U), k_adapt)
+        ready = replay.num_rows(buf, rm, algo, index=index) >= batch_size
+        return state.replace(param_noise_stddev=jnp.where(
+            ready, adapted.param_noise_stddev, state.param_noise_stddev))
 
     def learn(lstate, steps, key):
         state, buf = lstate
         tr = steps["transition"]
         if dcfg.normalize_obs:
-            obs = network_input(tr["rm_state"], tr["obs_env"], U)
-            state = ddpg.update_obs_normaliser(state, obs.reshape(-1, obs.shape[-1]))
+            state = ddpg.update_obs_normaliser(state, *stored_inputs(tr))
         buf = replay.add_steps(buf, tr, steps["crm"], steps["action"], rm)
-        k_noise, k_perturb, k_updates = jax.random.split(key, 3)
-        if dcfg.noise_type == "adaptive-param":
-            probe = replay.sample(buf, k_noise, sizes["batch_size"], rm, algo)
-            obs_probe = network_input(probe.rm_state, probe.obs_env, U)
-            state, _ = ddpg.adapt_param_noise(state, obs_probe, k_noise)
-            state = ddpg.perturb_actor(state, k_perturb)
+        # Ground-mode sampling over valid (step, state) pairs: index the buffer once for all
+        # the batches drawn from it this iteration.
+        index = replay.row_index(buf) if replay.uses_row_index(buf, algo) else None
 
         def one_update(state, k):
             k_sample, k_update = jax.random.split(k)
-            batch = replay.sample(buf, k_sample, sizes["batch_size"], rm_for_sampling, algo,
-                                  shaping_gamma=shaping_gamma)
+            batch = replay.sample(buf, k_sample, batch_size, rm_for_sampling, algo,
+                                  shaping_gamma=shaping_gamma, index=index)
             return ddpg.update(state, batch, k_update, U)
 
-        if M > 0:
-            state, metrics = jax.lax.scan(one_update, state, jax.random.split(k_updates, M))
-            metrics = jax.tree.map(jnp.mean, metrics)
-        else:
-            metrics = {}
+        def adapt_then_update(state, key, n):
+            # One Baselines adaption interval: adapt (before update t % 50 == 0), then n updates.
+            k_adapt, k_updates = jax.random.split(key)
+            if param_noise:
+                state = adapt_param_noise(state, buf, index, k_adapt)
+            return jax.lax.scan(one_update, state, jax.random.split(k_updates, n))
+
+        full, rest = divmod(M, PARAM_NOISE_ADAPTION_INTERVAL)
+        k_full, k_rest = jax.random.split(key)
+        metrics = []
+        if full:
+            state, m = jax.lax.scan(
+                lambda s, k: adapt_then_update(s, k, PARAM_NOISE_ADAPTION_INTERVAL), state,
+                jax.random.split(k_full, full))
+            metrics.append(jax.tree.map(lambda x: x.reshape(-1), m))
+        if rest:
+            state, m = adapt_then_update(state, k_rest, rest)
+            metrics.append(m)
+        metrics = (jax.tree.map(lambda *xs: jnp.mean(jnp.concatenate(xs)), *metrics)
+                   if metrics else {})
         return (state, buf), metrics
 
     def is_finite(lstate):
@@ -143,9 +212,9 @@ def make_ddpg(config: TrainConfig, env) -> LearnerAdapter:
         return _all_finite((state.actor_params, state.critic_params))
 
     return LearnerAdapter("ddpg", init, act, learn, is_finite, K, M, info={
-        "replay": dict(sizes, mode=rcfg.mode),
+        "replay": dict(sizes, mode=rcfg.mode, crm_reachable_only=reachable_only),
         "ddpg": {f.name: getattr(dcfg, f.name) for f in dataclasses.fields(dcfg)},
-    })
+    }, init_actor_state=init_actor_state, end_episodes=end_episodes)
 
 
 def make_qlearning(config: TrainConfig, env) -> LearnerAdapter:
@@ -162,10 +231,10 @@ def make_qlearning(config: TrainConfig, env) -> LearnerAdapter:
     def init(key):
         return qlearning.init(key, spec, qcfg)
 
-    def act(state, obs_env, rm_state, key, explore):
+    def act(state, obs_env, rm_state, actor_state, key, explore):
         keys = jax.random.split(key, obs_env.shape[0])
         return jax.vmap(lambda o, u, k: qlearning.act(state, o, u, k, explore))(
-            obs_env, rm_state, keys)
+            obs_env, rm_state, keys), actor_state
 
     def rows_of_step(tr, crm, action, reward):
         return qlearning.make_rows(config.algo, tr, crm, action, reward, rm, qcfg.gamma)

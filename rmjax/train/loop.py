@@ -33,6 +33,7 @@ class Carry(NamedTuple):
     key: jax.Array
     stats: EpisodeStats
     iteration: jax.Array  # i32: iterations done
+    actor_state: Any  # the learner's per-env acting state (e.g. DDPG's perturbed actors)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,33 +124,42 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def init(key: jax.Array) -> Carry:
         k_learn, k_env, k_run = jax.random.split(key, 3)
+        # The actor-state key comes from k_learn so the environment and run keys stay the
+        # same as without an actor state (tabular Q-learning's init ignores its key).
+        k_learn, k_actor = jax.random.split(k_learn)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, N))
+        lstate = learner.init(k_learn)
         return Carry(
-            learner=learner.init(k_learn),
+            learner=lstate,
             env_state=env_state,
             key=k_run,
             stats=init_stats(N, config.stats_window, event_names),
             iteration=jnp.int32(0),
+            actor_state=learner.init_actor_state(lstate, k_actor, N),
         )
 
-    def env_step(state_and_stats, key, lstate):
-        env_state, stats = state_and_stats
+    def env_step(collect_carry, key, lstate):
+        env_state, actor_state, stats = collect_carry
         info = env_state.info
-        action = learner.act(lstate, info["obs_env"], info["rm_state"], key, True)
+        action, actor_state = learner.act(lstate, info["obs_env"], info["rm_state"],
+                                          actor_state, key, True)
         nxt = jax.vmap(env.step)(env_state, action)
+        ended = nxt.done > 0
+        actor_state = learner.end_episodes(lstate, actor_state, ended)
         tr = nxt.info["transition"]
-        stats = update_stats(stats, nxt.reward, nxt.done > 0, tr)
+        stats = update_stats(stats, nxt.reward, ended, tr)
         record = {"transition": tr, "crm": nxt.info["crm"], "action": action,
                   "reward": nxt.reward}
-        return (nxt, stats), record
+        return (nxt, actor_state, stats), record
 
     def iteration(carry: Carry, _):
         key, k_collect, k_learn = jax.random.split(carry.key, 3)
         keys = jax.random.split(k_collect, K)
-        (env_state, stats), steps = jax.lax.scan(
-            lambda c, k: env_step(c, k, carry.learner), (carry.env_state, carry.stats), keys)
+        (env_state, actor_state, stats), steps = jax.lax.scan(
+            lambda c, k: env_step(c, k, carry.learner),
+            (carry.env_state, carry.actor_state, carry.stats), keys)
         lstate, metrics = learner.learn(carry.learner, steps, k_learn)
-        return Carry(lstate, env_state, key, stats, carry.iteration + 1), metrics
+        return Carry(lstate, env_state, key, stats, carry.iteration + 1, actor_state), metrics
 
     def chunk(carry: Carry) -> Carry:
         carry, _ = jax.lax.scan(iteration, carry, None, length=schedule.iterations_per_chunk)
@@ -164,7 +174,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         def body(c, k):
             state, ret, length, alive = c
             info = state.info
-            action = learner.act(carry.learner, info["obs_env"], info["rm_state"], k, False)
+            action, _ = learner.act(carry.learner, info["obs_env"], info["rm_state"], None, k,
+                                    False)
             nxt = jax.vmap(env.step)(state, action)
             ret = ret + jnp.where(alive, nxt.reward, 0.0)
             length = length + alive.astype(jnp.int32)
