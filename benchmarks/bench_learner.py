@@ -13,6 +13,10 @@ through actor and critic, the critic's input gradients (every layer, down to the
 the actor's backward. Elementwise work (activations, Adam, the L2 penalty, soft updates) is
 left out, so the fraction is a slight underestimate.
 
+Precision: each batch runs in float32 and with ``matmul_dtype="bfloat16"`` (bfloat16 matmul
+operands, float32 accumulation, parameters and optimiser; ``rmjax.agents.networks``). Both are
+measured in float32-equivalent FLOPs against the float32 peak.
+
 Peak: the best median rate of square float32 ``jnp.matmul`` (1024, 2048, and 4096 in full
 mode), measured in the same process before and after the learner (the load of a shared machine
 drifts); also the rate of a matmul of the learner's own hidden-layer
@@ -31,6 +35,7 @@ import common  # noqa: E402
 OBS, RM_STATES, ACTIONS, HIDDEN = 10, 4, 2, (256, 256)
 UPDATES_PER_CALL = 50
 BATCHES = (64, 256)
+MATMUL_DTYPES = ("float32", "bfloat16")
 
 
 def layer_dims(inputs: int, hidden: tuple[int, ...], outputs: int) -> list[tuple[int, int]]:
@@ -66,7 +71,7 @@ def matmul_rate(shape_a, shape_b, repeats: int) -> dict:
             "flops_per_s": common.rate(flops, t)}
 
 
-def update_rate(batch: int, repeats: int) -> dict:
+def update_rate(batch: int, repeats: int, matmul_dtype: str = "float32") -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -74,7 +79,8 @@ def update_rate(batch: int, repeats: int) -> dict:
     from rmjax.agents.experience import Batch
 
     key = jax.random.PRNGKey(0)
-    state = ddpg.init(key, ddpg.DDPGConfig(hidden=HIDDEN), OBS + RM_STATES, ACTIONS)
+    state = ddpg.init(key, ddpg.DDPGConfig(hidden=HIDDEN, matmul_dtype=matmul_dtype),
+                      OBS + RM_STATES, ACTIONS)
     k = jax.random.split(key, 4)
     rows = Batch(obs_env=jax.random.normal(k[0], (batch, OBS)),
                  rm_state=jax.random.randint(k[1], (batch,), 0, RM_STATES),
@@ -114,28 +120,32 @@ def worker(opts: common.Options) -> list[dict]:
     before = peak_rates(opts, repeats)
     updates = []
     for batch in BATCHES:
-        m = update_rate(batch, repeats)
         layer = matmul_rate((batch, HIDDEN[0]), (HIDDEN[0], HIDDEN[1]), repeats)
-        m["layer_matmul_flops_per_s"] = layer["flops_per_s"]
-        m["fraction_of_layer_matmul"] = (m["flops_per_s"]["median"]
-                                         / layer["flops_per_s"]["median"])
-        updates.append((batch, m))
+        for dtype in MATMUL_DTYPES:
+            m = update_rate(batch, repeats, dtype)
+            m["layer_matmul_flops_per_s"] = layer["flops_per_s"]
+            m["fraction_of_layer_matmul"] = (m["flops_per_s"]["median"]
+                                             / layer["flops_per_s"]["median"])
+            updates.append((batch, dtype, m))
     after = peak_rates(opts, repeats)  # measured on both sides: the machine's load drifts
     peak = max(p["flops_per_s"]["median"] for p in before + after)
     common.log(f"learner: matmul peak {peak / 1e9:.1f} GFLOP/s")
     records = [common.record(opts, f"matmul/{p['shape'][0][0]}/{when}",
                              {"kind": "peak matmul", "when": when}, p)
                for when, ps in (("before", before), ("after", after)) for p in ps]
-    for batch, m in updates:
+    f32 = {batch: m["updates_per_s"]["median"] for batch, dtype, m in updates
+           if dtype == "float32"}
+    for batch, dtype, m in updates:
         m["peak_flops_per_s"] = peak
         m["fraction_of_peak"] = m["flops_per_s"]["median"] / peak
-        common.log(f"learner batch {batch}: {m['updates_per_s']['median']:.0f} updates/s, "
-                   f"{m['flops_per_s']['median'] / 1e9:.1f} GFLOP/s = "
-                   f"{100 * m['fraction_of_peak']:.0f}% of peak")
+        m["speedup_over_float32"] = m["updates_per_s"]["median"] / f32[batch]
+        common.log(f"learner batch {batch} {dtype}: {m['updates_per_s']['median']:.0f} "
+                   f"updates/s, {m['flops_per_s']['median'] / 1e9:.1f} GFLOP/s = "
+                   f"{100 * m['fraction_of_peak']:.0f}% of the float32 peak")
         records.append(common.record(
-            opts, f"ddpg/batch={batch}",
-            {"kind": "ddpg update", "batch_rows": batch, "hidden": list(HIDDEN),
-             "network_input": OBS + RM_STATES, "actions": ACTIONS}, m))
+            opts, f"ddpg/batch={batch}/{dtype}",
+            {"kind": "ddpg update", "batch_rows": batch, "matmul_dtype": dtype,
+             "hidden": list(HIDDEN), "network_input": OBS + RM_STATES, "actions": ACTIONS}, m))
     return records
 
 

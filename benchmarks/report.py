@@ -22,7 +22,8 @@ import common  # noqa: E402
 README = common.ROOT / "README.md"
 PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
 START, END = "<!-- performance:start -->", "<!-- performance:end -->"
-NAMES = ("training", "crm_scaling", "learner", "compile", "physics", "sample_efficiency",
+NAMES = ("training", "seed_scaling", "breakdown", "crm_scaling", "learner", "compile", "physics",
+         "sample_efficiency",
          "env_throughput")
 
 
@@ -148,16 +149,45 @@ def learner_section(doc: dict) -> str:
         if r["params"]["kind"] != "ddpg update":
             continue
         m = r["metrics"]
-        rows.append([r["params"]["batch_rows"], spread(m["updates_per_s"]),
+        rows.append([r["params"]["batch_rows"], r["params"].get("matmul_dtype", "float32"),
+                     spread(m["updates_per_s"]), num(m.get("speedup_over_float32", 1.0)),
                      num(m["flops_per_update"] / 1e6), num(m["flops_per_s"]["median"] / 1e9),
                      f"{100 * m['fraction_of_peak']:.0f}%",
                      num(m["layer_matmul_flops_per_s"]["median"] / 1e9),
                      f"{100 * m['fraction_of_layer_matmul']:.0f}%"])
     peaks = ", ".join(f"{p['metrics']['shape'][0][0]}² {p['params'].get('when', '')} "
                       f"{num(p['metrics']['flops_per_s']['median'] / 1e9)}" for p in peak)
-    return (table(["batch rows", "updates/s", "MFLOP / update", "GFLOP/s", "of peak",
-                   "layer matmul GFLOP/s", "of layer matmul"], rows)
-            + f"\n\nFloat32 matmul GFLOP/s in the same process (peak = best): {peaks}.")
+    return (table(["batch rows", "matmuls", "updates/s", "x float32", "MFLOP / update",
+                   "GFLOP/s", "of float32 peak", "layer matmul GFLOP/s", "of layer matmul"],
+                  rows)
+            + f"\n\nFloat32 matmul GFLOP/s in the same process (peak = best): {peaks}. "
+            "bfloat16 rows count float32-equivalent FLOPs (the same matmuls).")
+
+
+def seed_scaling_section(doc: dict) -> str:
+    rows, by_case = [], {}
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        by_case.setdefault((p["seeds"], p["matmul_dtype"]), []).append(m)
+    one = {dtype: [m.get("env_steps_per_s") for m in ms if m.get("env_steps_per_s")]
+           for (seeds, dtype), ms in by_case.items() if seeds == 1}
+    for (seeds, dtype), ms in sorted(by_case.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        rates = [m["env_steps_per_s"] for m in ms if m.get("env_steps_per_s")]
+        med = sorted(rates)[len(rates) // 2] if rates else None
+        base = sorted(one.get(dtype) or [None])[0]
+        finished = sum(m["outcome"] == "finished" for m in ms)
+        rows.append([seeds, dtype, ms[0].get("processes"), ms[0].get("padding_seeds"),
+                     num(med), num(med / seeds) if med else "–",
+                     num(med / base) if med and base else "–",
+                     f"{finished} / {len(ms)}", sum(m["restarts"] for m in ms),
+                     num(max(m["wall_s"] for m in ms))])
+    return (table(["seeds", "matmuls", "processes", "padding seeds", "env steps/s (total)",
+                   "per seed", "x 1 seed", "runs finished", "watchdog restarts",
+                   "slowest run s"], rows)
+            + "\n\nSwimmer CRM, Baselines schedule (100 steps + 50 updates of U x 64 = 256 rows), "
+            "no evaluation; seeds spread over one single-device process per core "
+            "(`rmjax.train.processes`). Rates are between the first and the last chunk (the "
+            "first includes compilation); several runs of a case: the median.")
 
 
 def compile_section(doc: dict) -> str:
@@ -221,10 +251,38 @@ def sample_section(doc: dict) -> str:
             + "\n\nFinal point (median over seeds): " + "; ".join(finals) + ".")
 
 
+def breakdown_section(doc: dict) -> str:
+    parts = ["iteration", "collect", "physics", "rm_rows_replay_acting", "noise", "updates"]
+    labels = {"iteration": "whole iteration", "collect": "collect (no updates, no noise)",
+              "physics": "  of which physics", "rm_rows_replay_acting":
+              "  of which RM, CRM rows, replay add, acting", "noise": "parameter noise",
+              "updates": "50 updates (sampling included)"}
+    records = sorted(doc["records"], key=lambda r: r["params"]["seeds"])
+    rows = []
+    for part in parts:
+        row = [labels[part]]
+        for r in records:
+            m = r["metrics"]
+            row += [f"{1e3 * m['seconds_per_env_step'][part]:.3f}",
+                    f"{100 * m['share_of_iteration'][part]:.0f}%"]
+        rows.append(row)
+    header = ["part (per env step of all seeds)"]
+    for r in records:
+        header += [f"ms, {r['params']['seeds']} seed(s)", "share"]
+    extra = "; ".join(
+        f"{r['params']['seeds']} seed(s): one evaluation call ({r['metrics']['eval_episodes']} "
+        f"greedy episodes) {num(r['metrics']['evaluation_call_s'])} s, host work per chunk "
+        f"(checkpoint + metrics) {num(r['metrics']['host_per_chunk_s'])} s" for r in records)
+    return table(header, rows) + f"\n\nPer evaluation point / chunk: {extra}."
+
+
 SECTIONS = {
     "training": ("Whole training loop", training_section),
     "crm_scaling": ("CRM cost against the number of RM states (swimmer, CRM, 1 seed)",
                     scaling_section),
+    "seed_scaling": ("Seeds over processes: swimmer CRM scaling and repeated multi-seed runs",
+                     seed_scaling_section),
+    "breakdown": ("Where a swimmer CRM iteration's time goes (one process)", breakdown_section),
     "learner": ("Learner: DDPG updates (2 x 256, swimmer shapes)", learner_section),
     "compile": ("Compile time of the training chunk", compile_section),
     "physics": ("Physics: MJX swimmer against MuJoCo C", physics_section),

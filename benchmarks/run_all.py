@@ -32,6 +32,8 @@ import report  # noqa: E402
 BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "learner": ("bench_learner.py", []),
     "training": ("bench_training.py", []),
+    "seed_scaling": ("bench_seed_scaling.py", []),
+    "breakdown": ("bench_breakdown.py", []),
     "sample_efficiency": ("bench_sample_efficiency.py", []),
     "crm_scaling": ("bench_crm_scaling.py", []),
     "physics": ("bench_training.py", ["--physics"]),

@@ -1,0 +1,100 @@
+"""Seed scaling and reliability of the whole swimmer CRM loop in the process layout.
+
+What users run: ``rmjax train swimmer-circle --algo crm --seeds S`` spreads the seeds over one
+single-device JAX process per core (``rmjax.train.processes``). This benchmark calls the same
+``train_in_processes`` with the Baselines schedule (100 env steps + 50 updates per iteration),
+the original code's CRM batch scaling (``U * 64`` rows), no evaluation, replay capacity 100k.
+
+Throughput: the parent's progress callbacks mark when every worker has finished chunk c; the
+aggregate env steps/s is ``(last - first chunk) * steps_per_chunk * real seeds / seconds``
+between the first and the last callback (the first chunk includes start-up and compilation).
+Padding seeds (5 seeds on 2 cores run as 3 + 3) cost time but are not counted.
+
+Reliability: every run has a watchdog (no chunk for 300 s, or 4x the slowest chunk, restarts
+the worker; 2 restarts and the run fails) and a hard timeout; each record says whether the
+run finished, how many restarts it needed, and its wall time. The 5- and 8-seed runs repeat
+(3 times each in full mode) so a hang would show up as a failed or restarted run.
+
+Cases (full): 1, 5, 8 seeds in float32, and 1 and 8 seeds with bfloat16 matmuls
+(``ddpg.matmul_dtype``); quick: 1 and 8 seeds, float32, once.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+ITERATIONS_PER_CHUNK = 4
+CHUNKS = 5
+
+
+def plan(opts: common.Options) -> list[tuple[int, str, int]]:
+    """``(seeds, matmul_dtype, repeats)``."""
+    if opts.quick:
+        return [(1, "float32", 1), (8, "float32", 1)]
+    return [(1, "float32", 1), (5, "float32", 3), (8, "float32", 3), (1, "bfloat16", 1),
+            (8, "bfloat16", 1)]
+
+
+def scaling_run(seeds: int, matmul_dtype: str, timeout_s: float) -> dict:
+    from rmjax.train.processes import TrainingStalled, default_processes, train_in_processes
+
+    config = common.train_config("swimmer-circle", "crm", seeds,
+                                 iterations=ITERATIONS_PER_CHUNK * CHUNKS,
+                                 eval_points=CHUNKS, eval_episodes=0,
+                                 ddpg={"matmul_dtype": matmul_dtype})
+    stamps: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    outcome, restarts, summary = "finished", 0, {}
+    with tempfile.TemporaryDirectory(prefix="rmjax-bench-scaling-") as tmp:
+        try:
+            result = train_in_processes(
+                config, tmp, progress_fn=lambda info: stamps.append(
+                    (info["chunk"], time.perf_counter())),
+                watchdog_s=min(300.0, timeout_s), startup_s=timeout_s)
+            summary = result.summary
+            restarts = summary.get("restarts", 0)
+        except TrainingStalled:
+            outcome = "stalled"
+    wall = time.perf_counter() - t0
+    metrics = {"outcome": outcome, "restarts": restarts, "wall_s": wall,
+               "processes": summary.get("processes"),
+               "padding_seeds": summary.get("padding_seeds"),
+               "cores": default_processes()}
+    if outcome == "finished" and len(stamps) >= 2:
+        (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
+        steps = (c1 - c0) * ITERATIONS_PER_CHUNK * 100 * seeds
+        metrics["env_steps_per_s"] = steps / (t_last - t_first)
+        metrics["env_steps_per_s_per_seed"] = metrics["env_steps_per_s"] / seeds
+        metrics["first_chunk_s"] = t_first - t0
+    return metrics
+
+
+def main() -> None:
+    opts = common.parse_args("seed_scaling", __doc__)
+    common.configure(devices=1, cache_dir=opts.cache_dir)
+    started = time.perf_counter()
+    records = []
+    for seeds, dtype, repeats in plan(opts):
+        for r in range(repeats):
+            m = scaling_run(seeds, dtype, timeout_s=900.0)
+            rate = m.get("env_steps_per_s")
+            common.log(f"seed_scaling swimmer CRM seeds={seeds} {dtype} run {r + 1}/{repeats}: "
+                       f"{m['outcome']}, restarts {m['restarts']}, "
+                       + (f"{rate:.0f} env steps/s in total" if rate else "no rate")
+                       + f" ({m['wall_s']:.0f} s)")
+            records.append(common.record(
+                opts, f"swimmer-circle/crm/seeds={seeds}/{dtype}/run={r + 1}",
+                {"env": "swimmer-circle", "algo": "crm", "seeds": seeds, "matmul_dtype": dtype,
+                 "run": r + 1, "repeats": repeats, "iterations_per_chunk": ITERATIONS_PER_CHUNK,
+                 "chunks": CHUNKS, "batch_rows": 256, "layout": "processes"}, m))
+    common.finish(opts, records, started)
+
+
+if __name__ == "__main__":
+    main()
