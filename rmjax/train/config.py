@@ -31,7 +31,12 @@ class TrainConfig(pydantic.BaseModel):
         None, ge=1, description="env steps per env between learner phases (DDPG 100, Q 1)")
     updates_per_iteration: int | None = pydantic.Field(
         None, ge=0, description="gradient steps per iteration (DDPG 50, Q 1)")
-    eval_points: int = pydantic.Field(20, ge=1, description="evaluation points over the run")
+    eval_points: int | None = pydantic.Field(
+        None, ge=1, description="evaluation points over the run; when set, wins over "
+        "eval_every (neither set: 20 points)")
+    eval_every: int | None = pydantic.Field(
+        None, ge=1, description="environment steps between evaluation points, at most (the "
+        "DDPG tasks' default: 10000); used when eval_points is not set")
     eval_episodes: int = pydantic.Field(
         1, ge=0, description="greedy evaluation episodes per point (0: no evaluation)")
     stats_window: int = pydantic.Field(

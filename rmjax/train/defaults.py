@@ -9,13 +9,19 @@ _DDPG_TASK = {
     "steps": 3_000_000,
     "steps_per_iteration": 100,
     "updates_per_iteration": 50,
-    "eval_points": 30,
-    "eval_episodes": 1,
+    # Fine enough to show a success around 100k steps (SPEC 2.1), with a greedy evaluation
+    # of several episodes at every point (batched, so not several times slower).
+    "eval_every": 10_000,
+    "eval_episodes": 5,
     "stats_window": 10,
     # The reward_machines code runs Baselines' DDPG with its defaults: adaptive parameter
     # noise 0.2 and observation normalisation.
     "ddpg": {"noise": "adaptive-param_0.2"},
 }
+
+# The reward_machines code's ``half_cheetah_environment()`` overrides two Baselines defaults
+# for the cheetah tasks (SPEC 2.2): batch 100 and no observation normalisation.
+_CHEETAH_DDPG = {"batch_size": 100, "normalize_obs": False}
 
 # SPEC 2.3: tabular Q-learning, lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps;
 # training curves use a running mean over the last 100 episodes (400 for the round robin).
@@ -41,4 +47,7 @@ def task_defaults(env_name: str) -> dict[str, Any]:
         if env_name == "office":
             out["stats_window"] = 400
         return out
-    return dict(_DDPG_TASK)
+    out = dict(_DDPG_TASK)
+    if env_name.startswith("cheetah"):
+        out["ddpg"] = {**out["ddpg"], **_CHEETAH_DDPG}
+    return out

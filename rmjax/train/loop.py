@@ -52,10 +52,19 @@ class Schedule:
         return self.steps_per_chunk * self.num_chunks
 
 
+DEFAULT_EVAL_POINTS = 20  # when neither eval_points nor eval_every is set
+
+
 def make_schedule(config: TrainConfig, steps_per_iteration: int) -> Schedule:
+    """One chunk per evaluation point: ``eval_points`` chunks over the run when set, else
+    chunks of at most ``eval_every`` steps (at least one iteration)."""
     per_iteration = steps_per_iteration * config.num_envs
     total_iterations = max(1, math.ceil(config.steps / per_iteration))
-    per_chunk = max(1, math.ceil(total_iterations / config.eval_points))
+    if config.eval_points is None and config.eval_every is not None:
+        per_chunk = max(1, config.eval_every // per_iteration)
+    else:
+        points = config.eval_points or DEFAULT_EVAL_POINTS
+        per_chunk = max(1, math.ceil(total_iterations / points))
     return Schedule(steps_per_iteration, config.num_envs, per_chunk,
                     math.ceil(total_iterations / per_chunk))
 

@@ -1,4 +1,15 @@
-"""Running episode statistics kept inside the jitted carry (one set per seed)."""
+"""Running episode statistics kept inside the jitted carry (one set per seed).
+
+How an episode ends, counted per step of the real transition:
+
+- ``rm_goal_terminals`` / ``rm_failure_terminals``: the RM reached its terminal through an
+  edge (not a fall-off, and not on a step where the environment terminated too). The edge is
+  a *failure* when its RM reward is negative (e.g. the swimmer's kill zone, -1000), a *goal*
+  otherwise (the office's +1, the cheetah's +1000; an RM whose goal edge pays only a control
+  cost would count as failures).
+- ``fall_offs``: no RM edge matched the label; ``env_terminations``: the environment ended
+  the episode itself (e.g. NaN physics). Time-limit truncations are not counted.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +28,8 @@ class EpisodeStats(NamedTuple):
     recent_count: jax.Array  # i32: how many of the W slots are filled
     recent_next: jax.Array  # i32: next slot to write
     total_reward: jax.Array  # f32
-    rm_terminals: jax.Array  # i32: episodes ended by the RM terminal (goal), not fall-offs
+    rm_goal_terminals: jax.Array  # i32: RM terminal through an edge paying >= 0
+    rm_failure_terminals: jax.Array  # i32: RM terminal through an edge paying < 0
     fall_offs: jax.Array  # i32
     env_terminations: jax.Array  # i32: the environment's own ends (e.g. NaN physics)
     events: dict  # name -> f32 totals (e.g. laps)
@@ -30,14 +42,16 @@ def init_stats(num_envs: int, window: int, event_names: tuple[str, ...]) -> Epis
         episode_length=jnp.zeros((num_envs,), jnp.int32),
         episodes=z, recent_returns=jnp.zeros((window,), jnp.float32),
         recent_lengths=jnp.zeros((window,), jnp.int32), recent_count=z, recent_next=z,
-        total_reward=jnp.float32(0), rm_terminals=z, fall_offs=z, env_terminations=z,
+        total_reward=jnp.float32(0), rm_goal_terminals=z, rm_failure_terminals=z,
+        fall_offs=z, env_terminations=z,
         events={k: jnp.float32(0) for k in event_names},
     )
 
 
 def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
                  transition: dict) -> EpisodeStats:
-    """Fold one step of ``num_envs`` environments into the statistics."""
+    """Fold one step of ``num_envs`` environments into the statistics (``reward``: the RM
+    reward of the real transition, unshaped)."""
     ret = stats.episode_return + reward
     length = stats.episode_length + 1
     window = stats.recent_returns.shape[0]
@@ -49,7 +63,9 @@ def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
     recent_lengths = stats.recent_lengths.at[slots].set(length, mode="drop")
     n_ended = jnp.sum(ended.astype(jnp.int32))
     env_term = transition["env_terminated"]
-    goal = transition["terminated"] & ~transition["fell_off"] & ~env_term
+    rm_terminal = transition["terminated"] & ~transition["fell_off"] & ~env_term
+    failure = rm_terminal & (reward < 0)
+    goal = rm_terminal & ~failure
     return EpisodeStats(
         episode_return=jnp.where(ended, 0.0, ret),
         episode_length=jnp.where(ended, 0, length),
@@ -59,7 +75,8 @@ def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
         recent_count=jnp.minimum(stats.recent_count + n_ended, window),
         recent_next=(stats.recent_next + n_ended) % window,
         total_reward=stats.total_reward + jnp.sum(reward),
-        rm_terminals=stats.rm_terminals + jnp.sum(goal.astype(jnp.int32)),
+        rm_goal_terminals=stats.rm_goal_terminals + jnp.sum(goal.astype(jnp.int32)),
+        rm_failure_terminals=stats.rm_failure_terminals + jnp.sum(failure.astype(jnp.int32)),
         fall_offs=stats.fall_offs + jnp.sum(transition["fell_off"].astype(jnp.int32)),
         env_terminations=stats.env_terminations + jnp.sum(env_term.astype(jnp.int32)),
         events={k: v + jnp.sum(transition["events"][k]) for k, v in stats.events.items()},
@@ -81,7 +98,8 @@ def summarize(stats: EpisodeStats) -> dict[str, jax.Array]:
         "episodes": stats.episodes,
         "episode_return": jnp.where(has, ret_sum / n, jnp.nan),
         "reward_per_step": jnp.where(has, per_step_sum / n, jnp.nan),
-        "rm_terminals": stats.rm_terminals,
+        "rm_goal_terminals": stats.rm_goal_terminals,
+        "rm_failure_terminals": stats.rm_failure_terminals,
         "fall_offs": stats.fall_offs,
         "env_terminations": stats.env_terminations,
     }
