@@ -377,6 +377,20 @@ How to read the tables:
   the RM grows (RM step over all states, counterfactual rows, replay writes and sampling, the
   wider one-hot input); with the original scaling the learner's work also grows as `U`.
 - `ground` replay stores one transition per step whatever U; `rows` stores U rows per step.
+
+Layout of the seeds (why processes). Under jaxlib 0.10.2, several JAX CPU devices in one
+process hang at random: 8-seed swimmer runs with the seed axis `shard_map`ped over two CPU
+devices hung in their first chunk (init or chunk, every XLA thread asleep, in
+`block_until_ready`), with or without `--xla_cpu_multi_thread_eigen=false` and with
+synchronous dispatch; two chunk calls in flight at once on *one* device (two Python
+threads) hung too. One single-device process per core, each with one execution in flight,
+never hung; it is what the CLI uses (`rmjax/train/processes.py`), and the seed-scaling table
+measures it, with repeated 5- and 8-seed runs under a watchdog. The "whole training loop"
+table measures one process (the chunk alone, in-process).
+
+Where the time goes. The breakdown table ablates the swimmer CRM chunk: on a CPU the 50
+DDPG updates of 256 rows per 100 steps dominate, so seeds scale with the learner's FLOP
+rate, not with the physics; `ddpg.matmul_dtype = "bfloat16"` is the lever for that part.
 """
 
 
@@ -452,12 +466,33 @@ def readme_bullets(docs: dict) -> list[str]:
             text += f"steps/s {', '.join(speed)}; "
         bullets.append(text + f"replay bytes per env step from U={lo} to U={hi}: "
                        f"{'; '.join(mem)}.")
+    if "seed_scaling" in docs:
+        by = {}
+        for r in docs["seed_scaling"]["records"]:
+            rate = r["metrics"].get("env_steps_per_s")
+            if rate:
+                by.setdefault((r["params"]["matmul_dtype"], r["params"]["seeds"]), []).append(rate)
+        parts = []
+        for dtype in ("float32", "bfloat16"):
+            one = by.get((dtype, 1))
+            for seeds in sorted(s for d, s in by if d == dtype and s > 1):
+                rates = sorted(by[(dtype, seeds)])
+                med = rates[len(rates) // 2]
+                parts.append(f"{seeds} seeds {dtype} {num(med)} env steps/s"
+                             + (f" = {med / one[0]:.2f} x 1 seed" if one else ""))
+        recs = docs["seed_scaling"]["records"]
+        finished = sum(r["metrics"]["outcome"] == "finished" for r in recs)
+        bullets.append("Swimmer CRM over one process per core (Baselines schedule, 256-row "
+                       "batches): " + "; ".join(parts) + f"; {finished} of {len(recs)} runs "
+                       "finished, " + f"{sum(r['metrics']['restarts'] for r in recs)} "
+                       "watchdog restarts.")
     if "learner" in docs:
         parts = []
         for r in docs["learner"]["records"]:
             if r["params"]["kind"] == "ddpg update":
                 m = r["metrics"]
-                parts.append(f"batch {r['params']['batch_rows']}: "
+                parts.append(f"batch {r['params']['batch_rows']} "
+                             f"{r['params'].get('matmul_dtype', 'float32')}: "
                              f"{num(m['updates_per_s']['median'])} updates/s = "
                              f"{100 * m['fraction_of_peak']:.0f}%")
                 peak = m["peak_flops_per_s"]
