@@ -55,3 +55,72 @@ def test_ddpg_flop_count():
     c = 2 * 64 * (16 * 256 + 256 * 256 + 256 * 1)
     a1, c1 = 2 * 64 * 14 * 256, 2 * 64 * 16 * 256
     assert bench_learner.ddpg_update_flops(64, 14, 2) == 4 * a - a1 + 6 * c - c1
+
+
+def _peer_env():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import peer_swimmer_env
+    finally:
+        sys.path.pop(0)
+    return peer_swimmer_env
+
+
+# Head positions: one deep in each quadrant, on the axes (x = 0 belongs to C/D, y = 0 to A/D),
+# inside the kill zone (with and without a quadrant's sign pattern) and just outside it.
+HEADS = [(-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (0.0, 0.3), (-0.3, 0.0),
+         (0.0, -0.3), (0.0, 0.0), (0.1, -0.1), (-0.2, 0.1), (0.24, 0.0), (0.26, 0.0),
+         (-0.18, -0.18)]
+
+
+def test_peer_swimmer_rm_matches_rmjax():
+    """The hand-written Python RM of the SB3 peer (bench_peer.py) against rmjax's own labels
+    and compiled swimmer_circle RM, from every RM state over hand-made head positions."""
+    import types
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    import rmjax.rm as rmlib
+    from rmjax.envs import swimmer
+
+    peer = _peer_env()
+    rm = rmlib.compile_rm(rmlib.builtin("swimmer_circle"))
+    assert tuple(rm.state_names) == peer.STATE_NAMES and rm.terminal_index == peer.DEAD
+    assert rm.num_states == peer.NUM_RM_STATES
+    assert int(rm.initial_state) == peer.WAIT_B
+    control = -0.37
+    for x, y in HEADS:
+        props = peer.labels(x, y)
+        state = types.SimpleNamespace(pipeline_state=types.SimpleNamespace(
+            qpos=jnp.array([x, y, 0.0, 0.0, 0.0])))
+        ours = np.asarray(swimmer.label_fn(None, None, state))
+        assert [props[n] for n in swimmer.PROP_NAMES] == ours.tolist(), (x, y)
+        label = sum(1 << i for i, p in enumerate(rm.props) if props[p])
+        for u in range(rm.num_states + 1):
+            got = peer.rm_step(u, props, control)
+            want = rm.step(jnp.int32(u), jnp.int32(label), jnp.array([control], jnp.float32))
+            assert got[0] == int(want.next_state), (x, y, u)
+            assert got[2] == bool(want.done), (x, y, u)
+            assert np.isclose(got[1], float(want.reward), rtol=1e-6), (x, y, u)
+
+
+def test_peer_swimmer_env_observation_and_kill_zone():
+    """The peer env (without gymnasium, if absent) shows rmjax's observation layout and ends
+    the episode with -1000 when the head enters the kill zone."""
+    import numpy as np
+
+    peer = _peer_env()
+    env = peer.SwimmerCircleEnv()
+    obs, _ = env.reset(seed=0)
+    q, v = env.data.qpos, env.data.qvel
+    assert obs.shape == (14,) and obs.dtype == np.float32
+    np.testing.assert_allclose(obs[:10], np.concatenate([q[2:5], v[0:5], q[0:2]]), rtol=1e-6)
+    assert obs[10:].tolist() == [1, 0, 0, 0]  # wait_b
+    assert abs(q[0] + 0.5) <= 0.1 + 1e-12 and abs(q[1] - 0.5) <= 0.1 + 1e-12
+    obs, reward, terminated, truncated, _ = env.step(np.zeros(2))
+    assert not terminated and not truncated and reward == 0.0
+    env.data.qpos[0:2] = 0.0  # put the head at the origin
+    obs, reward, terminated, truncated, _ = env.step(np.ones(2))
+    assert terminated and not truncated and reward == -1000.0
+    assert obs[10:].tolist() == [0, 0, 0, 0]
