@@ -23,7 +23,7 @@ README = common.ROOT / "README.md"
 PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
 START, END = "<!-- performance:start -->", "<!-- performance:end -->"
 NAMES = ("training", "seed_scaling", "breakdown", "crm_scaling", "learner", "compile", "physics",
-         "sample_efficiency",
+         "sample_efficiency", "peer",
          "env_throughput")
 
 
@@ -276,6 +276,59 @@ def breakdown_section(doc: dict) -> str:
     return table(header, rows) + f"\n\nPer evaluation point / chunk: {extra}."
 
 
+def peer_section(doc: dict) -> str:
+    """rmjax against Stable-Baselines3 DDPG at equal work (``bench_peer.py``)."""
+    ratios = doc.get("notes", {}).get("ratio_rmjax_over_sb3") or {}
+    rows, install = [], None
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        install = install or p.get("install")
+        if p["library"] == "rmjax":
+            how = (f"{m.get('processes', '–')} processes (CLI layout), "
+                   f"{p['replay_mode']} replay")
+            vs = "–"
+        else:
+            how = f"torch threads {m.get('torch_num_threads', p.get('torch_threads'))}"
+            if p.get("torch_threads") == "default" and "torch_num_threads" in m:
+                how += " (default)"
+            v = ratios.get(str(p.get("torch_threads")))
+            vs = f"{v['aggregate']:.2f} (per seed {v['per_seed']:.2f})" if v else "–"
+        if m.get("skipped"):
+            rows.append([p["library"], p["physics"], how, p["seeds"], p["batch_rows"],
+                         f"skipped: {m['reason'][:120]}", "–", "–", "–"])
+            continue
+        rows.append([p["library"], p["physics"], how, p["seeds"], p["batch_rows"],
+                     spread(m.get("env_steps_per_s")),
+                     num((m.get("env_steps_per_s_per_seed") or {}).get("median")),
+                     spread(m.get("updates_per_s")), vs])
+    out = [table(["library", "physics", "how", "seeds", "batch rows", "env steps/s (total)",
+                  "per seed", "updates/s", "rmjax / this"], rows)]
+    if ratios:
+        out.append("rmjax / SB3 env steps/s, all seeds (goal >= 5 x): " + "; ".join(
+            f"against SB3 with torch threads {k}: {v['aggregate']:.2f} x "
+            f"({'met' if v['goal_met'] else 'not met'}), per seed {v['per_seed']:.2f} x"
+            + (f", per core {v['per_core']:.2f} x ({v['cores']['rmjax']} against "
+               f"{v['cores']['sb3']})" if "per_core" in v else "")
+            for k, v in ratios.items()) + ".")
+    text = ("Swimmer circling task, DDPG 2 x 256, batches of 64 rows, 100 env steps + 50 "
+            "gradient steps per iteration, no evaluation. SB3: native MuJoCo with the reward "
+            "machine written as a Gymnasium env (`benchmarks/peer_swimmer_env.py`), one seed, "
+            "timed after its first training phase; rmjax: `swimmer-circle --algo crm` with "
+            "`scale_with_rm_states=false`, 5 seeds, between the first and last chunk. Median "
+            "of the runs. SB3's torch on several threads slows down badly when other work "
+            "loads the cores.")
+    if install:
+        size_mib = (install.get("venv_bytes") or 0) / 2**20
+        text += (f" Peer venv: {install['status']}"
+                 + (f" in {num(install['install_s'])} s" if install["status"] == "installed"
+                    else "") + (f", {num(size_mib)} MiB" if size_mib else "") + ".")
+    skipped = doc.get("notes", {}).get("peer_skipped")
+    if skipped:
+        text += f" Peer skipped: {skipped[:300]}."
+    out.append(text)
+    return "\n\n".join(out)
+
+
 SECTIONS = {
     "training": ("Whole training loop", training_section),
     "crm_scaling": ("CRM cost against the number of RM states (swimmer, CRM, 1 seed)",
@@ -289,6 +342,7 @@ SECTIONS = {
     "env_throughput": ("Environment throughput (benchmarks/env_throughput.py)",
                        env_throughput_section),
     "sample_efficiency": ("Sample efficiency: CPB against CRM", sample_section),
+    "peer": ("Against a peer: Stable-Baselines3 DDPG at equal work (swimmer)", peer_section),
 }
 
 

@@ -9,7 +9,9 @@ default ``benchmarks/results``, ``docs/performance.md`` and the "Performance" se
 ``README.md``. A failing benchmark is reported and the others still run; the exit status is
 non-zero if any failed. Budgets on a 2-core CPU, cold compilation cache: full < 20 min,
 ``--quick`` under 5 (measured: full 18.5 min on a shared, loaded machine, quick 3.7 min;
-compilation dominates, a warm persistent cache makes reruns faster).
+compilation dominates, a warm persistent cache makes reruns faster). ``peer`` (added later)
+comes on top: 4 min in quick mode with a cold cache on a loaded machine, plus about a minute
+the first time, to install the peer's virtual environment; its full mode was not timed.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "crm_scaling": ("bench_crm_scaling.py", []),
     "physics": ("bench_training.py", ["--physics"]),
     "compile": ("bench_compile.py", []),
+    "peer": ("bench_peer.py", []),
 }
 
 
