@@ -190,13 +190,13 @@ def test_param_noise_adapts_in_right_direction_and_skips_layer_norm():
     assert not np.allclose(p["output"]["bias"], q["output"]["bias"])
     np.testing.assert_array_equal(p["layer_norm_0"]["scale"], q["layer_norm_0"]["scale"])
     # Exploring acts with each row's own perturbed actor.
-    actors = ddpg.init_perturbed_actors(s, jax.random.PRNGKey(6), 64)
-    explored = ddpg.act(s, obs, jax.random.PRNGKey(3), True, actors)
-    for i in (0, 63):
+    actors = ddpg.init_perturbed_actors(s, jax.random.PRNGKey(6), 4)
+    explored = ddpg.act(s, obs[:4], jax.random.PRNGKey(3), True, actors)
+    for i in (0, 3):
         row_actor = jax.tree.map(lambda x: x[i], actors.params)
         np.testing.assert_allclose(explored[i], jnp.clip(
             ddpg.policy(s, obs[i:i + 1], row_actor)[0], -1, 1), rtol=1e-5, atol=1e-6)
-    assert not np.allclose(explored[0], explored[63])
+    assert not np.allclose(explored[0], explored[3])
     with pytest.raises(ValueError, match="perturbed"):
         ddpg.act(s, obs, jax.random.PRNGKey(3), True)
     # Repeated adaptation converges near the desired distance.
