@@ -76,6 +76,9 @@ class DDPGConfig:
     noise_type: str = struct.field(pytree_node=False, default="normal")
     normalize_obs: bool = struct.field(pytree_node=False, default=True)
     clip_returns: bool = struct.field(pytree_node=False, default=False)
+    # "float32", or "bfloat16": matmul inputs in bfloat16 with float32 accumulation (params,
+    # optimiser, biases and activations stay float32); see rmjax.agents.networks.
+    matmul_dtype: str = struct.field(pytree_node=False, default="float32")
     # -- array leaves -------------------------------------------------------------------------
     actor_lr: Any = 1e-4
     critic_lr: Any = 1e-3
@@ -140,11 +143,12 @@ class DDPGState:
 
 # -- networks ---------------------------------------------------------------------------------
 def _actor(config: DDPGConfig, action_size: int) -> Actor:
-    return Actor(tuple(config.hidden), action_size, config.activation, config.layer_norm)
+    return Actor(tuple(config.hidden), action_size, config.activation, config.layer_norm,
+                 config.matmul_dtype)
 
 
 def _critic(config: DDPGConfig) -> Critic:
-    return Critic(tuple(config.hidden), config.activation, config.layer_norm)
+    return Critic(tuple(config.hidden), config.activation, config.layer_norm, config.matmul_dtype)
 
 
 def _adam() -> optax.GradientTransformation:
