@@ -13,8 +13,9 @@ from rmjax.rm.formula import And, Not, Or, Prop
 from conftest import PACKAGED_RMS
 
 BAD_RMS = pathlib.Path(__file__).parent / "data" / "bad_rms"
-ORIGINAL_NAMES = ["cheetah_t1", "cheetah_t2", "craft_t10", "office_t1", "office_t2",
-                  "office_t3", "office_t4", "water_t10"]
+ORIGINAL_NAMES = sorted(["cheetah_t1", "cheetah_t2", "office_t1", "office_t2", "office_t3",
+                         "office_t4"] + [f"{w}_t{i}" for w in ("craft", "water")
+                                         for i in range(1, 11)])
 REQUIRED_BUILTINS = ORIGINAL_NAMES + ["swimmer_circle"]
 
 
