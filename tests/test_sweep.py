@@ -15,7 +15,7 @@ import pytest
 from rmjax.sweep import store
 from rmjax.sweep.experiment import load_experiment
 from rmjax.sweep.sweep import run_sweep
-from rmjax.train import checkpoint
+from rmjax.train import processes as seed_processes
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -51,6 +51,17 @@ def _metrics(run_dir):
     return pd.read_csv(run_dir / "metrics.csv").drop(columns=["wall_time_s"])
 
 
+def _workers_in(results) -> list:
+    import psutil
+
+    found = []
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = " ".join(p.info["cmdline"] or [])
+        if "rmjax.train.worker" in cmd and str(results) in cmd:
+            found.append(p.pid)
+    return found
+
+
 def test_resume_after_kill(tmp_path):
     exp_file = tmp_path / "resume.toml"
     exp_file.write_text(RESUME_EXP)
@@ -63,7 +74,7 @@ def test_resume_after_kill(tmp_path):
     killed_at = None
     try:
         while time.monotonic() < deadline:
-            if store.is_complete(first) and checkpoint.exists(second) \
+            if store.is_complete(first) and seed_processes.has_checkpoint(second) \
                     and not store.is_complete(second):
                 proc.send_signal(signal.SIGKILL)
                 killed_at = time.monotonic()
@@ -79,6 +90,11 @@ def test_resume_after_kill(tmp_path):
                                    f"(rc {proc.returncode}):\n{out[-2000:]}")
     assert proc.returncode == -signal.SIGKILL
     assert not store.is_complete(second)
+    # Its worker processes died with it (no orphan keeps writing into the run directory).
+    deadline = time.monotonic() + 10
+    while _workers_in(results) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _workers_in(results)
     first_mtime = (first / "metrics.csv").stat().st_mtime_ns
 
     rerun = subprocess.run(_sweep_cmd(exp_file, results, "--no-report"), env=_env(), cwd=ROOT,

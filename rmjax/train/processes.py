@@ -149,7 +149,7 @@ class _Worker:
 
 
 def _start(worker: _Worker) -> None:
-    env = dict(os.environ, RMJAX_CPU_DEVICES="1")
+    env = dict(os.environ, RMJAX_CPU_DEVICES="1", RMJAX_WORKER_PARENT=str(os.getpid()))
     if worker.core is not None:
         env["RMJAX_WORKER_CORE"] = str(worker.core)  # the worker pins itself (no preexec_fn)
     (worker.directory / ERROR_NAME).unlink(missing_ok=True)

@@ -7,13 +7,30 @@ rewrites ``rows.json`` atomically after every chunk; a user error goes to ``erro
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import pathlib
+import signal
 import sys
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """SIGKILL this worker when the process that started it dies (even by SIGKILL), so a
+    killed run leaves no orphan writing into its directory (Linux; elsewhere a no-op)."""
+    parent = int(os.environ.get("RMJAX_WORKER_PARENT", "0"))
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        return
+    if parent and os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(3)
 
 
 def main(spec_path: str) -> int:
+    _die_with_parent()
     spec = json.loads(pathlib.Path(spec_path).read_text())
     out = pathlib.Path(spec["out_dir"])
     core = os.environ.get("RMJAX_WORKER_CORE")
