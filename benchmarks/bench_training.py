@@ -35,7 +35,9 @@ ITERATIONS = {"swimmer-circle": 2, "office-t3": 10_000}  # learner iterations pe
 
 def plan(opts: common.Options) -> dict:
     return {"seeds": opts.extra.get("seeds") or opts.pick((1,), (1, 5)),
-            "devices": opts.extra.get("device_counts") or opts.pick((2,), (1, 2)),
+            # Several CPU devices in one process hang at random under jaxlib 0.10.2 (see
+            # rmjax/train/processes.py); ``--device-counts 1,2`` still measures them.
+            "devices": opts.extra.get("device_counts") or (1,),
             "repeats": opts.pick(3, 5)}
 
 
@@ -120,8 +122,8 @@ def main(argv=None) -> None:
                             help="comma-separated seed counts (default 1,5; quick 1), e.g. "
                                  "2,6 to see two devices used")
         parser.add_argument("--device-counts", type=csv(int), default=None,
-                            help="JAX CPU device counts, one process each (default 1,2; "
-                                 "quick 2)")
+                            help="JAX CPU device counts, one process each (default 1; two "
+                                 "devices in one process can hang under jaxlib 0.10.2)")
 
     opts = common.parse_args("training", __doc__, extend, argv)
     if opts.extra["physics"]:
