@@ -8,9 +8,10 @@ XLA fuses around it:
 
 - ``collect``: the chunk with ``updates_per_iteration = 0`` and no exploration noise: acting,
   physics, labels, the RM step and its ``step_all`` rows, replay add, normaliser update;
-- ``noise``: adaptive parameter noise (perturbation and adaptation) on top of ``collect``;
+- ``noise``: adaptive parameter noise on top of ``collect``: acting with each env's perturbed
+  actor and redrawing it when an episode ends (the stddev adaptation runs with the updates);
 - ``updates``: the full chunk minus the ``updates_per_iteration = 0`` chunk with noise: 50
-  updates with their replay sampling and CRM expansion;
+  updates with their replay sampling and CRM expansion, and the noise adaptation;
 - ``physics``: the product env's step alone (random actions, 100 steps; from
   ``env_throughput.product_case``), part of ``collect``;
 - ``evaluation``: one ``evaluate`` call (the config's greedy episodes, 1000 steps each), per

@@ -255,8 +255,9 @@ def breakdown_section(doc: dict) -> str:
     parts = ["iteration", "collect", "physics", "rm_rows_replay_acting", "noise", "updates"]
     labels = {"iteration": "whole iteration", "collect": "collect (no updates, no noise)",
               "physics": "  of which physics", "rm_rows_replay_acting":
-              "  of which RM, CRM rows, replay add, acting", "noise": "parameter noise",
-              "updates": "50 updates (sampling included)"}
+              "  of which RM, CRM rows, replay add, acting", "noise":
+              "parameter noise (perturbed acting, redraws)",
+              "updates": "50 updates (sampling, noise adaptation included)"}
     records = sorted(doc["records"], key=lambda r: r["params"]["seeds"])
     rows = []
     for part in parts:
