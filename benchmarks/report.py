@@ -433,15 +433,16 @@ How to read the tables:
   wider one-hot input); with the original scaling the learner's work also grows as `U`.
 - `ground` replay stores one transition per step whatever U; `rows` stores U rows per step.
 
-Layout of the seeds (why processes). Under jaxlib 0.10.2, several JAX CPU devices in one
-process hang at random: 8-seed swimmer runs with the seed axis `shard_map`ped over two CPU
-devices hung in their first chunk (init or chunk, every XLA thread asleep, in
-`block_until_ready`), with or without `--xla_cpu_multi_thread_eigen=false` and with
-synchronous dispatch; two chunk calls in flight at once on *one* device (two Python
-threads) hung too. One single-device process per core, each with one execution in flight,
-never hung; it is what the CLI uses (`rmjax/train/processes.py`), and the seed-scaling table
-measures it, with repeated 5- and 8-seed runs under a watchdog. The "whole training loop"
-table measures one process (the chunk alone, in-process).
+Layout of the seeds. Multi-seed runs used to hang at random under jaxlib 0.10.2 (8-seed
+swimmer runs on two CPU devices: 3 of 3, every XLA thread asleep). Native stacks of a hung
+process showed both threads of XLA's intra-op pool inside LAPACK QR custom calls
+(`lapack_sgeqrf_ffi` / `lapack_sorgqr_ffi` from flax's orthogonal initialiser, batched by
+`vmap`), each waiting in `ParallelBatchMap` for work queued on the same, now full, pool. rmjax
+now initialises orthogonal kernels without LAPACK (`rmjax.agents.networks.orthogonal`). The
+CLI spreads the seeds over one single-device process per core (`rmjax/train/processes.py`,
+with a watchdog); the seed-scaling table measures that layout, with repeated 5- and 8-seed
+runs, and the in-process alternative (two devices, `--processes inline`). The "whole training
+loop" table measures one process (the chunk alone).
 
 Where the time goes. The breakdown table ablates the swimmer CRM chunk: on a CPU the 50
 DDPG updates of 256 rows per 100 steps dominate, so seeds scale with the learner's FLOP

@@ -1,10 +1,10 @@
 """rmjax: reward machines, counterfactual experiences and DDPG on MuJoCo MJX, in JAX.
 
 Importing the package fixes the number of JAX CPU devices (``jax_num_cpu_devices``) to
-``RMJAX_CPU_DEVICES``, default 1. Several CPU devices in one process hang at random under
-jaxlib 0.10.2 (two executions in flight at once deadlock XLA's CPU runtime), so the engine
-uses every core with one single-device *process* per core instead
-(:mod:`rmjax.train.processes`). This must happen before JAX initialises its backends, so
+``RMJAX_CPU_DEVICES``, default 1: the engine uses every core with one single-device
+*process* per core (:mod:`rmjax.train.processes`); ``RMJAX_CPU_DEVICES=2`` with
+``--processes inline`` shards the seeds over two devices of one process instead (see
+docs/performance.md for both). This must happen before JAX initialises its backends, so
 import ``rmjax`` before running any JAX computation.
 """
 
@@ -15,10 +15,11 @@ import os
 __version__ = "0.1.0"
 
 
-# XLA's concurrency-optimised CPU scheduler (jaxlib 0.10.2) can deadlock: a jitted, vmapped
-# init of several orthogonal-initialised layers over >= 4 keys never returns (every XLA
-# thread waits). That is exactly DDPG's init for 4+ seeds. Turning that scheduler off fixes it
-# at no measured speed cost; tests/test_xla_workaround.py guards it.
+# The hangs of multi-seed runs (jaxlib 0.10.2) were LAPACK QR custom calls (flax's orthogonal
+# init under vmap) that split their batch over XLA's intra-op pool and block pool threads
+# waiting for it: two at once deadlock a 2-thread pool. rmjax.agents.networks.orthogonal
+# avoids LAPACK; XLA's concurrency-optimised CPU scheduler, which runs more such calls at
+# once, stays off as well (no measured speed cost; tests/test_xla_workaround.py).
 _XLA_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 

@@ -86,6 +86,41 @@ def matmul_in(dtype_name: str):
     return dot_general
 
 
+def orthogonal(scale: float = 1.0):
+    """Kernel initialiser: ``scale`` times a Haar-random orthogonal matrix, as
+    ``flax.linen.initializers.orthogonal`` (the same distribution, and the same matrix up to
+    float rounding for the same key), computed without LAPACK.
+
+    flax takes the QR factorisation of a Gaussian matrix and fixes the signs so that ``R`` has
+    a positive diagonal; that ``Q`` is the Gram-Schmidt orthonormalisation of the Gaussian
+    matrix's columns, which this computes directly (classical Gram-Schmidt, applied twice per
+    column for orthogonality to float precision). Why: under ``vmap`` over seeds jaxlib 0.10.2
+    runs the batched QR as a LAPACK custom call that splits its batch over XLA's intra-op
+    thread pool and blocks a pool thread waiting for the pieces; two such calls at once (the
+    actor's and the critic's layers, initialised concurrently) take every thread of a 2-core
+    machine's pool and deadlock (the "DDPG init hangs for 4+ seeds" of the first landing).
+    """
+
+    def init(key, shape, dtype=jnp.float32):
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal init expects a 2-D kernel, got shape {shape}")
+        rows, cols = shape
+        tall = (rows, cols) if rows >= cols else (cols, rows)
+        a = jax.random.normal(key, tall, jnp.float32)
+
+        def column(j, q):
+            v = a[:, j]
+            for _ in range(2):  # "twice is enough" (Giraud et al. 2005)
+                v = v - q @ (q.T @ v)  # columns >= j of q are still zero
+            return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+        q = jax.lax.fori_loop(0, tall[1], column, jnp.zeros(tall, jnp.float32))
+        q = q if rows >= cols else q.T
+        return (scale * q).astype(dtype)
+
+    return init
+
+
 def symmetric_uniform(scale: float):
     """Kernel initialiser: uniform in ``[-scale, scale]``."""
 
@@ -110,7 +145,7 @@ class MLP(nn.Module):
         act = ACTIVATIONS[self.activation]
         dot = matmul_in(self.matmul_dtype)
         for i, width in enumerate(self.hidden):
-            x = nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)),
+            x = nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)),
                          bias_init=nn.initializers.zeros, dot_general=dot,
                          name=f"hidden_{i}")(x)
             if self.layer_norm:

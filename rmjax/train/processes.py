@@ -2,12 +2,13 @@
 
 Why processes. On a multi-core CPU, XLA offers two ways to use every core from one process:
 several CPU devices (``jax_num_cpu_devices``) with the seed axis sharded over them, or one
-device with XLA's intra-op threads. Under jaxlib 0.10.2 the first hangs at random (every XLA
-thread asleep, in ``ExecuteReplicated`` or a later ``device_get``) as soon as two executions
-run at once, on two devices or on one; the second leaves most of the work (MJX's many small
-ops, the learner's 256-wide layers) on one core. One single-device process per core, each
-with one execution in flight at a time, uses every core and never runs two executions
-concurrently. ``docs/performance.md`` has the measurements.
+device with XLA's intra-op threads. The second leaves most of the work (MJX's many small
+ops, the learner's 256-wide layers) on one core. The first hung at random under jaxlib
+0.10.2 until the cause was found (LAPACK QR calls of the orthogonal init deadlocking XLA's
+intra-op pool; ``rmjax.agents.networks.orthogonal`` avoids them). Separate processes share
+no thread pool at all, pin each worker to its core, and let a watchdog restart a worker that
+stops making progress, which one process cannot do for itself; ``benchmarks/
+bench_seed_scaling.py`` measures both layouts (``docs/performance.md``).
 
 Layout. ``plan_groups(S, P)`` gives each process the same number of seeds (so they all run one
 compiled program: the persistent compilation cache compiles it once); a seed count that does
