@@ -16,7 +16,10 @@ run finished, how many restarts it needed, and its wall time. The 5- and 8-seed 
 (3 times each in full mode) so a hang would show up as a failed or restarted run.
 
 Cases (full): 1, 5, 8 seeds in float32, and 1 and 8 seeds with bfloat16 matmuls
-(``ddpg.matmul_dtype``); quick: 1 and 8 seeds, float32, once.
+(``ddpg.matmul_dtype``); quick: 1 and 8 seeds, float32, once. The other layout, 8 seeds in
+one process with the seed axis ``shard_map``ped over two CPU devices (``RMJAX_CPU_DEVICES=2``,
+``--processes inline``; no watchdog), runs in a sub-process (3 times in full mode, once in
+quick mode), timed the same way.
 """
 
 from __future__ import annotations
@@ -41,13 +44,42 @@ def plan(opts: common.Options) -> list[tuple[int, str, int]]:
             (8, "bfloat16", 1)]
 
 
+def _config(seeds: int, matmul_dtype: str):
+    return common.train_config("swimmer-circle", "crm", seeds,
+                               iterations=ITERATIONS_PER_CHUNK * CHUNKS,
+                               eval_points=CHUNKS, eval_episodes=0,
+                               ddpg={"matmul_dtype": matmul_dtype})
+
+
+def _rates(stamps, seeds: int, t0: float) -> dict:
+    if len(stamps) < 2:
+        return {}
+    (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
+    steps = (c1 - c0) * ITERATIONS_PER_CHUNK * 100 * seeds
+    rate = steps / (t_last - t_first)
+    return {"env_steps_per_s": rate, "env_steps_per_s_per_seed": rate / seeds,
+            "first_chunk_s": t_first - t0}
+
+
+def inline_run(seeds: int, matmul_dtype: str) -> dict:
+    """This process, all its devices: the seed axis shard_mapped over them, no watchdog."""
+    import jax
+
+    from rmjax.train.run import train
+
+    stamps: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    train(_config(seeds, matmul_dtype),
+          progress_fn=lambda info: stamps.append((info["chunk"], time.perf_counter())))
+    return {"outcome": "finished", "restarts": 0, "wall_s": time.perf_counter() - t0,
+            "processes": 1, "devices": len(jax.devices()), "padding_seeds": 0,
+            **_rates(stamps, seeds, t0)}
+
+
 def scaling_run(seeds: int, matmul_dtype: str, timeout_s: float) -> dict:
     from rmjax.train.processes import TrainingStalled, default_processes, train_in_processes
 
-    config = common.train_config("swimmer-circle", "crm", seeds,
-                                 iterations=ITERATIONS_PER_CHUNK * CHUNKS,
-                                 eval_points=CHUNKS, eval_episodes=0,
-                                 ddpg={"matmul_dtype": matmul_dtype})
+    config = _config(seeds, matmul_dtype)
     stamps: list[tuple[int, float]] = []
     t0 = time.perf_counter()
     outcome, restarts, summary = "finished", 0, {}
@@ -63,36 +95,66 @@ def scaling_run(seeds: int, matmul_dtype: str, timeout_s: float) -> dict:
             outcome = "stalled"
     wall = time.perf_counter() - t0
     metrics = {"outcome": outcome, "restarts": restarts, "wall_s": wall,
-               "processes": summary.get("processes"),
+               "processes": summary.get("processes"), "devices": 1,
                "padding_seeds": summary.get("padding_seeds"),
                "cores": default_processes()}
-    if outcome == "finished" and len(stamps) >= 2:
-        (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
-        steps = (c1 - c0) * ITERATIONS_PER_CHUNK * 100 * seeds
-        metrics["env_steps_per_s"] = steps / (t_last - t_first)
-        metrics["env_steps_per_s_per_seed"] = metrics["env_steps_per_s"] / seeds
-        metrics["first_chunk_s"] = t_first - t0
+    if outcome == "finished":
+        metrics.update(_rates(stamps, seeds, t0))
     return metrics
+
+
+def _params(seeds, dtype, run, repeats, layout):
+    return {"env": "swimmer-circle", "algo": "crm", "seeds": seeds, "matmul_dtype": dtype,
+            "run": run, "repeats": repeats, "iterations_per_chunk": ITERATIONS_PER_CHUNK,
+            "chunks": CHUNKS, "batch_rows": 256, "layout": layout}
+
+
+def _log(seeds, dtype, layout, run, repeats, m):
+    rate = m.get("env_steps_per_s")
+    common.log(f"seed_scaling swimmer CRM seeds={seeds} {dtype} {layout} run {run}/{repeats}: "
+               f"{m['outcome']}, restarts {m['restarts']}, "
+               + (f"{rate:.0f} env steps/s in total" if rate else "no rate")
+               + f" ({m['wall_s']:.0f} s)")
+
+
+INLINE_SEEDS = 8
 
 
 def main() -> None:
     opts = common.parse_args("seed_scaling", __doc__)
-    common.configure(devices=1, cache_dir=opts.cache_dir)
     started = time.perf_counter()
+    if opts.worker_out is not None:  # the in-process, two-device layout
+        common.configure(devices=opts.devices, cache_dir=opts.cache_dir)
+        repeats = opts.pick(1, 3)
+        records = []
+        for r in range(repeats):
+            m = inline_run(INLINE_SEEDS, "float32")
+            layout = f"inline, {m['devices']} devices"
+            _log(INLINE_SEEDS, "float32", layout, r + 1, repeats, m)
+            records.append(common.record(
+                opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/run={r + 1}",
+                _params(INLINE_SEEDS, "float32", r + 1, repeats, layout), m))
+        common.finish(opts, records, started)
+        return
+    common.configure(devices=1, cache_dir=opts.cache_dir)
     records = []
     for seeds, dtype, repeats in plan(opts):
         for r in range(repeats):
             m = scaling_run(seeds, dtype, timeout_s=900.0)
-            rate = m.get("env_steps_per_s")
-            common.log(f"seed_scaling swimmer CRM seeds={seeds} {dtype} run {r + 1}/{repeats}: "
-                       f"{m['outcome']}, restarts {m['restarts']}, "
-                       + (f"{rate:.0f} env steps/s in total" if rate else "no rate")
-                       + f" ({m['wall_s']:.0f} s)")
+            _log(seeds, dtype, "processes", r + 1, repeats, m)
             records.append(common.record(
                 opts, f"swimmer-circle/crm/seeds={seeds}/{dtype}/run={r + 1}",
-                {"env": "swimmer-circle", "algo": "crm", "seeds": seeds, "matmul_dtype": dtype,
-                 "run": r + 1, "repeats": repeats, "iterations_per_chunk": ITERATIONS_PER_CHUNK,
-                 "chunks": CHUNKS, "batch_rows": 256, "layout": "processes"}, m))
+                _params(seeds, dtype, r + 1, repeats, "processes"), m))
+    try:
+        records += common.run_worker("bench_seed_scaling.py", common.forwarded_args(opts),
+                                     devices=2, cache_dir=opts.cache_dir, timeout=1800)
+    except Exception as exc:  # a hang or crash of that layout is a result, not a crash here
+        common.log(f"seed_scaling inline two-device layout failed: {exc}")
+        records.append(common.record(
+            opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/failed",
+            _params(INLINE_SEEDS, "float32", 1, 1, "inline, 2 devices"),
+            {"outcome": f"failed: {type(exc).__name__}", "restarts": 0, "wall_s": float("nan"),
+             "processes": 1, "devices": 2, "padding_seeds": 0}))
     common.finish(opts, records, started)
 
 

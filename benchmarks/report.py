@@ -168,26 +168,32 @@ def seed_scaling_section(doc: dict) -> str:
     rows, by_case = [], {}
     for r in doc["records"]:
         p, m = r["params"], r["metrics"]
-        by_case.setdefault((p["seeds"], p["matmul_dtype"]), []).append(m)
+        by_case.setdefault((p.get("layout", "processes"), p["seeds"], p["matmul_dtype"]),
+                           []).append(m)
     one = {dtype: [m.get("env_steps_per_s") for m in ms if m.get("env_steps_per_s")]
-           for (seeds, dtype), ms in by_case.items() if seeds == 1}
-    for (seeds, dtype), ms in sorted(by_case.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+           for (layout, seeds, dtype), ms in by_case.items()
+           if seeds == 1 and layout == "processes"}
+    for (layout, seeds, dtype), ms in sorted(by_case.items(),
+                                             key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
         rates = [m["env_steps_per_s"] for m in ms if m.get("env_steps_per_s")]
         med = sorted(rates)[len(rates) // 2] if rates else None
         base = sorted(one.get(dtype) or [None])[0]
         finished = sum(m["outcome"] == "finished" for m in ms)
-        rows.append([seeds, dtype, ms[0].get("processes"), ms[0].get("padding_seeds"),
+        rows.append([layout, seeds, dtype, ms[0].get("processes"), ms[0].get("padding_seeds"),
                      num(med), num(med / seeds) if med else "–",
                      num(med / base) if med and base else "–",
                      f"{finished} / {len(ms)}", sum(m["restarts"] for m in ms),
                      num(max(m["wall_s"] for m in ms))])
-    return (table(["seeds", "matmuls", "processes", "padding seeds", "env steps/s (total)",
+    return (table(["layout", "seeds", "matmuls", "processes", "padding seeds",
+                   "env steps/s (total)",
                    "per seed", "x 1 seed", "runs finished", "watchdog restarts",
                    "slowest run s"], rows)
             + "\n\nSwimmer CRM, Baselines schedule (100 steps + 50 updates of U x 64 = 256 rows), "
-            "no evaluation; seeds spread over one single-device process per core "
-            "(`rmjax.train.processes`). Rates are between the first and the last chunk (the "
-            "first includes compilation); several runs of a case: the median.")
+            "no evaluation. `processes`: seeds spread over one single-device process per core "
+            "(`rmjax.train.processes`, what the CLI does); `inline`: one process, the seed "
+            "axis shard_mapped over its CPU devices. Rates are between the first and the last "
+            "chunk (the first includes compilation); several runs of a case: the median; "
+            "x 1 seed is against 1 seed in the process layout.")
 
 
 def compile_section(doc: dict) -> str:
@@ -526,7 +532,7 @@ def readme_bullets(docs: dict) -> list[str]:
         by = {}
         for r in docs["seed_scaling"]["records"]:
             rate = r["metrics"].get("env_steps_per_s")
-            if rate:
+            if rate and r["params"].get("layout", "processes") == "processes":
                 by.setdefault((r["params"]["matmul_dtype"], r["params"]["seeds"]), []).append(rate)
         parts = []
         for dtype in ("float32", "bfloat16"):
