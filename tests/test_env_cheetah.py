@@ -1,13 +1,21 @@
-"""cheetah-rm1 / cheetah-rm2 on brax's MJX halfcheetah: labels, RM rewards, NaN handling."""
+"""cheetah-rm1 / cheetah-rm2 on brax's MJX halfcheetah: labels, RM rewards, NaN handling, and
+the physics (brax's model and conventions) against MuJoCo C."""
 
 from __future__ import annotations
 
+import itertools
+import json
+import os
+import subprocess
+import sys
 import types
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 import rmjax.envs
 from rmjax.envs import RMProductEnv, Task, cheetah
@@ -160,3 +168,187 @@ def test_another_brax_mjx_env_through_the_wrapper():
         s = step(s, jnp.ones((2, 1)))
         total += float(s.reward.sum())
     assert s.obs.shape == (2, base.observation_size + 1) and total > 0
+
+
+# -- the physics: brax's model and conventions, checked against MuJoCo C -------------------------
+GENTLE, FULL = 0.5, 1.0  # action scales: on the ground (not chaotic) / flips and tumbles
+
+
+def c_rollout(q0, v0, actions, frame_skip=cheetah.FRAME_SKIP):
+    """MuJoCo C on brax's model as it is (4 Newton, 50 line-search iterations): qpos and qvel
+    after each env step, and the number of physics steps with a contact."""
+    m = cheetah.load_mj_model(None, None)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = q0, v0
+    qs, vs, contact = [], [], 0
+    for a in actions:
+        d.ctrl[:] = a
+        for _ in range(frame_skip):
+            mujoco.mj_step(m, d)
+            contact += int(d.ncon > 0)
+        qs.append(d.qpos.copy())
+        vs.append(d.qvel.copy())
+    return np.array(qs), np.array(vs), contact
+
+
+def random_actions(seed, n, scale):
+    return scale * np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 6))
+
+
+def error_curve(x, ref):
+    """Running max over env steps of the largest |x - ref| (arrays [steps, dims])."""
+    return np.maximum.accumulate(np.abs(np.asarray(x) - np.asarray(ref)).max(axis=1))
+
+
+def test_model_is_braxs_halfcheetah():
+    import brax.envs
+
+    brax_env = brax.envs.get_environment("halfcheetah", backend="mjx")
+    theirs, ours = brax_env.sys.mj_model, cheetah.load_mj_model(None, None)
+    for field in ("body_mass", "body_inertia", "body_pos", "body_quat", "geom_type", "geom_size",
+                  "geom_pos", "geom_quat", "geom_contype", "geom_conaffinity", "geom_condim",
+                  "geom_friction", "geom_solref", "geom_solimp", "jnt_type", "jnt_limited",
+                  "jnt_stiffness", "jnt_solref", "jnt_solimp", "dof_damping", "dof_armature",
+                  "actuator_gear", "actuator_ctrlrange", "qpos0"):
+        np.testing.assert_array_equal(getattr(ours, field), getattr(theirs, field), field)
+    limited = ours.jnt_limited.astype(bool)  # brax's copy holds +-inf for the unlimited ones
+    np.testing.assert_array_equal(ours.jnt_range[limited], theirs.jnt_range[limited])
+    assert limited.sum() == 6
+    opt = ours.opt
+    assert (opt.timestep, opt.iterations, opt.ls_iterations) == (0.01, 4, 50)
+    assert opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    # Which geoms can ever touch: only head, thighs and feet against the floor.
+    names = [ours.geom(i).name for i in range(ours.ngeom)]
+    pairs = {(names[i], names[j]) for i, j in itertools.combinations(range(ours.ngeom), 2)
+             if ours.geom_bodyid[i] != ours.geom_bodyid[j]
+             and (ours.geom_contype[i] & ours.geom_conaffinity[j]
+                  or ours.geom_contype[j] & ours.geom_conaffinity[i])}
+    assert pairs == {("floor", g) for g in ("head", "bthigh", "bfoot", "fthigh", "ffoot")}
+    assert ours.npair == 0 and ours.nexclude == 0
+
+    env = cheetah.CheetahEnv()
+    d = mjx.make_data(env.sys)
+    assert d._impl.contact.dist.shape == (10,)  # 2 per capsule-plane pair
+    assert d._impl.efc_J.shape == (46, 9)  # 10 pyramidal contacts x 4 + 6 joint limits
+    assert env.mj_model.opt.iterations == 4
+    assert env.mj_model.opt.ls_iterations == cheetah.SOLVER_LS_ITERATIONS
+    assert env.dt == pytest.approx(float(brax_env.dt))
+    assert (env.observation_size, env.action_size) == (18, 6)
+
+
+def test_reset_draws_braxs_start_states():
+    import brax.envs
+
+    brax_env = brax.envs.get_environment("halfcheetah", backend="mjx",
+                                         exclude_current_positions_from_observation=False)
+    # brax's own reset code, minus its mjx.forward (slow eagerly; the state is qpos, qvel)
+    brax_env.pipeline_init = lambda q, qd, *args: types.SimpleNamespace(q=q, qd=qd)
+    env = cheetah.CheetahEnv()
+    for seed in range(3):
+        key = jax.random.PRNGKey(seed)
+        theirs, ours = brax_env.reset(key), env.reset(key)
+        np.testing.assert_array_equal(ours.pipeline_state.qpos, theirs.pipeline_state.q)
+        np.testing.assert_array_equal(ours.pipeline_state.qvel, theirs.pipeline_state.qd)
+        np.testing.assert_array_equal(ours.obs, theirs.obs)
+        assert sorted(ours.metrics) == sorted(theirs.metrics)
+
+
+def test_mjx_float32_matches_mujoco_c(product):
+    """The shipped env (float32, lowered line search) through the product step vs MuJoCo C.
+
+    Rows 0-3: gentle actions, compared over 200 env steps; rows 4-7: full random actions
+    (chaotic: rounding differences grow ~10x per env step), compared over 10.
+    """
+    env, reset, step = product
+    n, n_chaotic, half = 200, 10, B // 2
+    s = reset(jax.random.split(jax.random.PRNGKey(3), B))
+    q0 = np.asarray(s.pipeline_state.qpos, np.float64)
+    v0 = np.asarray(s.pipeline_state.qvel, np.float64)
+    acts = np.stack([random_actions(b, n, GENTLE if b < half else FULL) for b in range(B)], 1)
+    qs, vs = [], []
+    for t in range(n):
+        s = step(s, jnp.asarray(acts[t], jnp.float32))
+        qs.append(np.asarray(s.pipeline_state.qpos))
+        vs.append(np.asarray(s.pipeline_state.qvel))
+    assert not np.asarray(s.done).any() and (np.asarray(s.info["steps"]) == n).all()
+    qs, vs = np.array(qs), np.array(vs)
+    for b in range(B):
+        qc, vc, contact = c_rollout(q0[b], v0[b], acts[:, b])
+        eq, ev = error_curve(qs[:, b], qc), error_curve(vs[:, b], vc)
+        if b < half:  # measured: up to 1.1e-3 / 1.2e-2
+            assert contact > 0.8 * n * cheetah.FRAME_SKIP, contact  # on the ground
+            assert eq[-1] < 4e-3 and ev[-1] < 7e-2, (b, eq[-1], ev[-1])
+        else:  # measured: up to 2.6e-5 / 4.6e-4
+            assert contact > 0.2 * n * cheetah.FRAME_SKIP, contact
+            h = n_chaotic - 1
+            assert eq[h] < 1e-4 and ev[h] < 5e-3, (b, eq[h], ev[h])
+
+
+X64_SCRIPT = r"""
+import functools, json, sys
+import rmjax, jax, jax.numpy as jnp, numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_env_cheetah import c_rollout, random_actions, error_curve, FAST_COMPILE, GENTLE, FULL
+from rmjax.envs.cheetah import CheetahEnv
+assert jnp.zeros(1).dtype == jnp.float64
+n, scales = 200, [GENTLE, GENTLE, FULL, FULL]
+acts = np.stack([random_actions(10 + b, n, sc) for b, sc in enumerate(scales)], axis=1)
+settings = [("shipped", {})]
+if len(sys.argv) > 2:  # also MJX at brax's settings: 50 line-search iterations, MJX's own loop
+    settings.append(("brax", dict(ls_iterations=None, early_exit=False)))
+out = {}
+for label, kw in settings:
+    env = CheetahEnv(**kw)
+    d = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(4), len(scales))).pipeline_state
+
+    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
+    def roll(d, acts):
+        def f(d, a):
+            d = jax.vmap(env.physics_step)(d, a)
+            return d, (d.qpos, d.qvel)
+        return jax.lax.scan(f, d, acts)[1]
+
+    q, v = (np.asarray(x) for x in roll(d, jnp.asarray(acts)))
+    rows = []
+    for b, sc in enumerate(scales):
+        qc, vc, contact = c_rollout(np.asarray(d.qpos[b]), np.asarray(d.qvel[b]), acts[:, b])
+        rows.append({"scale": sc, "contact": contact, "q_err": error_curve(q[:, b], qc).tolist(),
+                     "v_err": error_curve(v[:, b], vc).tolist()})
+    out[label] = {"rows": rows, "q": q.tolist(), "v": v.tolist()}
+print("RESULT " + json.dumps(out))
+"""
+
+
+def run_x64_script(*extra):
+    env = dict(os.environ, JAX_ENABLE_X64="1", RMJAX_CPU_DEVICES="1")
+    here = os.path.dirname(os.path.abspath(__file__))
+    proc = subprocess.run([sys.executable, "-c", X64_SCRIPT, here, *extra], env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def test_mjx_float64_matches_mujoco_c():
+    """In a JAX_ENABLE_X64 subprocess: the shipped settings vs MuJoCo C on brax's model.
+
+    Gentle actions: 200 env steps (measured 6e-11 / 2e-9); full actions, chaotic: 25 env steps
+    (measured 2e-13 / 1e-11; MuJoCo C against itself started 1e-12 away: 7e-6 by then). See
+    ``cheetah.MEASURED_AGREEMENT``.
+    """
+    for r in run_x64_script()["shipped"]["rows"]:
+        h = 199 if r["scale"] == GENTLE else 24
+        q_err, v_err = r["q_err"][h], r["v_err"][h]
+        if r["scale"] == GENTLE:
+            assert r["contact"] > 800 and q_err < 1e-6 and v_err < 1e-4, (r["contact"], q_err, v_err)
+        else:
+            assert r["contact"] > 200 and q_err < 1e-8 and v_err < 1e-6, (r["contact"], q_err, v_err)
+
+
+@pytest.mark.slow
+def test_lowered_line_search_is_bit_identical_to_braxs_settings():
+    """4 line-search iterations in a while_loop give exactly MJX's 50 in its scan (float64)."""
+    res = run_x64_script("brax")
+    assert res["shipped"]["q"] == res["brax"]["q"] and res["shipped"]["v"] == res["brax"]["v"]

@@ -1,9 +1,38 @@
 """Half-cheetah RM tasks (SPEC 2.2) on brax's MJX ``halfcheetah``, and the NaN guard.
 
-Base environment: ``brax.envs.get_environment("halfcheetah", backend="mjx",
-exclude_current_positions_from_observation=False)`` (brax's defaults: ctrl cost weight 0.1,
-frame skip 5, reset noise 0.1), so the 18-dim observation starts with the root x position,
-wrapped in :class:`NanGuard`.
+Base environment :class:`CheetahEnv`, wrapped in :class:`NanGuard`: brax's ``halfcheetah``
+(``brax.envs.get_environment("halfcheetah", backend="mjx",
+exclude_current_positions_from_observation=False)``) rebuilt as a plain brax ``Env`` that
+drives ``mujoco.mjx`` directly, like :class:`rmjax.envs.swimmer.SwimmerEnv`:
+
+- Model: brax's own ``envs/assets/half_cheetah.xml``, loaded as brax loads it
+  (``brax.io.mjcf.load_mjmodel``): timestep 0.01, Euler, Newton solver with brax's 4
+  iterations, pyramidal cones. Only the head, both thighs and both feet (``contype=1``) can
+  touch the floor (the only ``conaffinity=1`` geom); body parts never collide with each
+  other: 5 capsule-plane pairs, 10 contacts, 46 constraint rows with the 6 joint limits.
+- brax's conventions: frame skip 5 (``dt = 0.05``), actions applied clipped to ``[-1, 1]``
+  (the actuators' ``ctrlrange``), reset ``qpos = qpos0 + U(-0.1, 0.1)``,
+  ``qvel = 0.1 * N(0, 1)`` drawn exactly as brax draws them (same key, same start state),
+  observation ``concat(qpos, qvel)`` (18, root x first). Its own reward, ignored by the RM
+  product, is brax's ``x velocity - 0.1 * sum(action^2)``, except that the x velocity is
+  taken from ``qpos[0]`` (brax uses the torso's ``xpos``, computed by the step's last
+  ``forward`` pass, i.e. one physics step behind ``qpos``). ``State.pipeline_state`` is the
+  ``mjx.Data``; ``reset`` skips ``mjx.forward`` like the swimmer (derived quantities are zeros
+  until the first step recomputes them; trajectories are unaffected).
+- ``make_task(..., engine="brax")`` (or :func:`make_base_env` ``("brax")``) gives brax's own
+  environment instead, for comparisons.
+
+Speed. brax's model keeps MuJoCo's default of 50 line-search iterations, and MJX runs its
+line search as a ``scan`` over all 50 with a ``cond`` inside (so that it can be
+differentiated), which under ``vmap`` computes every one of them for every Newton iteration:
+about 90 % of brax's step. This module (a) lowers ``opt.ls_iterations`` to
+:data:`SOLVER_LS_ITERATIONS` and (b) traces MJX's line search as a ``while_loop`` that stops
+as soon as it has converged (:func:`early_exit_linesearch`, same iterations and arithmetic);
+it also drops brax's per-physics-step conversion of the ``mjx.Data`` into brax's own state.
+Both are checked against MuJoCo C in ``tests/test_env_cheetah.py``: the trajectories are
+bit-identical to MJX at brax's settings (50 line-search iterations, MJX's own loop) and match
+MuJoCo C as in :data:`MEASURED_AGREEMENT`. Newton iterations stay at brax's 4 (MuJoCo C
+needs all 4 on some contact steps). Before/after speeds: ``docs/cheetah_physics.md``.
 
 Labels from the root x (``qpos[0]``) after the step: a x>10, b x<-10, c x>2, d x<-2, e x>4,
 f x>6, g x>8 (several can hold at once). Reward features: ``control = -0.1 * sum(a^2)`` (the
@@ -15,12 +44,44 @@ Event ``bonus`` counts the steps whose RM edge pays a positive constant (the +10
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
-from brax.envs.base import State, Wrapper
+import mujoco
+from brax.envs.base import Env, State, Wrapper
+from mujoco import mjx
 
 CTRL_COST_WEIGHT = 0.1
 EPISODE_LENGTH = 1000
+BRAX_ASSET = "envs/assets/half_cheetah.xml"  # inside the brax package
+FRAME_SKIP = 5
+RESET_NOISE_SCALE = 0.1
+SOLVER_LS_ITERATIONS = 4
+
+MEASURED_AGREEMENT = {
+    # Max |difference| of (qpos, qvel) vs MuJoCo C (float64, brax's model as it is: 4 Newton
+    # iterations, 50 line-search iterations) from the same start states (brax's reset), with
+    # random actions held for the frame skip (mujoco 3.17.0, CPU): the scenarios of
+    # tests/test_env_cheetah.py (float32: 4 + 4 envs through the product step; float64: 2 + 2
+    # envs) and one more set of 4 + 4 envs, max over all. MJX at brax's own settings (50
+    # line-search iterations in MJX's scan) gives the same numbers: its trajectories are
+    # bit-identical to the shipped env's, in float32 and in float64.
+    # Gentle actions U(-0.5, 0.5): the cheetah stays on the ground (a contact on ~90 % of the
+    # physics steps) and the dynamics are not chaotic.
+    "float64, U(-0.5, 0.5), 75 env steps": (1e-13, 2.3e-12),
+    "float64, U(-0.5, 0.5), 200 env steps": (1e-8, 2e-6),
+    "float32, U(-0.5, 0.5), 100 env steps": (4e-4, 1.2e-2),
+    "float32, U(-0.5, 0.5), 200 env steps": (1.1e-3, 1.2e-2),
+    # Full actions U(-1, 1): the cheetah flips and tumbles (a contact on ~50 % of the steps)
+    # and the motion is chaotic: MuJoCo C against itself, started 1e-12 away, is 7e-6 apart
+    # after 25 env steps and 5e-4 after 50, so rounding differences grow the same way.
+    "float64, U(-1, 1), 25 env steps": (9e-11, 2e-9),
+    "float64, U(-1, 1), 50 env steps": (3.3e-8, 3.4e-6),
+    "float32, U(-1, 1), 10 env steps": (2.6e-5, 4.6e-4),
+    "float32, U(-1, 1), 20 env steps": (2.4e-3, 6.8e-2),  # apart (> 1) by ~50-75 steps
+}
+
 PROP_NAMES = ("a", "b", "c", "d", "e", "f", "g")
 # proposition -> (sign, threshold): holds iff sign * x > threshold
 THRESHOLDS = {"a": (1, 10.0), "b": (-1, 10.0), "c": (1, 2.0), "d": (-1, 2.0),
@@ -70,8 +131,175 @@ class NanGuard(Wrapper):
         )
 
 
-def make_base_env(**kwargs):
-    """brax's halfcheetah on MJX with the root x in the observation."""
+def load_mj_model(iterations: int | None = None,
+                  ls_iterations: int | None = SOLVER_LS_ITERATIONS) -> mujoco.MjModel:
+    """brax's half-cheetah as a MuJoCo C model, loaded as brax loads it.
+
+    ``None`` keeps the model's own setting (``iterations = 4`` from brax's XML,
+    ``ls_iterations = 50``, MuJoCo's default).
+    """
+    from brax.io import mjcf
+    from etils import epath
+
+    m = mjcf.load_mjmodel(epath.resource_path("brax") / BRAX_ASSET)
+    if iterations is not None:
+        m.opt.iterations = int(iterations)
+    if ls_iterations is not None:
+        m.opt.ls_iterations = int(ls_iterations)
+    return m
+
+
+class CheetahEnv(Env):
+    """brax's ``halfcheetah`` (MJX backend) without brax's pipeline; see the module docstring.
+
+    The first four keywords are brax's ``Halfcheetah`` ones (``n_frames`` its frame skip).
+    ``iterations`` / ``ls_iterations``: the solver's Newton / line-search iteration limits
+    (``None``: the model's own, 4 / 50). ``early_exit``: trace MJX's line search as a
+    ``while_loop`` (:func:`early_exit_linesearch`); ``False`` keeps MJX's ``scan``, which
+    reverse-mode differentiation through the physics needs. ``reset_forward``: run
+    ``mjx.forward`` in ``reset`` (fills in the derived quantities of the start state).
+    """
+
+    def __init__(self, *, forward_reward_weight: float = 1.0,
+                 ctrl_cost_weight: float = CTRL_COST_WEIGHT,
+                 reset_noise_scale: float = RESET_NOISE_SCALE,
+                 exclude_current_positions_from_observation: bool = False,
+                 n_frames: int = FRAME_SKIP, iterations: int | None = None,
+                 ls_iterations: int | None = SOLVER_LS_ITERATIONS,
+                 early_exit: bool = True, reset_forward: bool = False):
+        self.mj_model = load_mj_model(iterations, ls_iterations)
+        self.sys = _put_model(self.mj_model)
+        self._forward_reward_weight = float(forward_reward_weight)
+        self._ctrl_cost_weight = float(ctrl_cost_weight)
+        self._noise = float(reset_noise_scale)
+        self._exclude_x = bool(exclude_current_positions_from_observation)
+        self._n_frames = int(n_frames)
+        self._reset_forward = bool(reset_forward)
+        self._early_exit = bool(early_exit) and _HAVE_SOLVER_INTERNALS
+
+    # -- sizes -------------------------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        return int(self.mj_model.nq + self.mj_model.nv - self._exclude_x)
+
+    @property
+    def action_size(self) -> int:
+        return int(self.mj_model.nu)
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def dt(self) -> float:
+        return float(self.mj_model.opt.timestep) * self._n_frames
+
+    # -- physics -----------------------------------------------------------------------------
+    def init_data(self, qpos: jax.Array, qvel: jax.Array, forward: bool = True) -> mjx.Data:
+        """An ``mjx.Data`` at ``(qpos, qvel)``, with its derived quantities if ``forward``."""
+        d = mjx.make_data(self.sys)
+        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
+        return mjx.forward(self.sys, d) if forward else d
+
+    def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
+        """``n_frames`` MJX steps with the action held (clipped to the actuators' [-1, 1])."""
+        ctrl = jnp.clip(jnp.asarray(action, data.ctrl.dtype), -1.0, 1.0)
+
+        def body(d, _):
+            return mjx.step(self.sys, d), None
+
+        with early_exit_linesearch(self._early_exit):
+            return jax.lax.scan(body, data.replace(ctrl=ctrl), (), self._n_frames)[0]
+
+    def get_obs(self, d: mjx.Data) -> jax.Array:
+        q = d.qpos[1:] if self._exclude_x else d.qpos
+        return jnp.concatenate([q, d.qvel]).astype(jnp.float32)
+
+    # -- brax Env ----------------------------------------------------------------------------
+    def reset(self, rng: jax.Array) -> State:
+        # brax's Halfcheetah.reset: the same key split and draws, so the same start states.
+        _, rng1, rng2 = jax.random.split(rng, 3)
+        nq, nv, s = self.mj_model.nq, self.mj_model.nv, self._noise
+        qpos = jnp.asarray(self.mj_model.qpos0) + jax.random.uniform(
+            rng1, (nq,), minval=-s, maxval=s)
+        qvel = s * jax.random.normal(rng2, (nv,))
+        d = self.init_data(qpos, qvel, forward=self._reset_forward)
+        zero = jnp.float32(0)
+        metrics = {"x_position": zero, "x_velocity": zero, "reward_ctrl": zero,
+                   "reward_run": zero}
+        return State(pipeline_state=d, obs=self.get_obs(d), reward=zero, done=zero,
+                     metrics=metrics, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        d0 = state.pipeline_state
+        d = self.physics_step(d0, action)
+        x_vel = ((d.qpos[0] - d0.qpos[0]) / self.dt).astype(jnp.float32)
+        run = self._forward_reward_weight * x_vel
+        ctrl_cost = (self._ctrl_cost_weight * jnp.sum(jnp.square(action))).astype(jnp.float32)
+        metrics = dict(state.metrics)
+        metrics.update(x_position=d.qpos[0].astype(jnp.float32), x_velocity=x_vel,
+                       reward_run=run, reward_ctrl=-ctrl_cost)
+        return state.replace(pipeline_state=d, obs=self.get_obs(d), reward=run - ctrl_cost,
+                             metrics=metrics)
+
+
+try:  # MJX internals (mujoco-mjx 3.17) for the early-exit line search; else MJX's own loop.
+    from mujoco.mjx._src import solver as _mjx_solver
+
+    _HAVE_SOLVER_INTERNALS = callable(getattr(_mjx_solver, "_while_loop_scan", None))
+except ImportError:  # pragma: no cover - other MJX versions
+    _HAVE_SOLVER_INTERNALS = False
+
+
+def _while_loop_early_exit(cond_fun, body_fun, init_val, max_iter):
+    """MJX's ``_while_loop_scan`` as a ``while_loop``: the same iterations, stopping early.
+
+    MJX runs the line search as a ``scan`` of ``max_iter`` steps whose body is a ``cond``
+    (so that it can be differentiated in reverse mode); under ``vmap`` the ``cond`` becomes a
+    ``select`` and every step computes the full body. This loop applies ``body_fun`` exactly
+    while ``cond_fun`` holds and at most ``max_iter`` times, like the scan, so the result is
+    the same; under ``vmap`` it runs until the batch's last member is done.
+    """
+
+    def cond(carry):
+        i, val = carry
+        return (i < max_iter) & cond_fun(val)
+
+    def body(carry):
+        i, val = carry
+        return i + 1, body_fun(val)
+
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), init_val))[1]
+
+
+@contextlib.contextmanager
+def early_exit_linesearch(enabled: bool = True):
+    """While tracing inside this block, MJX's line search uses :func:`_while_loop_early_exit`."""
+    if not (enabled and _HAVE_SOLVER_INTERNALS):
+        yield
+        return
+    original = _mjx_solver._while_loop_scan
+    _mjx_solver._while_loop_scan = _while_loop_early_exit
+    try:
+        yield
+    finally:
+        _mjx_solver._while_loop_scan = original
+
+
+def _put_model(m: mujoco.MjModel):
+    try:
+        return mjx.put_model(m, impl="jax")
+    except TypeError:  # older MJX without the impl argument
+        return mjx.put_model(m)
+
+
+def make_base_env(engine: str = "rmjax", **kwargs):
+    """The base environment: :class:`CheetahEnv` (``engine="rmjax"``, default) or brax's own
+    ``halfcheetah`` on MJX (``engine="brax"``, the root x in the observation; brax keywords)."""
+    if engine == "rmjax":
+        return CheetahEnv(**kwargs)
+    if engine != "brax":
+        raise ValueError(f"engine must be 'rmjax' or 'brax', got {engine!r}")
     import brax.envs
 
     kw = dict(backend="mjx", exclude_current_positions_from_observation=False)
