@@ -40,7 +40,6 @@ import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -216,26 +215,11 @@ def measure_peer(opts: common.Options, install: dict, threads: int) -> tuple[dic
 
 # -- rmjax ------------------------------------------------------------------------------------
 def rmjax_run(chunks: int, timeout_s: float) -> dict:
-    from rmjax.train.processes import TrainingStalled, train_in_processes
-
-    config = rmjax_config(chunks)
-    stamps: list[tuple[int, float]] = []
     load = os.getloadavg()[0]
-    t0 = time.perf_counter()
-    outcome, summary = "finished", {}
-    with tempfile.TemporaryDirectory(prefix="rmjax-bench-peer-") as tmp:
-        try:
-            result = train_in_processes(
-                config, tmp, progress_fn=lambda info: stamps.append(
-                    (info["chunk"], time.perf_counter())),
-                watchdog_s=min(300.0, timeout_s), startup_s=timeout_s)
-            summary = result.summary
-        except TrainingStalled:
-            outcome = "stalled"
-    out = {"outcome": outcome, "restarts": summary.get("restarts", 0),
-           "wall_s": time.perf_counter() - t0, "processes": summary.get("processes"),
-           "padding_seeds": summary.get("padding_seeds"), "load_avg_1m_before": load}
-    if outcome == "finished" and len(stamps) >= 2:
+    out = common.timed_process_run(rmjax_config(chunks), timeout_s)
+    stamps, t0 = out.pop("stamps"), out.pop("t0")
+    out["load_avg_1m_before"] = load
+    if out["outcome"] == "finished" and len(stamps) >= 2:
         (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
         steps = (c1 - c0) * ITERATIONS_PER_CHUNK * STEPS_PER_ITERATION * RMJAX_SEEDS
         out.update(timed_env_steps=steps, timed_s=t_last - t_first,

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import pathlib
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -77,28 +76,12 @@ def inline_run(seeds: int, matmul_dtype: str) -> dict:
 
 
 def scaling_run(seeds: int, matmul_dtype: str, timeout_s: float) -> dict:
-    from rmjax.train.processes import TrainingStalled, default_processes, train_in_processes
+    from rmjax.train.processes import default_processes
 
-    config = _config(seeds, matmul_dtype)
-    stamps: list[tuple[int, float]] = []
-    t0 = time.perf_counter()
-    outcome, restarts, summary = "finished", 0, {}
-    with tempfile.TemporaryDirectory(prefix="rmjax-bench-scaling-") as tmp:
-        try:
-            result = train_in_processes(
-                config, tmp, progress_fn=lambda info: stamps.append(
-                    (info["chunk"], time.perf_counter())),
-                watchdog_s=min(300.0, timeout_s), startup_s=timeout_s)
-            summary = result.summary
-            restarts = summary.get("restarts", 0)
-        except TrainingStalled:
-            outcome = "stalled"
-    wall = time.perf_counter() - t0
-    metrics = {"outcome": outcome, "restarts": restarts, "wall_s": wall,
-               "processes": summary.get("processes"), "devices": 1,
-               "padding_seeds": summary.get("padding_seeds"),
-               "cores": default_processes()}
-    if outcome == "finished":
+    run = common.timed_process_run(_config(seeds, matmul_dtype), timeout_s)
+    stamps, t0 = run.pop("stamps"), run.pop("t0")
+    metrics = {**run, "devices": 1, "cores": default_processes()}
+    if run["outcome"] == "finished":
         metrics.update(_rates(stamps, seeds, t0))
     return metrics
 

@@ -224,6 +224,29 @@ def measure_chunk(trainer, repeats: int) -> dict:
     }
 
 
+def timed_process_run(config, timeout_s: float) -> dict:
+    """``train_in_processes(config)`` (the CLI's layout) with the parent's chunk callbacks
+    timed: ``outcome`` ("finished" / "stalled"), ``restarts``, ``wall_s``, ``processes``,
+    ``padding_seeds`` and ``stamps``, the ``(chunk, perf_counter)`` of every callback (the
+    first includes start-up and compilation); ``t0`` is the start."""
+    from rmjax.train.processes import TrainingStalled, train_in_processes
+
+    stamps: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    outcome, summary = "finished", {}
+    with tempfile.TemporaryDirectory(prefix="rmjax-bench-") as tmp:
+        try:
+            summary = train_in_processes(
+                config, tmp, progress_fn=lambda info: stamps.append(
+                    (info["chunk"], time.perf_counter())),
+                watchdog_s=min(300.0, timeout_s), startup_s=timeout_s).summary
+        except TrainingStalled:
+            outcome = "stalled"
+    return {"outcome": outcome, "restarts": summary.get("restarts", 0),
+            "wall_s": time.perf_counter() - t0, "processes": summary.get("processes"),
+            "padding_seeds": summary.get("padding_seeds"), "stamps": stamps, "t0": t0}
+
+
 def trainer_params(trainer) -> dict:
     """The static facts of a trainer that a record's ``params`` should show."""
     replay = trainer.learner.info.get("replay", {})

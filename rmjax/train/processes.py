@@ -263,32 +263,38 @@ def train_in_processes(config: TrainConfig, out_dir: str | os.PathLike | None = 
     for w in workers:
         _poll_rows(w)  # a resumed run: what the workers had done
     start_chunk = min(w.chunks_done for w in workers)
-    steps_per_chunk = None
-    reported = start_chunk
+    state = {"reported": start_chunk, "steps_per_chunk": None}
+
+    def report_finished_chunks() -> None:
+        """``progress_fn`` once for every chunk that all workers have finished since."""
+        done = min(w.chunks_done for w in workers)
+        num_chunks = next((w.num_chunks for w in workers if w.num_chunks), None)
+        while state["reported"] < done:
+            state["reported"] += 1
+            if state["steps_per_chunk"] is None:
+                state["steps_per_chunk"] = _steps_per_chunk(workers)
+            if progress_fn is None:
+                continue
+            chunk, per_chunk = state["reported"], state["steps_per_chunk"]
+            rows = _merged(workers, config, chunk, per_chunk)
+            progress_fn({"rows_so_far": rows, "config": config, "chunk": chunk,
+                         "num_chunks": num_chunks, "step": chunk * per_chunk,
+                         "total_steps": per_chunk * num_chunks,
+                         "elapsed_s": max(r["wall_time_s"] for r in rows),
+                         "rows": [r for r in rows if r["step"] == chunk * per_chunk]})
+
     try:
         for w in workers:
             _start(w)
         while True:
             time.sleep(poll_s)
+            exited = all(w.proc.poll() is not None for w in workers)  # before the last read
             for w in workers:
                 _poll_rows(w)
                 if w.proc.poll() is not None and w.proc.returncode != 0:
                     raise _worker_error(w)
-            done = min(w.chunks_done for w in workers)
-            num_chunks = next((w.num_chunks for w in workers if w.num_chunks), None)
-            while reported < done:
-                reported += 1
-                if steps_per_chunk is None:
-                    steps_per_chunk = _steps_per_chunk(workers)
-                if progress_fn is not None:
-                    rows = _merged(workers, config, reported, steps_per_chunk)
-                    new = [r for r in rows if r["step"] == reported * steps_per_chunk]
-                    progress_fn({"rows_so_far": rows, "config": config, "chunk": reported,
-                                 "num_chunks": num_chunks, "step": reported * steps_per_chunk,
-                                 "total_steps": steps_per_chunk * num_chunks,
-                                 "elapsed_s": max(r["wall_time_s"] for r in rows),
-                                 "rows": new})
-            if all(w.proc.poll() is not None for w in workers):
+            report_finished_chunks()
+            if exited:
                 break
             now = time.monotonic()
             for w in workers:
@@ -311,6 +317,7 @@ def train_in_processes(config: TrainConfig, out_dir: str | os.PathLike | None = 
     finally:
         for w in workers:
             _stop(w)
+    steps_per_chunk = state["steps_per_chunk"]
     if steps_per_chunk is None:
         steps_per_chunk = _steps_per_chunk(workers)
     done = min(w.chunks_done for w in workers)
