@@ -49,8 +49,10 @@ import contextlib
 import jax
 import jax.numpy as jnp
 import mujoco
-from brax.envs.base import Env, State, Wrapper
+from brax.envs.base import State, Wrapper
 from mujoco import mjx
+
+from rmjax.envs.mjx_env import MjxEnv
 
 CTRL_COST_WEIGHT = 0.1
 EPISODE_LENGTH = 1000
@@ -149,7 +151,7 @@ def load_mj_model(iterations: int | None = None,
     return m
 
 
-class CheetahEnv(Env):
+class CheetahEnv(MjxEnv):
     """brax's ``halfcheetah`` (MJX backend) without brax's pipeline; see the module docstring.
 
     The first four keywords are brax's ``Halfcheetah`` ones (``n_frames`` its frame skip).
@@ -173,7 +175,7 @@ class CheetahEnv(Env):
         self._ctrl_cost_weight = float(ctrl_cost_weight)
         self._noise = float(reset_noise_scale)
         self._exclude_x = bool(exclude_current_positions_from_observation)
-        self._n_frames = int(n_frames)
+        self._frame_skip = int(n_frames)
         self._reset_forward = bool(reset_forward)
         self._early_exit = bool(early_exit) and _HAVE_SOLVER_INTERNALS
 
@@ -182,25 +184,7 @@ class CheetahEnv(Env):
     def observation_size(self) -> int:
         return int(self.mj_model.nq + self.mj_model.nv - self._exclude_x)
 
-    @property
-    def action_size(self) -> int:
-        return int(self.mj_model.nu)
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
-
-    @property
-    def dt(self) -> float:
-        return float(self.mj_model.opt.timestep) * self._n_frames
-
     # -- physics -----------------------------------------------------------------------------
-    def init_data(self, qpos: jax.Array, qvel: jax.Array, forward: bool = True) -> mjx.Data:
-        """An ``mjx.Data`` at ``(qpos, qvel)``, with its derived quantities if ``forward``."""
-        d = mjx.make_data(self.sys)
-        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
-        return mjx.forward(self.sys, d) if forward else d
-
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         """``n_frames`` MJX steps with the action held (clipped to the actuators' [-1, 1])."""
         ctrl = jnp.clip(jnp.asarray(action, data.ctrl.dtype), -1.0, 1.0)
@@ -209,7 +193,7 @@ class CheetahEnv(Env):
             return mjx.step(self.sys, d), None
 
         with early_exit_linesearch(self._early_exit):
-            return jax.lax.scan(body, data.replace(ctrl=ctrl), (), self._n_frames)[0]
+            return jax.lax.scan(body, data.replace(ctrl=ctrl), (), self._frame_skip)[0]
 
     def get_obs(self, d: mjx.Data) -> jax.Array:
         q = d.qpos[1:] if self._exclude_x else d.qpos

@@ -50,8 +50,10 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import mujoco
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from mujoco import mjx
+
+from rmjax.envs.mjx_env import MjxEnv
 
 ASSET = pathlib.Path(__file__).resolve().parent / "assets" / "swimmer.xml"
 FRAME_SKIP = 4
@@ -139,7 +141,7 @@ def rk4_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return _mjx_advance(m, d, act_dot, qacc, qvel)
 
 
-class SwimmerEnv(Env):
+class SwimmerEnv(MjxEnv):
     """The standard Swimmer on MJX, started at ``START_XY``; see the module docstring."""
 
     def __init__(self, *, frame_skip: int = FRAME_SKIP, start_xy=START_XY,
@@ -163,25 +165,7 @@ class SwimmerEnv(Env):
     def observation_size(self) -> int:
         return 10
 
-    @property
-    def action_size(self) -> int:
-        return int(self.mj_model.nu)
-
-    @property
-    def backend(self) -> str:
-        return "mjx"
-
-    @property
-    def dt(self) -> float:
-        return float(self.mj_model.opt.timestep) * self._frame_skip
-
     # -- physics -----------------------------------------------------------------------------
-    def init_data(self, qpos: jax.Array, qvel: jax.Array, forward: bool = True) -> mjx.Data:
-        """An ``mjx.Data`` at ``(qpos, qvel)``, with its derived quantities if ``forward``."""
-        d = mjx.make_data(self.sys)
-        d = d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype))
-        return mjx.forward(self.sys, d) if forward else d
-
     def physics_step(self, data: mjx.Data, action: jax.Array) -> mjx.Data:
         """``frame_skip`` MJX steps with the (clipped) action held."""
         ctrl = jnp.clip(jnp.asarray(action, data.ctrl.dtype), -1.0, 1.0)
