@@ -15,8 +15,8 @@ import pytest
 
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
-from rmjax.train.processes import (SeedGroup, TrainingStalled, plan_groups, train_in_processes,
-                                   worker_dirs)
+from rmjax.train.processes import (SeedGroup, TrainingStalled, locate_seed, plan_groups,
+                                   train_in_processes, worker_dirs)
 from rmjax.train.run import train
 
 
@@ -51,6 +51,14 @@ def test_processes_give_the_rows_of_one_process(tmp_path):
     assert _without_time(spread.rows) == _without_time(alone.rows)  # padding seed dropped
     assert seen == [1, 2, 3]
     assert [p.name for p in worker_dirs(tmp_path / "run")] == ["0", "1"]
+    # Where each seed's carry lives (what the report's swimmer-path rollout loads).
+    directory, sub, index = locate_seed(tmp_path / "run", config, 2)
+    assert directory == tmp_path / "run" / "workers" / "1" and index == 0
+    assert (sub.seed, sub.seeds) == (config.seed + 2, 2)  # 1 real + 1 padding seed
+    directory, sub, index = locate_seed(tmp_path / "run", config, 1)
+    assert directory.name == "0" and index == 1 and sub.seed == config.seed
+    with pytest.raises(IndexError):
+        locate_seed(tmp_path / "run", config, 3)  # the padding seed is not the run's
 
 
 def test_processes_resume_where_they_stopped(tmp_path):
