@@ -219,12 +219,9 @@ def rmjax_run(chunks: int, timeout_s: float) -> dict:
     out = common.timed_process_run(rmjax_config(chunks), timeout_s)
     stamps, t0 = out.pop("stamps"), out.pop("t0")
     out["load_avg_1m_before"] = load
-    if out["outcome"] == "finished" and len(stamps) >= 2:
-        (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
-        steps = (c1 - c0) * ITERATIONS_PER_CHUNK * STEPS_PER_ITERATION * RMJAX_SEEDS
-        out.update(timed_env_steps=steps, timed_s=t_last - t_first,
-                   env_steps_per_s=steps / (t_last - t_first), first_chunk_s=t_first - t0,
-                   chunk_s=[b - a for (_, a), (_, b) in zip(stamps, stamps[1:])])
+    if out["outcome"] == "finished":
+        out.update(common.chunk_rate(
+            stamps, ITERATIONS_PER_CHUNK * STEPS_PER_ITERATION * RMJAX_SEEDS, t0))
     return out
 
 

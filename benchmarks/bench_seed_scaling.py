@@ -51,13 +51,10 @@ def _config(seeds: int, matmul_dtype: str):
 
 
 def _rates(stamps, seeds: int, t0: float) -> dict:
-    if len(stamps) < 2:
-        return {}
-    (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
-    steps = (c1 - c0) * ITERATIONS_PER_CHUNK * 100 * seeds
-    rate = steps / (t_last - t_first)
-    return {"env_steps_per_s": rate, "env_steps_per_s_per_seed": rate / seeds,
-            "first_chunk_s": t_first - t0}
+    out = common.chunk_rate(stamps, ITERATIONS_PER_CHUNK * 100 * seeds, t0)
+    if out:
+        out["env_steps_per_s_per_seed"] = out["env_steps_per_s"] / seeds
+    return out
 
 
 def inline_run(seeds: int, matmul_dtype: str) -> dict:

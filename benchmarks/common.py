@@ -247,6 +247,18 @@ def timed_process_run(config, timeout_s: float) -> dict:
             "padding_seeds": summary.get("padding_seeds"), "stamps": stamps, "t0": t0}
 
 
+def chunk_rate(stamps: list[tuple[int, float]], env_steps_per_chunk: int, t0: float) -> dict:
+    """Env steps/s between the first and the last chunk callback of ``stamps`` (the first
+    chunk includes start-up and compilation, so it is not timed); {} with fewer than two."""
+    if len(stamps) < 2:
+        return {}
+    (c0, t_first), (c1, t_last) = stamps[0], stamps[-1]
+    steps = (c1 - c0) * env_steps_per_chunk
+    return {"timed_env_steps": steps, "timed_s": t_last - t_first,
+            "env_steps_per_s": steps / (t_last - t_first), "first_chunk_s": t_first - t0,
+            "chunk_s": [b - a for (_, a), (_, b) in zip(stamps, stamps[1:])]}
+
+
 def trainer_params(trainer) -> dict:
     """The static facts of a trainer that a record's ``params`` should show."""
     replay = trainer.learner.info.get("replay", {})
