@@ -2,6 +2,13 @@
 
 Everything here is host-side numpy in float64 (108 cells x at most a dozen RM states).
 
+The same oracle serves any deterministic grid task whose environment offers the grid
+protocol ``transition_table() -> int32[C, 4]``, ``label_bits_table(props) -> int32[C]`` and
+``start_cell`` (the craft world, :mod:`rmjax.envs.craft`: 1521 cells); :func:`grid_oracle`
+caches it per task content (map, RMs, episode length), so that a user's own RM on a grid gets
+its oracle once per process. The exact epsilon statistics of a round robin propagate each
+task's state distribution only over the RM states that task can reach.
+
 The product MDP: state ``(cell, u)`` with ``u`` a non-terminal RM state; action ``a`` moves
 to ``cell' = T[cell, a]``, the RM reads the label of ``cell'`` and moves to
 ``u' = delta_u(u, L(cell'))`` paying ``delta_r``; ``u' == U`` (goal or fall-off) is absorbing
@@ -38,7 +45,7 @@ import functools
 import numpy as np
 
 from rmjax.envs.base import Task
-from rmjax.envs.office import (EPISODE_LENGTH, GAMMA, NUM_ACTIONS, NUM_CELLS, START_CELL,
+from rmjax.envs.office import (EPISODE_LENGTH, GAMMA, NUM_ACTIONS, START_CELL,
                                label_bits_table, make_office_task, transition_table)
 
 EPSILON = 0.1
@@ -47,9 +54,9 @@ EPSILON = 0.1
 @dataclasses.dataclass(frozen=True)
 class OracleResult:
     task_name: str
-    policy: np.ndarray  # int32[NUM_CELLS, U]: an optimal action (the first argmax of Q*)
-    q_values: np.ndarray  # float64[NUM_CELLS, U, 4]: Q* of the product MDP
-    values: np.ndarray  # float64[NUM_CELLS, U]
+    policy: np.ndarray  # int32[C, U]: an optimal action (the first argmax of Q*)
+    q_values: np.ndarray  # float64[C, U, 4]: Q* of the product MDP
+    values: np.ndarray  # float64[C, U]
     optimal_steps: int  # shortest successful episode (sum over the cycle for the round robin)
     optimal_reward_per_step: float  # num_tasks / optimal_steps
     epsilon: float
@@ -71,6 +78,19 @@ class ProductMDP:
     done: np.ndarray  # bool[C, U, 4]
     initial_states: np.ndarray  # int32[T]
     num_rm_states: int
+    start_cell: int = START_CELL
+
+    @property
+    def num_cells(self) -> int:
+        return int(self.next_cell.shape[0])
+
+
+def _grid_tables(task: Task, props: tuple[str, ...]):
+    """(next cell table, label bits per cell, start cell) of the task's grid."""
+    env = task.env.unwrapped
+    if hasattr(env, "transition_table"):  # the grid protocol (craft)
+        return env.transition_table(), env.label_bits_table(props), int(env.start_cell)
+    return transition_table(), label_bits_table(props), START_CELL
 
 
 def product_mdp(task: Task) -> ProductMDP:
@@ -78,8 +98,7 @@ def product_mdp(task: Task) -> ProductMDP:
     if rm.reward_weights.shape[-1] and np.any(np.asarray(rm.reward_weights) != 0):
         raise ValueError("the office oracle handles constant RM rewards only")
     U = rm.num_states
-    nxt_cell = transition_table()
-    bits = label_bits_table(tuple(rm.props))
+    nxt_cell, bits, start = _grid_tables(task, tuple(rm.props))
     ns = np.asarray(rm.next_state)
     rc = np.asarray(rm.reward_const, np.float64)
     term = np.asarray(rm.is_terminal)
@@ -89,13 +108,13 @@ def product_mdp(task: Task) -> ProductMDP:
     reward = rc[us, lab[:, None, :]]
     done = term[next_u]
     return ProductMDP(nxt_cell, next_u.astype(np.int32), reward, done,
-                      np.asarray(rm.initial_states, np.int32), U)
+                      np.asarray(rm.initial_states, np.int32), U, start)
 
 
 def value_iteration(mdp: ProductMDP, gamma: float = GAMMA, tol: float = 1e-13,
                     max_iter: int = 100_000) -> np.ndarray:
     """Q* of the product MDP, float64[C, U, 4]."""
-    C, U = NUM_CELLS, mdp.num_rm_states
+    C, U = mdp.num_cells, mdp.num_rm_states
     V = np.zeros((C, U + 1))  # column U: the absorbing terminal, value 0
     cont = (~mdp.done).astype(np.float64)
     for _ in range(max_iter):
@@ -108,9 +127,11 @@ def value_iteration(mdp: ProductMDP, gamma: float = GAMMA, tol: float = 1e-13,
     return Q
 
 
-def shortest_path(mdp: ProductMDP, u0: int, start: int = START_CELL) -> tuple[int, ...] | None:
+def shortest_path(mdp: ProductMDP, u0: int, start: int | None = None) -> tuple[int, ...] | None:
     """Actions of a shortest episode from ``(start, u0)`` ending with a positive reward."""
     from collections import deque
+
+    start = mdp.start_cell if start is None else start
 
     parent = {(start, u0): None}
     queue = deque([(start, u0)])
@@ -140,17 +161,40 @@ def action_probabilities(q: np.ndarray, epsilon: float, atol: float = 1e-12) -> 
     return epsilon / NUM_ACTIONS + (1.0 - epsilon) * greedy
 
 
+def _restrict(mdp: ProductMDP, probs: np.ndarray, u0: int):
+    """The product MDP over the RM states reachable from ``u0`` only (a round robin's task)."""
+    U = mdp.num_rm_states
+    seen, frontier = {u0}, [u0]
+    while frontier:
+        u = frontier.pop()
+        for v in np.unique(mdp.next_u[:, u, :]):
+            if v < U and int(v) not in seen:
+                seen.add(int(v))
+                frontier.append(int(v))
+    if len(seen) == U:
+        return mdp, probs, u0
+    keep = np.array(sorted(seen))
+    remap = np.full(U + 1, len(keep), np.int32)
+    remap[keep] = np.arange(len(keep))
+    sub = dataclasses.replace(mdp, next_u=remap[mdp.next_u[:, keep, :]],
+                              reward=mdp.reward[:, keep, :], done=mdp.done[:, keep, :],
+                              num_rm_states=len(keep))
+    return sub, probs[:, keep, :], int(remap[u0])
+
+
 def episode_statistics(mdp: ProductMDP, probs: np.ndarray, u0: int,
-                       horizon: int = EPISODE_LENGTH, start: int = START_CELL):
+                       horizon: int = EPISODE_LENGTH, start: int | None = None):
     """Exact ``(E[R], E[L], E[R/L])`` of one episode under the stochastic policy ``probs``.
 
     ``probs`` is float[C, U, 4] (or int[C, U] for a deterministic policy); the episode ends
     at an RM terminal or after ``horizon`` steps. ``E[R/L]`` assumes rewards are paid only on
     terminal transitions (true of the office RMs).
     """
-    C, U = NUM_CELLS, mdp.num_rm_states
+    start = mdp.start_cell if start is None else start
     if probs.ndim == 2:
         probs = np.eye(NUM_ACTIONS)[probs]
+    mdp, probs, u0 = _restrict(mdp, probs, u0)
+    C, U = mdp.num_cells, mdp.num_rm_states
     flat_next = (mdp.next_cell[:, None, :] * U + np.minimum(mdp.next_u, U - 1)).reshape(-1)
     alive = (~mdp.done).reshape(-1)
     rew = mdp.reward.reshape(-1)
@@ -170,8 +214,9 @@ def episode_statistics(mdp: ProductMDP, probs: np.ndarray, u0: int,
 
 
 def greedy_steps(mdp: ProductMDP, policy: np.ndarray, u0: int, horizon: int = EPISODE_LENGTH,
-                 start: int = START_CELL) -> tuple[int, float]:
+                 start: int | None = None) -> tuple[int, float]:
     """Run a deterministic policy int[C, U] from the start: ``(steps, episode reward)``."""
+    start = mdp.start_cell if start is None else start
     c, u, total = start, u0, 0.0
     for t in range(1, horizon + 1):
         a = int(policy[c, u])
@@ -245,3 +290,30 @@ def oracle_for_task(task: Task, *, gamma: float = GAMMA, epsilon: float = EPSILO
 def office_oracle(task_name: str, epsilon: float = EPSILON) -> OracleResult:
     """The (cached) oracle of ``office-t1`` .. ``office-t4`` or ``office``; see the module doc."""
     return oracle_for_task(make_office_task(task_name), epsilon=epsilon)
+
+
+_GRID_ORACLES: dict[tuple, OracleResult] = {}
+
+
+def _task_fingerprint(task: Task, epsilon: float) -> tuple:
+    """What the oracle depends on: the grid, the compiled RM, the horizon and epsilon."""
+    import hashlib
+
+    rm = task.rm
+    nxt, bits, start = _grid_tables(task, tuple(rm.props))
+    digest = hashlib.sha256()
+    for arr in (nxt, bits, rm.next_state, rm.reward_const, rm.reward_weights, rm.is_terminal,
+                rm.initial_states):
+        arr = np.ascontiguousarray(np.asarray(arr))
+        digest.update(str((arr.dtype, arr.shape)).encode())
+        digest.update(arr.tobytes())
+    return digest.hexdigest(), start, int(task.episode_length), float(epsilon)
+
+
+def grid_oracle(task: Task, epsilon: float = EPSILON) -> OracleResult:
+    """The oracle of any grid task (office grid or a craft map, any RM), cached in-process
+    by the task's content (grid, compiled RM, episode length, epsilon)."""
+    key = _task_fingerprint(task, epsilon)
+    if key not in _GRID_ORACLES:
+        _GRID_ORACLES[key] = oracle_for_task(task, epsilon=epsilon)
+    return _GRID_ORACLES[key]
