@@ -1,0 +1,313 @@
+"""The craft world of Toro Icarte et al. (SPEC 2.4) as a pure-JAX brax ``Env``.
+
+Maps are the original code's text files (``assets/craft/map_0.txt`` .. ``map_10.txt``, or a
+user's file in the same format): one character per cell, ``X`` an obstacle, ``A`` the agent's
+start, a lower-case letter an item (a wood, b toolshed, c workbench, d grass, e factory,
+f iron, g bridge, h axe in the built-in maps), a space an empty cell. Empty lines are skipped,
+as the original code does. The built-in maps are 41 x 41 characters with a border of ``X``,
+so the playable area is 39 x 39, and the agent starts at row 20, column 20 of the file.
+
+Conventions (as the office world's, :mod:`rmjax.envs.office`):
+
+- **Coordinates**: ``(row, col)`` count the file's lines and characters from 0, the border
+  included, as the original code's ``(i, j)`` (its features, and its ``get_model`` states
+  ``(x, y)`` for ``x, y`` in ``1..39``). The start is the ``A`` cell: ``(20, 20)`` in every
+  built-in map, the centre of the playable area.
+- **Cells**: the playable area inside the border, row-major:
+  ``cell = (row - 1) * (width - 2) + (col - 1)``; ``num_cells = 39 * 39 = 1521`` for the
+  built-in maps. A map must have a full border of ``X`` (moves never leave the grid).
+- **State**: ``State.pipeline_state`` is the int32 cell index (a scalar).
+- **Observation**: ``float32`` one-hot of the cell, ``[num_cells]``: the product wrapper
+  appends the RM one-hot; tabular Q-learning recovers the cell with ``argmax``. (The original
+  observes ``(row, col)``, the same information.)
+- **Actions**: discrete int32 ``0..3``: 0 up (row - 1), 1 right (col + 1), 2 down (row + 1),
+  3 left (col - 1); deterministic; a move into ``X`` leaves the agent where it is.
+  ``num_actions = 4``, ``action_size = 1``, ``discrete_actions = True``; a shape-``[1]``
+  action is accepted; out-of-range values are clipped.
+- **Labels**: the item letter on the agent's cell after the move (none on an empty cell;
+  standing still on an item, e.g. after bumping into a wall, labels it again), as
+  ``bool[len(prop_names)]``; ``prop_names`` are the item letters of the map, sorted.
+- The environment's own reward is 0 and it never terminates: the RM decides.
+
+Tasks (:func:`make_craft_task`): ``craft-m1`` runs the original's ten craft RMs t1..t10 in
+turn, the next one at every reset (the disjoint union ``compile_rm([t1, ..., t10])``, as the
+office round robin), on map 1; ``craft-single-m1`` runs t10 alone on map 1. These are the
+original code's ``Craft-M1-v0`` and ``Craft-single-M1-v0`` (``M<i>`` is the map; the
+experiments use maps 1..10). Options: ``map`` (0..10 or a map file), ``rm`` (an RM file or a
+list of files, either format), ``episode_length`` (1000), ``gamma_rs`` (0.9).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+
+from rmjax import rm as rm_lib
+from rmjax.envs import task_options
+from rmjax.envs.base import Task
+from rmjax.errors import UserError
+
+NUM_ACTIONS = 4
+UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
+EPISODE_LENGTH = 1000
+GAMMA = 0.9
+NUM_MAPS = 11
+DEFAULT_MAP = 1
+_DELTAS = {UP: (-1, 0), RIGHT: (0, 1), DOWN: (1, 0), LEFT: (0, -1)}
+
+TASK_RMS = {
+    "craft-m1": tuple(f"craft_t{i}" for i in range(1, 11)),
+    "craft-single-m1": ("craft_t10",),
+}
+TASK_NAMES = tuple(TASK_RMS)
+OPTIONS = ("episode_length", "gamma_rs", "map", "rm")
+
+
+@dataclasses.dataclass(frozen=True)
+class CraftMap:
+    """A parsed craft map (host-side, numpy)."""
+
+    name: str  # "map_1" for a built-in map, else the file path
+    lines: tuple[str, ...]  # the map's rows as written, border included
+
+    @property
+    def height(self) -> int:
+        return len(self.lines)
+
+    @property
+    def width(self) -> int:
+        return len(self.lines[0])
+
+    @property
+    def inner_width(self) -> int:
+        return self.width - 2
+
+    @property
+    def num_cells(self) -> int:
+        return (self.height - 2) * (self.width - 2)
+
+    @functools.cached_property
+    def start(self) -> tuple[int, int]:
+        (pos,) = [(r, c) for r, line in enumerate(self.lines) for c, ch in enumerate(line)
+                  if ch == "A"]
+        return pos
+
+    @property
+    def start_cell(self) -> int:
+        return self.cell_of(*self.start)
+
+    @functools.cached_property
+    def prop_names(self) -> tuple[str, ...]:
+        return tuple(sorted({ch for line in self.lines for ch in line if ch.islower()}))
+
+    def cell_of(self, row: int, col: int) -> int:
+        return (row - 1) * self.inner_width + (col - 1)
+
+    def rowcol_of(self, cell: int) -> tuple[int, int]:
+        return cell // self.inner_width + 1, cell % self.inner_width + 1
+
+    def char_at(self, cell: int) -> str:
+        r, c = self.rowcol_of(cell)
+        return self.lines[r][c]
+
+    @functools.cached_property
+    def _transition_table(self) -> np.ndarray:
+        table = np.zeros((self.num_cells, NUM_ACTIONS), np.int32)
+        for cell in range(self.num_cells):
+            r, c = self.rowcol_of(cell)
+            for a, (dr, dc) in _DELTAS.items():
+                blocked = self.lines[r + dr][c + dc] == "X"
+                table[cell, a] = cell if blocked else self.cell_of(r + dr, c + dc)
+        table.setflags(write=False)
+        return table
+
+    def transition_table(self) -> np.ndarray:
+        """int32[num_cells, 4]: the next cell of every (cell, action)."""
+        return self._transition_table
+
+    @functools.cached_property
+    def _label_table(self) -> np.ndarray:
+        table = np.zeros((self.num_cells, len(self.prop_names)), bool)
+        for cell in range(self.num_cells):
+            ch = self.char_at(cell)
+            if ch in self.prop_names:
+                table[cell, self.prop_names.index(ch)] = True
+        table.setflags(write=False)
+        return table
+
+    def label_table(self) -> np.ndarray:
+        """bool[num_cells, len(prop_names)]: the item on each cell."""
+        return self._label_table
+
+    def label_bits_table(self, props: tuple[str, ...]) -> np.ndarray:
+        """int32[num_cells]: each cell's label as a bitmask over ``props`` (an RM's props)."""
+        bits = np.zeros(self.num_cells, np.int64)
+        for i, p in enumerate(props):
+            if p in self.prop_names:
+                bits |= self._label_table[:, self.prop_names.index(p)].astype(np.int64) << i
+        return bits.astype(np.int32)
+
+
+def parse_map(text: str, path: str = "<string>", name: str | None = None) -> CraftMap:
+    """Parse a craft map; errors are one-line UserErrors ``path:line:col: ...``."""
+    rows: list[tuple[int, str]] = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.rstrip("\r")
+        if not line.strip():
+            continue  # the original code skips empty lines
+        for col, ch in enumerate(line, start=1):
+            if not (ch in " AX" or "a" <= ch <= "z"):
+                raise UserError(f"unknown map character {ch!r}: expected 'X' (obstacle), "
+                                "'A' (the agent's start), a lower-case item letter or a space",
+                                path=path, line=number, column=col)
+        rows.append((number, line))
+    if len(rows) < 3:
+        raise UserError("expected a map of at least 3 rows (a border of X around the playable "
+                        "area)", path=path)
+    width = len(rows[0][1])
+    for number, line in rows:
+        if len(line) != width:
+            raise UserError(f"row of {len(line)} characters, expected {width} as the first row "
+                            "(every row of a map has the same length)", path=path, line=number)
+    if width < 3:
+        raise UserError("expected a map at least 3 characters wide", path=path)
+    for i, (number, line) in enumerate(rows):
+        border = line if i in (0, len(rows) - 1) else line[0] + line[-1]
+        if set(border) != {"X"}:
+            col = next(c for c, ch in enumerate(line, 1)
+                       if (i in (0, len(rows) - 1) or c in (1, width)) and ch != "X")
+            raise UserError("the map needs a full border of 'X'", path=path, line=number,
+                            column=col)
+    starts = [(n, c) for n, line in rows for c, ch in enumerate(line, 1) if ch == "A"]
+    if len(starts) != 1:
+        where = ", ".join(f"line {n} column {c}" for n, c in starts[:3])
+        raise UserError(f"expected exactly one 'A' (the agent's start), found {len(starts)}"
+                        + (f" ({where})" if where else ""), path=path)
+    return CraftMap(name=name or path, lines=tuple(line for _, line in rows))
+
+
+def read_map(path: str | os.PathLike, name: str | None = None) -> CraftMap:
+    path = str(path)
+    try:
+        text = pathlib.Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError("no such map file", path=path) from None
+    except UnicodeDecodeError as exc:
+        raise UserError(f"not UTF-8 text ({exc.reason})", path=path) from None
+    except OSError as exc:
+        raise UserError(f"cannot read the map: {exc.strerror}", path=path) from None
+    return parse_map(text, path, name)
+
+
+@functools.lru_cache(maxsize=None)
+def builtin_map(index: int) -> CraftMap:
+    """Built-in map ``index`` (0..10), the original code's ``maps/map_<index>.txt``."""
+    return read_map(task_options.ASSETS / "craft" / f"map_{index}.txt", name=f"map_{index}")
+
+
+def load_map(option=None, task: str = "craft") -> CraftMap:
+    """The map of the ``map`` option: ``None`` (map 1), ``0..10`` or a map file path."""
+    option = DEFAULT_MAP if option is None else option
+    path = task_options.map_path(task, option, "craft", "map_{}.txt", NUM_MAPS)
+    if path.parent == task_options.ASSETS / "craft":
+        return builtin_map(int(path.stem.split("_")[1]))
+    return read_map(path)
+
+
+class CraftEnv(Env):
+    """A craft map as a grid environment; see the module docstring for the conventions."""
+
+    num_actions = NUM_ACTIONS
+    discrete_actions = True
+
+    def __init__(self, grid: CraftMap | None = None):
+        self.grid = builtin_map(DEFAULT_MAP) if grid is None else grid
+        self.num_cells = self.grid.num_cells
+        self.start_cell = self.grid.start_cell
+        self._next = jnp.asarray(self.grid.transition_table())
+
+    # The grid protocol of the exact oracle (rmjax.envs.office_oracle).
+    def transition_table(self) -> np.ndarray:
+        return self.grid.transition_table()
+
+    def label_bits_table(self, props: tuple[str, ...]) -> np.ndarray:
+        return self.grid.label_bits_table(props)
+
+    def _obs(self, cell: jax.Array) -> jax.Array:
+        return jax.nn.one_hot(cell, self.num_cells, dtype=jnp.float32)
+
+    def reset(self, rng: jax.Array) -> State:
+        del rng  # deterministic start
+        cell = jnp.int32(self.start_cell)
+        return State(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
+                     done=jnp.float32(0), metrics={}, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        a = jnp.clip(jnp.reshape(jnp.asarray(action), ()).astype(jnp.int32), 0, NUM_ACTIONS - 1)
+        cell = self._next[state.pipeline_state, a]
+        return state.replace(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
+                             done=jnp.float32(0))
+
+    @property
+    def observation_size(self) -> int:
+        return self.num_cells
+
+    @property
+    def action_size(self) -> int:
+        return 1
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+
+def make_label_fn(grid: CraftMap):
+    labels = jnp.asarray(grid.label_table())
+
+    def label_fn(state: State, action: jax.Array, next_state: State) -> jax.Array:
+        return labels[next_state.pipeline_state]
+
+    return label_fn
+
+
+def _no_features(state, action, next_state):
+    return {}
+
+
+def make_craft_task(name: str, **options) -> Task:
+    """The craft task ``name`` (``craft-m1`` or ``craft-single-m1``); see the module doc.
+
+    ``options``: ``map`` (0..10 or a map file; default 1), ``rm`` (an RM file or a list of
+    RM files, either format; default the task's built-in RMs), ``episode_length`` (1000),
+    ``gamma_rs`` (0.9, the RS potential's discount).
+    """
+    if name not in TASK_RMS:
+        raise UserError(f"unknown craft task '{name}': expected one of {list(TASK_NAMES)}")
+    task_options.check_options(name, options, OPTIONS)
+    grid = load_map(options.get("map"), name)
+    machines, sources = task_options.load_rms(name, options.get("rm"), TASK_RMS[name])
+    where = f"craft map {grid.name}"
+    task_options.check_rm_fits(name, machines, sources, grid.prop_names, where)
+    compiled = rm_lib.compile_rm(machines[0] if len(machines) == 1 else machines,
+                                 gamma_rs=task_options.gamma_rs(name, options, GAMMA))
+    if len(machines) == 1:
+        desc = f"{where}, task {sources[0]}"
+    else:
+        desc = f"{where}, round robin of {len(machines)} tasks (next task at every reset)"
+    return Task(
+        name=name,
+        env=CraftEnv(grid),
+        prop_names=grid.prop_names,
+        label_fn=make_label_fn(grid),
+        feature_fn=_no_features,
+        rm=compiled,
+        episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
+        description=desc,
+    )
