@@ -2,9 +2,10 @@
 
 - :func:`make` ``(name, **overrides) -> RMProductEnv``, :func:`make_task` ``-> Task``,
   :func:`names` (``swimmer-circle``, ``cheetah-rm1``, ``cheetah-rm2``, ``office-t1`` ..
-  ``office-t4``, ``office``), :func:`register` for more.
+  ``office-t4``, ``office``, ``craft-m1``, ``craft-single-m1``, ``water-m1``,
+  ``water-single-m1``), :func:`register` for more.
 - :class:`Task`, :class:`RMProductEnv`, :class:`NanGuard` (NaN physics ends the episode);
-  modules ``swimmer``, ``cheetah``, ``office``.
+  modules ``swimmer``, ``cheetah``, ``office``, ``craft``, ``water`` (docs/worlds.md).
 """
 
 from __future__ import annotations

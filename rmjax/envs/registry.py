@@ -5,7 +5,8 @@ episode length); ``make(name, **overrides)`` wraps it in :class:`RMProductEnv`; 
 lists the registered names. Factories are imported lazily, so listing names (or building an
 office task) never imports MJX. ``overrides`` go to the task's factory (e.g.
 ``episode_length=200``; for the swimmer also ``iterations=None`` to keep MuJoCo's solver
-defaults; for the cheetah any brax ``halfcheetah`` keyword).
+defaults; for the cheetah any brax ``halfcheetah`` keyword; for the craft and water worlds
+``map`` and ``rm``, see :mod:`rmjax.envs.craft` and :mod:`rmjax.envs.water`).
 
 Other tasks (e.g. a brax environment with a user-written label function) can be added with
 :func:`register`.
@@ -30,6 +31,11 @@ _LAZY: dict[str, tuple[str, tuple]] = {
     **{f"office-t{i}": ("rmjax.envs.office:make_office_task", (f"office-t{i}",))
        for i in range(1, 5)},
     "office": ("rmjax.envs.office:make_office_task", ("office",)),
+    # SPEC 2.4; options map (0..10 or a map file) and rm (an RM file or a list of files).
+    **{name: ("rmjax.envs.craft:make_craft_task", (name,))
+       for name in ("craft-m1", "craft-single-m1")},
+    **{name: ("rmjax.envs.water:make_water_task", (name,))
+       for name in ("water-m1", "water-single-m1")},
 }
 _FACTORIES: dict[str, TaskFactory] = {}
 

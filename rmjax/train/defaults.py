@@ -38,7 +38,7 @@ _OFFICE_TASK = {
 
 
 def learner_for(env_name: str) -> str:
-    return "qlearning" if env_name.startswith("office") else "ddpg"
+    return "qlearning" if env_name.startswith(("office", "craft")) else "ddpg"
 
 
 def task_defaults(env_name: str) -> dict[str, Any]:

@@ -39,18 +39,24 @@ def seed_keys(config: TrainConfig) -> jax.Array:
 
 
 def reference_rates(env) -> dict | None:
-    """Oracle reward rates used to normalise office-world metrics (None for other tasks).
+    """Oracle reward rates used to normalise grid-world metrics (None for other tasks).
 
-    Built-in office tasks use the cached oracle; any other task on the office grid (e.g. a
-    user's own RM) gets an oracle computed for its task.
+    Built-in office tasks use the cached oracle; any other task on the office grid or on a
+    craft map (e.g. a user's own RM) gets the oracle of its task, cached per task content.
+    None where no successful episode exists.
     """
+    from rmjax.envs.craft import CraftEnv
     from rmjax.envs.office import TASK_NAMES, OfficeEnv
-    from rmjax.envs.office_oracle import office_oracle, oracle_for_task
+    from rmjax.envs.office_oracle import grid_oracle, office_oracle
 
-    if not isinstance(env.unwrapped, OfficeEnv):
+    if not isinstance(env.unwrapped, (OfficeEnv, CraftEnv)):
         return None
     name = env.task.name
-    oracle = office_oracle(name) if name in TASK_NAMES else oracle_for_task(env.task)
+    try:
+        oracle = (office_oracle(name) if isinstance(env.unwrapped, OfficeEnv)
+                  and name in TASK_NAMES else grid_oracle(env.task))
+    except ValueError:  # the task cannot be completed: nothing to normalise by
+        return None
     return {"optimal_reward_per_step": float(oracle.optimal_reward_per_step),
             "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step)}
 
