@@ -57,7 +57,7 @@ def make_env(laps: int):
 def case(opts: common.Options, env, laps: int, mode: str, timed: bool, repeats: int) -> dict:
     import jax
 
-    from rmjax.agents import replay
+    from rmjax.experience import replay
     from rmjax.train.loop import make_train
 
     U = env.rm.num_states
@@ -65,7 +65,7 @@ def case(opts: common.Options, env, laps: int, mode: str, timed: bool, repeats: 
                                  replay_mode=mode, scale_with_rm_states=False,
                                  replay_capacity=KEEP_STEPS * U)
     trainer = make_train(config, env=env)
-    buf = jax.eval_shape(trainer.init, jax.random.PRNGKey(0)).learner[1]
+    buf = jax.eval_shape(trainer.init, jax.random.PRNGKey(0)).learner.replay
     metrics = {"replay_bytes_per_env_step": replay.bytes_per_env_step(buf),
                "replay_total_bytes": replay.total_bytes(buf),
                "replay_rows_per_env_step": buf.rows_per_step}

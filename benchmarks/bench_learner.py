@@ -76,7 +76,8 @@ def update_rate(batch: int, repeats: int, matmul_dtype: str = "float32") -> dict
     import jax.numpy as jnp
 
     from rmjax.agents import ddpg
-    from rmjax.agents.experience import Batch
+    from rmjax.experience import network_transition
+    from rmjax.experience.rows import Batch
 
     key = jax.random.PRNGKey(0)
     state = ddpg.init(key, ddpg.DDPGConfig(hidden=HIDDEN, matmul_dtype=matmul_dtype),
@@ -88,9 +89,10 @@ def update_rate(batch: int, repeats: int, matmul_dtype: str = "float32") -> dict
                  reward=jnp.zeros((batch,)), next_obs_env=jax.random.normal(k[3], (batch, OBS)),
                  next_rm_state=jax.random.randint(k[1], (batch,), 0, RM_STATES),
                  terminal=jnp.zeros((batch,), bool))
+    rows = network_transition(rows, RM_STATES)
 
     def many(state, keys):
-        return jax.lax.scan(lambda s, kk: (ddpg.update(s, rows, kk, RM_STATES)[0], None),
+        return jax.lax.scan(lambda s, kk: (ddpg.update(s, rows, kk)[0], None),
                             state, keys)[0]
 
     keys = jax.random.split(key, UPDATES_PER_CALL)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from rmjax.agents import ddpg
-from rmjax.agents.experience import Batch, network_input
+from rmjax.experience import network_input, network_transition
+from rmjax.experience.rows import Batch
 
 # Jitted entry points: compiled once and kept in the persistent compilation cache.
 _init = jax.jit(ddpg.init, static_argnums=(2, 3))
@@ -103,10 +104,10 @@ def test_update_matches_hand_computation():
          "tc": state.target_critic_params}
     zeros = lambda tree: (jax.tree.map(np.zeros_like, tree),) * 2  # noqa: E731
     opt = {"a": zeros(p["a"]), "c": zeros(p["c"])}
-    step = jax.jit(ddpg.update, static_argnums=3)
+    step = jax.jit(lambda s, b, k: ddpg.update(s, network_transition(b, U), k))
     for t in (1, 2):  # two steps: Adam's first step alone is sign-like
         batch = _batch(jax.random.PRNGKey(t), 8, O, U, A)
-        state, metrics = step(state, batch, jax.random.PRNGKey(0), U)
+        state, metrics = step(state, batch, jax.random.PRNGKey(0))
         p, opt, loss = _hand_update(p, opt, batch, U, rms, hp, t)
         np.testing.assert_allclose(float(metrics["critic_loss"]), loss, rtol=1e-5)
         for mine, hand in ((state.actor_params, p["a"]), (state.critic_params, p["c"]),
@@ -273,7 +274,7 @@ def test_learns_continuous_bandit_and_vmaps_over_seeds():
             a = jax.random.uniform(ka, (64, A), minval=-1, maxval=1)
             r = -jnp.square(a[:, 0] - target(obs, u))
             b = Batch(obs, u, a, r, obs, u, jnp.ones((64,), bool))
-            state, m = ddpg.update(state, b, k, U)
+            state, m = ddpg.update(state, network_transition(b, U), k)
             return state, m["critic_loss"]
 
         state, _ = jax.lax.scan(body, state, jax.random.split(key, 2000))

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from rmjax.agents import ddpg
-from rmjax.agents.experience import Batch
+from rmjax.experience import network_transition
+from rmjax.experience.rows import Batch
 from rmjax.agents.networks import MLP, bf16_matmul, matmul_in
 
 
@@ -72,7 +73,7 @@ def test_ddpg_updates_in_bfloat16_track_float32():
         state = ddpg.init(key, ddpg.DDPGConfig(hidden=(64, 64), matmul_dtype=dtype), 10 + U, 2)
 
         def body(s, _):
-            s, m = ddpg.update(s, batch, key, U)
+            s, m = ddpg.update(s, network_transition(batch, U), key)
             return s, (m["td_loss"], m["actor_loss"])
 
         return jax.jit(lambda s: jax.lax.scan(body, s, None, length=50)[1])(state)

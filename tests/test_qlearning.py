@@ -10,28 +10,38 @@ import numpy as np
 import pytest
 
 from rmjax.agents import qlearning as ql
-from rmjax.agents.experience import Batch, counterfactual_rows, real_row, shape_rewards
+from rmjax.agents.base import Transition
+from rmjax.experience import product_index, step_rows
+from rmjax.experience.rows import counterfactual_rows, real_row, shape_rewards
 from rmjax.envs.office import make_office_task
 from rmjax.envs.office_oracle import greedy_steps, office_oracle, product_mdp
 from rmjax.envs.product import RMProductEnv
 
 
+U = 2  # the tests' tables are over (cell, RM state) pairs, state index cell * U + u
+
+
 def _rows(s, u, a, r, s2, u2, term):
     i = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
-    return Batch(obs_env=i(s), rm_state=i(u), action=i(a), reward=jnp.asarray(r, jnp.float32),
-                 next_obs_env=i(s2), next_rm_state=i(u2), terminal=jnp.asarray(term, bool))
+    return Transition(obs=i(s) * U + i(u), action=i(a), reward=jnp.asarray(r, jnp.float32),
+                      next_obs=i(s2) * U + i(u2), terminal=jnp.asarray(term, bool))
 
 
-SPEC = ql.TabularSpec(num_obs=3, num_rm_states=2, num_actions=4)
+def _q(state):
+    """The table as [cell, RM state, action]."""
+    return state.q.reshape(-1, U, state.spec.num_actions)
+
+
+SPEC = ql.TabularSpec(num_states=3 * U, num_actions=4)
 
 
 def test_update_matches_hand_computation():
     st = ql.init(jax.random.key(0), SPEC)
-    assert st.q.shape == (3, 2, 4) and float(st.q.min()) == float(st.q.max()) == 2.0
+    assert _q(st).shape == (3, 2, 4) and float(st.q.min()) == float(st.q.max()) == 2.0
     # Bootstrapping row: 2 + 0.5 * (0 + 0.9 * 2 - 2) = 1.9; terminal row: 2 + 0.5 * (1 - 2).
     st1, m = ql.update(st, _rows([0, 1], [0, 1], [1, 3], [0.0, 1.0], [1, 2], [1, 2],
                                  [False, True]))
-    q = np.asarray(st1.q)
+    q = np.asarray(_q(st1))
     assert q[0, 0, 1] == pytest.approx(1.9) and q[1, 1, 3] == pytest.approx(1.5)
     assert (q != 2.0).sum() == 2 and int(st1.updates) == 2
     # Truncation is not terminal: the target bootstraps (terminal=False).
@@ -39,68 +49,69 @@ def test_update_matches_hand_computation():
     # row bootstrapping from an entry an earlier row changed sees the new value.
     st2, _ = ql.update(st, _rows([0, 0], [0, 0], [1, 1], [0.0, 0.0], [1, 1], [1, 1],
                                  [False, False]))
-    assert float(st2.q[0, 0, 1]) == pytest.approx(1.9 + 0.5 * (1.8 - 1.9))
-    q0 = st.q.at[1, 1, :].set(1.0)
+    assert float(_q(st2)[0, 0, 1]) == pytest.approx(1.9 + 0.5 * (1.8 - 1.9))
+    q0 = _q(st).at[1, 1, :].set(1.0).reshape(st.q.shape)
     st3, _ = ql.update(st.replace(q=q0), _rows([1, 0], [1, 0], [0, 2], [0.0, 0.0],
                                                [1, 1], [1, 1], [False, False]))
     # Row 1: Q[1,1,0] = 1 + 0.5 * (0.9 * 1 - 1) = 0.95; row 2 bootstraps from max Q[1,1] = 1
-    assert float(st3.q[1, 1, 0]) == pytest.approx(0.95)
-    assert float(st3.q[0, 0, 2]) == pytest.approx(2 + 0.5 * (0.9 - 2))
+    assert float(_q(st3)[1, 1, 0]) == pytest.approx(0.95)
+    assert float(_q(st3)[0, 0, 2]) == pytest.approx(2 + 0.5 * (0.9 - 2))
 
 
 def test_one_hot_obs_and_parallel_mode_agree_on_distinct_rows():
     rows = _rows([0, 1, 2], [0, 1, 0], [0, 1, 2], [0.0, 1.0, 0.5], [1, 2, 0], [1, 0, 1],
                  [False, True, False])
-    one_hot = rows._replace(obs_env=jax.nn.one_hot(rows.obs_env, 3),
-                            next_obs_env=jax.nn.one_hot(rows.next_obs_env, 3))
+    # The experience layer's product index from one-hot cells gives the same states.
+    one_hot = jax.nn.one_hot(jnp.array([0, 1, 2]), 3)
+    np.testing.assert_array_equal(product_index(one_hot, jnp.array([0, 1, 0]), U), rows.obs)
     a, _ = ql.update(ql.init(jax.random.key(0), SPEC), rows)
-    b, _ = ql.update(ql.init(jax.random.key(0), SPEC), one_hot)
-    par = ql.TabularSpec(num_obs=3, num_rm_states=2, num_actions=4, sequential=False)
+    par = ql.TabularSpec(num_states=3 * U, num_actions=4, sequential=False)
     c, _ = ql.update(ql.init(jax.random.key(0), par), rows)
-    np.testing.assert_allclose(a.q, b.q)
     np.testing.assert_allclose(a.q, c.q)
 
 
 def test_act_epsilon_greedy_and_ties():
     st = ql.init(jax.random.key(0), SPEC)
-    st = st.replace(q=st.q.at[0, 0].set(jnp.array([0.0, 3.0, 3.0, 1.0])))
+    st = st.replace(q=st.q.at[0].set(jnp.array([0.0, 3.0, 3.0, 1.0])))
     keys = jax.random.split(jax.random.key(1), 4000)
-    greedy = jax.vmap(lambda k: ql.act(st, jnp.int32(0), jnp.int32(0), k, False))(keys)
+    greedy = jax.vmap(lambda k: ql.act(st, jnp.int32(0), k, False))(keys)
     counts = np.bincount(np.asarray(greedy), minlength=4)
     assert counts[0] == counts[3] == 0 and min(counts[1], counts[2]) > 1500  # random ties
-    explore = jax.vmap(lambda k: ql.act(st, jax.nn.one_hot(0, 3), jnp.int32(0), k, True))(keys)
+    explore = jax.vmap(lambda k: ql.act(st, jnp.int32(0), k, True))(keys)
     freq = np.bincount(np.asarray(explore), minlength=4) / 4000
     assert freq[0] == pytest.approx(0.025, abs=0.012) and freq[3] == pytest.approx(0.025, abs=0.012)
     # Batched observations.
-    acts = ql.act(st, jnp.array([0, 1, 2]), jnp.array([0, 1, 0]), jax.random.key(2), True)
+    acts = ql.act(st, jnp.array([0, 3, 4]), jax.random.key(2), True)
     assert acts.shape == (3,) and acts.dtype == jnp.int32
-    assert ql.greedy_policy(st)[0, 0] == 1 and ql.greedy_policy(st).shape == (3, 2)
+    assert ql.greedy_policy(st)[0] == 1 and ql.greedy_policy(st).shape == (3 * U,)
 
 
-def test_make_rows_uses_experience_builders():
+def test_step_rows_uses_experience_builders():
     env = RMProductEnv(make_office_task("office-t3"))
     s = env.step(env.reset(jax.random.key(0)), jnp.int32(0))
     tr, crm = s.info["transition"], s.info["crm"]
     a = jnp.int32(0)
-    cpb = ql.make_rows("cpb", tr, crm, a, s.reward, env.rm)
+    cpb = step_rows("cpb", tr, crm, a, s.reward, env.rm)
     assert cpb.rm_state.shape == ()
-    crm_rows = ql.make_rows("crm", tr, crm, a, s.reward, env.rm)
+    crm_rows = step_rows("crm", tr, crm, a, s.reward, env.rm)
     assert crm_rows.rm_state.shape == (env.rm.num_states,)
-    rs = ql.make_rows("rs", tr, crm, a, s.reward, env.rm, 0.9)
+    rs = step_rows("rs", tr, crm, a, s.reward, env.rm, 0.9)
     want = shape_rewards(real_row(tr, a, s.reward), env.rm.potential, 0.9)
     np.testing.assert_allclose(rs.reward, want.reward)
-    crs = ql.make_rows("crm-rs", tr, crm, a, s.reward, env.rm, 0.9)
+    crs = step_rows("crm-rs", tr, crm, a, s.reward, env.rm, 0.9)
     want = shape_rewards(counterfactual_rows(tr, crm, a), env.rm.potential, 0.9)
     np.testing.assert_allclose(crs.reward, want.reward)
-    with pytest.raises(Exception, match="unknown algorithm"):
-        ql.make_rows("hrm", tr, crm, a, s.reward, env.rm)
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        step_rows("hrm", tr, crm, a, s.reward, env.rm)
 
 
 # -- short training runs on the office world ----------------------------------------------
 @functools.lru_cache(maxsize=None)
 def _runner(name: str, algorithm: str, steps: int):
     env = RMProductEnv(make_office_task(name))
-    spec = ql.TabularSpec.from_env(env)
+    U_env = env.num_rm_states
+    spec = ql.TabularSpec(num_states=env.env_observation_size * U_env,
+                          num_actions=env.unwrapped.num_actions)
 
     def run(key):
         k_init, k_run = jax.random.split(key)
@@ -108,15 +119,20 @@ def _runner(name: str, algorithm: str, steps: int):
 
         def body(carry, k):
             qs, es = carry
-            a = ql.act(qs, es.info["obs_env"], es.info["rm_state"], k, True)
+            a = ql.act(qs, product_index(es.info["obs_env"], es.info["rm_state"], U_env), k,
+                       True)
             nxt = env.step(es, a)
-            rows = ql.make_rows(algorithm, nxt.info["transition"], nxt.info["crm"], a,
-                                nxt.reward, env.rm, qs.config.gamma)
-            qs, _ = ql.update(qs, rows)
+            rows = step_rows(algorithm, nxt.info["transition"], nxt.info["crm"], a,
+                             nxt.reward, env.rm, qs.config.gamma)
+            qs, _ = ql.update(qs, Transition(
+                obs=product_index(rows.obs_env, rows.rm_state, U_env), action=rows.action,
+                reward=rows.reward,
+                next_obs=product_index(rows.next_obs_env, rows.next_rm_state, U_env),
+                terminal=rows.terminal | (rows.next_rm_state >= U_env)))
             return (qs, nxt), nxt.reward
 
         (qs, _), rewards = jax.lax.scan(body, (qs, es), jax.random.split(k_run, steps))
-        return ql.greedy_policy(qs), rewards.sum()
+        return ql.greedy_policy(qs).reshape(-1, U_env), rewards.sum()
 
     return jax.jit(jax.vmap(run))
 
@@ -147,4 +163,4 @@ def test_vmap_over_hyperparameters():
     states = jax.vmap(lambda c: ql.init(jax.random.key(0), SPEC, c))(cfgs)
     rows = _rows([0], [0], [1], [1.0], [1], [1], [True])
     new, _ = jax.vmap(ql.update, in_axes=(0, None))(states, rows)
-    np.testing.assert_allclose(new.q[:, 0, 0, 1], [2 + 0.1 * (1 - 2), 2 + 0.5 * (1 - 2)])
+    np.testing.assert_allclose(new.q[:, 0, 1], [2 + 0.1 * (1 - 2), 2 + 0.5 * (1 - 2)])

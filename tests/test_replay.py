@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rmjax.agents import replay
-from rmjax.agents.experience import counterfactual_rows, real_row
+from rmjax.experience import replay
+from rmjax.experience.rows import counterfactual_rows, real_row
 from rmjax.rm.compiled import CompiledRM
 
 U, P, F, O, A = 3, 2, 1, 2, 2

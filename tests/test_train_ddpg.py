@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rmjax.agents import replay
+from rmjax.experience import replay
 from rmjax.train.config import resolve_config
-from rmjax.train.learners import make_learner
+from rmjax.train.drivers import make_learner
 from rmjax.train.loop import make_train
 from test_product_wrapper import make_toy
 
@@ -61,7 +61,8 @@ def test_normaliser_and_replay_see_the_stored_rows(toy_env, toy_steps, algo, mod
     cfg = toy_config(algo=algo, replay_mode=mode, crm_reachable_only=reachable_only)
     learner = make_learner(cfg, toy_env)
     lstate = learner.init(jax.random.PRNGKey(0))
-    (state, buf), _ = jax.jit(learner.learn)(lstate, toy_steps, jax.random.PRNGKey(1))
+    out, _ = jax.jit(learner.learn)(lstate, toy_steps, jax.random.PRNGKey(1))
+    state, buf = out.learner, out.replay
     tr = jax.tree.map(np.asarray, toy_steps["transition"])
     U = toy_env.num_rm_states
     obs_env = tr["obs_env"].reshape(-1, 2)
@@ -94,8 +95,8 @@ def test_param_noise_adapts_only_once_the_buffer_holds_a_batch(toy_env, toy_step
     stddevs, rows = [], []
     for i in range(3):
         lstate, _ = learn(lstate, toy_steps, jax.random.PRNGKey(i))
-        stddevs.append(float(lstate[0].param_noise_stddev))
-        rows.append(int(replay.num_rows(lstate[1], toy_env.rm, "crm")))
+        stddevs.append(float(lstate.learner.param_noise_stddev))
+        rows.append(int(replay.num_rows(lstate.replay, toy_env.rm, "crm")))
     assert rows[0] < 48 <= rows[1]
     assert stddevs[0] == pytest.approx(0.2)
     assert stddevs[1] != pytest.approx(0.2)
@@ -117,8 +118,8 @@ def test_each_env_keeps_its_perturbed_actor_for_a_whole_episode():
     k0 = hidden(carry.actor_state.params)
     assert not np.allclose(k0[0], k0[1])  # one actor per env
     c1 = chunk(carry)
-    assert not np.allclose(hidden(c1.learner[0].actor_params),
-                           hidden(carry.learner[0].actor_params))  # the actor learned, ...
+    assert not np.allclose(hidden(c1.learner.learner.actor_params),
+                           hidden(carry.learner.learner.actor_params))  # the actor learned, ...
     np.testing.assert_array_equal(hidden(c1.actor_state.params), k0)  # ... exploration kept
     c2 = chunk(c1)
     assert int(c2.stats.episodes) == 2

@@ -47,6 +47,6 @@ def test_swimmer_crm_resume_equals_uninterrupted(tmp_path, swimmer_trainer):
     # The parameters after resuming are bit-identical too, not just the metrics.
     import jax
 
-    for a, b in zip(jax.tree.leaves(whole.carry.learner[0].actor_params),
-                    jax.tree.leaves(resumed.carry.learner[0].actor_params)):
+    for a, b in zip(jax.tree.leaves(whole.carry.learner.learner.actor_params),
+                    jax.tree.leaves(resumed.carry.learner.learner.actor_params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

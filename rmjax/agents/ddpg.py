@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rmjax.agents.experience import Batch, network_input
+from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
 from rmjax.agents.networks import Actor, Critic, path_names
 
 NOISE_TYPES = ("normal", "adaptive-param", "none")
@@ -354,15 +354,14 @@ def td_target(state: DDPGState, reward, next_obs, terminal) -> jax.Array:
     return jax.lax.stop_gradient(y)
 
 
-def update(state: DDPGState, batch: Batch, key: jax.Array,
-           num_rm_states: int) -> tuple[DDPGState, dict[str, jax.Array]]:
+def update(state: DDPGState, batch: Transition,
+           key: jax.Array) -> tuple[DDPGState, dict[str, jax.Array]]:
     """One Baselines ``train()`` + ``update_target_net()`` on ``batch`` (rows of any leading
-    size). ``num_rm_states`` (static) builds the one-hot part of the network input."""
+    size; ``obs``/``next_obs`` are network inputs)."""
     del key  # deterministic; kept for the common learner signature
     cfg = state.config
-    obs = network_input(batch.rm_state, batch.obs_env.astype(jnp.float32), num_rm_states)
-    next_obs = network_input(batch.next_rm_state, batch.next_obs_env.astype(jnp.float32),
-                             num_rm_states)
+    obs = batch.obs.astype(jnp.float32)
+    next_obs = batch.next_obs.astype(jnp.float32)
     action = batch.action.astype(jnp.float32)
     y = td_target(state, batch.reward.astype(jnp.float32), next_obs, batch.terminal)
 
@@ -402,3 +401,67 @@ def update(state: DDPGState, batch: Batch, key: jax.Array,
         "param_noise_stddev": state.param_noise_stddev,
     }
     return new_state, metrics
+
+
+# -- the learner as the registry knows it -------------------------------------------------------
+def config_from_options(options: dict) -> DDPGConfig:
+    """The ``ddpg`` config table (``DDPGConfig`` fields plus Baselines' ``noise`` string)."""
+    opts = dict(options)
+    noise = opts.pop("noise", None)
+    if "hidden" in opts:
+        opts["hidden"] = tuple(opts["hidden"])
+    if noise is not None:
+        return DDPGConfig.from_noise_string(str(noise), **opts)
+    return DDPGConfig(**opts)
+
+
+def build(options: dict, sizes: Sizes) -> Learner:
+    """DDPG for network inputs of ``sizes.obs_size`` and ``sizes.action_size`` actions."""
+    import dataclasses
+
+    cfg = config_from_options(options)
+    param_noise = cfg.noise_type == "adaptive-param"
+
+    def init_fn(key):
+        return init(key, cfg, sizes.obs_size, sizes.action_size)
+
+    def init_actor_state(state, key, num_envs):
+        return init_perturbed_actors(state, key, num_envs) if param_noise else ()
+
+    def act_fn(state, obs, actor_state, key, explore):
+        perturbed = actor_state if (param_noise and explore is not False) else None
+        return act(state, obs, key, explore, perturbed), actor_state
+
+    def end_episodes(state, actor_state, ended):
+        return redraw_perturbed_actors(state, actor_state, ended) if param_noise else actor_state
+
+    def adapt(state, obs, key):
+        return adapt_param_noise(state, obs, key)[0]
+
+    return Learner(
+        init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
+        is_finite=lambda s: all_finite((s.actor_params, s.critic_params)),
+        init_actor_state=init_actor_state, end_episodes=end_episodes,
+        observe=update_obs_normaliser if cfg.normalize_obs else None,
+        adapt=adapt if param_noise else None,
+        info={"ddpg": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
+
+
+# SPEC 2.1: 2 x 256, gamma 0.99, batch 64; Baselines' schedule of 50 updates per 100 steps.
+LEARNER = LearnerSpec(
+    name="ddpg", table="ddpg", config_cls=DDPGConfig, build=build,
+    action_spaces=("continuous",), driver="off-policy", extra_keys=("noise",),
+    schedule=(100, 50),
+    task_defaults={
+        "steps": 3_000_000,
+        "steps_per_iteration": 100,
+        "updates_per_iteration": 50,
+        # Fine enough to show a success around 100k steps (SPEC 2.1), with a greedy
+        # evaluation of several episodes at every point (batched, so not several times slower).
+        "eval_every": 10_000,
+        "eval_episodes": 5,
+        "stats_window": 10,
+        # The reward_machines code runs Baselines' DDPG with its defaults: adaptive parameter
+        # noise 0.2 and observation normalisation.
+        "ddpg": {"noise": "adaptive-param_0.2"},
+    })

@@ -1,30 +1,28 @@
-"""Tabular Q-learning over (environment cell, RM state), pure JAX and vmappable.
+"""Tabular Q-learning, pure JAX and vmappable.
 
-The Q-table is ``f32[num_obs, U, num_actions]`` (``num_obs`` environment cells, ``U``
-non-terminal RM states). Observations are either the integer cell index or a one-hot float
-vector (the office env's ``obs_env``); :func:`obs_index` takes the argmax of the latter.
+The Q-table is ``f32[num_states, num_actions]``. The learner knows nothing of reward machines:
+under an RM its states are the product states ``cell * U + rm_state`` that the experience
+layer (:mod:`rmjax.experience`) builds, so the table is the original code's ``Q[cell][u][a]``
+laid out flat.
 
 API (SPEC 2.3 defaults: optimistic init 2.0, lr 0.5, epsilon 0.1, gamma 0.9):
 
 - ``init(key, spec, config=None) -> QState``; ``spec`` (:class:`TabularSpec`) holds the static
   sizes, ``config`` (:class:`QConfig`) the scalar hyperparameters as array leaves (so seeds
   or sweeps can vmap over them).
-- ``act(state, obs_env, rm_state, key, explore) -> int32 action``: epsilon-greedy when
-  ``explore`` (a bool, may be traced), greedy otherwise; ties between maximal actions broken
-  uniformly at random. Batched inputs are handled (``obs_env [..., O]``, ``rm_state [...]``).
+- ``act(state, obs, key, explore) -> int32 action``: epsilon-greedy when ``explore`` (a bool,
+  may be traced), greedy otherwise; ties between maximal actions broken uniformly at random.
+  ``obs`` is an integer state (any leading shape).
 - ``update(state, batch, key) -> (state, metrics)``: the Q-learning update
-  ``Q[s,u,a] += lr * (r + gamma * (1 - terminal) * max_a' Q[s',u',a'] - Q[s,u,a])`` for every
-  row of ``batch`` (any leading shape, flattened in C order). Rows are applied
-  *sequentially* (a ``lax.scan``), exactly as the original code loops over its experiences,
-  so rows hitting the same entry, or a row reading an entry an earlier row wrote (a CRM step
-  into a wall with an RM self-loop), are handled exactly. ``TabularSpec(sequential=False)``
-  instead applies all rows at once (targets from the old table, one scatter-add); that is
-  exact when the rows' entries are distinct and no row bootstraps from another row's entry.
-- ``greedy_policy(state) -> int32[num_obs, U]``: the first maximal action of each entry.
-
-Which rows to train on is the algorithm (built by ``rmjax.agents.experience``; see
-:func:`make_rows`): ``cpb`` the real row, ``crm`` the U counterfactual rows, ``rs`` the real
-row with RM-potential shaping, ``crm-rs`` the counterfactual rows with shaping.
+  ``Q[s,a] += lr * (r + gamma * (1 - terminal) * max_a' Q[s',a'] - Q[s,a])`` for every row of
+  ``batch`` (a :class:`~rmjax.agents.base.Transition`, any leading shape, flattened in C
+  order). Rows are applied *sequentially* (a ``lax.scan``), exactly as the original code loops
+  over its experiences, so rows hitting the same entry, or a row reading an entry an earlier
+  row wrote (a CRM step into a wall with an RM self-loop), are handled exactly.
+  ``TabularSpec(sequential=False)`` instead applies all rows at once (targets from the old
+  table, one scatter-add); that is exact when the rows' entries are distinct and no row
+  bootstraps from another row's entry.
+- ``greedy_policy(state) -> int32[num_states]``: the first maximal action of each state.
 """
 
 from __future__ import annotations
@@ -35,27 +33,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rmjax.agents.experience import Batch, counterfactual_rows, real_row, shape_rewards
-from rmjax.errors import UserError
-from rmjax.rm.compiled import CompiledRM
-
-ALGORITHMS = ("cpb", "crm", "rs", "crm-rs")
+from rmjax.agents.base import Learner, LearnerSpec, Sizes, Transition, all_finite
 
 
 @struct.dataclass
 class TabularSpec:
     """Static sizes (shape-changing, never traced)."""
 
-    num_obs: int = struct.field(pytree_node=False)
-    num_rm_states: int = struct.field(pytree_node=False)
+    num_states: int = struct.field(pytree_node=False)
     num_actions: int = struct.field(pytree_node=False, default=4)
     sequential: bool = struct.field(pytree_node=False, default=True)
-
-    @classmethod
-    def from_env(cls, env, **kw) -> "TabularSpec":
-        """From a product env (``RMProductEnv``) over a discrete tabular env (office)."""
-        return cls(num_obs=int(env.env_observation_size), num_rm_states=int(env.num_rm_states),
-                   num_actions=int(env.unwrapped.num_actions), **kw)
 
 
 @struct.dataclass
@@ -75,7 +62,7 @@ class QConfig:
 
 @struct.dataclass
 class QState:
-    q: jax.Array  # f32[num_obs, U, num_actions]
+    q: jax.Array  # f32[num_states, num_actions]
     config: QConfig
     updates: jax.Array  # int32: rows applied so far
     spec: TabularSpec = struct.field(pytree_node=False)
@@ -86,18 +73,10 @@ class Metrics(NamedTuple):
     q_mean: jax.Array
 
 
-def obs_index(obs_env: jax.Array) -> jax.Array:
-    """Integer cell of an observation: itself if integer, else argmax over the last axis."""
-    obs_env = jnp.asarray(obs_env)
-    if jnp.issubdtype(obs_env.dtype, jnp.integer):
-        return obs_env.astype(jnp.int32)
-    return jnp.argmax(obs_env, axis=-1).astype(jnp.int32)
-
-
 def init(key: jax.Array, spec: TabularSpec, config: QConfig | None = None) -> QState:
     del key  # deterministic (optimistic constant) initialisation
     config = QConfig.make() if config is None else config
-    shape = (spec.num_obs, spec.num_rm_states, spec.num_actions)
+    shape = (spec.num_states, spec.num_actions)
     q = jnp.full(shape, 1.0, jnp.float32) * jnp.asarray(config.init_value, jnp.float32)
     return QState(q=q, config=config, updates=jnp.int32(0), spec=spec)
 
@@ -109,13 +88,10 @@ def _argmax_random_ties(q_row: jax.Array, key: jax.Array) -> jax.Array:
     return jnp.argmax(jnp.where(best, noise, -1.0), axis=-1).astype(jnp.int32)
 
 
-def act(state: QState, obs_env: jax.Array, rm_state: jax.Array, key: jax.Array,
+def act(state: QState, obs: jax.Array, key: jax.Array,
         explore: jax.Array | bool = True) -> jax.Array:
     """Epsilon-greedy (``explore``) or greedy action(s), random tie-breaking."""
-    s = obs_index(obs_env)
-    u = jnp.asarray(rm_state, jnp.int32)
-    # The terminal index U has no row; it only occurs transiently (never acted upon).
-    q_row = state.q[s, jnp.minimum(u, state.spec.num_rm_states - 1)]
+    q_row = state.q[jnp.asarray(obs, jnp.int32)]
     k_tie, k_eps, k_rand = jax.random.split(key, 3)
     greedy = _argmax_random_ties(q_row, k_tie)
     rand = jax.random.randint(k_rand, greedy.shape, 0, state.spec.num_actions, jnp.int32)
@@ -124,61 +100,77 @@ def act(state: QState, obs_env: jax.Array, rm_state: jax.Array, key: jax.Array,
     return jnp.where(explore_now, rand, greedy)
 
 
-def _flatten(batch: Batch):
-    s = obs_index(batch.obs_env).reshape(-1)
-    s2 = obs_index(batch.next_obs_env).reshape(-1)
+def _flatten(batch: Transition):
+    s = jnp.asarray(batch.obs, jnp.int32).reshape(-1)
     n = s.shape[0]
-    return (s, jnp.asarray(batch.rm_state, jnp.int32).reshape(n),
-            jnp.asarray(batch.action).astype(jnp.int32).reshape(n),
-            jnp.asarray(batch.reward, jnp.float32).reshape(n), s2,
-            jnp.asarray(batch.next_rm_state, jnp.int32).reshape(n),
+    return (s, jnp.asarray(batch.action).astype(jnp.int32).reshape(n),
+            jnp.asarray(batch.reward, jnp.float32).reshape(n),
+            jnp.asarray(batch.next_obs, jnp.int32).reshape(n),
             jnp.asarray(batch.terminal).astype(bool).reshape(n))
 
 
-def _target(q, cfg, r, s2, u2, term, U):
-    nxt = jnp.max(q[s2, jnp.minimum(u2, U - 1)], axis=-1)
-    return r + cfg.gamma * jnp.where(term | (u2 >= U), 0.0, nxt)
+def _target(q, cfg, r, s2, term):
+    return r + cfg.gamma * jnp.where(term, 0.0, jnp.max(q[s2], axis=-1))
 
 
-def update(state: QState, batch: Batch, key: jax.Array | None = None) -> tuple[QState, Metrics]:
+def update(state: QState, batch: Transition,
+           key: jax.Array | None = None) -> tuple[QState, Metrics]:
     """Apply the Q-learning update to every row of ``batch`` (see the module docstring)."""
     del key
-    spec, cfg = state.spec, state.config
-    U = spec.num_rm_states
-    s, u, a, r, s2, u2, term = _flatten(batch)
-    if spec.sequential:
+    cfg = state.config
+    s, a, r, s2, term = _flatten(batch)
+    if state.spec.sequential:
         def body(q, row):
-            s_, u_, a_, r_, s2_, u2_, t_ = row
-            td = _target(q, cfg, r_, s2_, u2_, t_, U) - q[s_, u_, a_]
-            return q.at[s_, u_, a_].add(cfg.lr * td), td
+            s_, a_, r_, s2_, t_ = row
+            td = _target(q, cfg, r_, s2_, t_) - q[s_, a_]
+            return q.at[s_, a_].add(cfg.lr * td), td
 
-        q, td = jax.lax.scan(body, state.q, (s, u, a, r, s2, u2, term))
+        q, td = jax.lax.scan(body, state.q, (s, a, r, s2, term))
     else:
-        td = _target(state.q, cfg, r, s2, u2, term, U) - state.q[s, u, a]
-        q = state.q.at[s, u, a].add(cfg.lr * td)
+        td = _target(state.q, cfg, r, s2, term) - state.q[s, a]
+        q = state.q.at[s, a].add(cfg.lr * td)
     new = state.replace(q=q, updates=state.updates + s.shape[0])
     return new, Metrics(td_abs_mean=jnp.mean(jnp.abs(td)), q_mean=jnp.mean(q))
 
 
 def greedy_policy(state: QState) -> jax.Array:
-    """int32[num_obs, U]: the first maximal action of every (cell, RM state)."""
+    """int32[num_states]: the first maximal action of every state."""
     return jnp.argmax(state.q, axis=-1).astype(jnp.int32)
 
 
-def make_rows(algorithm: str, transition: dict, crm: dict, action: jax.Array,
-              reward: jax.Array, rm: CompiledRM, gamma: float | jax.Array = 0.9) -> Batch:
-    """The rows one environment step contributes under ``algorithm`` (see :data:`ALGORITHMS`).
+# -- the learner as the registry knows it -------------------------------------------------------
+def build(options: dict, sizes: Sizes) -> Learner:
+    """Q-learning over ``sizes.obs_size`` discrete states and ``sizes.num_actions`` actions."""
+    qcfg = QConfig.make(**options)
+    spec = TabularSpec(num_states=int(sizes.obs_size), num_actions=int(sizes.num_actions))
 
-    ``transition`` and ``crm`` are the product wrapper's ``info["transition"]`` and
-    ``info["crm"]``; ``reward`` its RM reward. ``cpb``/``rs`` give one row, ``crm``/``crm-rs``
-    a ``[U]`` batch. Rows are built by ``rmjax.agents.experience``.
-    """
-    if algorithm in ("cpb", "rs"):
-        rows = real_row(transition, action, reward)
-    elif algorithm in ("crm", "crm-rs"):
-        rows = counterfactual_rows(transition, crm, action)
-    else:
-        raise UserError(f"unknown algorithm '{algorithm}': expected one of {list(ALGORITHMS)}")
-    if algorithm in ("rs", "crm-rs"):
-        rows = shape_rewards(rows, rm.potential, gamma)
-    return rows
+    def act_fn(state, obs, actor_state, key, explore):
+        keys = jax.random.split(key, obs.shape[0])
+        return jax.vmap(lambda o, k: act(state, o, k, explore))(obs, keys), actor_state
+
+    def update_fn(state, batch, key):
+        state, metrics = update(state, batch, key)
+        return state, metrics._asdict()
+
+    return Learner(init=lambda key: init(key, spec, qcfg), act=act_fn, update=update_fn,
+                   gamma=qcfg.gamma,
+                   is_finite=lambda s: all_finite(s.q),
+                   info={"qlearning": {k: float(getattr(qcfg, k)) for k in
+                                       ("lr", "epsilon", "gamma", "init_value")}})
+
+
+LEARNER = LearnerSpec(
+    name="qlearning", table="qlearning", config_cls=QConfig, build=build,
+    action_spaces=("discrete",), driver="online", obs_kind="index", schedule=(1, 1),
+    # SPEC 2.3: lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps; training curves
+    # use a running mean over the last 100 episodes (400 for the office round robin).
+    task_defaults={
+        "steps": 100_000,
+        "steps_per_iteration": 1,
+        "updates_per_iteration": 1,
+        "eval_points": 50,
+        "eval_episodes": 1,
+        "stats_window": 100,
+        "replay_capacity": 1,
+        "qlearning": {},
+    })

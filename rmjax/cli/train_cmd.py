@@ -10,12 +10,15 @@ import click
 from rmjax.cli import cli
 from rmjax.cli.cache import enable_compilation_cache
 from rmjax.cli.layout import layout_options, resolve_processes
+from rmjax.agents.registry import names as learner_names
 from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
 
 
 @cli.command("train")
 @click.argument("env")
 @click.option("--algo", type=click.Choice(ALGOS), default="crm", show_default=True)
+@click.option("--learner", type=click.Choice(learner_names()), default=None,
+              help="learner (default: the task's own, e.g. ddpg for swimmer-circle)")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
 @click.option("--steps", type=click.IntRange(min=1), default=None,
               help="environment steps per seed (default: the task's default)")
@@ -25,7 +28,8 @@ from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
               help="override a config key, e.g. --set ddpg.actor_lr=1e-3 (repeatable)")
 @layout_options
 @click.option("--no-progress", is_flag=True, help="no progress bar")
-def train_command(env, algo, seeds, steps, out_dir, overrides, processes, watchdog, no_progress):
+def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processes, watchdog,
+                  no_progress):
     """Train ALGO on ENV for several seeds in parallel; write config, metrics and summary."""
     import rmjax.envs
     from rmjax.sweep.runner import run_to_dir
@@ -33,12 +37,18 @@ def train_command(env, algo, seeds, steps, out_dir, overrides, processes, watchd
 
     enable_compilation_cache()
     rmjax.envs.make_task(env)  # validates the name with a clear error
-    values = merge(task_defaults(env), {"env": env, "algo": algo, "seeds": seeds})
+    overrides = parse_set_options(overrides)
+    if learner is not None:
+        overrides["learner"] = learner
+    learner = overrides.get("learner")
+    values = merge(task_defaults(env, learner if isinstance(learner, str) else None),
+                   {"env": env, "algo": algo, "seeds": seeds})
     if steps is not None:
         values["steps"] = steps
-    values = merge(values, parse_set_options(overrides))
+    values = merge(values, overrides)
     config = resolve_config(values, source="--set")
-    out = pathlib.Path(out_dir or f"results/train/{env}-{algo}")
+    suffix = f"-{config.learner}" if config.learner else ""
+    out = pathlib.Path(out_dir or f"results/train/{env}-{algo}{suffix}")
 
     layout = {"processes": resolve_processes(processes), "watchdog_s": watchdog}
     if no_progress:

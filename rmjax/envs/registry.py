@@ -39,13 +39,30 @@ _LAZY: dict[str, tuple[str, tuple]] = {
 }
 _FACTORIES: dict[str, TaskFactory] = {}
 
+# The learner a task runs unless the config names one (``learner``); tasks not listed: DDPG.
+_DEFAULT_LEARNER: dict[str, str] = {
+    **{f"office-t{i}": "qlearning" for i in range(1, 5)},
+    "office": "qlearning",
+    **{name: "qlearning" for name in ("craft-m1", "craft-single-m1")},
+}
 
-def register(name: str, factory: TaskFactory, *, overwrite: bool = False) -> None:
-    """Register ``factory(**overrides) -> Task`` under ``name``."""
+
+def register(name: str, factory: TaskFactory, *, overwrite: bool = False,
+             default_learner: str = "ddpg") -> None:
+    """Register ``factory(**overrides) -> Task`` under ``name``, run by ``default_learner``
+    unless a config names another."""
     if not overwrite and (name in _FACTORIES or name in _LAZY):
         raise ValueError(f"task '{name}' is already registered")
     _LAZY.pop(name, None)
     _FACTORIES[name] = factory
+    _DEFAULT_LEARNER[name] = default_learner
+
+
+def default_learner(name: str) -> str:
+    """The learner task ``name`` declares as its default."""
+    if name not in _LAZY and name not in _FACTORIES:
+        raise _unknown(name)
+    return _DEFAULT_LEARNER.get(name, "ddpg")
 
 
 def names() -> tuple[str, ...]:

@@ -38,7 +38,7 @@ import pydantic
 from rmjax.errors import UserError
 from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_keys, config_keys,
                                 merge, resolve_config)
-from rmjax.train.defaults import learner_for, task_defaults
+from rmjax.train.defaults import default_learner, task_defaults
 
 GRID_META_KEYS = ("tag",)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -150,19 +150,26 @@ def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
             check_learner_keys(key, value, where)
 
 
-def _other_learner_table(env: str) -> str:
-    return "ddpg" if learner_for(env) == "qlearning" else "qlearning"
+def _learner_table(values: dict) -> tuple[str, str]:
+    """The learner a run uses (its ``learner`` key, else the task's) and its config table."""
+    from rmjax.agents import registry
+
+    name = values.get("learner") or default_learner(values["env"])
+    try:
+        return name, registry.get(name).table
+    except KeyError:
+        return name, ""  # resolve_config reports the unknown learner
 
 
 def _check_learner_table_matches(values: dict, grid_table: dict, where: str) -> dict:
-    """The other learner's table is an error in a [[grid]] table; from [defaults] it is
+    """Another learner's table is an error in a [[grid]] table; from [defaults] it is
     dropped (a [defaults] table may serve tasks with different learners)."""
-    env = values["env"]
-    other = _other_learner_table(env)
-    if grid_table.get(other):
-        raise UserError(f"{where}: key '{other}' is set but env '{env}' uses "
-                        f"{learner_for(env)}")
-    return {k: v for k, v in values.items() if k != other}
+    name, own = _learner_table(values)
+    for other in LEARNER_TABLES:
+        if other != own and grid_table.get(other):
+            raise UserError(f"{where}: key '{other}' is set but env '{values['env']}' uses "
+                            f"{name} (its settings table is '{own}')")
+    return {k: v for k, v in values.items() if k == own or k not in LEARNER_TABLES}
 
 
 def _check_env(env: Any, where: str) -> None:
@@ -298,7 +305,7 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
                                 "(set it in [defaults] or in the [[grid]] table)")
             _check_env(env, where)
             merged = _check_learner_table_matches(merged, table, where)
-            full = merge(task_defaults(env), merged)
+            full = merge(task_defaults(env, merged.get("learner")), merged)
             cfg = resolve_config(full, source=f"{where} ({env}, {merged.get('algo', 'crm')})")
             rname = run_name(cfg, parts, tag)
             if rname in origin:

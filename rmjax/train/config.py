@@ -23,6 +23,8 @@ class TrainConfig(pydantic.BaseModel):
 
     env: str
     algo: Literal["cpb", "crm", "rs", "crm-rs"] = "crm"
+    learner: str | None = pydantic.Field(
+        None, description="learner name (rmjax.agents.registry; default: the task's own)")
     seeds: int = pydantic.Field(1, ge=1)
     seed: int = pydantic.Field(0, ge=0, description="base seed; run i uses seed + i")
     steps: int = pydantic.Field(100_000, ge=1, description="environment steps per seed")
@@ -46,13 +48,18 @@ class TrainConfig(pydantic.BaseModel):
     scale_with_rm_states: bool = pydantic.Field(
         True, description="CRM: multiply capacity and batch by U, as the original code")
     crm_reachable_only: bool = pydantic.Field(
-        True, description="DDPG CRM: keep the counterfactual row of RM state u only if some RM "
+        True, description="replay learners, CRM: keep the counterfactual row of RM state u only "
+        "if some RM "
         "state reaches u under the previous step's label (every state on an episode's first "
         "step), as the original code; false keeps all U rows. Tabular Q-learning always uses "
         "all U rows")
     gamma_rs: float = pydantic.Field(0.9, ge=0, lt=1, description="RS value-iteration discount")
+    # Learner settings, one table per learner config (LEARNER_TABLES).
     ddpg: dict[str, Any] = pydantic.Field(default_factory=dict)
     qlearning: dict[str, Any] = pydantic.Field(default_factory=dict)
+    dqn: dict[str, Any] = pydantic.Field(default_factory=dict)  # dqn and ddqn
+    td3: dict[str, Any] = pydantic.Field(default_factory=dict)
+    sac: dict[str, Any] = pydantic.Field(default_factory=dict)
     env_options: dict[str, Any] = pydantic.Field(default_factory=dict)
 
     @property
@@ -78,27 +85,29 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
 
 
-LEARNER_TABLES = ("ddpg", "qlearning")
+LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac")  # a TrainConfig field each; see rmjax.agents.registry
 
 
 def learner_keys(table: str) -> list[str]:
-    """Valid keys of a learner sub-table: the learner config's fields (+ DDPG's ``noise``,
-    Baselines' noise string such as ``adaptive-param_0.2``)."""
-    if table == "ddpg":
-        from rmjax.agents.ddpg import DDPGConfig as cls
+    """Valid keys of a learner table: its config's fields (+ extras such as DDPG's ``noise``,
+    Baselines' noise string like ``adaptive-param_0.2``)."""
+    from rmjax.agents import registry
 
-        extra = {"noise"}
-    elif table == "qlearning":
-        from rmjax.agents.qlearning import QConfig as cls
-
-        extra = set()
-    else:
-        raise ValueError(f"unknown learner table {table!r}")
-    return sorted({f.name for f in dataclasses.fields(cls)} | extra)
+    for name in registry.names():
+        spec = registry.get(name)
+        if spec.table == table:
+            return spec.valid_keys()
+    raise ValueError(f"unknown learner table {table!r}")
 
 
 def check_learner_keys(table: str, values: dict[str, Any], source: str) -> None:
-    valid = learner_keys(table)
+    if not values:
+        return
+    try:
+        valid = learner_keys(table)
+    except ValueError:
+        raise UserError(f"{source}: '{table}' settings are given but no registered learner "
+                        "uses that table") from None
     for key in values:
         if key not in valid:
             raise UserError(f"{source}: unknown key '{table}.{key}' (valid keys: "
@@ -115,6 +124,12 @@ def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainCo
         raise UserError(f"{source}: {exc}") from None
     for table in LEARNER_TABLES:
         check_learner_keys(table, getattr(cfg, table), source)
+    if cfg.learner is not None:
+        from rmjax.agents import registry
+
+        if cfg.learner not in registry.names():
+            raise UserError(f"{source}: key 'learner': unknown learner '{cfg.learner}' "
+                            f"(valid: {', '.join(registry.names())})")
     return cfg
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from rmjax.train.config import TrainConfig
-from rmjax.train.learners import LearnerAdapter, make_learner
+from rmjax.train.drivers import LearnerAdapter, make_learner
 from rmjax.train.stats import EpisodeStats, init_stats, summarize, update_stats
 
 

@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rmjax.agents.experience import Batch, counterfactual_rows, expand_ground, real_row, \
+from rmjax.experience.rows import Batch, counterfactual_rows, expand_ground, real_row, \
     shape_rewards
 from rmjax.rm.compiled import CompiledRM
 

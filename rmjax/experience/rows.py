@@ -1,8 +1,7 @@
 """Experiences for learners: the real row, the counterfactual (CRM) rows, and RS shaping.
 
-A :class:`Batch` keeps the environment observation and the RM state apart (a tabular learner
-indexes by them; a network learner feeds ``concat(obs_env, one_hot(rm_state))``, see
-:func:`network_input`). ``terminal`` marks rows whose target must not bootstrap: the RM
+A :class:`Batch` keeps the environment observation and the RM state apart; the learner's view
+of it (a network input or a product-state index) is built by :mod:`rmjax.experience`. ``terminal`` marks rows whose target must not bootstrap: the RM
 reached its terminal (goal or fall-off) or the environment terminated. A time-limit
 truncation is *not* terminal.
 
@@ -28,12 +27,6 @@ class Batch(NamedTuple):
     next_obs_env: jax.Array
     next_rm_state: jax.Array  # int32[...]
     terminal: jax.Array  # bool[...]: no bootstrap
-
-
-def network_input(rm_states: jax.Array, obs_env: jax.Array, num_rm_states: int) -> jax.Array:
-    """``obs_env ++ one_hot(rm_state, U)``: what the product wrapper shows the agent."""
-    one_hot = jax.nn.one_hot(rm_states, num_rm_states, dtype=obs_env.dtype)
-    return jnp.concatenate([obs_env, one_hot], axis=-1)
 
 
 def real_row(transition: dict, action: jax.Array, reward: jax.Array) -> Batch:

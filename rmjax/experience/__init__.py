@@ -1,0 +1,213 @@
+"""Experience: what a learner trains on under CPB, CRM, RS and CRM-RS. The one place that
+knows the algorithms.
+
+- :mod:`rmjax.experience.rows`: the rows of one step (the real row, the U counterfactual rows
+  in one gather, a row rebuilt from a stored ground transition, RS shaping).
+- :mod:`rmjax.experience.replay`: storing and sampling them (``rows`` and ``ground`` modes,
+  the reachable-state filter).
+- this module: the algorithm names, the RS potential (computed once, with the run's
+  ``gamma_rs``), the learner's view of an observation (the network input
+  ``obs_env ++ one_hot(rm_state)``, or a product-state index for tabular learners), and
+  :class:`Experience`, which the drivers (:mod:`rmjax.train.drivers`) use to turn what the
+  product wrapper recorded into learner batches.
+
+Algorithms: ``cpb`` trains on the real row; ``crm`` on every counterfactual row (the reachable
+ones by default, for replay learners); ``rs`` and ``crm-rs`` the same with the reward shaped by
+the RM potential, ``r + gamma * Phi(u') - Phi(u)``, where ``gamma`` is the learner's discount
+and ``Phi = V`` of the RM under ``gamma_rs`` (SPEC 1.2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rmjax.agents.base import Transition
+from rmjax.experience import replay
+from rmjax.experience.rows import Batch, counterfactual_rows, real_row, shape_rewards
+from rmjax.rm.compile import RMTables, value_iteration
+from rmjax.rm.compiled import CompiledRM
+
+ALGORITHMS = ("cpb", "crm", "rs", "crm-rs")
+
+
+def check_algorithm(algo: str) -> None:
+    if algo not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm '{algo}': expected one of {list(ALGORITHMS)}")
+
+
+def base_algorithm(algo: str) -> str:
+    """``crm`` for the counterfactual algorithms (``crm``, ``crm-rs``), else ``cpb``."""
+    check_algorithm(algo)
+    return "crm" if algo in ("crm", "crm-rs") else "cpb"
+
+
+def uses_shaping(algo: str) -> bool:
+    check_algorithm(algo)
+    return algo in ("rs", "crm-rs")
+
+
+def rs_potential(rm: CompiledRM, gamma_rs: float) -> jax.Array:
+    """The RS potential ``Phi = V`` of ``rm`` under discount ``gamma_rs`` (SPEC 1.2)."""
+    tables = RMTables(np.asarray(rm.next_state), np.asarray(rm.reward_const),
+                      np.asarray(rm.reward_weights), np.asarray(rm.falls_off),
+                      np.asarray(rm.is_terminal), np.asarray(rm.initial_states), rm.props,
+                      rm.state_names, rm.feature_names)
+    return jnp.asarray(value_iteration(tables, gamma_rs), jnp.float32)
+
+
+def network_input(rm_states: jax.Array, obs_env: jax.Array, num_rm_states: int) -> jax.Array:
+    """``obs_env ++ one_hot(rm_state, U)``: what the product wrapper shows the agent."""
+    one_hot = jax.nn.one_hot(rm_states, num_rm_states, dtype=obs_env.dtype)
+    return jnp.concatenate([obs_env, one_hot], axis=-1)
+
+
+def network_transition(batch: Batch, num_rm_states: int) -> Transition:
+    """A network learner's view of experience rows: inputs ``obs_env ++ one_hot(rm_state)``."""
+    f32 = jnp.float32
+    U = num_rm_states
+    return Transition(
+        obs=network_input(batch.rm_state, batch.obs_env.astype(f32), U),
+        action=batch.action.astype(f32), reward=batch.reward,
+        next_obs=network_input(batch.next_rm_state, batch.next_obs_env.astype(f32), U),
+        terminal=batch.terminal)
+
+
+def cell_index(obs_env: jax.Array) -> jax.Array:
+    """Integer cell of a tabular observation: itself if integer, else the one-hot's argmax."""
+    obs_env = jnp.asarray(obs_env)
+    if jnp.issubdtype(obs_env.dtype, jnp.integer):
+        return obs_env.astype(jnp.int32)
+    return jnp.argmax(obs_env, axis=-1).astype(jnp.int32)
+
+
+def product_index(obs_env: jax.Array, rm_state: jax.Array, num_rm_states: int) -> jax.Array:
+    """Tabular learners' state: ``cell * U + rm_state`` (the terminal index U, which is only
+    ever seen transiently, maps to the last state; its rows are terminal)."""
+    u = jnp.minimum(jnp.asarray(rm_state, jnp.int32), num_rm_states - 1)
+    return cell_index(obs_env) * num_rm_states + u
+
+
+def step_rows(algo: str, transition: dict, crm: dict, action: jax.Array, reward: jax.Array,
+              rm: CompiledRM, gamma: float | jax.Array = 0.9) -> Batch:
+    """The rows one environment step contributes under ``algo`` (online learners): ``cpb`` and
+    ``rs`` one row, ``crm`` and ``crm-rs`` a ``[U]`` batch (all U counterfactual rows)."""
+    rows = (counterfactual_rows(transition, crm, action) if base_algorithm(algo) == "crm"
+            else real_row(transition, action, reward))
+    return shape_rewards(rows, rm.potential, gamma) if uses_shaping(algo) else rows
+
+
+@dataclasses.dataclass(frozen=True)
+class Experience:
+    """The experience path of one run: algorithm, RM (with the run's RS potential), the
+    learner's observation kind and discount, and (off-policy learners) the replay settings.
+
+    ``rm.potential`` is the run's potential (see :func:`make`); ``gamma`` the learner's
+    discount, used by the shaping term.
+    """
+
+    algo: str
+    rm: CompiledRM
+    obs_kind: str  # "vector" or "index"
+    gamma: float | jax.Array
+    replay: replay.ReplayConfig | None = None
+
+    @property
+    def num_rm_states(self) -> int:
+        return self.rm.num_states
+
+    @property
+    def base(self) -> str:
+        return base_algorithm(self.algo)
+
+    @property
+    def reachable_only(self) -> bool:
+        """The reachability filter concerns counterfactual rows only (the real row is reachable)."""
+        return bool(self.replay is not None and self.replay.crm_reachable_only
+                    and self.base == "crm")
+
+    # -- the learner's view ---------------------------------------------------------------
+    def learner_obs(self, obs_env: jax.Array, rm_state: jax.Array) -> jax.Array:
+        """What the learner acts on: the network input, or the product-state index."""
+        U = self.num_rm_states
+        if self.obs_kind == "index":
+            return product_index(obs_env, rm_state, U)
+        return network_input(rm_state, obs_env, U)
+
+    def transition(self, batch: Batch) -> Transition:
+        """The learner's batch of experience rows (``Batch`` keeps obs and RM state apart)."""
+        U = self.num_rm_states
+        if self.obs_kind == "index":
+            return Transition(
+                obs=product_index(batch.obs_env, batch.rm_state, U), action=batch.action,
+                reward=batch.reward,
+                next_obs=product_index(batch.next_obs_env, batch.next_rm_state, U),
+                terminal=batch.terminal | (batch.next_rm_state >= U))
+        return network_transition(batch, U)
+
+    # -- online learners: every step's rows, in order ---------------------------------------
+    def step_rows(self, transition: dict, crm: dict, action, reward) -> Batch:
+        return step_rows(self.algo, transition, crm, action, reward, self.rm, self.gamma)
+
+    # -- off-policy learners: the replay ----------------------------------------------------
+    def sizes(self) -> dict[str, int]:
+        """Effective replay sizes (``capacity_steps``, ``slots``, ``batch_size``, ...)."""
+        return replay.effective_sizes(self._replay_config(), self.num_rm_states, self.base)
+
+    def _replay_config(self) -> replay.ReplayConfig:
+        if self.replay is None:
+            raise ValueError("this experience path has no replay (an online learner)")
+        return dataclasses.replace(self.replay, crm_reachable_only=self.reachable_only)
+
+    def init_replay(self, example_transition: dict, example_action) -> replay.ReplayBuffer:
+        return replay.init(self.replay.mode, self.sizes()["capacity_steps"], example_transition,
+                           self.rm, example_action=example_action, algo=self.base,
+                           crm_reachable_only=self.reachable_only)
+
+    def stored_inputs(self, transition: dict):
+        """The learner inputs of the rows the rows layout stores, and which of them count
+        (``None``: all); what an input normaliser is fed (Baselines: every stored row)."""
+        U = self.num_rm_states
+        tr = transition
+        if self.base == "cpb":
+            return self.learner_obs(tr["obs_env"], tr["rm_state"]), None
+        lead = tr["obs_env"].shape[:-1]
+        obs_env = jnp.broadcast_to(tr["obs_env"][..., None, :],
+                                   lead + (U, tr["obs_env"].shape[-1]))
+        states = jnp.broadcast_to(jnp.arange(U, dtype=jnp.int32), lead + (U,))
+        inputs = self.learner_obs(obs_env, states)  # [..., U, D]: every row u of every step
+        return inputs, (tr["crm_valid"] if self.reachable_only else None)
+
+    def add(self, buf: replay.ReplayBuffer, steps: dict) -> replay.ReplayBuffer:
+        """Store one iteration's steps (the loop's record: leading axes ``[K, N]``)."""
+        return replay.add_steps(buf, steps["transition"], steps["crm"], steps["action"],
+                                self.rm)
+
+    def row_index(self, buf: replay.ReplayBuffer):
+        """Ground-mode sampling over valid (step, state) pairs: index the buffer once for all
+        the batches drawn from one buffer state (``None`` when sampling needs none)."""
+        return replay.row_index(buf) if replay.uses_row_index(buf, self.base) else None
+
+    def sample_rows(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None,
+                    *, shaped: bool = True) -> Batch:
+        gamma = self.gamma if (shaped and uses_shaping(self.algo)) else None
+        return replay.sample(buf, key, n, self.rm, self.base, shaping_gamma=gamma, index=index)
+
+    def sample(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None) -> Transition:
+        """``n`` rows as the learner trains on them (shaped under RS)."""
+        return self.transition(self.sample_rows(buf, key, n, index))
+
+    def num_rows(self, buf: replay.ReplayBuffer, index=None) -> jax.Array:
+        """Rows held, as the rows layout counts them (Baselines' ``memory.nb_entries``)."""
+        return replay.num_rows(buf, self.rm, self.base, index=index)
+
+
+def make(algo: str, rm: CompiledRM, *, obs_kind: str, gamma, gamma_rs: float,
+         replay_config: replay.ReplayConfig | None = None) -> Experience:
+    """The experience path of a run; installs the run's RS potential (``gamma_rs``) in ``rm``."""
+    check_algorithm(algo)
+    return Experience(algo, rm.replace(potential=rs_potential(rm, gamma_rs)), obs_kind, gamma,
+                      replay_config)

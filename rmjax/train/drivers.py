@@ -1,0 +1,224 @@
+"""Drivers: how a learner learns from what the loop collected. One interface for the loop,
+whatever the learner (:class:`LearnerAdapter`), built by :func:`make_learner` from the run's
+config through the learner registry.
+
+- ``online`` (tabular Q-learning): every collected step's rows, applied in time order
+  (env-major within a step), as the original code loops over its experiences.
+- ``off-policy`` (DDPG, ...): store the iteration's steps in the replay (feeding the learner's
+  input normaliser with the stored rows first), then ``updates_per_iteration`` updates on
+  sampled batches; with an ``adapt`` hook (DDPG's parameter noise) an adjustment before every
+  ``adapt_interval``-th update, once the replay holds a batch.
+
+The adapter the loop drives:
+
+- ``init(key) -> state``
+- ``init_actor_state(state, key, N) -> actor_state``
+- ``act(state, obs_env [N, ...], rm_state [N], actor_state, key, explore)
+  -> (actions [N, ...], actor_state)``; greedy acting (``explore=False``) needs no actor
+  state (pass ``None``).
+- ``end_episodes(state, actor_state, ended bool[N]) -> actor_state``
+- ``learn(state, steps, key) -> (state, metrics)`` where ``steps`` holds what the product
+  wrapper recorded over one iteration (``transition``, ``crm``, ``action``, ``reward``; leading
+  axes ``[K, N]``).
+- ``is_finite(state) -> bool``: no NaN/inf in the parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from rmjax import experience
+from rmjax.agents import registry
+from rmjax.agents.base import Learner, LearnerSpec, Sizes
+from rmjax.envs import registry as env_registry
+from rmjax.errors import UserError
+from rmjax.experience import replay
+from rmjax.train.config import TrainConfig, check_learner_keys
+from rmjax.train.defaults import learner_name
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerAdapter:
+    name: str
+    init: Callable[[jax.Array], Any]
+    act: Callable[..., tuple[jax.Array, Any]]
+    learn: Callable[[Any, dict, jax.Array], tuple[Any, dict]]
+    is_finite: Callable[[Any], jax.Array]
+    steps_per_iteration: int
+    updates_per_iteration: int
+    init_actor_state: Callable[[Any, jax.Array, int], Any]
+    end_episodes: Callable[[Any, Any, jax.Array], Any]
+    info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
+
+
+@dataclasses.dataclass(frozen=True)
+class OffPolicyState:
+    """An off-policy learner's state and its replay buffer (a pytree)."""
+
+    learner: Any
+    replay: replay.ReplayBuffer
+
+
+jax.tree_util.register_dataclass(OffPolicyState, data_fields=["learner", "replay"],
+                                 meta_fields=[])
+
+
+def action_space(env) -> str:
+    return "discrete" if hasattr(env.unwrapped, "num_actions") else "continuous"
+
+
+def learner_spec(config: TrainConfig, env) -> LearnerSpec:
+    """The run's learner (``config.learner`` or the task's default), checked against the
+    task's action space and the config's learner tables."""
+    space = action_space(env)
+    if config.learner is None and config.env not in env_registry.names():
+        # An environment passed in directly (not registered): the usual learner for its actions.
+        name = "qlearning" if space == "discrete" else "ddpg"
+    else:
+        name = learner_name(config)
+    try:
+        spec = registry.get(name)
+    except KeyError as exc:
+        raise UserError(f"learner: {exc.args[0]}") from None
+    if space not in spec.action_spaces:
+        fits = [n for n in registry.names() if space in registry.get(n).action_spaces]
+        raise UserError(f"learner '{name}' does not support the {space} actions of "
+                        f"{config.env} (learners for it: {', '.join(fits)})")
+    for table in registry.tables():
+        if table != spec.table and getattr(config, table, None):
+            raise UserError(f"{table}.* settings do not apply to {config.env} with learner "
+                            f"'{name}' (its settings table is '{spec.table}')")
+    return spec
+
+
+def _build(spec: LearnerSpec, config: TrainConfig, env) -> Learner:
+    options = {**spec.option_defaults, **dict(getattr(config, spec.table))}
+    check_learner_keys(spec.table, options, "config")  # also for configs built without resolve
+    if spec.obs_kind == "index":
+        sizes = Sizes(obs_size=int(env.env_observation_size) * env.num_rm_states,
+                      action_size=int(env.action_size),
+                      num_actions=int(env.unwrapped.num_actions))
+    else:
+        sizes = Sizes(obs_size=int(env.observation_size), action_size=int(env.action_size),
+                      num_actions=getattr(env.unwrapped, "num_actions", None))
+    try:
+        return spec.build(options, sizes)
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"{spec.table}: {exc}") from None
+
+
+def _acting(exp: experience.Experience, learner: Learner, learner_of: Callable):
+    def act(state, obs_env, rm_state, actor_state, key, explore):
+        return learner.act(learner_of(state), exp.learner_obs(obs_env, rm_state), actor_state,
+                           key, explore)
+
+    def init_actor_state(state, key, num_envs):
+        return learner.init_actor_state(learner_of(state), key, num_envs)
+
+    def end_episodes(state, actor_state, ended):
+        return learner.end_episodes(learner_of(state), actor_state, ended)
+
+    return act, init_actor_state, end_episodes
+
+
+def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
+                env) -> LearnerAdapter:
+    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
+                          gamma_rs=config.gamma_rs)
+    K = config.steps_per_iteration or spec.schedule[0]
+    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
+    if M != 1:
+        raise UserError(f"updates_per_iteration: {spec.name} learns online from every step "
+                        f"(expected 1, got {M})")
+
+    def learn(state, steps, key):
+        # [K, N] steps -> rows in time order (env-major within a step), applied sequentially.
+        rows = jax.vmap(jax.vmap(exp.step_rows))(steps["transition"], steps["crm"],
+                                                steps["action"], steps["reward"])
+        return learner.update(state, exp.transition(rows), key)
+
+    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
+    return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
+                          init_actor_state, end_episodes, info=dict(learner.info))
+
+
+def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
+                    env) -> LearnerAdapter:
+    rcfg = replay.ReplayConfig(mode=config.replay_mode, capacity=config.replay_capacity,
+                               batch_size=learner.batch_size,
+                               scale_with_rm_states=config.scale_with_rm_states,
+                               crm_reachable_only=config.crm_reachable_only)
+    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
+                          gamma_rs=config.gamma_rs, replay_config=rcfg)
+    sizes = exp.sizes()
+    batch_size = sizes["batch_size"]
+    K = config.steps_per_iteration or spec.schedule[0]
+    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
+    interval = learner.adapt_interval
+
+    example = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info["transition"]
+    if action_space(env) == "discrete":
+        example_action = jax.ShapeDtypeStruct((), jnp.int32)
+    else:
+        example_action = jax.ShapeDtypeStruct((env.action_size,), jnp.float32)
+
+    def init(key):
+        return OffPolicyState(learner.init(key), exp.init_replay(example, example_action))
+
+    def adapt(state, buf, index, key):
+        # Baselines: once the memory holds a batch (``nb_entries >= batch_size``).
+        k_probe, k_adapt = jax.random.split(key)
+        probe = exp.sample_rows(buf, k_probe, batch_size, index, shaped=False)
+        adapted = learner.adapt(state, exp.learner_obs(probe.obs_env, probe.rm_state), k_adapt)
+        ready = exp.num_rows(buf, index) >= batch_size
+        return jax.tree.map(lambda new, old: jnp.where(ready, new, old), adapted, state)
+
+    def learn(lstate, steps, key):
+        state, buf = lstate.learner, lstate.replay
+        if learner.observe is not None:
+            state = learner.observe(state, *exp.stored_inputs(steps["transition"]))
+        buf = exp.add(buf, steps)
+        index = exp.row_index(buf)
+
+        def one_update(state, k):
+            k_sample, k_update = jax.random.split(k)
+            return learner.update(state, exp.sample(buf, k_sample, batch_size, index), k_update)
+
+        def adapt_then_update(state, key, n):
+            # One adaption interval: adapt (before update t % interval == 0), then n updates.
+            k_adapt, k_updates = jax.random.split(key)
+            if learner.adapt is not None:
+                state = adapt(state, buf, index, k_adapt)
+            return jax.lax.scan(one_update, state, jax.random.split(k_updates, n))
+
+        full, rest = divmod(M, interval)
+        k_full, k_rest = jax.random.split(key)
+        metrics = []
+        if full:
+            state, m = jax.lax.scan(lambda s, k: adapt_then_update(s, k, interval), state,
+                                    jax.random.split(k_full, full))
+            metrics.append(jax.tree.map(lambda x: x.reshape(-1), m))
+        if rest:
+            state, m = adapt_then_update(state, k_rest, rest)
+            metrics.append(m)
+        metrics = (jax.tree.map(lambda *xs: jnp.mean(jnp.concatenate(xs)), *metrics)
+                   if metrics else {})
+        return OffPolicyState(state, buf), metrics
+
+    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
+    info = dict(learner.info, replay=dict(sizes, mode=rcfg.mode,
+                                          crm_reachable_only=exp.reachable_only))
+    return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
+                          K, M, init_actor_state, end_episodes, info=info)
+
+
+def make_learner(config: TrainConfig, env) -> LearnerAdapter:
+    """The run's learner behind its driver."""
+    spec = learner_spec(config, env)
+    learner = _build(spec, config, env)
+    driver = make_online if spec.driver == "online" else make_off_policy
+    return driver(spec, learner, config, env)
