@@ -164,3 +164,52 @@ def test_vmap_over_hyperparameters():
     rows = _rows([0], [0], [1], [1.0], [1], [1], [True])
     new, _ = jax.vmap(ql.update, in_axes=(0, None))(states, rows)
     np.testing.assert_allclose(new.q[:, 0, 1], [2 + 0.1 * (1 - 2), 2 + 0.5 * (1 - 2)])
+
+
+@pytest.mark.parametrize("table", [
+    {"name": "softmax", "temperature": 0.5},
+    {"name": "epsilon-greedy", "epsilon": {"kind": "linear", "start": 1.0, "end": 0.0,
+                                           "steps_or_rate": 2}},
+    {"name": "shifted-multinomial"}])
+def test_configured_exploration_policy_drives_acting(table):
+    """qlearning.exploration picks the policy: actions follow its distribution, and the
+    per-env acting state carries the schedule's clock and the shifted multinomial baseline."""
+    from rmjax.agents import exploration
+    from rmjax.agents.base import Sizes
+
+    learner = ql.build({"exploration": table}, Sizes(obs_size=2, action_size=1, num_actions=4))
+    state = learner.init(jax.random.key(0))
+    q_row = jnp.array([0.0, 1.0, -1.0, 0.5])
+    state = state.replace(q=state.q.at[1].set(q_row))
+    n = 20_000
+    obs = jnp.ones(n, jnp.int32)
+    actor = learner.init_actor_state(state, jax.random.key(1), n)
+    actions, actor = jax.jit(learner.act, static_argnums=4)(state, obs, actor,
+                                                             jax.random.key(2), True)
+    freq = np.bincount(np.asarray(actions), minlength=4) / n
+    cfg = exploration.ExplorationConfig.from_dict(table)
+    if cfg.name == "softmax":
+        want = exploration.softmax_probs(q_row, 0.5)
+    elif cfg.name == "epsilon-greedy":
+        want = exploration.epsilon_greedy_probs(q_row, 1.0)  # step 0 of the schedule
+    else:  # the baseline was updated once from 0 before the choice: 0.05 * min Q
+        want = exploration.shifted_multinomial_probs(q_row, 0.05 * -1.0)
+        np.testing.assert_allclose(actor.baseline, -0.05, rtol=1e-6)
+    np.testing.assert_allclose(freq, want, atol=5 * np.sqrt(0.25 / n))
+    assert (np.asarray(actor.step) == 1).all()
+    if cfg.name == "epsilon-greedy":  # at step 2 the schedule reaches 0: greedy
+        _, actor = learner.act(state, obs[:4], jax.tree.map(lambda x: x[:4], actor),
+                               jax.random.key(3), True)
+        greedy, _ = learner.act(state, obs[:4], actor, jax.random.key(4), True)
+        assert (np.asarray(greedy) == 1).all()
+
+
+def test_unknown_exploration_policy_is_a_one_line_error():
+    from rmjax.errors import UserError
+    from rmjax.train.config import resolve_config
+    from rmjax.train.loop import make_train
+
+    cfg = resolve_config({"env": "office-t3", "steps": 10,
+                          "qlearning": {"exploration": {"name": "boltzman"}}})
+    with pytest.raises(UserError, match="qlearning: .*boltzman.*softmax"):
+        make_train(cfg)

@@ -139,29 +139,68 @@ def greedy_policy(state: QState) -> jax.Array:
 
 
 # -- the learner as the registry knows it -------------------------------------------------------
+class ActingState(NamedTuple):
+    """Per-environment acting state when an exploration policy is configured."""
+
+    step: jax.Array  # int32[N]: exploring steps taken (the schedule's clock)
+    baseline: jax.Array  # f32[N]: the shifted multinomial's running minimum-Q average
+
+
 def build(options: dict, sizes: Sizes) -> Learner:
-    """Q-learning over ``sizes.obs_size`` discrete states and ``sizes.num_actions`` actions."""
+    """Q-learning over ``sizes.obs_size`` discrete states and ``sizes.num_actions`` actions.
+
+    ``options`` are :class:`QConfig`'s fields plus ``exploration``: a table for
+    :class:`rmjax.agents.exploration.ExplorationConfig` (``name`` = ``epsilon-greedy``,
+    ``softmax`` or ``shifted-multinomial``, and its parameter's schedule). Without it acting
+    is epsilon-greedy with the constant ``epsilon`` (the original code).
+    """
+    from rmjax.agents import exploration
+
+    options = dict(options)
+    table = options.pop("exploration", None)
     qcfg = QConfig.make(**options)
     spec = TabularSpec(num_states=int(sizes.obs_size), num_actions=int(sizes.num_actions))
+    policy = None
+    if table is not None:
+        if not isinstance(table, dict):
+            raise ValueError(f"exploration must be a table, got {table!r}")
+        policy = exploration.ExplorationConfig.from_dict(table)
 
     def act_fn(state, obs, actor_state, key, explore):
         keys = jax.random.split(key, obs.shape[0])
-        return jax.vmap(lambda o, k: act(state, o, k, explore))(obs, keys), actor_state
+        if policy is None:
+            return jax.vmap(lambda o, k: act(state, o, k, explore))(obs, keys), actor_state
+        q_rows = state.q[jnp.asarray(obs, jnp.int32)]  # [N, A]
+        if explore is False:
+            return jax.vmap(lambda q, k: exploration.select_action(policy, q, k, 0, False))(
+                q_rows, keys), actor_state
+        baseline = exploration.update_average_minimum(actor_state.baseline, q_rows,
+                                                      policy.baseline_decay)
+        actions = jax.vmap(lambda q, k, t, b: exploration.select_action(
+            policy, q, k, t, explore, b))(q_rows, keys, actor_state.step, baseline)
+        return actions, ActingState(actor_state.step + 1, baseline)
+
+    def init_actor_state(state, key, num_envs):
+        if policy is None:
+            return ()
+        return ActingState(jnp.zeros(num_envs, jnp.int32), jnp.zeros(num_envs, jnp.float32))
 
     def update_fn(state, batch, key):
         state, metrics = update(state, batch, key)
         return state, metrics._asdict()
 
     return Learner(init=lambda key: init(key, spec, qcfg), act=act_fn, update=update_fn,
-                   gamma=qcfg.gamma,
+                   gamma=qcfg.gamma, init_actor_state=init_actor_state,
                    is_finite=lambda s: all_finite(s.q),
-                   info={"qlearning": {k: float(getattr(qcfg, k)) for k in
-                                       ("lr", "epsilon", "gamma", "init_value")}})
+                   info={"qlearning": {**{k: float(getattr(qcfg, k)) for k in
+                                          ("lr", "epsilon", "gamma", "init_value")},
+                                       "exploration": table}})
 
 
 LEARNER = LearnerSpec(
     name="qlearning", table="qlearning", config_cls=QConfig, build=build,
     action_spaces=("discrete",), driver="online", obs_kind="index", schedule=(1, 1),
+    extra_keys=("exploration",),
     # SPEC 2.3: lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps; training curves
     # use a running mean over the last 100 episodes (400 for the office round robin).
     task_defaults={
