@@ -2,13 +2,13 @@
 
 Two storage modes give the same sampling distribution:
 
-- ``rows``: the rows a learner trains on are stored as :class:`~rmjax.agents.experience.Batch`
+- ``rows``: the rows a learner trains on are stored as :class:`~rmjax.experience.rows.Batch`
   rows. Under CRM each environment step stores its U counterfactual rows (what the original
   code does: ``info["crm-experience"]``); under CPB the real row only.
 - ``ground``: each ground transition is stored once (``obs_env``, ``action``,
   ``next_obs_env``, ``label``, ``features``, ``env_terminated`` and the visited ``rm_state``).
   At sample time CRM draws an RM state per sample uniformly in ``0..U-1`` and rebuilds the row
-  with :func:`~rmjax.agents.experience.expand_ground` (one gather); CPB uses the stored visited
+  with :func:`~rmjax.experience.rows.expand_ground` (one gather); CPB uses the stored visited
   state, which rebuilds the real row exactly (the product wrapper's reward *is*
   ``rm.step(rm_state, label, features).reward``). 1/U of the memory of ``rows``.
 
