@@ -1,0 +1,380 @@
+"""TD3 (Fujimoto, van Hoof and Meger 2018, "Addressing Function Approximation Error in
+Actor-Critic Methods") in pure JAX, following the authors' reference code (``sfujim/TD3``,
+``TD3.py``).
+
+Everything is a pure function of a :class:`TD3State` pytree (jit, scan and vmap it over seeds
+and over the array-valued hyperparameters of :class:`TD3Config`).
+
+The algorithm, as the reference ``train()``:
+
+- twin critics ``Q1, Q2`` (:func:`twin_q`: two ``Critic`` parameter sets stacked on a leading
+  axis of 2 and applied with ``vmap``) and a deterministic actor ``mu(s) = tanh(MLP(s))``,
+  each with a target copy;
+- target policy smoothing and clipped double Q (:func:`td_target`)::
+
+      eps = clip(policy_noise * N(0, 1), -noise_clip, noise_clip)   # N drawn from the key
+      a'  = clip(mu'(s') + eps, -1, 1)
+      y   = r + gamma * (1 - terminal) * min(Q1'(s', a'), Q2'(s', a'))
+
+- critic loss ``mean((Q1 - y)^2) + mean((Q2 - y)^2)`` (plus an optional L2 penalty on the
+  hidden kernels, DDPG's ``critic_l2``; 0 by default, as TD3), one Adam step;
+- delayed policy updates: on every ``policy_delay``-th update (the 2nd, 4th, ... with the
+  default 2: the reference increments ``total_it`` first), the actor takes an Adam step on
+  ``-mean(Q1(s, mu(s)))`` with the critic *just updated*, then both targets move by the soft
+  update ``target <- (1 - tau) * target + tau * online``; on the other updates the actor, its
+  Adam state and both targets are unchanged (a ``lax.cond``: under ``vmap`` over seeds it
+  becomes a select, so the actor's gradient is then computed every update and discarded on
+  the others);
+- exploration: Gaussian action noise of stddev ``exploration_noise`` (max action 1), clipped
+  to ``[-1, 1]``.
+
+Defaults are the paper's (Table 3): Adam at 1e-3 for actor and critic, batch 100, tau 0.005,
+gamma 0.99, exploration noise 0.1, policy noise 0.2 clipped at 0.5, delay 2; the networks are
+DDPG's here (2 x 256 ReLU, Baselines' initialisation; the paper used 400-300) so the learners
+differ only in the algorithm. Not implemented: the reference's 25k initial steps of uniform
+random actions (the driver has no "learning starts"; the replay fills from the start).
+
+Observation normalisation (``normalize_obs``, off by default as in the reference) reuses
+DDPG's running mean/std (:func:`rmjax.agents.ddpg.update_obs_normaliser` and
+:func:`~rmjax.agents.ddpg.normalize_obs`, which read ``state.config.normalize_obs``,
+``state.config.obs_clip``, ``state.obs_rms`` and ``state.obs_size``, fields this state has too).
+
+Schedule: Baselines' DDPG cycle of 100 environment steps and 50 updates per iteration (one
+update per two steps), not the reference's one update after every step. The driver stores and
+samples in blocks (replay add, normaliser, the update scan), a block of 100 amortises that
+work as for DDPG, and the same blocks and update ratio as DDPG make a DDPG -> TD3 swap change
+only the learner (same steps, updates, chunks and evaluation points; under CRM each update
+already trains on U times the batch). The paper's ratio is ``updates_per_iteration = 100``
+(or ``steps_per_iteration = 1``, ``updates_per_iteration = 1``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
+from rmjax.agents.ddpg import (RunningMeanStd, critic_l2_penalty, normalize_obs, soft_update,
+                               update_obs_normaliser)
+from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, Actor, Critic
+
+
+# -- config validation (shared with rmjax.agents.sac) ------------------------------------------
+def check_networks(config) -> None:
+    """The static network fields every actor-critic config here has."""
+    hidden = config.hidden
+    if (not isinstance(hidden, tuple) or not hidden
+            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0
+                       for h in hidden)):
+        raise ValueError(f"hidden must be a non-empty list of positive layer widths, "
+                         f"got {hidden!r}")
+    if config.activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
+                         f"got {config.activation!r}")
+    if config.matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
+                         f"got {config.matmul_dtype!r}")
+    check_int("batch_size", config.batch_size, 1)
+    for name in ("layer_norm", "normalize_obs"):
+        if not isinstance(getattr(config, name), bool):
+            raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
+
+
+def check_int(name: str, value, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def check_number(name: str, value, low: float = -math.inf, high: float = math.inf, *,
+                 low_open: bool = False, high_open: bool = False) -> None:
+    """Range check of a numeric leaf given as a Python number (arrays and tracers, as in a
+    sweep or inside a transformation, are left alone: a pytree rebuild re-runs the check)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, str):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        return
+    too_low = value <= low if low_open else value < low
+    too_high = value >= high if high_open else value > high
+    if math.isnan(value) or too_low or too_high:
+        lo = "(" if low_open else "["
+        hi = ")" if high_open else "]"
+        raise ValueError(f"{name} must be in {lo}{low}, {high}{hi}, got {value!r}")
+
+
+@struct.dataclass
+class TD3Config:
+    """TD3 hyperparameters. Static (shape- or code-changing) fields are hashable metadata;
+    the rest are array leaves that a sweep may vmap over."""
+
+    # -- static -------------------------------------------------------------------------------
+    hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(256, 256))
+    activation: str = struct.field(pytree_node=False, default="relu")
+    layer_norm: bool = struct.field(pytree_node=False, default=False)
+    batch_size: int = struct.field(pytree_node=False, default=100)  # for the replay
+    policy_delay: int = struct.field(pytree_node=False, default=2)  # critic updates per actor's
+    normalize_obs: bool = struct.field(pytree_node=False, default=False)
+    matmul_dtype: str = struct.field(pytree_node=False, default="float32")
+    # -- array leaves -------------------------------------------------------------------------
+    actor_lr: Any = 1e-3
+    critic_lr: Any = 1e-3
+    tau: Any = 0.005
+    gamma: Any = 0.99
+    exploration_noise: Any = 0.1  # Gaussian action noise stddev while collecting
+    policy_noise: Any = 0.2  # target policy smoothing stddev
+    noise_clip: Any = 0.5  # ... clipped to [-noise_clip, noise_clip]
+    critic_l2: Any = 0.0
+    obs_clip: Any = 5.0  # normalised inputs are clipped to [-obs_clip, obs_clip]
+
+    def __post_init__(self):
+        check_networks(self)
+        check_int("policy_delay", self.policy_delay, 1)
+        for name in ("actor_lr", "critic_lr"):
+            check_number(name, getattr(self, name), 0.0, low_open=True)
+        check_number("tau", self.tau, 0.0, 1.0, low_open=True)
+        check_number("gamma", self.gamma, 0.0, 1.0)
+        for name in ("exploration_noise", "policy_noise", "noise_clip", "critic_l2"):
+            check_number(name, getattr(self, name), 0.0)
+        check_number("obs_clip", self.obs_clip, 0.0, low_open=True)
+
+
+@struct.dataclass
+class TD3State:
+    actor_params: Any
+    critic_params: Any  # the twin critics, stacked: every leaf has a leading axis of 2
+    target_actor_params: Any
+    target_critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    obs_rms: RunningMeanStd
+    step: jax.Array  # number of update() calls
+    actor_loss: jax.Array  # the loss of the last actor update (0 before the first)
+    config: TD3Config
+    obs_size: int = struct.field(pytree_node=False, default=0)
+    action_size: int = struct.field(pytree_node=False, default=0)
+
+
+# -- networks (the twin critics are shared with rmjax.agents.sac) --------------------------------
+def _actor(config, action_size: int) -> Actor:
+    return Actor(tuple(config.hidden), action_size, config.activation, config.layer_norm,
+                 config.matmul_dtype)
+
+
+def critic_net(config) -> Critic:
+    return Critic(tuple(config.hidden), config.activation, config.layer_norm, config.matmul_dtype)
+
+
+def init_twin_critics(critic: Critic, key: jax.Array, obs: jax.Array, action: jax.Array):
+    """Two independently initialised critics, stacked on a leading axis of 2."""
+    return jax.vmap(lambda k: critic.init(k, obs, action))(jax.random.split(key, 2))
+
+
+def apply_twin_critics(critic: Critic, params, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """``[Q1(s, a), Q2(s, a)]``: shape ``[2, ...]`` for inputs ``[..., D]`` and ``[..., A]``."""
+    return jax.vmap(lambda p: critic.apply(p, obs, action))(params)
+
+
+def first_critic(params):
+    """``Q1``'s parameters out of the stacked pair."""
+    return jax.tree.map(lambda x: x[0], params)
+
+
+def adam() -> optax.GradientTransformation:
+    """Adam's direction (lr applied by the caller, so learning rates can be array leaves)."""
+    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
+
+
+def adam_step(params, grads, opt_state, lr):
+    updates, opt_state = adam().update(grads, opt_state)
+    return jax.tree.map(lambda p, u: p - lr * u, params, updates), opt_state
+
+
+def as_leaves(config):
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), config)
+
+
+def init_rms(obs_size: int) -> RunningMeanStd:
+    """DDPG's initial statistics (Baselines: count 1e-2)."""
+    return RunningMeanStd(mean=jnp.zeros((obs_size,), jnp.float32),
+                          var=jnp.ones((obs_size,), jnp.float32),
+                          count=jnp.asarray(1e-2, jnp.float32))
+
+
+def init(key: jax.Array, config: TD3Config, obs_size: int, action_size: int) -> TD3State:
+    """Fresh learner; ``obs_size`` is the network input size (env obs + U)."""
+    config = as_leaves(config)
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    act = jnp.zeros((1, action_size), jnp.float32)
+    actor_params = _actor(config, action_size).init(k_actor, obs)
+    critic_params = init_twin_critics(critic_net(config), k_critic, obs, act)
+    return TD3State(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=actor_params,
+        target_critic_params=critic_params,
+        actor_opt_state=adam().init(actor_params),
+        critic_opt_state=adam().init(critic_params),
+        obs_rms=init_rms(obs_size),
+        step=jnp.asarray(0, jnp.int32),
+        actor_loss=jnp.asarray(0.0, jnp.float32),
+        config=config,
+        obs_size=obs_size,
+        action_size=action_size,
+    )
+
+
+# -- acting -----------------------------------------------------------------------------------
+def policy(state: TD3State, obs: jax.Array, params=None) -> jax.Array:
+    """``mu(s)`` for network inputs ``obs`` (normalised inside), no noise."""
+    params = state.actor_params if params is None else params
+    return _actor(state.config, state.action_size).apply(params, normalize_obs(state, obs))
+
+
+def twin_q(state: TD3State, obs: jax.Array, action: jax.Array, params=None) -> jax.Array:
+    """``[Q1(s, a), Q2(s, a)]`` (``[2, ...]``) for network inputs ``obs``."""
+    params = state.critic_params if params is None else params
+    return apply_twin_critics(critic_net(state.config), params, normalize_obs(state, obs), action)
+
+
+def act(state: TD3State, obs: jax.Array, key: jax.Array, explore: bool | jax.Array) -> jax.Array:
+    """Action in ``[-1, 1]^A``: ``mu(s)``, plus Gaussian noise of stddev ``exploration_noise``
+    (then clipped) when exploring. ``explore`` may be a Python bool or a traced bool."""
+    greedy = policy(state, obs)
+    if explore is False:
+        return greedy
+    noise = state.config.exploration_noise * jax.random.normal(key, greedy.shape, greedy.dtype)
+    noisy = jnp.clip(greedy + noise, -1.0, 1.0)
+    if explore is True:
+        return noisy
+    return jnp.where(explore, noisy, greedy)
+
+
+# -- learning ---------------------------------------------------------------------------------
+def smoothing_noise(config: TD3Config, key: jax.Array, shape) -> jax.Array:
+    """Target policy smoothing: ``clip(policy_noise * N(key, shape), -noise_clip, noise_clip)``."""
+    eps = config.policy_noise * jax.random.normal(key, shape, jnp.float32)
+    return jnp.clip(eps, -config.noise_clip, config.noise_clip)
+
+
+def td_target(state: TD3State, reward, next_obs, terminal, key) -> jax.Array:
+    """``y = r + gamma * (1 - terminal) * min_i Q_i'(s', clip(mu'(s') + eps, -1, 1))``, with the
+    smoothing noise ``eps`` of :func:`smoothing_noise` drawn from ``key``."""
+    cfg = state.config
+    next_mu = policy(state, next_obs, state.target_actor_params)
+    next_action = jnp.clip(next_mu + smoothing_noise(cfg, key, next_mu.shape), -1.0, 1.0)
+    q_next = jnp.min(twin_q(state, next_obs, next_action, state.target_critic_params), axis=0)
+    y = reward + cfg.gamma * (1.0 - terminal.astype(jnp.float32)) * q_next
+    return jax.lax.stop_gradient(y)
+
+
+def update(state: TD3State, batch: Transition,
+           key: jax.Array) -> tuple[TD3State, dict[str, jax.Array]]:
+    """One reference ``train()`` on ``batch`` (rows of any leading size; ``obs``/``next_obs``
+    are network inputs); ``key`` draws the target smoothing noise."""
+    cfg = state.config
+    obs = batch.obs.astype(jnp.float32)
+    next_obs = batch.next_obs.astype(jnp.float32)
+    action = batch.action.astype(jnp.float32)
+    y = td_target(state, batch.reward.astype(jnp.float32), next_obs, batch.terminal, key)
+
+    def critic_loss_fn(critic_params):
+        q = twin_q(state, obs, action, critic_params)  # [2, B]
+        td = jnp.sum(jnp.mean(jnp.square(q - y), axis=-1))
+        return td + critic_l2_penalty(critic_params, cfg.critic_l2), (td, q)
+
+    (critic_loss, (td_loss, q)), critic_grads = jax.value_and_grad(
+        critic_loss_fn, has_aux=True)(state.critic_params)
+    critic_params, critic_opt_state = adam_step(state.critic_params, critic_grads,
+                                                state.critic_opt_state, cfg.critic_lr)
+    step = state.step + 1
+    q1_params = first_critic(critic_params)
+
+    def actor_and_targets(_):
+        # The actor learns against the critic it just updated (as the reference).
+        def actor_loss_fn(actor_params):
+            a = policy(state, obs, actor_params)
+            q1 = critic_net(cfg).apply(q1_params, normalize_obs(state, obs), a)
+            return -jnp.mean(q1)
+
+        loss, grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
+        actor_params, actor_opt_state = adam_step(state.actor_params, grads,
+                                                  state.actor_opt_state, cfg.actor_lr)
+        return (actor_params, actor_opt_state,
+                soft_update(state.target_actor_params, actor_params, cfg.tau),
+                soft_update(state.target_critic_params, critic_params, cfg.tau),
+                loss.astype(jnp.float32))
+
+    def unchanged(_):
+        return (state.actor_params, state.actor_opt_state, state.target_actor_params,
+                state.target_critic_params, state.actor_loss)
+
+    delayed = step % cfg.policy_delay == 0
+    actor_params, actor_opt_state, target_actor, target_critic, actor_loss = jax.lax.cond(
+        delayed, actor_and_targets, unchanged, None)
+
+    new_state = state.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=target_actor,
+        target_critic_params=target_critic,
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        step=step,
+        actor_loss=actor_loss,
+    )
+    metrics = {
+        "critic_loss": critic_loss,
+        "td_loss": td_loss,
+        "actor_loss": actor_loss,  # the last actor update's
+        "q_mean": jnp.mean(q),
+        "target_mean": jnp.mean(y),
+    }
+    return new_state, metrics
+
+
+# -- the learner as the registry knows it -------------------------------------------------------
+def config_from_options(options: dict) -> TD3Config:
+    """The ``td3`` config table (the ``TD3Config`` fields; ``hidden`` as a list)."""
+    opts = dict(options)
+    if "hidden" in opts and isinstance(opts["hidden"], (list, tuple)):
+        opts["hidden"] = tuple(opts["hidden"])
+    return TD3Config(**opts)
+
+
+def build(options: dict, sizes: Sizes) -> Learner:
+    """TD3 for network inputs of ``sizes.obs_size`` and ``sizes.action_size`` actions."""
+    cfg = config_from_options(options)
+
+    def init_fn(key):
+        return init(key, cfg, sizes.obs_size, sizes.action_size)
+
+    def act_fn(state, obs, actor_state, key, explore):
+        return act(state, obs, key, explore), actor_state
+
+    return Learner(
+        init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
+        is_finite=lambda s: all_finite((s.actor_params, s.critic_params)),
+        observe=update_obs_normaliser if cfg.normalize_obs else None,
+        info={"td3": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
+
+
+# Off-policy with Baselines' DDPG schedule (100 steps, 50 updates; see the module docstring)
+# and the DDPG tasks' run settings, so ``--learner td3`` changes the learner only.
+LEARNER = LearnerSpec(
+    name="td3", table="td3", config_cls=TD3Config, build=build,
+    action_spaces=("continuous",), driver="off-policy",
+    schedule=(100, 50),
+    task_defaults={
+        "steps": 3_000_000,
+        "steps_per_iteration": 100,
+        "updates_per_iteration": 50,
+        "eval_every": 10_000,
+        "eval_episodes": 5,
+        "stats_window": 10,
+    })
