@@ -32,6 +32,29 @@ class Transition(NamedTuple):
     reward: jax.Array  # f32[...]
     next_obs: jax.Array
     terminal: jax.Array  # bool[...]: the target must not bootstrap
+    # f32[...] importance-sampling weights of the rows (prioritized replay); None: all 1
+    weight: jax.Array | None = None
+
+
+# Reserved metrics key: a learner that trains on prioritized replay returns the per-row |TD
+# error| of its batch under this key (``f32[B]``, rows in batch order); the off-policy driver
+# pops it (it is not a metric) and turns it into the rows' new priorities.
+TD_ABS_KEY = "_td_abs"
+
+
+@dataclasses.dataclass(frozen=True)
+class PrioritySpec:
+    """What a learner asks of prioritized replay (Schaul et al. 2016, proportional variant):
+    a row is drawn with probability ``p_i^alpha / sum_k p_k^alpha``, its priority ``p_i`` is
+    ``|TD| + eps`` after it was last trained on (new rows: the largest priority so far), and
+    its loss is weighted by ``(N P(i))^-beta / max_k (N P(k))^-beta`` with ``beta`` annealed
+    linearly from ``beta0`` to 1 over the run's environment steps. The driver owns all of it
+    (:mod:`rmjax.experience.prioritized`); the learner only weights its loss by
+    ``Transition.weight`` and returns ``|TD|`` under :data:`TD_ABS_KEY`."""
+
+    alpha: float = 0.6
+    beta0: float = 0.4
+    eps: float = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +64,7 @@ class Sizes:
     obs_size: int  # length of the network input, or number of discrete states (index obs)
     action_size: int  # continuous: action dimensions; discrete: 1
     num_actions: int | None = None  # discrete action spaces only
+    total_steps: int | None = None  # environment steps the run trains for (schedules)
 
 
 def _no_actor_state(state, key, num_envs):
@@ -67,6 +91,14 @@ class Learner:
       inputs every ``adapt_interval`` updates, once the replay holds a batch (DDPG's parameter
       noise); ``None`` when there is none.
     - ``is_finite(state) -> bool``: no NaN/inf in the parameters.
+    - ``count_steps(state, n) -> state``: called by the driver once per iteration, before
+      learning, with the number ``n`` of environment steps just collected (all environments);
+      a learner whose acting depends on the step (a DQN's epsilon schedule) keeps its own
+      counter this way. ``None``: not called.
+    - ``learning_starts``: off-policy driver, no updates until this many environment steps
+      were stored (Baselines' ``learning_starts``); 0 updates from the first iteration.
+    - ``priorities``: off-policy driver, a :class:`PrioritySpec` for prioritized replay
+      (``update`` then returns ``metrics[TD_ABS_KEY]``); ``None``: uniform replay.
     """
 
     init: Callable[[jax.Array], Any]
@@ -80,6 +112,9 @@ class Learner:
     observe: Callable[..., Any] | None = None
     adapt: Callable[[Any, jax.Array, jax.Array], Any] | None = None
     adapt_interval: int = 50
+    count_steps: Callable[[Any, int], Any] | None = None
+    learning_starts: int = 0
+    priorities: PrioritySpec | None = None
     info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
 
 

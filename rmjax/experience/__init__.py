@@ -5,6 +5,8 @@ knows the algorithms.
   in one gather, a row rebuilt from a stored ground transition, RS shaping).
 - :mod:`rmjax.experience.replay`: storing and sampling them (``rows`` and ``ground`` modes,
   the reachable-state filter).
+- :mod:`rmjax.experience.prioritized`: prioritized replay over either mode (a sum tree, one
+  priority per stored (step, RM state) pair).
 - this module: the algorithm names, the RS potential (computed once, with the run's
   ``gamma_rs``), the learner's view of an observation (the network input
   ``obs_env ++ one_hot(rm_state)``, or a product-state index for tabular learners), and
@@ -26,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rmjax.agents.base import Transition
-from rmjax.experience import replay
+from rmjax.experience import prioritized, replay
 from rmjax.experience.rows import Batch, counterfactual_rows, real_row, shape_rewards
 from rmjax.rm.compile import RMTables, value_iteration
 from rmjax.rm.compiled import CompiledRM
@@ -199,6 +201,25 @@ class Experience:
     def sample(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None) -> Transition:
         """``n`` rows as the learner trains on them (shaped under RS)."""
         return self.transition(self.sample_rows(buf, key, n, index))
+
+    # -- prioritized replay (rmjax.experience.prioritized) -----------------------------------
+    def init_priorities(self, buf: replay.ReplayBuffer) -> prioritized.Priorities:
+        return prioritized.init(buf, self.num_rm_states, self.base)
+
+    def add_priorities(self, pri: prioritized.Priorities, buf: replay.ReplayBuffer, steps: dict,
+                       alpha) -> prioritized.Priorities:
+        """The max priority for the rows :meth:`add` is about to write into ``buf`` (call it
+        before the add)."""
+        return prioritized.add_steps(pri, buf, steps["transition"], alpha)
+
+    def sample_prioritized(self, pri: prioritized.Priorities, buf: replay.ReplayBuffer,
+                           key: jax.Array, n: int, beta) -> tuple[Transition, jax.Array]:
+        """``n`` rows drawn by priority as the learner trains on them (shaped under RS), with
+        their importance-sampling weights in ``Transition.weight``; and their leaves."""
+        gamma = self.gamma if uses_shaping(self.algo) else None
+        rows, weights, leaves = prioritized.sample(pri, buf, key, n, self.rm, self.base, beta,
+                                                   shaping_gamma=gamma)
+        return self.transition(rows)._replace(weight=weights), leaves
 
     def num_rows(self, buf: replay.ReplayBuffer, index=None) -> jax.Array:
         """Rows held, as the rows layout counts them (Baselines' ``memory.nb_entries``)."""

@@ -4,10 +4,26 @@ config through the learner registry.
 
 - ``online`` (tabular Q-learning): every collected step's rows, applied in time order
   (env-major within a step), as the original code loops over its experiences.
-- ``off-policy`` (DDPG, ...): store the iteration's steps in the replay (feeding the learner's
-  input normaliser with the stored rows first), then ``updates_per_iteration`` updates on
-  sampled batches; with an ``adapt`` hook (DDPG's parameter noise) an adjustment before every
-  ``adapt_interval``-th update, once the replay holds a batch.
+- ``off-policy`` (DDPG, DQN, ...): store the iteration's steps in the replay (feeding the
+  learner's input normaliser with the stored rows first), then ``updates_per_iteration``
+  updates on sampled batches; with an ``adapt`` hook (DDPG's parameter noise) an adjustment
+  before every ``adapt_interval``-th update, once the replay holds a batch. With the learner's
+  ``learning_starts > 0`` no update (nor adaption) happens until the replay has stored that
+  many environment steps (the whole update phase is skipped: ``lax.cond``, a select under the
+  seeds' vmap, so the skipped results are computed and dropped; the metrics are NaN).
+
+Prioritized replay (the learner's ``priorities``, :mod:`rmjax.experience.prioritized`): the
+driver keeps a priority per stored (step, RM state) pair beside the replay. Per iteration:
+new rows get the max priority (before the replay add, which fixes where they go); each update
+samples by priority (stratified) and gets a :class:`~rmjax.agents.base.Transition` whose
+``weight`` holds the importance-sampling weights for ``beta`` at the steps stored before this
+iteration (beta annealed from ``beta0`` to 1 over ``config.steps``); the learner returns the
+rows' ``|TD|`` under ``metrics[TD_ABS_KEY]``, which the driver pops and turns into the rows'
+priorities ``|TD| + eps`` before the next update. Without prioritized replay that path is
+never built (the uniform path is unchanged, bit for bit).
+
+Every learner with a ``count_steps`` hook (a DQN's epsilon schedule) is told, once per
+iteration and before learning, how many environment steps were just collected.
 
 The adapter the loop drives:
 
@@ -26,6 +42,7 @@ The adapter the loop drives:
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable
 
 import jax
@@ -33,10 +50,10 @@ import jax.numpy as jnp
 
 from rmjax import experience
 from rmjax.agents import registry
-from rmjax.agents.base import Learner, LearnerSpec, Sizes
+from rmjax.agents.base import TD_ABS_KEY, Learner, LearnerSpec, Sizes
 from rmjax.envs import registry as env_registry
 from rmjax.errors import UserError
-from rmjax.experience import replay
+from rmjax.experience import prioritized, replay
 from rmjax.train.config import TrainConfig, check_learner_keys
 from rmjax.train.defaults import learner_name
 
@@ -57,13 +74,19 @@ class LearnerAdapter:
 
 @dataclasses.dataclass(frozen=True)
 class OffPolicyState:
-    """An off-policy learner's state and its replay buffer (a pytree)."""
+    """An off-policy learner's state and its replay buffer (a pytree). ``steps`` (int32: the
+    environment steps stored so far) is kept only when something needs it (the learner's
+    ``learning_starts``, prioritized replay's beta schedule); ``priorities`` only with
+    prioritized replay. ``None`` fields hold no arrays, so a DDPG checkpoint is unchanged."""
 
     learner: Any
     replay: replay.ReplayBuffer
+    steps: Any = None
+    priorities: Any = None
 
 
-jax.tree_util.register_dataclass(OffPolicyState, data_fields=["learner", "replay"],
+jax.tree_util.register_dataclass(OffPolicyState,
+                                 data_fields=["learner", "replay", "steps", "priorities"],
                                  meta_fields=[])
 
 
@@ -101,10 +124,11 @@ def _build(spec: LearnerSpec, config: TrainConfig, env) -> Learner:
     if spec.obs_kind == "index":
         sizes = Sizes(obs_size=int(env.env_observation_size) * env.num_rm_states,
                       action_size=int(env.action_size),
-                      num_actions=int(env.unwrapped.num_actions))
+                      num_actions=int(env.unwrapped.num_actions), total_steps=config.steps)
     else:
         sizes = Sizes(obs_size=int(env.observation_size), action_size=int(env.action_size),
-                      num_actions=getattr(env.unwrapped, "num_actions", None))
+                      num_actions=getattr(env.unwrapped, "num_actions", None),
+                      total_steps=config.steps)
     try:
         return spec.build(options, sizes)
     except (ValueError, TypeError) as exc:
@@ -136,6 +160,8 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                         f"(expected 1, got {M})")
 
     def learn(state, steps, key):
+        if learner.count_steps is not None:
+            state = learner.count_steps(state, math.prod(jnp.shape(steps["reward"])))
         # [K, N] steps -> rows in time order (env-major within a step), applied sequentially.
         rows = jax.vmap(jax.vmap(exp.step_rows))(steps["transition"], steps["crm"],
                                                 steps["action"], steps["reward"])
@@ -166,8 +192,18 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
     else:
         example_action = jax.ShapeDtypeStruct((env.action_size,), jnp.float32)
 
+    spec_pri = learner.priorities
+    pcfg = (None if spec_pri is None else prioritized.PriorityConfig(
+        alpha=float(spec_pri.alpha), beta0=float(spec_pri.beta0), eps=float(spec_pri.eps),
+        beta_steps=int(config.steps)))
+    starts = int(learner.learning_starts)
+    counts_steps = starts > 0 or pcfg is not None
+
     def init(key):
-        return OffPolicyState(learner.init(key), exp.init_replay(example, example_action))
+        buf = exp.init_replay(example, example_action)
+        return OffPolicyState(learner.init(key), buf,
+                              steps=jnp.int32(0) if counts_steps else None,
+                              priorities=None if pcfg is None else exp.init_priorities(buf))
 
     def adapt(state, buf, index, key):
         # Baselines: once the memory holds a batch (``nb_entries >= batch_size``).
@@ -178,40 +214,80 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         return jax.tree.map(lambda new, old: jnp.where(ready, new, old), adapted, state)
 
     def learn(lstate, steps, key):
-        state, buf = lstate.learner, lstate.replay
+        state, buf, pri = lstate.learner, lstate.replay, lstate.priorities
+        num_steps = math.prod(jnp.shape(steps["reward"]))
+        if learner.count_steps is not None:
+            state = learner.count_steps(state, num_steps)
         if learner.observe is not None:
             state = learner.observe(state, *exp.stored_inputs(steps["transition"]))
+        if pri is not None:
+            pri = exp.add_priorities(pri, buf, steps, pcfg.alpha)  # before the add moves it
         buf = exp.add(buf, steps)
-        index = exp.row_index(buf)
+        stored = None if lstate.steps is None else lstate.steps + num_steps
+        index = exp.row_index(buf) if (pri is None or learner.adapt is not None) else None
+        beta = None if pri is None else pcfg.beta(lstate.steps)
 
-        def one_update(state, k):
+        def one_update(carry, k):
+            state, pri = carry
             k_sample, k_update = jax.random.split(k)
-            return learner.update(state, exp.sample(buf, k_sample, batch_size, index), k_update)
+            if pri is None:
+                state, m = learner.update(state, exp.sample(buf, k_sample, batch_size, index),
+                                          k_update)
+                m = dict(m)
+                m.pop(TD_ABS_KEY, None)
+                return (state, pri), m
+            batch, leaves = exp.sample_prioritized(pri, buf, k_sample, batch_size, beta)
+            state, m = learner.update(state, batch, k_update)
+            m = dict(m)
+            if TD_ABS_KEY not in m:
+                raise ValueError(f"{spec.name}: prioritized replay needs the rows' |TD| in the "
+                                 f"update's metrics['{TD_ABS_KEY}']")
+            pri = prioritized.update(pri, leaves, m.pop(TD_ABS_KEY), pcfg.alpha, pcfg.eps)
+            return (state, pri), m
 
-        def adapt_then_update(state, key, n):
+        def adapt_then_update(carry, key, n):
             # One adaption interval: adapt (before update t % interval == 0), then n updates.
             k_adapt, k_updates = jax.random.split(key)
+            state, pri = carry
             if learner.adapt is not None:
                 state = adapt(state, buf, index, k_adapt)
-            return jax.lax.scan(one_update, state, jax.random.split(k_updates, n))
+            return jax.lax.scan(one_update, (state, pri), jax.random.split(k_updates, n))
 
-        full, rest = divmod(M, interval)
-        k_full, k_rest = jax.random.split(key)
-        metrics = []
-        if full:
-            state, m = jax.lax.scan(lambda s, k: adapt_then_update(s, k, interval), state,
-                                    jax.random.split(k_full, full))
-            metrics.append(jax.tree.map(lambda x: x.reshape(-1), m))
-        if rest:
-            state, m = adapt_then_update(state, k_rest, rest)
-            metrics.append(m)
-        metrics = (jax.tree.map(lambda *xs: jnp.mean(jnp.concatenate(xs)), *metrics)
-                   if metrics else {})
-        return OffPolicyState(state, buf), metrics
+        def run_updates(carry, key):
+            full, rest = divmod(M, interval)
+            k_full, k_rest = jax.random.split(key)
+            metrics = []
+            if full:
+                carry, m = jax.lax.scan(lambda c, k: adapt_then_update(c, k, interval), carry,
+                                        jax.random.split(k_full, full))
+                metrics.append(jax.tree.map(lambda x: x.reshape(-1), m))
+            if rest:
+                carry, m = adapt_then_update(carry, k_rest, rest)
+                metrics.append(m)
+            metrics = (jax.tree.map(lambda *xs: jnp.mean(jnp.concatenate(xs)), *metrics)
+                       if metrics else {})
+            return carry, metrics
+
+        if starts > 0:
+            # No updates until the replay has stored ``learning_starts`` environment steps.
+            shapes = jax.eval_shape(run_updates, (state, pri), key)[1]
+
+            def skip(carry, key):
+                return carry, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
+
+            (state, pri), metrics = jax.lax.cond(stored >= starts, run_updates, skip,
+                                                 (state, pri), key)
+        else:
+            (state, pri), metrics = run_updates((state, pri), key)
+        return OffPolicyState(state, buf, stored, pri), metrics
 
     act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
-    info = dict(learner.info, replay=dict(sizes, mode=rcfg.mode,
-                                          crm_reachable_only=exp.reachable_only))
+    replay_info = dict(sizes, mode=rcfg.mode, crm_reachable_only=exp.reachable_only)
+    if starts:
+        replay_info["learning_starts"] = starts
+    if pcfg is not None:
+        replay_info["prioritized"] = dataclasses.asdict(pcfg)
+    info = dict(learner.info, replay=replay_info)
     return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
                           K, M, init_actor_state, end_episodes, info=info)
 
