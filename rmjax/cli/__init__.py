@@ -11,10 +11,13 @@ import sys
 
 import click
 
+from rmjax import __version__
 from rmjax.errors import UserError
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", prog_name="rmjax",
+                      message="%(prog)s %(version)s")
 def cli() -> None:
     """Reward machines, CRM and DDPG on MuJoCo MJX, in JAX."""
 
@@ -29,6 +32,11 @@ COMMAND_MODULES = [
 
 for _name in COMMAND_MODULES:
     importlib.import_module(_name)
+
+if "train" in cli.commands:  # `rmjax train --help` lists the tasks and config keys
+    from rmjax.cli.train_help import attach as _attach_train_help
+
+    _attach_train_help(cli.commands["train"])
 
 
 _NO_ARGS_IS_HELP = getattr(click.exceptions, "NoArgsIsHelpError",

@@ -1,0 +1,66 @@
+"""`rmjax --version`, quiet imports (no "Failed to import warp" lines), `rmjax train --help`."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+import rmjax
+from rmjax.cli import main
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _rmjax(*args: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "RMJAX_SHOW_WARP_IMPORT"}
+    return subprocess.run([sys.executable, "-m", "rmjax", *args], capture_output=True,
+                          text=True, cwd=ROOT, env=env, timeout=300)
+
+
+def test_version_and_quiet_imports():
+    out = _rmjax("--version")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"rmjax {rmjax.__version__}"
+    # `env list` imports brax and MJX, whose warp module prints when Warp is absent.
+    listed = _rmjax("env", "list")
+    assert listed.returncode == 0, listed.stderr
+    assert "office-t3" in listed.stdout.split()
+    for res in (out, listed):
+        both = res.stdout + res.stderr
+        assert "Failed to import warp" not in both
+        assert "Failed to import mujoco_warp" not in both
+
+
+def test_quiet_filter_keeps_other_output(capsys):
+    from rmjax import _quiet
+
+    _quiet._filtered_write("Failed to import warp: No module named 'warp'\nkeep me\n"
+                           "Failed to import mujoco_warp: No module named 'warp'\n")
+    assert capsys.readouterr().out == "keep me\n"
+    import mujoco.mjx.warp as mjxw  # imported through the hook (or earlier, by brax)
+
+    assert hasattr(mjxw, "WARP_INSTALLED")
+
+
+def test_train_help_lists_tasks_and_keys(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    import rmjax.envs
+    from rmjax.train.config import TrainConfig
+
+    for section in ("Tasks", "Config keys", "Learner settings"):
+        assert f"\n{section} " in text
+    tasks = text.split("\nTasks ")[1].split("\nConfig keys")[0]
+    for name in rmjax.envs.names():
+        assert f"\n  {name} " in tasks
+    keys = text.split("\nConfig keys")[1].split("\nLearner settings")[0]
+    for key in TrainConfig.model_fields:
+        if key not in ("ddpg", "qlearning", "dqn", "td3", "sac"):
+            assert f"\n  {key} " in keys, key
+    assert "actor_lr" in text.split("\nLearner settings")[1]
