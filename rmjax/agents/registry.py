@@ -17,6 +17,8 @@ from rmjax.agents.base import LearnerSpec
 _LEARNERS: dict[str, tuple[str, dict]] = {
     "qlearning": ("rmjax.agents.qlearning", {}),
     "ddpg": ("rmjax.agents.ddpg", {}),
+    "dqn": ("rmjax.agents.dqn", {}),
+    "ddqn": ("rmjax.agents.dqn", {"double": True}),
     "td3": ("rmjax.agents.td3", {}),
     "sac": ("rmjax.agents.sac", {}),
 }

@@ -44,6 +44,7 @@ _DEFAULT_LEARNER: dict[str, str] = {
     **{f"office-t{i}": "qlearning" for i in range(1, 5)},
     "office": "qlearning",
     **{name: "qlearning" for name in ("craft-m1", "craft-single-m1")},
+    **{name: "dqn" for name in ("water-m1", "water-single-m1")},  # SPEC 2.4: the RM code's deepq
 }
 
 
