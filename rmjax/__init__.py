@@ -41,7 +41,9 @@ def _expose_cpu_devices() -> None:
 
 
 _avoid_xla_cpu_scheduler_deadlock()
-_expose_cpu_devices()
+# Host-environment workers (rmjax.hostenv.worker) run numpy and the engine only: no JAX.
+if os.environ.get("RMJAX_HOST_WORKER") != "1":
+    _expose_cpu_devices()
 
 # MJX prints "Failed to import warp ..." on import when NVIDIA Warp is absent: drop those lines.
 from rmjax import _quiet  # noqa: E402
