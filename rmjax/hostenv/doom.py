@@ -1,0 +1,263 @@
+"""ViZDoom scenarios as host environments, with labelling from game variables.
+
+Needs the ``doom`` extra (``vizdoom==1.3.2``: ``make venv-doom``); this module imports
+``vizdoom`` only when a game starts, so the tasks can be listed and their RMs compiled without
+it. The scenarios are the ones the wheel ships (``vizdoom.scenarios_path``): ``basic``,
+``defend_the_center``, ``health_gathering``, ``deathmatch``.
+
+:class:`DoomEnv` (Gymnasium's ``reset``/``step`` signatures) preprocesses as seed 001 section
+4.1: the screen is rendered in grey (``GRAY8``) at 160 x 120, averaged down to 80 x 60, each
+action is repeated for 4 tics (``make_action(action, 4)``, the reward summed), and the
+observation is the stack of the 4 most recent frames (all 4 the first frame after a reset).
+The observation is one flat ``uint8`` vector: the frames, row-major ``[60, 80, 4]``, then
+optionally game variables clipped to 0..255 (``obs_variables``, seed 001's augmented
+network). An episode *terminates* when the player dies or the scenario ends it (basic: the
+monster is killed) and is *truncated* at the scenario's timeout (``episode_timeout`` tics);
+the next observation of an ended episode repeats its last frames (the engine shows no
+screen then).
+
+Actions are a discrete list of button combinations per scenario (:data:`SCENARIOS`): the
+three buttons of basic, defend_the_center and health_gathering one at a time (as seed 001
+and ViZDoom's examples); deathmatch a list of 10 moves, turns, fire and their combinations
+over the scenario's buttons.
+
+:class:`DoomLabeller` turns the game variables before and after a step (``info["vars"]``)
+into the propositions of seed 000's predicates that game variables can decide:
+
+========================  ===================================================================
+``hurt``                  health went down (or ``DAMAGE_TAKEN`` up): seed 000's hurt(agent)
+``kill``                  ``KILLCOUNT`` went up
+``picked_health``         health went up (a medikit or health bonus)
+``picked_ammo``           the ammunition summed over weapon slots went up
+``picked_item``           ``ITEMCOUNT`` went up
+``low_health``            health below ``low_health`` (40) and alive
+``low_ammo``              the selected weapon's ammunition below ``low_ammo`` (5)
+``shoot``                 the ammunition went down (a shot was fired)
+``dead``                  the player is dead
+``moved``                 the position moved more than ``move_eps`` (1 map unit): move(agent)
+========================  ===================================================================
+
+Reward features (for RM rewards): ``game_reward`` (the scenario's own reward of the step, what the
+RMs pay), ``kills`` (kill count gained), ``health_gain`` and ``damage`` (health gained or
+lost, >= 0). Events (summed into the run's metrics): ``kills``, ``deaths``, ``suicides``
+(``FRAGCOUNT`` going down; 0 in these single-player scenarios), ``frags`` (kills minus
+suicides, seed 000 eq. 9), ``items``, ``damage_taken``, ``shots``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+
+import numpy as np
+
+# name -> (cfg file, buttons (None: the cfg's), actions as tuples of button indices)
+SCENARIOS: dict[str, dict] = {
+    "basic": {"cfg": "basic.cfg", "buttons": None, "actions": ((0,), (1,), (2,))},
+    "defend_the_center": {"cfg": "defend_the_center.cfg", "buttons": None,
+                          "actions": ((0,), (1,), (2,))},
+    "health_gathering": {"cfg": "health_gathering.cfg", "buttons": None,
+                         "actions": ((0,), (1,), (2,))},
+    "deathmatch": {
+        "cfg": "deathmatch.cfg",
+        "buttons": ("ATTACK", "MOVE_FORWARD", "MOVE_BACKWARD", "TURN_LEFT", "TURN_RIGHT",
+                    "MOVE_LEFT", "MOVE_RIGHT", "SELECT_NEXT_WEAPON"),
+        # fire, forward, back, turn l/r, strafe l/r, forward+turn l/r, fire+forward,
+        # next weapon
+        "actions": ((0,), (1,), (2,), (3,), (4,), (5,), (6,), (1, 3), (1, 4), (0, 1), (7,)),
+    },
+}
+SCENARIO_TIMEOUTS = {"basic": 300, "defend_the_center": 2100, "health_gathering": 2100,
+                     "deathmatch": 4200}  # the cfg files' episode_timeout (tics)
+SCENARIO_START_TICS = {"basic": 14, "defend_the_center": 10, "health_gathering": 1,
+                       "deathmatch": 1}
+
+# Game variables read after every step (info["vars"], in this order).
+VARIABLES = ("HEALTH", "KILLCOUNT", "DAMAGE_TAKEN", "ITEMCOUNT", "POSITION_X", "POSITION_Y",
+             "DEATHCOUNT", "FRAGCOUNT", "DEAD", "SELECTED_WEAPON_AMMO",
+             *(f"AMMO{i}" for i in range(10)))
+_V = {name: i for i, name in enumerate(VARIABLES)}
+# Short names usable in ``obs_variables`` -> how to read them from info["vars"].
+OBS_VARIABLES = ("health", "ammo", "weapon_ammo", "kills", "items")
+
+
+def scenario_names() -> tuple[str, ...]:
+    return tuple(SCENARIOS)
+
+
+def _ammo(v: np.ndarray) -> float:
+    return float(sum(v[_V[f"AMMO{i}"]] for i in range(10)))
+
+
+def obs_variable(v: np.ndarray, name: str) -> float:
+    if name == "health":
+        return float(v[_V["HEALTH"]])
+    if name == "ammo":
+        return _ammo(v)
+    if name == "weapon_ammo":
+        return float(v[_V["SELECTED_WEAPON_AMMO"]])
+    if name == "kills":
+        return float(v[_V["KILLCOUNT"]])
+    if name == "items":
+        return float(v[_V["ITEMCOUNT"]])
+    raise ValueError(f"unknown game variable {name!r} (valid: {', '.join(OBS_VARIABLES)})")
+
+
+class DoomEnv:
+    """One ViZDoom game of ``scenario`` as a host environment (see the module doc)."""
+
+    def __init__(self, scenario: str = "basic", *, frame_skip: int = 4, width: int = 80,
+                 height: int = 60, stack: int = 4, obs_variables: tuple[str, ...] = (),
+                 episode_timeout: int | None = None, doom_skill: int | None = None):
+        if scenario not in SCENARIOS:
+            raise ValueError(f"unknown ViZDoom scenario {scenario!r} (valid: "
+                             f"{', '.join(SCENARIOS)})")
+        for name in obs_variables:
+            if name not in OBS_VARIABLES:
+                raise ValueError(f"unknown game variable {name!r} (valid: "
+                                 f"{', '.join(OBS_VARIABLES)})")
+        self.scenario, self.frame_skip, self.stack = scenario, int(frame_skip), int(stack)
+        self.width, self.height = int(width), int(height)
+        self.obs_variables = tuple(obs_variables)
+        self.episode_timeout = int(episode_timeout or SCENARIO_TIMEOUTS[scenario])
+        self.doom_skill = doom_skill
+        self.actions = SCENARIOS[scenario]["actions"]
+        self.num_actions = len(self.actions)
+        self.frame_shape = (self.height, self.width, self.stack)
+        self.obs_shape = (math.prod(self.frame_shape) + len(self.obs_variables),)
+        self._game = None
+        self._tmp = None
+        self._frames = np.zeros(self.frame_shape, np.uint8)
+        self._tics = 0
+
+    # -- the engine ------------------------------------------------------------------------
+    def _start(self):
+        import vizdoom as vzd
+
+        spec = SCENARIOS[self.scenario]
+        game = vzd.DoomGame()
+        game.load_config(os.path.join(vzd.scenarios_path, spec["cfg"]))
+        self._tmp = tempfile.mkdtemp(prefix="rmjax-vizdoom-")
+        game.set_doom_config_path(os.path.join(self._tmp, "_vizdoom.ini"))  # not in the cwd
+        game.set_window_visible(False)
+        game.set_sound_enabled(False)
+        game.set_mode(vzd.Mode.PLAYER)
+        game.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
+        game.set_screen_format(vzd.ScreenFormat.GRAY8)
+        game.set_render_hud(False)
+        game.set_episode_timeout(self.episode_timeout)
+        if self.doom_skill is not None:
+            game.set_doom_skill(int(self.doom_skill))
+        if spec["buttons"] is not None:
+            game.set_available_buttons([getattr(vzd.Button, b) for b in spec["buttons"]])
+        game.set_available_game_variables([getattr(vzd.GameVariable, v) for v in VARIABLES])
+        game.init()
+        self._vars_enum = [getattr(vzd.GameVariable, v) for v in VARIABLES]
+        n_buttons = len(game.get_available_buttons())
+        self._buttons = []
+        for combo in self.actions:
+            b = [0.0] * n_buttons
+            for i in combo:
+                b[i] = 1.0
+            self._buttons.append(b)
+        self._start_tics = game.get_episode_start_time()
+        self._game = game
+
+    def _vars(self) -> np.ndarray:
+        g = self._game
+        return np.array([g.get_game_variable(v) for v in self._vars_enum], np.float64)
+
+    def _frame(self) -> np.ndarray | None:
+        state = self._game.get_state()
+        if state is None:
+            return None
+        screen = state.screen_buffer  # uint8 [120, 160]
+        h, w = screen.shape
+        if (h, w) == (2 * self.height, 2 * self.width):
+            s = screen.reshape(self.height, 2, self.width, 2).astype(np.uint16).sum((1, 3))
+            return ((s + 2) >> 2).astype(np.uint8)
+        rows = (np.arange(self.height) * h) // self.height
+        cols = (np.arange(self.width) * w) // self.width
+        return screen[rows][:, cols]
+
+    def _obs(self, v: np.ndarray) -> np.ndarray:
+        frames = self._frames.reshape(-1)
+        if not self.obs_variables:
+            return frames.copy()
+        extra = np.array([np.clip(obs_variable(v, n), 0, 255) for n in self.obs_variables],
+                         np.uint8)
+        return np.concatenate([frames, extra])
+
+    def _info(self, v: np.ndarray) -> dict:
+        return {"vars": v, "tics": self._tics}
+
+    # -- Gymnasium API ---------------------------------------------------------------------
+    def reset(self, seed: int | None = None):
+        if self._game is None:
+            self._start()
+        if seed is not None:
+            self._game.set_seed(int(seed) & 0x7FFFFFFF)
+        self._game.new_episode()
+        self._tics = self._start_tics
+        frame = self._frame()
+        self._frames[...] = frame[..., None]
+        v = self._vars()
+        return self._obs(v), self._info(v)
+
+    def step(self, action):
+        game = self._game
+        reward = float(game.make_action(self._buttons[int(action)], self.frame_skip))
+        self._tics += self.frame_skip
+        finished = game.is_episode_finished()
+        frame = None if finished else self._frame()
+        if frame is not None:
+            self._frames[..., :-1] = self._frames[..., 1:]
+            self._frames[..., -1] = frame
+        v = self._vars()
+        dead = bool(game.is_player_dead())
+        timed_out = finished and not dead and self._tics >= self.episode_timeout
+        terminated = finished and not timed_out
+        return self._obs(v), reward, terminated, bool(timed_out), self._info(v)
+
+    def close(self) -> None:
+        if self._game is not None:
+            self._game.close()
+            self._game = None
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = None
+
+
+class DoomLabeller:
+    """Props, features and events of a ViZDoom step from its game variables (module doc)."""
+
+    prop_names = ("hurt", "kill", "picked_health", "picked_ammo", "picked_item", "low_health",
+                  "low_ammo", "shoot", "dead", "moved")
+    feature_names = ("game_reward", "kills", "health_gain", "damage")
+    event_names = ("kills", "deaths", "suicides", "frags", "items", "damage_taken", "shots")
+
+    def __init__(self, low_health: float = 40.0, low_ammo: float = 5.0, move_eps: float = 1.0):
+        self.low_health, self.low_ammo, self.move_eps = low_health, low_ammo, move_eps
+
+    def __call__(self, before: dict, action, reward: float, after: dict):
+        b, a = before["vars"], after["vars"]
+        d = a - b
+        health, dead = a[_V["HEALTH"]], a[_V["DEAD"]] > 0
+        d_ammo = _ammo(a) - _ammo(b)
+        kills = max(d[_V["KILLCOUNT"]], 0.0)
+        moved = math.hypot(d[_V["POSITION_X"]], d[_V["POSITION_Y"]]) > self.move_eps
+        hurt = d[_V["HEALTH"]] < 0 or d[_V["DAMAGE_TAKEN"]] > 0
+        props = np.array([
+            hurt, kills > 0, d[_V["HEALTH"]] > 0 and not dead, d_ammo > 0,
+            d[_V["ITEMCOUNT"]] > 0, health < self.low_health and not dead,
+            a[_V["SELECTED_WEAPON_AMMO"]] < self.low_ammo, d_ammo < 0, dead, moved], bool)
+        features = np.array([reward, kills, max(d[_V["HEALTH"]], 0.0),
+                             max(-d[_V["HEALTH"]], 0.0)], np.float32)
+        deaths = float(dead and b[_V["DEAD"]] <= 0)
+        suicides = max(-d[_V["FRAGCOUNT"]], 0.0)
+        events = np.array([kills, deaths, suicides, kills - suicides,
+                           max(d[_V["ITEMCOUNT"]], 0.0), max(d[_V["DAMAGE_TAKEN"]], 0.0),
+                           float(d_ammo < 0)], np.float32)
+        return props, features, events
