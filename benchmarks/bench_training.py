@@ -2,9 +2,12 @@
 
 Cases: swimmer-circle (MJX + DDPG) and office-t3 (grid + tabular Q-learning), CPB and CRM, at
 1 and 5 seeds, each in a fresh process with one and with two JAX CPU devices
-(``RMJAX_CPU_DEVICES``; the count is fixed when JAX starts). The seed axis is sharded over the
-largest device count that divides the seeds (``Trainer.seed_sharding``), so 1 or 5 seeds on a
-two-device process run on one device; every record reports ``devices_used``. ``--quick``
+(``RMJAX_CPU_DEVICES``; the count is fixed when JAX starts). Other learners on swimmer-circle,
+CRM (``LEARNER_CASES``: TD3 and SAC with their own defaults; the same schedule of 100 steps
+and 50 updates per iteration as DDPG, so the same chunk), at 1 seed, in full mode
+(``--learners`` picks them, also in quick mode; ``--learners none`` drops them). The seed axis
+is sharded over the largest device count that divides the seeds (``Trainer.seed_sharding``),
+so 1 or 5 seeds on a two-device process run on one device; every record reports ``devices_used``. ``--quick``
 measures one seed on the default two-device process only.
 
 Timed: the jitted chunk (a fixed number of learner iterations: 2 x (100 steps + 50 updates)
@@ -31,6 +34,9 @@ import common  # noqa: E402
 ENVS = ("swimmer-circle", "office-t3")
 ALGOS = ("cpb", "crm")
 ITERATIONS = {"swimmer-circle": 2, "office-t3": 10_000}  # learner iterations per timed call
+# (env, algo, learner) cases beyond the tasks' own learners; each compiles its own swimmer
+# chunk (about a minute on 2 cores), so quick mode leaves them out unless --learners asks.
+LEARNER_CASES = (("swimmer-circle", "crm", "td3"), ("swimmer-circle", "crm", "sac"))
 
 
 def plan(opts: common.Options) -> dict:
@@ -38,28 +44,39 @@ def plan(opts: common.Options) -> dict:
             # Several CPU devices in one process hang at random under jaxlib 0.10.2 (see
             # rmjax/train/processes.py); ``--device-counts 1,2`` still measures them.
             "devices": opts.extra.get("device_counts") or (1,),
-            "repeats": opts.pick(3, 5)}
+            "repeats": opts.pick(3, 5),
+            "learners": opts.pick((), tuple(lr for _, _, lr in LEARNER_CASES))
+            if opts.extra.get("learners") is None else opts.extra["learners"]}
 
 
-def training_case(opts: common.Options, env: str, algo: str, seeds: int, repeats: int) -> dict:
+def training_case(opts: common.Options, env: str, algo: str, seeds: int, repeats: int,
+                  learner: str | None = None) -> dict:
+    """One case; ``learner`` None is the task's own (the case name then leaves it out)."""
     from rmjax.train.loop import make_train
 
-    config = common.train_config(env, algo, seeds, iterations=ITERATIONS[env])
+    extra = {} if learner is None else {"learner": learner}
+    config = common.train_config(env, algo, seeds, iterations=ITERATIONS[env], **extra)
     trainer = make_train(config)
     m = common.measure_chunk(trainer, repeats)
     params = {**common.trainer_params(trainer), "devices_available": common.machine()[
-        "jax_devices"], "devices_used": m["devices_used"]}
-    common.log(f"training {env} {algo} seeds={seeds} devices={m['devices_used']}/"
+        "jax_devices"], "devices_used": m["devices_used"], "task_learner": learner is None}
+    common.log(f"training {env} {algo} {trainer.learner.name} seeds={seeds} "
+               f"devices={m['devices_used']}/"
                f"{params['devices_available']}: {m['env_steps_per_s']['median']:.0f} steps/s, "
                f"{m['updates_per_s']['median']:.0f} updates/s (compile {m['compile_s']:.1f} s)")
-    return common.record(opts, f"{env}/{algo}/seeds={seeds}/devices={params['devices_available']}",
+    name = f"{env}/{algo}" + ("" if learner is None else f"/{learner}")
+    return common.record(opts, f"{name}/seeds={seeds}/devices={params['devices_available']}",
                          params, m)
 
 
 def training_worker(opts: common.Options) -> list[dict]:
     p = plan(opts)
-    return [training_case(opts, env, algo, seeds, p["repeats"])
-            for env in opts.extra["envs"] for algo in ALGOS for seeds in p["seeds"]]
+    records = [training_case(opts, env, algo, seeds, p["repeats"])
+               for env in opts.extra["envs"] for algo in ALGOS for seeds in p["seeds"]]
+    records += [training_case(opts, env, algo, 1, p["repeats"], learner)
+                for env, algo, learner in LEARNER_CASES
+                if learner in p["learners"] and env in opts.extra["envs"]]
+    return records
 
 
 # -- physics ------------------------------------------------------------------------------------
@@ -109,6 +126,18 @@ def csv(cast):
     return lambda text: tuple(cast(x) for x in text.split(",") if x)
 
 
+def learner_list(text: str) -> tuple[str, ...]:
+    import argparse
+
+    names = () if text.strip() == "none" else csv(str)(text)
+    known = {lr for _, _, lr in LEARNER_CASES}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown learner case(s) {unknown}; "
+                                         f"expected some of {sorted(known)} or 'none'")
+    return names
+
+
 # -- entry point --------------------------------------------------------------------------------
 def main(argv=None) -> None:
     started = time.perf_counter()
@@ -124,6 +153,9 @@ def main(argv=None) -> None:
         parser.add_argument("--device-counts", type=csv(int), default=None,
                             help="JAX CPU device counts, one process each (default 1; two "
                                  "devices in one process can hang under jaxlib 0.10.2)")
+        parser.add_argument("--learners", type=learner_list, default=None,
+                            help="learners of LEARNER_CASES to run (default: all in full "
+                                 "mode, none in quick mode; 'none' for none), e.g. td3,sac")
 
     opts = common.parse_args("training", __doc__, extend, argv)
     if opts.extra["physics"]:
@@ -140,6 +172,8 @@ def main(argv=None) -> None:
         args = [*common.forwarded_args(opts), "--envs", ",".join(opts.extra["envs"])]
         if opts.extra["seeds"]:
             args += ["--seeds", ",".join(map(str, opts.extra["seeds"]))]
+        if opts.extra["learners"] is not None:
+            args += ["--learners", ",".join(opts.extra["learners"]) or "none"]
         records += common.run_worker("bench_training.py", args, devices=devices,
                                      cache_dir=opts.cache_dir)
     common.finish(opts, records, started, notes={

@@ -160,7 +160,8 @@ BENCH_REPLAY_CAPACITY = 100_000  # real transitions; small so benchmarks stay li
 
 
 def train_config(env: str, algo: str, seeds: int, *, iterations: int, **overrides):
-    """The task's default config, sized so one chunk is ``iterations`` learner iterations.
+    """The task's default config (with ``learner=...`` among the overrides: that learner's
+    defaults), sized so one chunk is ``iterations`` learner iterations.
 
     ``steps = iterations * steps_per_iteration`` and ``eval_points = 1`` make the schedule one
     chunk of exactly ``iterations`` iterations; a run of the same chunk with more steps (more
@@ -168,7 +169,7 @@ def train_config(env: str, algo: str, seeds: int, *, iterations: int, **override
     from rmjax.train.config import merge, resolve_config
     from rmjax.train.defaults import task_defaults
 
-    base = task_defaults(env)
+    base = task_defaults(env, overrides.get("learner"))  # the learner's own defaults
     k = int(overrides.get("steps_per_iteration") or base.get("steps_per_iteration") or 1)
     values = merge(base, {"env": env, "algo": algo, "seeds": seeds,
                           "steps": iterations * k, "eval_points": 1})

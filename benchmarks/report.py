@@ -90,13 +90,13 @@ def training_section(doc: dict) -> str:
     rows = []
     for r in doc["records"]:
         p, m = r["params"], r["metrics"]
-        rows.append([p["env"], p["algo"].upper(), p["seeds"],
+        rows.append([p["env"], p["algo"].upper(), p.get("learner", "–"), p["seeds"],
                      f"{p['devices_used']} of {p['devices_available']}",
                      spread(m["env_steps_per_s"]), num(m["env_steps_per_s_per_seed"]["median"]),
                      spread(m["updates_per_s"]), p.get("batch_rows") or "–",
                      num(m["compile_s"])])
-    out = [table(["task", "algo", "seeds", "devices used / exposed", "env steps/s", "per seed",
-                  "updates/s", "batch rows", "compile s"], rows)]
+    out = [table(["task", "algo", "learner", "seeds", "devices used / exposed", "env steps/s",
+                  "per seed", "updates/s", "batch rows", "compile s"], rows)]
     ratios = crm_cpb_ratios(doc)
     if ratios:
         out.append("CRM / CPB environment steps/s (same task, seeds, devices): "
@@ -108,6 +108,8 @@ def crm_cpb_ratios(doc: dict) -> dict[str, float]:
     by = {}
     for r in doc["records"]:
         p = r["params"]
+        if not p.get("task_learner", True):  # extra learners have CRM cases only
+            continue
         by[(p["env"], p["seeds"], p["devices_available"], p["algo"])] = median_of(
             r, "env_steps_per_s")
     out = {}
@@ -378,7 +380,8 @@ def time_split(docs: dict) -> list[str]:
     out = []
     for r in docs["training"]["records"]:
         p = r["params"]
-        if p["env"] != "swimmer-circle" or p["seeds"] != 1 or p.get("batch_rows") not in learner:
+        if (p["env"] != "swimmer-circle" or p["seeds"] != 1 or p.get("batch_rows") not in learner
+                or not p.get("task_learner", True)):  # the learner benchmark times DDPG
             continue
         loop_s = 1.0 / median_of(r, "env_steps_per_s")
         learn_s = p["updates_per_iteration"] / p["steps_per_iteration"] / learner[p["batch_rows"]]
@@ -475,6 +478,8 @@ def readme_training_table(doc: dict) -> str:
     by = {}
     for r in doc["records"]:
         p = r["params"]
+        if not p.get("task_learner", True):  # the tasks' own learners only (docs: all)
+            continue
         key = (p["env"], p["seeds"], p["devices_available"], p["devices_used"])
         by.setdefault(key, {})[p["algo"]] = median_of(r, "env_steps_per_s")
     rows = []

@@ -11,7 +11,9 @@ non-zero if any failed. Budgets on a 2-core CPU, cold compilation cache: full < 
 ``--quick`` under 5 (measured: full 18.5 min on a shared, loaded machine, quick 3.7 min;
 compilation dominates, a warm persistent cache makes reruns faster). ``peer`` (added later)
 comes on top: 4 min in quick mode with a cold cache on a loaded machine, plus about a minute
-the first time, to install the peer's virtual environment; its full mode was not timed.
+the first time, to install the peer's virtual environment; its full mode was not timed. The
+TD3 and SAC cases of ``training`` (full mode only, added later) come on top too: measured alone
+on a loaded 2-core machine, 1 and 1.5 min of compilation plus about 1 min of timed calls.
 """
 
 from __future__ import annotations
