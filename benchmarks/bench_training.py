@@ -7,8 +7,8 @@ CRM (``LEARNER_CASES``: TD3 and SAC with their own defaults; the same schedule o
 and 50 updates per iteration as DDPG, so the same chunk), at 1 seed, in full mode
 (``--learners`` picks them, also in quick mode; ``--learners none`` drops them). The seed axis
 is sharded over the largest device count that divides the seeds (``Trainer.seed_sharding``),
-so 1 or 5 seeds on a two-device process run on one device; every record reports ``devices_used``. ``--quick``
-measures one seed on the default two-device process only.
+so 1 or 5 seeds on a two-device process run on one device; every record reports
+``devices_used``. ``--quick`` measures one seed on the default two-device process only.
 
 Timed: the jitted chunk (a fixed number of learner iterations: 2 x (100 steps + 50 updates)
 for DDPG, 2000 steps for Q-learning), after an explicit compile and one untimed warm-up call.
