@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import math
 import pathlib
 import shutil
+import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from rmjax.errors import UserError
 from rmjax.sweep.experiment import load_experiment
 from rmjax.sweep.plots import interval_estimates, iqm
 from rmjax.sweep.report import final_values, steps_to_threshold
@@ -54,7 +57,9 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
     assert "(cpu)" in rows[0]  # device from config.json
     assert "steps to 0.5" in report and "## Final-point comparison" in report
     pngs = sorted(p.name for p in (exp_dir / "plots").glob("*.png"))
-    assert pngs == ["curves_office-t3.png", "final_iqm.png"]
+    assert pngs == ["curves_office-t3.png", "final_iqm.png", "iqm_over_steps.png",
+                    "performance_profiles.png", "prob_improvement.png"]
+    assert "## Probability of improvement" in report and "| office-t3 | crm | cpb |" in report
     for name in pngs:
         assert f"(plots/{name})" in report
         assert (exp_dir / "plots" / name).read_bytes()[:4] == b"\x89PNG"
@@ -67,7 +72,8 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["plot", str(exp_dir)])
     assert info.value.code == 0
-    assert (exp_dir / "report.md").read_text().count("| crm") == 2  # run table + IQM table
+    # run table, IQM table, probability of improvement
+    assert (exp_dir / "report.md").read_text().count("| crm") == 3
     assert sorted(p.name for p in (exp_dir / "plots").glob("*.png")) == pngs
 
     # The sweep command on the finished experiment skips everything.
@@ -77,6 +83,95 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
               "--no-progress"])
     assert info.value.code == 0
     assert capsys.readouterr().err.count("already complete, skipped") == 2
+
+
+def _fake_run(exp_dir: pathlib.Path, env: str, algo: str, finals, *, steps=(100, 200, 300),
+              metric="normalized_reward_per_step", name=None) -> pathlib.Path:
+    """A stored run as the sweep writes it: config.json, metrics.csv, summary.json; seed i
+    climbs linearly to ``finals[i]``."""
+    run_dir = exp_dir / (name or f"{env}__{algo}")
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(
+        {"config": {"env": env, "algo": algo, "seeds": len(finals), "steps": steps[-1]},
+         "device": "cpu", "git_commit": "0" * 40}))
+    rows = [{"seed": s, "step": st, metric: f * (i + 1) / len(steps)}
+            for s, f in enumerate(finals) for i, st in enumerate(steps)]
+    pd.DataFrame(rows).to_csv(run_dir / "metrics.csv", index=False)
+    (run_dir / "summary.json").write_text(json.dumps({"complete": True, "wall_time_s": 1.0}))
+    return run_dir
+
+
+def test_report_uses_rliable(tmp_path, monkeypatch):
+    """A tiny fake result store: the report's statistics all come from rliable.library."""
+    import rliable.library as rly
+
+    from rmjax.sweep.experiment import ReportSpec
+    from rmjax.sweep.report import write_report
+
+    calls = []
+    for fn in ("get_interval_estimates", "create_performance_profile"):
+        real = getattr(rly, fn)
+        monkeypatch.setattr(rly, fn, lambda *a, _real=real, _fn=fn, **k:
+                            calls.append(_fn) or _real(*a, **k))
+    exp_dir = tmp_path / "fake"
+    rng = np.random.default_rng(0)
+    for env in ("office-t1", "office-t2"):
+        _fake_run(exp_dir, env, "cpb", rng.uniform(0.1, 0.4, 5))
+        _fake_run(exp_dir, env, "crm", rng.uniform(0.8, 1.0, 5))
+    _fake_run(exp_dir, "office-t2", "rs", rng.uniform(0.0, 1.0, 4))
+    path = write_report(exp_dir, ReportSpec(metric="normalized_reward_per_step",
+                                            bootstrap_reps=50, swimmer_path=False))
+    report = path.read_text()
+    assert "create_performance_profile" in calls
+    assert calls.count("get_interval_estimates") >= 2 * 3 + 2  # IQM x3, PoI x4, curves x3
+    assert "numpy" not in report and report.count("rliable stratified bootstrap") == 4
+    poi = report.split("## Probability of improvement")[1].split("\n## ")[0]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in poi.splitlines()
+            if line.startswith("| office") or line.startswith("| all of")]
+    assert [r[:3] for r in rows] == [["office-t1", "crm", "cpb"], ["office-t2", "crm", "cpb"],
+                                     ["office-t2", "rs", "cpb"],
+                                     ["all of office-t1, office-t2", "crm", "cpb"]]
+    for r in rows:
+        if r[1] == "crm":  # every CRM run beats every CPB run
+            assert r[3] == "1" and r[4] == "[1, 1]"
+    assert rows[0][5] == "5 vs 5" and rows[3][5] == "5 vs 5 x 2"
+    for section in ("## Performance profiles", "## IQM over training"):
+        assert section in report
+    for name in ("prob_improvement.png", "performance_profiles.png", "iqm_over_steps.png"):
+        assert f"(plots/{name})" in report
+        assert (exp_dir / "plots" / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_aggregates_are_rliables(monkeypatch):
+    from rliable import metrics as rmetrics
+
+    from rmjax.sweep import aggregates
+
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(1.0, 1.0, (6, 2)), rng.normal(0.0, 1.0, (8, 2))
+    state = np.random.get_state()
+    p, lo, hi = aggregates.probability_of_improvement(x, y, reps=200, seed=3)
+    assert p == pytest.approx(rmetrics.probability_of_improvement(x, y))
+    assert 0 <= lo <= p <= hi <= 1
+    assert (p, lo, hi) == aggregates.probability_of_improvement(x, y, reps=200, seed=3)
+    np.testing.assert_array_equal(np.random.get_state()[1], state[1])  # global RNG restored
+
+    curves = rng.normal(0, 1, (7, 2, 5))
+    est = aggregates.iqm_over_steps({"a": curves}, reps=100)["a"]
+    np.testing.assert_allclose(est[0], [rmetrics.aggregate_iqm(curves[..., t])
+                                        for t in range(5)])
+    assert np.all(est[1] <= est[0]) and np.all(est[0] <= est[2])
+
+    taus = np.array([-10.0, 0.0, 10.0])
+    prof = aggregates.performance_profiles({"x": x}, taus, reps=100)["x"]
+    np.testing.assert_allclose(prof[0], [1.0, np.mean(x > 0), 0.0])
+
+    import rliable
+
+    monkeypatch.delattr(rliable, "library", raising=False)
+    monkeypatch.setitem(sys.modules, "rliable.library", None)
+    with pytest.raises(UserError, match="pip install -r requirements.lock"):
+        aggregates.interval_estimates({"a": x})
 
 
 def test_plot_errors(tmp_path, capsys):

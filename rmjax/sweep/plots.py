@@ -5,7 +5,8 @@
   line per algorithm, one figure per task.
 - :func:`final_comparison`: IQM of the final-point metric with stratified-bootstrap 95%
   confidence intervals (rliable), one panel per task (plus an aggregate over tasks sharing a
-  normalised metric).
+  normalised metric). The probability of improvement, performance profiles and IQM curves
+  over training are in :mod:`rmjax.sweep.aggregates`.
 - :func:`swimmer_path`: the head's path of a trained swimmer policy (one greedy episode from
   the run's checkpoint) over the quadrant map and the kill zone.
 """
@@ -92,40 +93,17 @@ def iqm(scores: np.ndarray) -> float:
     return float(trim_mean(np.asarray(scores, dtype=float), 0.25, axis=None))
 
 
-def _numpy_interval(scores: np.ndarray, reps: int, seed: int) -> tuple[float, float, float]:
-    """Stratified bootstrap (resample runs within each task column), percentile 95% CI."""
-    from scipy.stats import trim_mean
-
-    rng = np.random.default_rng(seed)
-    n, m = scores.shape
-    idx = rng.integers(0, n, size=(reps, n, m))
-    samples = scores[idx, np.arange(m)[None, None, :]].reshape(reps, n * m)
-    stats = trim_mean(samples, 0.25, axis=1)
-    lo, hi = np.percentile(stats, [2.5, 97.5])
-    return iqm(scores), float(lo), float(hi)
-
-
 def interval_estimates(score_dict: dict[str, np.ndarray], reps: int = 2000,
                        seed: int = 0) -> tuple[dict[str, tuple[float, float, float]], str]:
     """IQM with stratified-bootstrap 95% CIs per algorithm: ``{algo: (iqm, lo, hi)}``.
 
-    ``score_dict[algo]`` is ``[num_runs, num_tasks]``. Uses ``rliable.library`` when it imports
-    (it needs ``arch``, which breaks with some pandas versions); otherwise the same procedure
-    in numpy with rliable's IQM. Returns the estimates and the name of the method used.
+    ``score_dict[algo]`` is ``[num_runs, num_tasks]``. Computed by ``rliable.library``
+    (:func:`rmjax.sweep.aggregates.interval_estimates`; a clear error, no fallback, when it
+    does not import). Returns the estimates and the name of the method used.
     """
-    scores = {k: np.asarray(v, dtype=float).reshape(len(v), -1) for k, v in score_dict.items()}
-    try:
-        from rliable import library as rly
-        from rliable import metrics as rmetrics
+    from rmjax.sweep import aggregates
 
-        np.random.seed(seed)
-        point, ci = rly.get_interval_estimates(
-            scores, lambda x: np.array([rmetrics.aggregate_iqm(x)]), reps=reps)
-        out = {k: (float(point[k][0]), float(ci[k][0][0]), float(ci[k][1][0])) for k in scores}
-        return out, "rliable stratified bootstrap"
-    except Exception:  # noqa: BLE001 - rliable.library import or API failure: numpy fallback
-        out = {k: _numpy_interval(v, reps, seed) for k, v in scores.items()}
-        return out, "stratified bootstrap (numpy; rliable.library unavailable)"
+    return aggregates.interval_estimates(score_dict, reps, seed), aggregates.METHOD
 
 
 def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Path:

@@ -314,6 +314,19 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                 f"95% confidence intervals ({method}, {spec.bootstrap_reps} resamples).", "",
                 _markdown_table(["task", "algo", "IQM", "95% CI", "scores"], iqm_rows), "",
                 f"![final-point IQM]({PLOTS_DIR}/{cmp_path.name})", ""]
+    # rliable's aggregates: probability of improvement over CPB, performance profiles, IQM
+    # over training (rmjax.sweep.aggregates), labelled as in the tables above.
+    from rmjax.sweep import aggregates
+
+    stat_tasks = []
+    for env in envs:
+        env_runs = [r for r in runs if r.env == env]
+        labels = [r.algo if sum(x.algo == r.algo for x in env_runs) == 1 else r.name
+                  for r in env_runs]
+        stat_tasks.append((env, spec.metric_for(env),
+                           [(lab, r.algo, r.metrics) for lab, r in zip(labels, env_runs)]))
+    out += aggregates.report_sections(stat_tasks, reps=spec.bootstrap_reps, plot_dir=plot_dir,
+                                      plots_prefix=PLOTS_DIR)
     if notes:
         out += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     path = exp_dir / "report.md"
