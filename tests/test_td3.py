@@ -180,6 +180,8 @@ def test_twin_critics_are_two_independent_networks():
 def test_normaliser_is_ddpgs_and_optional():
     learner = td3.build({"hidden": [4]}, Sizes(obs_size=3, action_size=1))
     assert learner.observe is None and learner.batch_size == 100  # off by default (TD3)
+    assert learner.learning_starts == 0
+    assert td3.build({"learning_starts": 500}, Sizes(3, 1)).learning_starts == 500
     learner = td3.build({"hidden": [4], "normalize_obs": True}, Sizes(obs_size=3, action_size=1))
     s = learner.init(jax.random.PRNGKey(0))
     x = 3.0 + 2.0 * jax.random.normal(jax.random.PRNGKey(1), (500, 3))
@@ -195,7 +197,8 @@ def test_config_errors_and_registry():
         "td3", "off-policy", ("continuous",), (100, 50))
     for bad, words in (({"tau": 2.0}, "tau"), ({"hidden": []}, "hidden"),
                        ({"policy_delay": 0}, "policy_delay"), ({"gamma": "x"}, "gamma"),
-                       ({"activation": "sigmoid"}, "activation")):
+                       ({"activation": "sigmoid"}, "activation"),
+                       ({"learning_starts": -1}, "learning_starts")):
         with pytest.raises(ValueError, match=words):
             spec.build(bad, Sizes(obs_size=3, action_size=1))
     with pytest.raises(TypeError):

@@ -57,8 +57,9 @@ from flax import struct
 from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
 from rmjax.agents.ddpg import RunningMeanStd, normalize_obs, soft_update, update_obs_normaliser
 from rmjax.agents.networks import MLP
-from rmjax.agents.td3 import (adam, adam_step, apply_twin_critics, as_leaves, check_networks,
-                              check_number, critic_net, init_rms, init_twin_critics)
+from rmjax.agents.td3 import (adam, adam_step, apply_twin_critics, as_leaves, check_int,
+                              check_networks, check_number, critic_net, init_rms,
+                              init_twin_critics)
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -76,6 +77,9 @@ class SACConfig:
     auto_alpha: bool = struct.field(pytree_node=False, default=True)  # learn the temperature
     normalize_obs: bool = struct.field(pytree_node=False, default=False)
     matmul_dtype: str = struct.field(pytree_node=False, default="float32")
+    # the driver makes no update until this many environment steps are stored (0: from the
+    # first iteration, as DDPG here)
+    learning_starts: int = struct.field(pytree_node=False, default=0)
     # -- array leaves -------------------------------------------------------------------------
     actor_lr: Any = 3e-4
     critic_lr: Any = 3e-4
@@ -88,6 +92,7 @@ class SACConfig:
 
     def __post_init__(self):
         check_networks(self)
+        check_int("learning_starts", self.learning_starts, 0)
         if not isinstance(self.auto_alpha, bool):
             raise ValueError(f"auto_alpha must be true or false, got {self.auto_alpha!r}")
         for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha", "obs_clip"):
@@ -318,6 +323,7 @@ def build(options: dict, sizes: Sizes) -> Learner:
 
     return Learner(
         init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
+        learning_starts=cfg.learning_starts,
         is_finite=lambda s: all_finite((s.actor_params, s.critic_params, s.log_alpha)),
         observe=update_obs_normaliser if cfg.normalize_obs else None,
         info={"sac": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})

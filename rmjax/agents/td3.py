@@ -31,8 +31,10 @@ The algorithm, as the reference ``train()``:
 Defaults are the paper's (Table 3): Adam at 1e-3 for actor and critic, batch 100, tau 0.005,
 gamma 0.99, exploration noise 0.1, policy noise 0.2 clipped at 0.5, delay 2; the networks are
 DDPG's here (2 x 256 ReLU, Baselines' initialisation; the paper used 400-300) so the learners
-differ only in the algorithm. Not implemented: the reference's 25k initial steps of uniform
-random actions (the driver has no "learning starts"; the replay fills from the start).
+differ only in the algorithm. The reference starts with 25k steps of uniform random actions
+and no training; here ``learning_starts`` (the driver's: no update until that many environment
+steps are stored) gives the second half, 0 by default as DDPG here; the uniform actions are not
+implemented (the policy's own noisy actions fill the replay from the start).
 
 Observation normalisation (``normalize_obs``, off by default as in the reference) reuses
 DDPG's running mean/std (:func:`rmjax.agents.ddpg.update_obs_normaliser` and
@@ -120,6 +122,9 @@ class TD3Config:
     policy_delay: int = struct.field(pytree_node=False, default=2)  # critic updates per actor's
     normalize_obs: bool = struct.field(pytree_node=False, default=False)
     matmul_dtype: str = struct.field(pytree_node=False, default="float32")
+    # the driver makes no update until this many environment steps are stored (0: from the
+    # first iteration, as DDPG here)
+    learning_starts: int = struct.field(pytree_node=False, default=0)
     # -- array leaves -------------------------------------------------------------------------
     actor_lr: Any = 1e-3
     critic_lr: Any = 1e-3
@@ -133,6 +138,7 @@ class TD3Config:
 
     def __post_init__(self):
         check_networks(self)
+        check_int("learning_starts", self.learning_starts, 0)
         check_int("policy_delay", self.policy_delay, 1)
         for name in ("actor_lr", "critic_lr"):
             check_number(name, getattr(self, name), 0.0, low_open=True)
@@ -359,6 +365,7 @@ def build(options: dict, sizes: Sizes) -> Learner:
 
     return Learner(
         init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
+        learning_starts=cfg.learning_starts,
         is_finite=lambda s: all_finite((s.actor_params, s.critic_params)),
         observe=update_obs_normaliser if cfg.normalize_obs else None,
         info={"td3": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
