@@ -161,6 +161,10 @@ def test_aggregates_are_rliables(monkeypatch):
     np.testing.assert_allclose(est[0], [rmetrics.aggregate_iqm(curves[..., t])
                                         for t in range(5)])
     assert np.all(est[1] <= est[0]) and np.all(est[0] <= est[2])
+    for n in range(1, 10):  # the vectorised IQM is rliable's at every trimming size
+        s = rng.normal(0, 1, (n, 1, 3))
+        np.testing.assert_allclose(aggregates.iqm_per_step(s),
+                                   [rmetrics.aggregate_iqm(s[..., t]) for t in range(3)])
 
     taus = np.array([-10.0, 0.0, 10.0])
     prof = aggregates.performance_profiles({"x": x}, taus, reps=100)["x"]

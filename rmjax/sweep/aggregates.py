@@ -119,11 +119,12 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray,
 
 def iqm_per_step(scores: np.ndarray) -> np.ndarray:
     """IQM over runs and tasks at every step of ``scores`` ``[runs, tasks, steps]``:
-    rliable's ``aggregate_iqm`` of each ``scores[..., t]``, vectorised."""
-    from scipy.stats import trim_mean
-
+    rliable's ``aggregate_iqm`` (scipy's ``trim_mean(x, 0.25)``: the mean of the sorted
+    values ``[n // 4 : n - n // 4]``) of each ``scores[..., t]``, vectorised over steps."""
     s = np.asarray(scores, dtype=float)
-    return np.atleast_1d(trim_mean(s.reshape(-1, s.shape[-1]), 0.25, axis=0))
+    s = np.sort(s.reshape(-1, s.shape[-1]), axis=0)
+    cut = int(0.25 * s.shape[0])
+    return s[cut:s.shape[0] - cut].mean(axis=0)
 
 
 def iqm_over_steps(score_dict: dict[str, np.ndarray], reps: int = 2000, seed: int = 0
