@@ -27,6 +27,9 @@ def test_ddpg_tasks_evaluate_every_10k_steps_on_5_greedy_episodes(env):
     assert make_schedule(config_for(env, num_envs=256), 100).steps_per_chunk == 25_600
     # An explicit eval_points wins over the task's eval_every.
     assert make_schedule(config_for(env, eval_points=30), 100).steps_per_chunk == 100_000
+    # A run shorter than eval_every is not rounded up to a whole eval_every chunk.
+    short = make_schedule(config_for(env, steps=200), 100)
+    assert short.total_steps == 200 and short.num_chunks == 1
 
 
 def test_office_schedule_is_unchanged():

@@ -61,7 +61,8 @@ def make_schedule(config: TrainConfig, steps_per_iteration: int) -> Schedule:
     per_iteration = steps_per_iteration * config.num_envs
     total_iterations = max(1, math.ceil(config.steps / per_iteration))
     if config.eval_points is None and config.eval_every is not None:
-        per_chunk = max(1, config.eval_every // per_iteration)
+        # Never more than the run: a run shorter than eval_every is one chunk of its length.
+        per_chunk = max(1, min(config.eval_every // per_iteration, total_iterations))
     else:
         points = config.eval_points or DEFAULT_EVAL_POINTS
         per_chunk = max(1, math.ceil(total_iterations / points))
