@@ -8,16 +8,6 @@ from rich.table import Table
 
 from rmjax.cli import cli
 
-# Registered task -> the built-in RM file(s) it uses, for the readable edge table.
-_RM_SOURCES = {
-    "swimmer-circle": ("swimmer_circle",),
-    "cheetah-rm1": ("cheetah_t1",),
-    "cheetah-rm2": ("cheetah_t2",),
-    **{f"office-t{i}": (f"office_t{i}",) for i in range(1, 5)},
-    "office": tuple(f"office_t{i}" for i in range(1, 5)),
-}
-
-
 @cli.group("env")
 def env_group() -> None:
     """Inspect the registered environments (tasks = environment + reward machine)."""
@@ -62,7 +52,10 @@ def compact_rm_table(rm) -> Table:
 
 
 def _show_rm(console: Console, name: str, task) -> None:
-    sources = _RM_SOURCES.get(name)
+    from rmjax.envs import registry
+
+    # The built-in RM file(s) the task runs, for the readable edge table.
+    sources = registry.entry(name).builtin_rms
     try:
         from rmjax.cli import rm_cmd
     except ImportError:  # pragma: no cover
@@ -76,22 +69,11 @@ def _show_rm(console: Console, name: str, task) -> None:
     console.print(compact_rm_table(task.rm))
 
 
-def _office_oracle(name: str):
-    try:
-        from rmjax.envs import office_oracle as mod
-    except ImportError:
-        try:
-            from rmjax.envs import office as mod
-        except ImportError:
-            return None
-    fn = getattr(mod, "office_oracle", None)
-    return fn(name) if fn is not None else None
-
-
 @env_group.command("show")
 @click.argument("name")
 def show_command(name: str) -> None:
-    """Observation / action sizes, episode length, labels and the reward machine of NAME."""
+    """Observation / action sizes, episode length, labels and the reward machine of NAME
+    (a registered task or an import path 'package.module:function' / 'file.py:function')."""
     import rmjax.envs
 
     env = rmjax.envs.make(name)
@@ -113,13 +95,11 @@ def show_command(name: str) -> None:
     info.add_row("RM props", " ".join(task.rm.props) or "(none)")
     info.add_row("reward features", " ".join(task.rm.feature_names) or "(none)")
     info.add_row("tasks (round robin)", str(int(task.rm.initial_states.shape[0])))
-    if name.startswith("office"):
-        oracle = _office_oracle(name)
-        if oracle is not None:
-            if hasattr(oracle, "optimal_steps"):
-                info.add_row("oracle: optimal steps", str(oracle.optimal_steps))
-            if hasattr(oracle, "optimal_reward_per_step"):
-                info.add_row("oracle: optimal reward / step",
-                             f"{oracle.optimal_reward_per_step:.6g}")
+    from rmjax.train.run import grid_oracle_of
+
+    oracle = grid_oracle_of(env)  # the grid worlds' exact oracle, else None
+    if oracle is not None:
+        info.add_row("oracle: optimal steps", str(oracle.optimal_steps))
+        info.add_row("oracle: optimal reward / step", f"{oracle.optimal_reward_per_step:.6g}")
     console.print(info)
     _show_rm(console, name, task)

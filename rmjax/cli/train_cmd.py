@@ -1,9 +1,14 @@
-"""``rmjax train ENV --algo ... --seeds N --steps S --out DIR [--set key=value ...]``."""
+"""``rmjax train ENV --algo ... --seeds N --steps S --out DIR [--set key=value ...]``.
+
+``ENV`` is a registered task (``rmjax env list``) or a user task's import path,
+``package.module:function`` or ``path/to/file.py:function`` (see docs/tasks.md).
+"""
 
 from __future__ import annotations
 
 import json
 import pathlib
+import re
 
 import click
 
@@ -30,13 +35,18 @@ from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
 @click.option("--no-progress", is_flag=True, help="no progress bar")
 def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processes, watchdog,
                   no_progress):
-    """Train ALGO on ENV for several seeds in parallel; write config, metrics and summary."""
+    """Train ALGO on ENV for several seeds in parallel; write config, metrics and summary.
+
+    ENV: a registered task (rmjax env list) or a user task's import path,
+    package.module:function or path/to/file.py:function."""
     import rmjax.envs
     from rmjax.sweep.runner import run_to_dir
     from rmjax.train.defaults import task_defaults
 
+    from rmjax.envs import registry
+
     enable_compilation_cache()
-    rmjax.envs.make_task(env)  # validates the name with a clear error
+    registry.check(env)  # an unknown name or a bad import path: a clear error
     overrides = parse_set_options(overrides)
     if learner is not None:
         overrides["learner"] = learner
@@ -47,8 +57,10 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
         values["steps"] = steps
     values = merge(values, overrides)
     config = resolve_config(values, source="--set")
+    rmjax.envs.make_task(env, **config.env_options)  # bad options / RM files: a clear error
     suffix = f"-{config.learner}" if config.learner else ""
-    out = pathlib.Path(out_dir or f"results/train/{env}-{algo}{suffix}")
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "-", env).strip("-")  # an import path: no '/', ':'
+    out = pathlib.Path(out_dir or f"results/train/{slug}-{algo}{suffix}")
 
     layout = {"processes": resolve_processes(processes), "watchdog_s": watchdog}
     if no_progress:

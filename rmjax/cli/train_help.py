@@ -33,7 +33,9 @@ def task_rows() -> list[tuple[str, str]]:
     from rmjax.envs import registry
 
     return [(name, f"default learner {registry.default_learner(name)}")
-            for name in registry.names()]
+            for name in registry.names()] + [
+        ("FILE.py:FUNCTION", "a user task by import path, or package.module:FUNCTION "
+                             "(docs/tasks.md)")]
 
 
 def config_rows() -> list[tuple[str, str]]:
@@ -47,7 +49,8 @@ def config_rows() -> list[tuple[str, str]]:
             rows.append((name, "the task: one of the Tasks above (required)"))
             continue
         if name == "env_options":
-            rows.append((name, "task options table, e.g. --set env_options.episode_length=200"))
+            rows.append((name, "task options table, e.g. --set env_options.episode_length=200, "
+                               "--set env_options.rm=my_task.rm (any task, either RM format)"))
             continue
         rows.append((name, _field_help(field)))
     return rows

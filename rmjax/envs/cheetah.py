@@ -319,27 +319,43 @@ def _event_fn(rm):
     return event_fn
 
 
-def make_task(which: int = 1, rm=None, *, episode_length: int = EPISODE_LENGTH, **env_kwargs):
-    """Task ``cheetah-rm1`` (``which=1``, RM cheetah_t1) or ``cheetah-rm2`` (cheetah_t2)."""
+GAMMA_RS = 0.9  # the RS potential's discount (compile_rm's default)
+
+
+def make_task(which: int = 1, rm=None, *, episode_length: int = EPISODE_LENGTH,
+              gamma_rs: float = GAMMA_RS, **env_kwargs):
+    """Task ``cheetah-rm1`` (``which=1``, RM cheetah_t1) or ``cheetah-rm2`` (cheetah_t2).
+
+    ``rm``: an RM file in either format, a built-in RM's name, a list of them (a round robin),
+    a ``RewardMachine`` or a ``CompiledRM``; default the task's built-in. Its propositions
+    must be among :data:`PROP_NAMES` (``a`` .. ``g``) and its reward terms among ``control``
+    and ``forward``. ``gamma_rs``: the RS potential's discount. Other keywords go to
+    :func:`make_base_env`.
+    """
+    from rmjax.envs import task_options
     from rmjax.envs.base import Task
 
     if which not in (1, 2):
         raise ValueError(f"which must be 1 or 2, got {which!r}")
-    if rm is None:
-        import rmjax.rm as rmlib
-
-        rm = rmlib.compile_rm(rmlib.builtin(f"cheetah_t{which}"))
+    name = f"cheetah-rm{which}"
+    options = {"episode_length": episode_length, "gamma_rs": gamma_rs}
+    builtin = f"cheetah_t{which}"
+    rm, sources = task_options.task_rm(
+        name, rm, (builtin,), PROP_NAMES, "the half-cheetah", features=("control", "forward"),
+        gamma_rs=task_options.gamma_rs(name, options, GAMMA_RS))
     env = make_base_env(**env_kwargs)
     desc = {1: "run to x>2 then back to x<-2, +1000 each time, forever",
             2: "pass x>2, 4, 6, 8, then +1000 at x>10 and stop"}[which]
+    if sources != [builtin]:
+        desc = f"labels a..g on the root x, RM {', '.join(sources)}"
     return Task(
-        name=f"cheetah-rm{which}",
+        name=name,
         env=NanGuard(env),
         prop_names=PROP_NAMES,
         label_fn=label_fn,
         feature_fn=_feature_fn(float(env.dt)),
         rm=rm,
-        episode_length=int(episode_length),
+        episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         event_fn=_event_fn(rm),
         description=f"HalfCheetah (MJX): {desc}",
     )

@@ -25,7 +25,9 @@ Conventions (the rest of the code base relies on them):
 
 Tasks: ``office-t1`` .. ``office-t4`` (builtin RMs ``office_t1`` .. ``office_t4``) and
 ``office``, the round robin: the disjoint union ``compile_rm([t1, t2, t3, t4])``, the product
-wrapper moving to the next task at every reset. Episodes last at most 1000 steps.
+wrapper moving to the next task at every reset. Episodes last at most 1000 steps. Options
+(:func:`make_office_task`): ``rm`` (a user's RM file or files in place of the built-ins),
+``episode_length``, ``gamma_rs``.
 """
 
 from __future__ import annotations
@@ -194,16 +196,32 @@ def _no_features(state, action, next_state):
     return {}
 
 
-def make_office_task(name: str, *, episode_length: int = EPISODE_LENGTH,
-                     gamma_rs: float = GAMMA) -> Task:
-    """The office task ``name`` (``office-t1`` .. ``office-t4`` or ``office``)."""
+OPTIONS = ("episode_length", "gamma_rs", "rm")
+
+
+def make_office_task(name: str, **options) -> Task:
+    """The office task ``name`` (``office-t1`` .. ``office-t4`` or ``office``).
+
+    ``options``: ``rm`` (an RM file in either format, a built-in RM's name, or a list of
+    them for a round robin; default the task's built-in RMs; its propositions must be among
+    :data:`PROP_NAMES`, its rewards constant), ``episode_length`` (1000), ``gamma_rs`` (0.9,
+    the RS potential's discount).
+    """
+    from rmjax.envs import task_options
+
     if name not in TASK_RMS:
         raise UserError(f"unknown office task '{name}': expected one of {list(TASK_NAMES)}")
-    machines = [rm_lib.builtin(n) for n in TASK_RMS[name]]
-    compiled = rm_lib.compile_rm(machines[0] if len(machines) == 1 else machines,
-                                 gamma_rs=gamma_rs)
-    desc = ("office world, round robin of tasks t1..t4 (next task at every reset)"
-            if name == "office" else f"office world, task {name[-2:]}")
+    task_options.check_options(name, options, OPTIONS)
+    compiled, sources = task_options.task_rm(
+        name, options.get("rm"), TASK_RMS[name], PROP_NAMES, "the office world",
+        gamma_rs=task_options.gamma_rs(name, options, GAMMA))
+    if options.get("rm") is not None:
+        desc = (f"office world, task {sources[0]}" if len(sources) == 1 else
+                f"office world, round robin of {len(sources)} tasks (next task at every reset)")
+    elif len(TASK_RMS[name]) > 1:
+        desc = "office world, round robin of tasks t1..t4 (next task at every reset)"
+    else:
+        desc = f"office world, task {name[-2:]}"
     return Task(
         name=name,
         env=OfficeEnv(),
@@ -211,6 +229,6 @@ def make_office_task(name: str, *, episode_length: int = EPISODE_LENGTH,
         label_fn=make_label_fn(),
         feature_fn=_no_features,
         rm=compiled,
-        episode_length=episode_length,
+        episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         description=desc,
     )

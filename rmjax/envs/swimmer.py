@@ -239,29 +239,46 @@ def _event_fn(lap_from: int, lap_to: int, terminal: int):
     return event_fn
 
 
-def make_task(rm=None, *, episode_length: int = EPISODE_LENGTH, **env_kwargs):
-    """The ``swimmer-circle`` task. ``rm``: a ``CompiledRM`` (default: the builtin one)."""
+GAMMA_RS = 0.9  # the RS potential's discount (compile_rm's default)
+
+
+def make_task(rm=None, *, episode_length: int = EPISODE_LENGTH, gamma_rs: float = GAMMA_RS,
+              **env_kwargs):
+    """The ``swimmer-circle`` task.
+
+    ``rm``: an RM file in either format (``.txt`` original, ``.rm`` native), a built-in RM's
+    name, a list of them (a round robin, the next RM at every reset), a ``RewardMachine`` or
+    a ``CompiledRM``; default the built-in ``swimmer_circle``. Its propositions must be among
+    :data:`PROP_NAMES` and its reward terms ``control`` only. ``gamma_rs``: the RS potential's
+    discount. Other keywords go to :class:`SwimmerEnv`. Laps are counted when the RM has the
+    built-in's ``wait_a`` and ``wait_b`` states.
+    """
+    from rmjax.envs import task_options
     from rmjax.envs.base import Task
     from rmjax.envs.cheetah import NanGuard
 
-    if rm is None:
-        import rmjax.rm as rmlib
-
-        rm = rmlib.compile_rm(rmlib.builtin("swimmer_circle"))
+    name = "swimmer-circle"
+    options = {"episode_length": episode_length, "gamma_rs": gamma_rs}
+    rm, sources = task_options.task_rm(
+        name, rm, ("swimmer_circle",), PROP_NAMES, "the swimmer", features=("control",),
+        gamma_rs=task_options.gamma_rs(name, options, GAMMA_RS))
     names = tuple(rm.state_names)
     try:
         lap_from, lap_to = names.index("wait_a"), names.index("wait_b")
     except ValueError:  # an RM without the standard state names: no lap counting
         lap_from, lap_to = -1, -1
+    desc = ("2D Swimmer circling the origin A->B->C->D->A (+1000 a lap), "
+            "kill zone |head|<0.25 (-1000, ends)")
+    if sources != ["swimmer_circle"]:
+        desc = f"2D Swimmer (quadrants A..D, kill zone |head|<0.25), RM {', '.join(sources)}"
     return Task(
-        name="swimmer-circle",
+        name=name,
         env=NanGuard(SwimmerEnv(**env_kwargs)),
         prop_names=PROP_NAMES,
         label_fn=label_fn,
         feature_fn=feature_fn,
         rm=rm,
-        episode_length=int(episode_length),
+        episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         event_fn=_event_fn(lap_from, lap_to, rm.terminal_index),
-        description="2D Swimmer circling the origin A->B->C->D->A (+1000 a lap), "
-                    "kill zone |head|<0.25 (-1000, ends)",
+        description=desc,
     )

@@ -1,13 +1,15 @@
-"""Options shared by the map-based tasks (craft, water): ``env_options`` checked into values.
+"""Options shared by the tasks: ``env_options`` checked into values.
 
 - :func:`check_options`: unknown keys are one-line :class:`UserError`\\ s listing the valid ones.
 - :func:`load_rms`: the ``rm`` option, one RM file (a single task) or a list of files (a round
   robin, the next task at every reset), in either format (``.txt``: the original text format,
   ``.rm``: the native one). A name without a path separator that is no file but a built-in
-  RM (``craft_t3``) loads the built-in one. Bad paths or malformed files are one-line errors
-  naming the file.
-- :func:`check_rm_fits`: every RM only uses propositions the world labels and no reward terms
-  (the grid and water worlds provide none).
+  RM (``craft_t3``) loads the built-in one; a :class:`~rmjax.rm.RewardMachine` is taken as
+  it is. Bad paths or malformed files are one-line errors naming the file.
+- :func:`check_rm_fits`: every RM only uses propositions the world labels and reward terms
+  (features) it provides (the grid and water worlds provide none).
+- :func:`task_rm`: all of the above, compiled: what a task factory calls with its ``rm``
+  option (every built-in task takes one).
 - :func:`map_path`: the ``map`` option, a built-in map number or a path to a map file.
 """
 
@@ -32,6 +34,8 @@ def check_options(task: str, options: Mapping, valid: Iterable[str]) -> None:
 
 
 def _load_one(task: str, entry) -> rm_lib.RewardMachine:
+    if isinstance(entry, rm_lib.RewardMachine):
+        return entry
     if not isinstance(entry, (str, os.PathLike)) or not str(entry).strip():
         raise UserError(f"environment '{task}': option 'rm': expected a reward machine file "
                         f"path or a list of paths, got {entry!r}")
@@ -51,20 +55,46 @@ def load_rms(task: str, option, default: Sequence[str]) -> tuple[list[rm_lib.Rew
     if not entries:
         raise UserError(f"environment '{task}': option 'rm': expected at least one reward "
                         "machine file")
-    return [_load_one(task, e) for e in entries], [str(e) for e in entries]
+    machines = [_load_one(task, e) for e in entries]
+    return machines, [_source(e) for e in entries]
+
+
+def _source(entry) -> str:
+    if isinstance(entry, rm_lib.RewardMachine):
+        return entry.path or entry.name
+    return str(entry)
 
 
 def check_rm_fits(task: str, machines: Sequence[rm_lib.RewardMachine], sources: Sequence[str],
-                  prop_names: Sequence[str], world: str) -> None:
+                  prop_names: Sequence[str], world: str,
+                  features: Sequence[str] = ()) -> None:
     for machine, source in zip(machines, sources):
         missing = sorted(set(machine.props) - set(prop_names))
         if missing:
             raise UserError(f"the reward machine uses propositions {missing} that {world} does "
                             f"not label (its propositions: {' '.join(prop_names)})", path=source)
-        if machine.feature_names:
+        unknown = [f for f in machine.feature_names if f not in features]
+        if unknown and not features:
             raise UserError(f"the reward machine uses reward terms {list(machine.feature_names)} "
                             f"that {world} does not provide (it provides none: use constant "
                             "rewards)", path=source)
+        if unknown:
+            raise UserError(f"the reward machine uses reward terms {unknown} that {world} does "
+                            f"not provide (it provides: {' '.join(features)})", path=source)
+
+
+def task_rm(task: str, option, default: Sequence[str], prop_names: Sequence[str], world: str,
+            *, features: Sequence[str] = (), gamma_rs: float = 0.9):
+    """The compiled RM of a task's ``rm`` option (``None``: the built-ins ``default``; a
+    :class:`~rmjax.rm.CompiledRM` is taken as it is), checked against what the world labels
+    and provides, and the sources it came from."""
+    if isinstance(option, rm_lib.CompiledRM):
+        return option, ["<compiled>"]
+    machines, sources = load_rms(task, option, default)
+    check_rm_fits(task, machines, sources, prop_names, world, features)
+    compiled = rm_lib.compile_rm(machines[0] if len(machines) == 1 else machines,
+                                 gamma_rs=gamma_rs)
+    return compiled, sources
 
 
 def map_path(task: str, option, kind: str, pattern: str, count: int) -> pathlib.Path:

@@ -25,7 +25,9 @@ episode of every environment has its own seed, ``episode_seed(seed, row, episode
 environment ``row`` of a pool behaves as one environment reset with those seeds in turn (the
 pool-equals-single-env test).
 
-Failures. A worker that dies (its socket closes), raises (its traceback comes back) or does
+Failures. A worker runs in its own process group with whatever its environments start (a
+ViZDoom game is an engine process); the group is killed with it. A worker that dies (its
+socket closes), raises (its traceback comes back) or does
 not answer within ``step_timeout_s`` (hung) is killed and restarted with fresh environments;
 the episodes it was running are *dropped*: :meth:`step` marks those rows ``dropped`` (their
 outputs are zeros, their observation is the first one of a new episode) and
@@ -172,9 +174,9 @@ class HostEnvPool:
         """Step every environment with its action (no resets: see :meth:`reset`)."""
         a = self._arrays
         a["action"][...] = np.asarray(actions).reshape(a["action"].shape)
-        for w in self._workers:
-            w.conn.send(("step",))
-        status = self._gather(self._workers, self.step_timeout_s)
+        sent = [w for w in self._workers if self._send(w, ("step",))]
+        status = {w.index: ("dead", None) for w in self._workers}
+        status.update(self._gather(sent, self.step_timeout_s))
         dropped = np.zeros(self.num_envs, bool)
         failed = []
         for w in self._workers:
@@ -201,21 +203,30 @@ class HostEnvPool:
         """Start the next episode of every environment where ``mask`` (bool[N]); returns the
         observations of all rows (the others unchanged)."""
         mask = np.asarray(mask, bool)
-        busy = []
+        requests: dict[int, list] = {}
         for w in self._workers:
-            requests = []
             for row in w.rows:
                 if mask[row]:
                     self.episodes[row] += 1
-                    requests.append((row, episode_seed(self.seed, row, self.episodes[row])))
-            if requests:
-                w.conn.send(("reset", requests))
-                busy.append(w)
-        status = self._gather(busy, self.step_timeout_s)
+                    seed = episode_seed(self.seed, row, self.episodes[row])
+                    requests.setdefault(w.index, []).append((row, seed))
+        busy = [w for w in self._workers if w.index in requests]
+        sent = [w for w in busy if self._send(w, ("reset", requests[w.index]))]
+        status = {w.index: ("dead", None) for w in busy}
+        status.update(self._gather(sent, self.step_timeout_s))
         for w in busy:
             if status[w.index][0] != "ok":  # the restart resets every row of the worker
                 self._fail(w, *status[w.index], during="reset")
         return self._arrays["obs"].copy()
+
+    @staticmethod
+    def _send(w: _Worker, msg) -> bool:
+        """Send ``msg`` to worker ``w``; False when its socket is closed (it died)."""
+        try:
+            w.conn.send(msg)
+            return True
+        except OSError:
+            return False
 
     # -- workers ---------------------------------------------------------------------------
     def _launch(self, w: _Worker) -> None:
@@ -229,13 +240,13 @@ class HostEnvPool:
         w.proc = subprocess.Popen(
             [sys.executable, "-m", "rmjax.hostenv.worker", str(child.fileno()),
              str(self._mem_fd)], pass_fds=(child.fileno(), self._mem_fd), env=env,
-            stdin=subprocess.DEVNULL)
+            stdin=subprocess.DEVNULL, start_new_session=True)  # its own process group
         child.close()
         w.conn = Connection(parent.detach())
         spec = {"env_fn": self._env_fn, "labeller": self._labeller, "rows": w.rows,
                 "layout": self.layout,
                 "seeds": [episode_seed(self.seed, r, self.episodes[r]) for r in w.rows]}
-        w.conn.send(("init", pickle.dumps(spec)))
+        self._send(w, ("init", pickle.dumps(spec)))  # a dead child shows in _gather
 
     def _gather(self, workers: list[_Worker], timeout: float) -> dict[int, tuple[str, Any]]:
         """Each worker's answer: ``("ok", payload)``, ``("error", traceback)``, ``("dead",
@@ -286,11 +297,10 @@ class HostEnvPool:
             w.conn = None
         if w.proc is None:
             return None
-        if w.proc.poll() is None:
-            try:
-                w.proc.send_signal(signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        try:  # the worker and what it started (a ViZDoom engine runs as a child process)
+            os.killpg(w.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
         try:
             return w.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
@@ -302,11 +312,7 @@ class HostEnvPool:
             return
         self._closed = True
         live = [w for w in self._workers if w.conn is not None]
-        for w in live:
-            try:
-                w.conn.send(("close",))
-            except OSError:
-                pass
+        live = [w for w in live if self._send(w, ("close",))]
         self._gather(live, 5.0)
         for w in self._workers:
             self._kill(w)

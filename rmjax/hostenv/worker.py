@@ -79,6 +79,10 @@ class _Envs:
 
 
 def main(sock_fd: int, mem_fd: int) -> None:
+    # Engines the environments start (ViZDoom's) must not inherit these: a dead worker's
+    # socket has to close for the parent to see it.
+    os.set_inheritable(sock_fd, False)
+    os.set_inheritable(mem_fd, False)
     conn = Connection(sock_fd)
     size = os.fstat(mem_fd).st_size
     buffer = mmap.mmap(mem_fd, size)
@@ -111,6 +115,8 @@ def main(sock_fd: int, mem_fd: int) -> None:
             conn.send(("error", traceback.format_exc()))
             continue
         conn.send(("ok", payload))
+    if envs is not None and cmd != "close":  # the parent went away: stop the engines too
+        envs.close()
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ class ReportSpec(pydantic.BaseModel):
     model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
 
     metric: str | dict[str, str] = pydantic.Field(
-        "auto", description="metric column for curves/report; 'auto': normalised for office")
+        "auto", description="metric column for curves/report; 'auto': the task's own (its "
+        "registry entry: normalised for office, reward_per_step otherwise)")
     threshold: float | dict[str, float] | None = pydantic.Field(
         None, description="'steps to reach threshold' (a number or a table env -> number)")
     bootstrap_reps: int = pydantic.Field(2000, ge=10, description="bootstrap resamples (IQM CIs)")
@@ -59,7 +60,9 @@ class ReportSpec(pydantic.BaseModel):
     def metric_for(self, env: str) -> str:
         m = self.metric.get(env, "auto") if isinstance(self.metric, dict) else self.metric
         if m == "auto":
-            return "normalized_reward_per_step" if env.startswith("office") else "reward_per_step"
+            from rmjax.envs.registry import report_metric
+
+            return report_metric(env)
         return m
 
     def threshold_for(self, env: str) -> float | None:
@@ -173,11 +176,21 @@ def _check_learner_table_matches(values: dict, grid_table: dict, where: str) -> 
 
 
 def _check_env(env: Any, where: str) -> None:
+    """A registered name, or a user task's import path that loads (its module is imported)."""
+    from rmjax.envs import registry
+
     if not isinstance(env, str):
         raise UserError(f"{where}: key 'env': expected a task name, got {env!r}")
+    if registry.is_import_path(env):
+        try:
+            registry.check(env)
+        except UserError as exc:
+            raise UserError(f"{where}: key 'env': {exc}") from None
+        return
     names = known_env_names()
     if names is not None and env not in names:
-        raise UserError(f"{where}: unknown env '{env}' (valid: {', '.join(names)})")
+        raise UserError(f"{where}: unknown env '{env}' (valid: {', '.join(names)}, or an "
+                        "import path 'package.module:function' / 'path/to/file.py:function')")
 
 
 def known_env_names() -> list[str] | None:
@@ -253,7 +266,8 @@ def expand_grid(table: dict[str, Any]) -> list[tuple[dict[str, Any], list[str]]]
 
 
 def run_name(config: TrainConfig, parts: list[str], tag: str | None) -> str:
-    name = "__".join([config.env, config.algo, *parts])
+    # A registered name is its own slug; an import path becomes one (no '/' or ':').
+    name = "__".join([_slug(config.env), config.algo, *parts])
     return f"{name}__{_slug(tag)}" if tag else name
 
 

@@ -19,13 +19,20 @@ from rmjax.errors import UserError
 from rmjax.sweep import store
 
 
-def _train_run(config_json: dict, run_dir: str, extra: dict) -> dict:
-    """The Ray task body: one run, resumable, into ``run_dir``; returns its summary."""
+def _train_run(config_json: dict, run_dir: str, extra: dict, base_dir: str | None = None) -> dict:
+    """The Ray task body: one run, resumable, into ``run_dir``; returns its summary.
+
+    ``base_dir`` is the driver's directory: a user task's relative import path
+    (``tasks/my_task.py:make_task``, ``my_tasks:make_task``) resolves against it too, as
+    where the driver resolved it, wherever the worker starts."""
     import rmjax  # noqa: F401  (exposes the CPU devices before JAX starts)
     from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.envs import registry
     from rmjax.sweep.runner import run_to_dir
     from rmjax.train.config import resolve_config
 
+    if base_dir is not None and pathlib.Path(base_dir).is_dir():
+        registry.add_search_dir(base_dir)
     enable_compilation_cache()
     config = resolve_config(config_json, source=f"{run_dir}/config.json")
     result = run_to_dir(config, run_dir, extra_record=extra)
@@ -67,7 +74,8 @@ def run_with_ray(runs, exp_dir: pathlib.Path, address: str = "local", *, states:
                 run_dir = exp_dir / run.name
                 run_dir.mkdir(parents=True, exist_ok=True)
                 extra = {**records[run.name], "launcher": "ray", "ray_address": address}
-                ref = remote.remote(run.config.model_dump(mode="json"), str(run_dir), extra)
+                ref = remote.remote(run.config.model_dump(mode="json"), str(run_dir), extra,
+                                    str(pathlib.Path.cwd()))
                 pending[ref] = (run, time.perf_counter())
                 bars[run.name] = stack.enter_context(progress(run))
             seen = {}

@@ -2,7 +2,8 @@
 
 For every task: a table per algorithm (seeds, steps, final metric median and 25th/75th
 percentiles, steps to reach the threshold, wall time, device), the learning curves, and for
-the swimmer the path of a trained policy; then the IQM comparison of the final point.
+tasks whose registry entry asks for it (the swimmer) the path of a trained policy; then the
+IQM comparison of the final point.
 ``rmjax plot DIR`` calls :func:`write_report` without training.
 """
 
@@ -24,6 +25,13 @@ from rmjax.sweep.experiment import ReportSpec
 from rmjax.train.checkpoint import atomic_write_text
 
 PLOTS_DIR = "plots"
+
+
+def _file_slug(text: str) -> str:
+    """A task name as part of a file name (an import path's '/' and ':' replaced)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", str(text)).strip("-") or "x"
 
 
 @dataclasses.dataclass
@@ -137,9 +145,25 @@ def _fmt_time(s: float | None) -> str:
     return f"{s / 3600:.2f} h"
 
 
+def _learner_spec(cfg: dict):
+    """The learner a stored run used (its ``learner``, else its task's default), or None."""
+    from rmjax.agents import registry
+
+    name = cfg.get("learner")
+    try:
+        if not name:
+            from rmjax.envs.registry import default_learner
+
+            name = default_learner(cfg.get("env", ""))
+        return registry.get(name)
+    except Exception:  # noqa: BLE001 - a report must not fail on a task it cannot look up
+        return None
+
+
 def _replay_desc(run: RunData) -> str:
     cfg = run.config
-    if cfg.get("env", "").startswith("office"):
+    spec = _learner_spec(cfg)
+    if spec is not None and spec.driver == "online":  # tabular Q-learning: no replay
         return "tabular"
     scaled = cfg.get("scale_with_rm_states", True) and cfg.get("algo") in ("crm", "crm-rs")
     return f"{cfg.get('replay_mode', '?')}" + (", x U (original)" if scaled else "")
@@ -192,6 +216,7 @@ def _swimmer_rollout_plot(run: RunData, metric: str, path: pathlib.Path) -> str 
 def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                  swimmer_path: bool | None = None) -> pathlib.Path:
     """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
+    from rmjax.envs import registry
     from rmjax.sweep import plots
 
     exp_dir = pathlib.Path(exp_dir)
@@ -259,7 +284,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
             rows.append(cells)
         out += [_markdown_table(header, rows), ""]
 
-        curve_path = plot_dir / f"curves_{env}.png"
+        curve_path = plot_dir / f"curves_{_file_slug(env)}.png"
         labels = [r.algo if sum(x.algo == r.algo for x in env_runs) == 1 else r.name
                   for r in env_runs]
         plots.learning_curves([(lab, r.metrics) for lab, r in zip(labels, env_runs)], metric,
@@ -267,7 +292,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                               threshold=threshold)
         out += [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})", ""]
 
-        if env.startswith("swimmer") and do_path:
+        if "swimmer_path" in registry.entry_or_default(env).report_plots and do_path:
             for r in env_runs:
                 p = plot_dir / f"path_{r.name}.png"
                 try:

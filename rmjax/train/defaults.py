@@ -1,8 +1,12 @@
 """Per-task defaults: what a reproduction of the paper's setting uses unless overridden.
 
 A run's settings start from its learner's defaults (``LearnerSpec.task_defaults``, in the
-learner's file), then the task's own adjustments below. The learner is ``config.learner``, or
-the one the task declares (:func:`rmjax.envs.registry.default_learner`).
+learner's file), then the task's own adjustments, which its registry entry carries
+(:class:`rmjax.envs.registry.TaskEntry`: ``learner_defaults`` for the learner's table, e.g.
+the cheetah's DDPG batch, and ``run_defaults``, e.g. the office round robin's
+``stats_window``). The learner is ``config.learner``, or the one the task declares
+(:func:`rmjax.envs.registry.default_learner`). For a task given by import path the defaults
+also name that learner (``learner``), so that every layer runs the one the task declares.
 """
 
 from __future__ import annotations
@@ -10,10 +14,6 @@ from __future__ import annotations
 from typing import Any
 
 from rmjax.train.config import merge
-
-# The reward_machines code's ``half_cheetah_environment()`` overrides two Baselines defaults
-# for the cheetah tasks (SPEC 2.2): batch 100 and no observation normalisation.
-_CHEETAH_DDPG = {"batch_size": 100, "normalize_obs": False}
 
 
 def default_learner(env_name: str) -> str:
@@ -30,7 +30,10 @@ def learner_name(config) -> str:
 def task_defaults(env_name: str, learner: str | None = None) -> dict[str, Any]:
     """Run settings for ``env_name`` with ``learner`` (default: the task's learner)."""
     from rmjax.agents import registry
+    from rmjax.envs import registry as tasks
 
+    entry = tasks.entry(env_name)
+    declared = learner is None
     learner = learner or default_learner(env_name)
     try:
         spec = registry.get(learner)
@@ -40,8 +43,9 @@ def task_defaults(env_name: str, learner: str | None = None) -> dict[str, Any]:
     if spec.name != learner or spec.option_defaults:
         out[spec.table] = {**spec.option_defaults, **out.get(spec.table, {})}
     out.setdefault(spec.table, {})
-    if env_name.startswith("cheetah") and spec.table == "ddpg":
-        out["ddpg"] = {**out["ddpg"], **_CHEETAH_DDPG}
-    if env_name == "office":  # SPEC 2.3: the round robin's curves average 400 episodes
-        out["stats_window"] = 400
+    if spec.table in entry.learner_defaults:
+        out[spec.table] = {**out[spec.table], **entry.learner_defaults[spec.table]}
+    out = merge(out, dict(entry.run_defaults))
+    if declared and tasks.is_import_path(env_name):
+        out["learner"] = learner
     return out

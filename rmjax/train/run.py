@@ -38,24 +38,28 @@ def seed_keys(config: TrainConfig) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
 
 
-def reference_rates(env) -> dict | None:
-    """Oracle reward rates used to normalise grid-world metrics (None for other tasks).
-
-    Built-in office tasks use the cached oracle; any other task on the office grid or on a
-    craft map (e.g. a user's own RM) gets the oracle of its task, cached per task content.
-    None where no successful episode exists.
-    """
+def grid_oracle_of(env):
+    """The exact oracle (:func:`rmjax.envs.office_oracle.grid_oracle`) of a product env on the
+    office grid or a craft map, whatever its RM (built-in or a user's file) and options,
+    cached per task content; None for other environments or where no successful episode
+    exists."""
     from rmjax.envs.craft import CraftEnv
-    from rmjax.envs.office import TASK_NAMES, OfficeEnv
-    from rmjax.envs.office_oracle import grid_oracle, office_oracle
+    from rmjax.envs.office import OfficeEnv
+    from rmjax.envs.office_oracle import grid_oracle
 
     if not isinstance(env.unwrapped, (OfficeEnv, CraftEnv)):
         return None
-    name = env.task.name
     try:
-        oracle = (office_oracle(name) if isinstance(env.unwrapped, OfficeEnv)
-                  and name in TASK_NAMES else grid_oracle(env.task))
+        return grid_oracle(env.task)
     except ValueError:  # the task cannot be completed: nothing to normalise by
+        return None
+
+
+def reference_rates(env) -> dict | None:
+    """Oracle reward rates used to normalise grid-world metrics (None for other tasks): the
+    oracle of the env's own task (:func:`grid_oracle_of`)."""
+    oracle = grid_oracle_of(env)
+    if oracle is None:
         return None
     return {"optimal_reward_per_step": float(oracle.optimal_reward_per_step),
             "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step)}
