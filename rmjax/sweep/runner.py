@@ -28,10 +28,19 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     ``processes``: None trains every seed in this process; a number spreads the seeds over
     that many worker processes (:mod:`rmjax.train.processes`, with its no-progress watchdog).
     A run directory resumes with the layout it was started with, whatever ``processes`` says.
+    Host tasks (:mod:`rmjax.hostenv`) run :func:`rmjax.train.host_loop.run_to_dir` (one process
+    with its environment worker pool; ``processes`` does not apply).
     """
     run_dir = pathlib.Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     _refuse_other_config(run_dir, config)
+    from rmjax.hostenv import is_host_task
+
+    if is_host_task(config.env):  # ViZDoom: environments in a worker pool (docs/host_envs.md)
+        from rmjax.train import host_loop
+
+        return host_loop.run_to_dir(config, run_dir, progress_fn, extra_record=extra_record,
+                                    stop_after_chunks=stop_after_chunks)
     trainer = make_train(config)
     # What the run really used: effective replay sizes (CRM's x U scaling), learner settings
     # and the chunk schedule, next to the config that produced them.
