@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 EXPERIMENT ?= cpu
 JOBS   ?= 2
 
-.PHONY: venv test test-slow sweep bench bench-quick clean
+.PHONY: venv venv-doom test test-slow sweep bench bench-quick clean
 
 venv: $(STAMP)
 
@@ -17,6 +17,19 @@ $(STAMP): requirements.lock pyproject.toml
 	$(PY) -m pip install -q -r requirements.lock
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
+
+# The optional ViZDoom extra (pyproject's `doom`; about 10 s from a wheel): the doom-* tasks
+# and their tests, skipped without it.  `make test DOOM=1` installs it first.
+DOOM_STAMP := $(VENV)/.installed-doom
+venv-doom: $(DOOM_STAMP)
+
+$(DOOM_STAMP): $(STAMP)
+	$(PY) -m pip install -q vizdoom==1.3.2
+	touch $(DOOM_STAMP)
+
+ifeq ($(DOOM),1)
+test test-slow bench bench-quick: $(DOOM_STAMP)
+endif
 
 test: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) -q
