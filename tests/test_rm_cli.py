@@ -1,4 +1,5 @@
-"""``rmjax rm show|table|dot``: output semantics (in-process) and error handling (subprocess)."""
+"""``rmjax rm show|table|dot|check|convert``: output semantics (in-process) and error handling
+(subprocess)."""
 
 from __future__ import annotations
 
@@ -125,6 +126,11 @@ def test_error_in_a_subprocess():
     (["rm", "table", "missing.txt"], "missing.txt: no such file"),
     (["rm", "show", "office_t3", "--gamma", "1.5"], "gamma_rs must be in [0, 1)"),
     (["rm", "table"], "Missing argument"),
+    (["rm", "check", str(BAD / "garbage_line.txt")], "garbage_line.txt:4:1: expected a line"),
+    (["rm", "check", "no_such_rm"], "no_such_rm: no such file or built-in reward machine"),
+    (["rm", "convert", str(BAD / "native_overlapping_guards.rm")], "guard overlaps"),
+    (["rm", "convert", "office_t3", "--to", "original"], "Invalid value for '--to'"),
+    (["rm", "convert", "office_t3", "-o", "out.txt"], "out.txt: the native format's files end in .rm"),
 ])
 def test_errors_in_process(capsys, args, message):
     code, out, err = run_main(capsys, *args)
@@ -138,3 +144,109 @@ def test_script_entry_point_json():
     proc = run_subprocess("rm", "table", str(SHARED_ICARTE_RMS / "office_t3.txt"), "--json")
     assert proc.returncode == 0 and proc.stderr == ""
     assert json.loads(proc.stdout)["states"] == [0, 2, 3, 4]
+
+
+# -- rm check / rm convert ---------------------------------------------------------------------
+
+WARNINGS_RM = """\
+props a b c
+states s0 s1 s2 s3
+initial s0
+terminal t1 t2
+unmatched fall-off
+s0 -> s1 : a
+s0 -> s0 : !a & b
+s1 -> t1 : a & !a
+s2 -> t1 : true reward 1
+"""
+SHADOWED_TXT = """\
+0 # initial
+[3]
+(0, 1, 'a', ConstantRewardFunction(0))
+(0, 2, 'a&b', ConstantRewardFunction(1))
+(1, 3, 'b', ConstantRewardFunction(1))
+"""
+
+
+def test_check_prints_size_and_no_warnings_for_the_builtins(capsys):
+    from rmjax.rm import builtin_names
+
+    code, out, err = run_main(capsys, "rm", "check", "swimmer_circle")
+    assert code == 0 and err == ""
+    assert "swimmer_circle.rm: ok (native format, rm swimmer_circle)" in out
+    assert "states: 4 non-terminal (initial wait_b), 1 terminal (dead)" in out
+    assert "propositions: 5 (kill_zone quad_a quad_b quad_c quad_d); 32 labels" in out
+    assert "edges: 12" in out and "reward features: control" in out and "no warnings" in out
+    for name in builtin_names():
+        code, out, _ = run_main(capsys, "rm", "check", name, "--strict")
+        assert code == 0 and "no warnings" in out, (name, out)
+
+
+def test_check_warnings(capsys, tmp_path):
+    path = tmp_path / "w.rm"
+    path.write_text(WARNINGS_RM)
+    code, out, _ = run_main(capsys, "rm", "check", str(path))
+    assert code == 0  # warnings alone do not fail the check ...
+    warnings = [line for line in out.splitlines() if line.startswith("warning: ")]
+    assert warnings == [
+        "warning: line 8 (s1 -> t1 : a & !a) is never taken: its guard holds on no label",
+        "warning: state 's2' is unreachable from the initial state 's0'",
+        "warning: state 's3' is unreachable from the initial state 's0'",
+        "warning: terminal state 't1' is unreachable from the initial state 's0'",
+        "warning: terminal state 't2' is unreachable from the initial state 's0'",
+        "warning: state 's3' has no outgoing edge and is not terminal: every label falls off, "
+        "ending the episode with reward 0",
+        "warning: proposition 'c' is declared but no guard uses it",
+        "warning: no edge reachable from the initial state pays a reward: the RM's reward is "
+        "always 0",
+    ]
+    assert "states: 4 non-terminal (initial s0), 2 terminal (t1, t2)" in out
+    code, _, _ = run_main(capsys, "rm", "check", str(path), "--strict")
+    assert code == 1  # ... unless --strict
+    stay = tmp_path / "stay.rm"
+    stay.write_text(WARNINGS_RM.replace("unmatched fall-off", "unmatched stay"))
+    _, out, _ = run_main(capsys, "rm", "check", str(stay))
+    assert "state 's3' has no outgoing edge and is not terminal: the RM stays there forever" in out
+    txt = tmp_path / "shadow.txt"
+    txt.write_text(SHADOWED_TXT)
+    _, out, _ = run_main(capsys, "rm", "check", str(txt))
+    assert ("warning: line 4 (0 -> 2 : a&b) is never taken: the edges before it out of '0' "
+            "take every label it matches (first match wins)") in out
+    assert "warning: state '2' has no outgoing edge and is not terminal" in out
+
+
+def test_check_malformed_file_in_a_subprocess(tmp_path):
+    proc = run_subprocess("rm", "check", str(BAD / "native_overlapping_guards.rm"))
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "native_overlapping_guards.rm:6:18: guard overlaps" in lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_convert_to_native(capsys, tmp_path, icarte_dir):
+    from rmjax.rm import compile_tables, load
+
+    code, out, _ = run_main(capsys, "rm", "convert", _office_t3_path(icarte_dir), "--to", "native")
+    assert code == 0 and out.startswith("rm office_t3\nprops e f g n\n")
+    target = tmp_path / "t3.rm"
+    code, _, err = run_main(capsys, "rm", "convert", _office_t3_path(icarte_dir), "-o", str(target))
+    assert code == 0 and f"wrote {target}" in err and target.read_text() == out
+    for name in ("office_t3", "cheetah_t1", "craft_t10", "swimmer_circle"):
+        code, _, _ = run_main(capsys, "rm", "convert", name, "-o", str(tmp_path / "x.rm"))
+        a, b = compile_tables(load(rmjax_rm_path(name))), compile_tables(load(tmp_path / "x.rm"))
+        assert code == 0 and a.props == b.props and a.feature_names == b.feature_names
+        for field in ("next_state", "reward_const", "reward_weights", "falls_off"):
+            assert (getattr(a, field) == getattr(b, field)).all(), (name, field)
+    # The converted file trains like the original: the task's RM tables are the same.
+    import rmjax.envs
+
+    converted = rmjax.envs.make_task("office-t3", rm=str(target)).rm
+    builtin = rmjax.envs.make_task("office-t3").rm
+    assert (converted.next_state == builtin.next_state).all()
+    assert (converted.reward_const == builtin.reward_const).all()
+
+
+def rmjax_rm_path(name: str):
+    from rmjax.rm import builtin_path
+
+    return builtin_path(name)

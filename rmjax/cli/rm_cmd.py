@@ -1,4 +1,5 @@
-"""``rmjax rm ...``: inspect reward machine files (show, transition table, Graphviz).
+"""``rmjax rm ...``: inspect reward machine files (show, transition table, Graphviz, check,
+convert to the native format).
 
 ``FILE`` is a path to a ``.txt`` (original format) or ``.rm`` (native) file, or the name of
 a built-in RM (``office_t3``, ``swimmer_circle``, ... as listed by ``rmjax.rm.builtin_names``)
@@ -181,3 +182,66 @@ def _write(path: str, text: str) -> None:
             f.write(text)
     except OSError as exc:
         raise UserError(f"cannot write: {exc.strerror}", path=path) from None
+
+
+@rm_group.command("check")
+@click.argument("file")
+@click.option("--strict", is_flag=True, help="Exit with status 1 when there are warnings.")
+def check(file: str, strict: bool) -> None:
+    """Validate FILE: its size (states, propositions, edges) and any warnings (unreachable
+    states, dead ends, unused propositions, edges never taken). A malformed file is a
+    one-line error (exit status 2)."""
+    from rmjax.rm.lint import lint
+
+    rm = load_rm_arg(file)
+    result = lint(rm)
+    fmt = {"original": "original text format", "native": "native format"}.get(
+        rm.source_format, rm.source_format)
+    click.echo(f"{rm.path or file}: ok ({fmt}, rm {rm.name})")
+    click.echo(f"  states: {result.num_states} non-terminal (initial {rm.initial}), "
+               f"{result.num_terminal} terminal"
+               + (f" ({', '.join(map(str, rm.terminal))})" if rm.terminal else ""))
+    click.echo(f"  propositions: {result.num_props}"
+               + (f" ({' '.join(rm.props)}); {result.num_labels} labels" if rm.props else ""))
+    click.echo(f"  edges: {result.num_edges}")
+    click.echo(f"  reward features: {' '.join(rm.feature_names) or 'none (constant rewards)'}")
+    if not result.warnings:
+        click.echo("  no warnings")
+        return
+    for w in result.warnings:
+        click.echo(f"warning: {w}")
+    if strict:
+        raise SystemExit(1)
+
+
+@rm_group.command("convert")
+@click.argument("file")
+@click.option("--to", "fmt", type=click.Choice(["native"]), default="native", show_default=True,
+              help="Target format (native: the .rm format of docs/rm_format.md).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Write to this .rm file (default: stdout).")
+def convert(file: str, fmt: str, output: str | None) -> None:
+    """Write FILE (either format, or a built-in name) in the native format; the result
+    compiles to the same transition and reward tables."""
+    import numpy as np
+
+    from rmjax.rm import compile_tables, parse_native, to_native_text
+
+    rm = load_rm_arg(file)
+    text = to_native_text(rm)
+    again = parse_native(text, output or "<converted>")
+    a, b = compile_tables(rm), compile_tables(again)
+    same = a.props == b.props and all(
+        np.array_equal(getattr(a, f), getattr(b, f))
+        for f in ("next_state", "reward_const", "reward_weights", "falls_off"))
+    if not same:  # pragma: no cover - to_native_text guarantees it
+        raise UserError("the native text does not reproduce the RM's tables (please report "
+                        "this as a bug)", path=file)
+    if output is None:
+        click.echo(text, nl=False)
+        return
+    if pathlib.Path(output).suffix != ".rm":
+        raise UserError("the native format's files end in .rm (rmjax.rm.load picks the "
+                        "parser by extension)", path=output)
+    _write(output, text)
+    click.echo(f"wrote {output}", err=True)

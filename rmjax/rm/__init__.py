@@ -8,6 +8,8 @@ Public API:
   :func:`potentials` (RS potentials, ``Phi = V``).
 - :func:`swimmer_laps_rm`, :func:`to_native_text`, :func:`transition_rows`,
   :func:`label_mask`, :func:`label_props`.
+- :func:`lint`: sizes and warnings (unreachable states, dead ends, unused propositions, edges
+  never taken), what ``rmjax rm check`` prints.
 """
 
 from __future__ import annotations
@@ -18,14 +20,16 @@ from rmjax.rm.compiled import MAX_PROPS, CompiledRM, RMStep
 from rmjax.rm.formula import And, Const, Formula, Not, Or, Prop
 from rmjax.rm.library import (builtin, builtin_names, builtin_path, load, loads,
                               swimmer_laps_rm, to_native_text, transition_rows)
+from rmjax.rm.lint import LintResult, lint
 from rmjax.rm.machine import Edge, RewardMachine, RewardTerm, Transition
 from rmjax.rm.parse_native import parse_native
 from rmjax.rm.parse_original import parse_original
 
 __all__ = [
-    "MAX_PROPS", "And", "CompiledRM", "Const", "Edge", "Formula", "Not", "Or", "Prop",
+    "MAX_PROPS", "And", "CompiledRM", "Const", "Edge", "Formula", "LintResult", "Not", "Or",
+    "Prop",
     "RMStep", "RewardMachine", "RewardTerm", "Transition", "builtin", "builtin_names",
-    "builtin_path", "compile_rm", "compile_tables", "label_mask", "label_props", "load",
+    "builtin_path", "compile_rm", "compile_tables", "label_mask", "label_props", "lint", "load",
     "loads", "parse_native", "parse_original", "potentials", "swimmer_laps_rm",
     "to_native_text", "transition_rows", "value_iteration",
 ]
