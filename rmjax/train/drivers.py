@@ -98,7 +98,8 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
     """The run's learner (``config.learner`` or the task's default), checked against the
     task's action space and the config's learner tables."""
     space = action_space(env)
-    if config.learner is None and config.env not in env_registry.names():
+    known = config.env in env_registry.names() or env_registry.is_import_path(config.env)
+    if config.learner is None and not known:
         # An environment passed in directly (not registered): the usual learner for its actions.
         name = "qlearning" if space == "discrete" else "ddpg"
     else:
