@@ -37,11 +37,12 @@ into the propositions of seed 000's predicates that game variables can decide:
 ``moved``                 the position moved more than ``move_eps`` (1 map unit): move(agent)
 ========================  ===================================================================
 
-Reward features (for RM rewards): ``game_reward`` (the scenario's own reward of the step, what the
-RMs pay), ``kills`` (kill count gained), ``health_gain`` and ``damage`` (health gained or
-lost, >= 0). Events (summed into the run's metrics): ``kills``, ``deaths``, ``suicides``
-(``FRAGCOUNT`` going down; 0 in these single-player scenarios), ``frags`` (kills minus
-suicides, seed 000 eq. 9), ``items``, ``damage_taken``, ``shots``.
+Reward features (for RM rewards): ``game_reward`` (the scenario's own reward of the step,
+what the RMs pay), ``kills`` (kill count gained), ``health_gain`` and ``damage`` (health
+gained or lost, >= 0). Events (summed into the run's metrics): ``kills``, ``deaths``,
+``suicides`` (``FRAGCOUNT`` going down: the engine counts a death by the level itself,
+health_gathering's acid floor, as one), ``frags`` (kills minus suicides, seed 000 eq. 9),
+``items``, ``damage_taken``, ``shots``.
 """
 
 from __future__ import annotations
@@ -165,12 +166,13 @@ class DoomEnv:
         self._start_tics = game.get_episode_start_time()
         self._game = game
 
-    def _vars(self) -> np.ndarray:
+    def _vars(self, state=None) -> np.ndarray:
+        if state is not None:  # the state carries them (one copy instead of 20 calls)
+            return np.asarray(state.game_variables, np.float64)
         g = self._game
         return np.array([g.get_game_variable(v) for v in self._vars_enum], np.float64)
 
-    def _frame(self) -> np.ndarray | None:
-        state = self._game.get_state()
+    def _frame(self, state) -> np.ndarray | None:
         if state is None:
             return None
         screen = state.screen_buffer  # uint8 [120, 160]
@@ -201,9 +203,9 @@ class DoomEnv:
             self._game.set_seed(int(seed) & 0x7FFFFFFF)
         self._game.new_episode()
         self._tics = self._start_tics
-        frame = self._frame()
-        self._frames[...] = frame[..., None]
-        v = self._vars()
+        state = self._game.get_state()
+        self._frames[...] = self._frame(state)[..., None]
+        v = self._vars(state)
         return self._obs(v), self._info(v)
 
     def step(self, action):
@@ -211,11 +213,12 @@ class DoomEnv:
         reward = float(game.make_action(self._buttons[int(action)], self.frame_skip))
         self._tics += self.frame_skip
         finished = game.is_episode_finished()
-        frame = None if finished else self._frame()
+        state = None if finished else game.get_state()
+        frame = self._frame(state)
         if frame is not None:
             self._frames[..., :-1] = self._frames[..., 1:]
             self._frames[..., -1] = frame
-        v = self._vars()
+        v = self._vars(state)
         dead = bool(game.is_player_dead())
         timed_out = finished and not dead and self._tics >= self.episode_timeout
         terminated = finished and not timed_out

@@ -96,7 +96,8 @@ def make_corridor_task(name: str = "host-corridor", **options) -> HostTask:
     env_fn = functools.partial(toy.Corridor, length, max_steps, float(options.get("delay_s", 0)))
     return host_task(
         name, env_fn, toy.CorridorLabeller(), rm_lib.compile_rm(machine), (2 * length,), 3,
-        opts.episode_length(name, options, max_steps + 1), obs_dtype=np.float32, pool=_pool_options(name, options), description="toy corridor: coin, then goal")
+        opts.episode_length(name, options, max_steps + 1), obs_dtype=np.float32,
+        pool=_pool_options(name, options), description="toy corridor: coin, then goal")
 
 
 CORRIDOR_RM = """
