@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 ACTION_SPACES = ("discrete", "continuous")
-DRIVERS = ("online", "off-policy")
+DRIVERS = ("online", "off-policy", "hierarchical")
 
 
 class Transition(NamedTuple):
@@ -99,6 +99,10 @@ class Learner:
       were stored (Baselines' ``learning_starts``); 0 updates from the first iteration.
     - ``priorities``: off-policy driver, a :class:`PrioritySpec` for prioritized replay
       (``update`` then returns ``metrics[TD_ABS_KEY]``); ``None``: uniform replay.
+    - ``learn_record``: hierarchical driver (HRM), ``learn_record(state, actor_state, steps,
+      key) -> (state, actor_state, metrics)``: learns from the loop's record of one iteration
+      itself (labels, every RM state's step) and keeps its per-environment bookkeeping (the
+      current option) in the actor state; ``update`` is then unused.
     """
 
     init: Callable[[jax.Array], Any]
@@ -115,6 +119,7 @@ class Learner:
     count_steps: Callable[[Any, int], Any] | None = None
     learning_starts: int = 0
     priorities: PrioritySpec | None = None
+    learn_record: Callable[..., tuple[Any, Any, dict]] | None = None
     info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
 
 
@@ -127,7 +132,9 @@ class LearnerSpec:
     into the learner (raising ``ValueError``/``TypeError`` on bad values, which the caller
     reports as one-line errors). ``driver`` is how it learns: ``online`` (every collected
     step's rows in order, no replay) or ``off-policy`` (replay buffer, ``updates`` per
-    iteration). ``schedule`` gives the default ``steps_per_iteration`` and
+    iteration) or ``hierarchical`` (the learner gets the loop's raw record and its actor state:
+``Learner.learn_record``; a hierarchical learner is reward-machine aware, built as
+``build(options, sizes, rm=CompiledRM, shaping=bool)``). ``schedule`` gives the default ``steps_per_iteration`` and
     ``updates_per_iteration``; ``task_defaults`` the run settings a task using this learner
     starts from.
     """

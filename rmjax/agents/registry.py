@@ -21,6 +21,7 @@ _LEARNERS: dict[str, tuple[str, dict]] = {
     "ddqn": ("rmjax.agents.dqn", {"double": True}),
     "td3": ("rmjax.agents.td3", {}),
     "sac": ("rmjax.agents.sac", {}),
+    "hrm": ("rmjax.agents.hrm", {}),
 }
 
 

@@ -22,6 +22,11 @@ rows' ``|TD|`` under ``metrics[TD_ABS_KEY]``, which the driver pops and turns in
 priorities ``|TD| + eps`` before the next update. Without prioritized replay that path is
 never built (the uniform path is unchanged, bit for bit).
 
+- ``hierarchical`` (HRM, :mod:`rmjax.agents.hrm`): the learner knows the RM and learns from
+  the loop's raw record (labels, every RM state's step) itself, one step per iteration; the
+  loop hands it the actor state too (its current option per environment) and takes back the
+  updated one (:meth:`LearnerAdapter.learn_step`).
+
 Every learner with a ``count_steps`` hook (a DQN's epsilon schedule) is told, once per
 iteration and before learning, how many environment steps were just collected.
 
@@ -33,6 +38,8 @@ The adapter the loop drives:
   -> (actions [N, ...], actor_state)``; greedy acting (``explore=False``) needs no actor
   state (pass ``None``).
 - ``end_episodes(state, actor_state, ended bool[N]) -> actor_state``
+- ``learn_step(state, actor_state, steps, key) -> (state, actor_state, metrics)``: what the
+  loop calls; ``learn`` for the online and off-policy drivers (actor state unchanged).
 - ``learn(state, steps, key) -> (state, metrics)`` where ``steps`` holds what the product
   wrapper recorded over one iteration (``transition``, ``crm``, ``action``, ``reward``; leading
   axes ``[K, N]``).
@@ -70,6 +77,17 @@ class LearnerAdapter:
     init_actor_state: Callable[[Any, jax.Array, int], Any]
     end_episodes: Callable[[Any, Any, jax.Array], Any]
     info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
+    # hierarchical driver: learn(state, actor_state, steps, key) -> (state, actor_state, m)
+    learn_acting: Callable[..., tuple[Any, Any, dict]] | None = None
+
+    def learn_step(self, state, actor_state, steps, key):
+        """What the loop calls once per iteration: ``(state, actor_state, metrics)``. The
+        online and off-policy drivers learn from ``steps`` alone (the actor state passes
+        through untouched); the hierarchical driver also updates the actor state."""
+        if self.learn_acting is not None:
+            return self.learn_acting(state, actor_state, steps, key)
+        state, metrics = self.learn(state, steps, key)
+        return state, actor_state, metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,7 +137,7 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
     return spec
 
 
-def _build(spec: LearnerSpec, config: TrainConfig, env) -> Learner:
+def _build(spec: LearnerSpec, config: TrainConfig, env, **build_kwargs) -> Learner:
     options = {**spec.option_defaults, **dict(getattr(config, spec.table))}
     check_learner_keys(spec.table, options, "config")  # also for configs built without resolve
     if spec.obs_kind == "index":
@@ -131,7 +149,7 @@ def _build(spec: LearnerSpec, config: TrainConfig, env) -> Learner:
                       num_actions=getattr(env.unwrapped, "num_actions", None),
                       total_steps=config.steps)
     try:
-        return spec.build(options, sizes)
+        return spec.build(options, sizes, **build_kwargs)
     except (ValueError, TypeError) as exc:
         raise UserError(f"{spec.table}: {exc}") from None
 
@@ -293,9 +311,44 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                           K, M, init_actor_state, end_episodes, info=info)
 
 
+def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAdapter:
+    """A hierarchical learner (HRM): it knows the RM, so it is built with it (``rm`` carries
+    the run's RS potential; ``shaping`` under ``--algo rs``), learns from the loop's raw
+    record of every step (``Learner.learn_record``) and keeps its per-environment state (the
+    current option) in the actor state, which the loop hands it after each iteration. One
+    step per iteration, so the actor state it is handed is the one the step was taken with."""
+    if experience.base_algorithm(config.algo) == "crm":
+        raise UserError(f"--algo {config.algo} does not combine with learner '{spec.name}', "
+                        "which already learns every option off-policy from every step (use "
+                        "--algo cpb for HRM or --algo rs for HRM with RM shaping)")
+    K = config.steps_per_iteration or spec.schedule[0]
+    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
+    if K != 1 or M != 1:
+        raise UserError(f"steps_per_iteration / updates_per_iteration: {spec.name} learns from "
+                        f"every step as it is taken (expected 1 and 1, got {K} and {M})")
+    rm = env.rm.replace(potential=experience.rs_potential(env.rm, config.gamma_rs))
+    learner = _build(spec, config, env, rm=rm, shaping=experience.uses_shaping(config.algo))
+    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
+                          gamma_rs=config.gamma_rs)
+
+    def learn(state, steps, key):
+        raise TypeError(f"{spec.name} is a hierarchical learner: the loop drives it through "
+                        "LearnerAdapter.learn_step (with the actor state)")
+
+    def learn_acting(state, actor_state, steps, key):
+        return learner.learn_record(state, actor_state, steps, key)
+
+    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
+    return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
+                          init_actor_state, end_episodes, info=dict(learner.info),
+                          learn_acting=learn_acting)
+
+
 def make_learner(config: TrainConfig, env) -> LearnerAdapter:
     """The run's learner behind its driver."""
     spec = learner_spec(config, env)
+    if spec.driver == "hierarchical":
+        return make_hierarchical(spec, config, env)
     learner = _build(spec, config, env)
     driver = make_online if spec.driver == "online" else make_off_policy
     return driver(spec, learner, config, env)

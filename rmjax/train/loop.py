@@ -168,7 +168,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         (env_state, actor_state, stats), steps = jax.lax.scan(
             lambda c, k: env_step(c, k, carry.learner),
             (carry.env_state, carry.actor_state, carry.stats), keys)
-        lstate, metrics = learner.learn(carry.learner, steps, k_learn)
+        lstate, actor_state, metrics = learner.learn_step(carry.learner, actor_state, steps,
+                                                          k_learn)
         return Carry(lstate, env_state, key, stats, carry.iteration + 1, actor_state), metrics
 
     def chunk(carry: Carry) -> Carry:

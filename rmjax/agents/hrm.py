@@ -1,0 +1,318 @@
+"""Tabular hierarchical RL over reward machines (HRM; the original code's
+``HierarchicalRMWrapper`` and tabular ``hrm`` agent), on the learner seam's ``hierarchical``
+driver (:func:`rmjax.train.drivers.make_hierarchical`).
+
+**Options.** One option per RM edge ``(u1 -> u2)``, ``u1 != u2`` (self-loops too with
+``use_self_loops``), in the order of ``u1`` then ``u2`` (:func:`rm_options`). The edges are the
+non-fall-off entries of ``CompiledRM.next_state``; every terminal state of the source RM is the
+one terminal index ``U``, so edges into different terminal states are one option here (a
+fall-off, a label matching no edge, never counts as taking an edge into ``U``). An RM state
+without an option is a build error. Option ``o``'s policy is a Q-table over ``(cell, o)``
+(index ``cell * O + o``), so an option's observation is the env observation plus the option.
+
+**Option experience.** Every step, every option whose start state ``u1`` is valid (the step's
+``crm_valid``: the CRM reachable-state filter, all states on an episode's first step) gets an
+off-policy Q-learning row, applied in option order for each environment in turn:
+``reward = R(u1, label) + r_max`` if the edge was taken (``u1 != u2 == next(u1, label)``), else
+``+ r_min`` if the option ended some other way; ``done`` when the environment terminated or the
+RM left ``u1``. Under ``--algo rs`` the RM reward ``R`` is shaped by the RM potential, as the
+original's wrapper does with ``add_rs``: ``+ gamma * Phi(u') - Phi(u1)`` with ``Phi(u') = 0``
+when the RM reached its terminal or the environment terminated.
+
+**Controller.** A tabular Q over ``(cell, RM state)`` (index ``cell * U + u``, the product-state
+index of the other tabular learners) with one column per option; only the options starting at
+``u`` are valid there (masked out of every max and choice). It learns semi-MDP:
+``Qc[s, o] += controller_lr * (R + gamma^k * max_o' Qc[s', o'] - Qc[s, o])`` with ``R`` the
+discounted sum of the real (under RS, shaped) RM rewards over the option's ``k`` steps, no
+bootstrap when the episode terminated.
+
+**Where the bookkeeping lives.** The per-environment option state (:class:`ActingState`: the
+current option, the controller state it started in, the discounted reward so far, the steps
+so far) is the actor state. ``act`` picks a new option (epsilon-greedy among the valid ones,
+random ties) for each environment without one, then the option's epsilon-greedy action.
+``learn_record`` (one step per iteration; the loop hands it the actor state the step was taken
+with) updates the option tables, adds the step's reward to each environment's option, and
+when the option ends (the RM state changed, or the episode ended: terminated or truncated, a
+truncation bootstraps) makes the controller's SMDP update and clears the option, so the next
+``act`` chooses again. The original keeps an option running into the next episode when an
+episode ends without the RM state changing (a time limit); here an episode's end always ends
+the option.
+
+**Greedy evaluation** (``explore=False``, no actor state, as the loop evaluates every
+learner) re-chooses the controller's greedy option at every step (options interrupted at each
+step, which is never worse than committing under exact values); ties go to the first option.
+
+Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr`` 0.5,
+``epsilon`` 0.1, ``q_init`` 1.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
+``r_max`` 1 (its command-line defaults).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rmjax.agents.base import Learner, LearnerSpec, Sizes, all_finite
+from rmjax.rm.compiled import CompiledRM
+
+
+@struct.dataclass
+class HRMConfig:
+    """HRM's settings (the ``hrm`` table)."""
+
+    lr: Any = 0.5  # option Q-tables
+    controller_lr: Any = 0.5  # the original's hrl_lr
+    epsilon: Any = 0.1  # both levels
+    gamma: Any = 0.9
+    init_value: Any = 1.0  # the original's q_init, both tables
+    r_min: Any = 0.0
+    r_max: Any = 1.0
+    use_self_loops: bool = struct.field(pytree_node=False, default=False)
+
+    @classmethod
+    def make(cls, **values) -> "HRMConfig":
+        cfg = cls(**values)
+        if not isinstance(cfg.use_self_loops, bool):
+            raise ValueError(f"use_self_loops must be true or false, got {cfg.use_self_loops!r}")
+        out = {}
+        for name in ("lr", "controller_lr", "epsilon", "gamma", "init_value", "r_min", "r_max"):
+            v = getattr(cfg, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"{name} must be a number, got {v!r}")
+            out[name] = jnp.float32(v)
+        for name in ("lr", "controller_lr", "epsilon"):
+            if not 0.0 <= float(getattr(cfg, name)) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(cfg, name)}")
+        if not 0.0 <= float(cfg.gamma) <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {cfg.gamma}")
+        return cls(**out, use_self_loops=cfg.use_self_loops)
+
+
+class Options(NamedTuple):
+    """The options of an RM (static numpy arrays)."""
+
+    u1: np.ndarray  # int32[O]: start state
+    u2: np.ndarray  # int32[O]: target state (U: the terminal)
+    valid: np.ndarray  # bool[U, O]: the options starting at each RM state
+
+
+def rm_options(rm: CompiledRM, use_self_loops: bool = False) -> Options:
+    """One option per RM edge ``u1 -> u2`` (``u1 != u2`` unless ``use_self_loops``)."""
+    ns = np.asarray(rm.next_state)
+    fo = np.asarray(rm.falls_off)
+    U = rm.num_states
+    edges = []
+    for u1 in range(U):
+        for u2 in sorted({int(ns[u1, l]) for l in range(ns.shape[1]) if not fo[u1, l]}):
+            if u2 != u1 or use_self_loops:
+                edges.append((u1, u2))
+    u1 = np.array([e[0] for e in edges], np.int32)
+    u2 = np.array([e[1] for e in edges], np.int32)
+    valid = u1[None, :] == np.arange(U)[:, None]
+    names = rm.state_names or tuple(str(u) for u in range(U))
+    empty = [names[u] for u in range(U) if not valid[u].any()]
+    if empty:
+        raise ValueError(f"RM state(s) {', '.join(empty)} have no option (no edge to another "
+                         "state); use_self_loops = true gives them their self-loops")
+    return Options(u1, u2, valid)
+
+
+@struct.dataclass
+class HRMState:
+    q_options: jax.Array  # f32[cells * O, A]
+    q_controller: jax.Array  # f32[cells * U, O] (invalid options never read)
+    config: HRMConfig
+    updates: jax.Array  # int32: option rows applied
+
+
+class ActingState(NamedTuple):
+    """Per environment: the running option (-1: none) and its SMDP bookkeeping."""
+
+    option: jax.Array  # int32[N]
+    start: jax.Array  # int32[N]: controller state (cell * U + u) where it started
+    ret: jax.Array  # f32[N]: discounted reward so far
+    steps: jax.Array  # int32[N]: steps so far
+
+
+def option_rows(transition: dict, action, rm: CompiledRM, opts: Options, cfg: HRMConfig,
+                shaping: bool = False):
+    """The option rows of one step: ``(s, a, r, s2, done, valid)``, each ``[O]``; ``s`` and
+    ``s2`` are option-table indices ``cell * O + o``."""
+    from rmjax.experience import cell_index
+
+    O = opts.u1.shape[0]
+    u1, u2 = jnp.asarray(opts.u1), jnp.asarray(opts.u2)
+    label = transition["label"]
+    un = rm.next_state[u1, label]
+    r = rm.reward_of(u1, label, transition["features"])
+    env_done = transition["env_terminated"]
+    if shaping:
+        ended = rm.is_terminal[un] | env_done
+        r = r + cfg.gamma * jnp.where(ended, 0.0, rm.potential[un]) - rm.potential[u1]
+    done = env_done | (un != u1)
+    taken = (u1 != u2) & (un == u2) & ~rm.falls_off[u1, label]
+    r = r + jnp.where(taken, cfg.r_max, jnp.where(done, cfg.r_min, 0.0))
+    o = jnp.arange(O, dtype=jnp.int32)
+    s = cell_index(transition["obs_env"]) * O + o
+    s2 = cell_index(transition["next_obs_env"]) * O + o
+    a = jnp.broadcast_to(jnp.asarray(action, jnp.int32), (O,))
+    return s, a, r.astype(jnp.float32), s2, done, transition["crm_valid"][u1]
+
+
+def _masked_max(q_rows, valid):
+    return jnp.max(jnp.where(valid, q_rows, -jnp.inf), axis=-1)
+
+
+def _choose(q_rows, valid, key, epsilon, random_ties=True):
+    """Epsilon-greedy among the ``valid`` columns of ``q_rows`` (ties random, or the first)."""
+    k_tie, k_eps, k_rand = jax.random.split(key, 3)
+    q = jnp.where(valid, q_rows, -jnp.inf)
+    best = valid & (q >= jnp.max(q, axis=-1, keepdims=True))
+    if random_ties:
+        greedy = jnp.argmax(jnp.where(best, jax.random.uniform(k_tie, q.shape), -1.0), axis=-1)
+    else:
+        greedy = jnp.argmax(best, axis=-1)
+    rand = jnp.argmax(jnp.where(valid, jax.random.uniform(k_rand, q.shape), -1.0), axis=-1)
+    explore = jax.random.uniform(k_eps, greedy.shape) < epsilon
+    return jnp.where(explore, rand, greedy).astype(jnp.int32)
+
+
+def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
+          shaping: bool = False) -> Learner:
+    """Tabular HRM for the RM ``rm`` (with the run's RS potential) over ``sizes.obs_size``
+    product states (``cells * U``) and ``sizes.num_actions`` actions."""
+    if rm is None:
+        raise ValueError("HRM is built with the task's reward machine (the hierarchical driver)")
+    cfg = HRMConfig.make(**options)
+    opts = rm_options(rm, cfg.use_self_loops)
+    U, O, A = rm.num_states, int(opts.u1.shape[0]), int(sizes.num_actions)
+    cells = int(sizes.obs_size) // U
+    valid_j = jnp.asarray(opts.valid)
+
+    def init(key):
+        del key
+        return HRMState(
+            q_options=jnp.full((cells * O, A), 1.0, jnp.float32) * cfg.init_value,
+            q_controller=jnp.full((cells * U, O), 1.0, jnp.float32) * cfg.init_value,
+            config=cfg, updates=jnp.int32(0))
+
+    def init_actor_state(state, key, num_envs):
+        return ActingState(jnp.full(num_envs, -1, jnp.int32), jnp.zeros(num_envs, jnp.int32),
+                           jnp.zeros(num_envs, jnp.float32), jnp.zeros(num_envs, jnp.int32))
+
+    def act(state, obs, actor_state, key, explore):
+        # obs: the product-state index cell * U + u (the experience layer's "index" view).
+        obs = jnp.asarray(obs, jnp.int32)
+        cell, u = obs // U, obs % U
+        k_opt, k_act = jax.random.split(key)
+        n = obs.shape[0]
+        eps = state.config.epsilon
+        if explore is False or actor_state is None:
+            option = jax.vmap(lambda q, v, k: _choose(q, v, k, 0.0, False))(
+                state.q_controller[obs], valid_j[u], jax.random.split(k_opt, n))
+            new_actor, eps = actor_state, 0.0
+        else:
+            eps = jnp.where(jnp.asarray(explore), eps, 0.0)
+            chosen = jax.vmap(lambda q, v, k: _choose(q, v, k, eps))(
+                state.q_controller[obs], valid_j[u], jax.random.split(k_opt, n))
+            need = actor_state.option < 0
+            option = jnp.where(need, chosen, actor_state.option)
+            new_actor = ActingState(option, jnp.where(need, obs, actor_state.start),
+                                    jnp.where(need, 0.0, actor_state.ret),
+                                    jnp.where(need, 0, actor_state.steps))
+        q_rows = state.q_options[cell * O + option]
+        all_valid = jnp.ones((A,), bool)
+        actions = jax.vmap(lambda q, k: _choose(q, all_valid, k, eps))(
+            q_rows, jax.random.split(k_act, n))
+        return actions, new_actor
+
+    def learn_record(state, actor_state, steps, key):
+        del key
+        c = state.config
+        # The loop's record of one iteration: leading axes [K=1, N].
+        first = lambda x: x[0]  # noqa: E731
+        tr = jax.tree.map(first, steps["transition"])
+        action, reward = steps["action"][0], steps["reward"][0]
+
+        # -- options: every valid option's row, option order within an env, envs in order ----
+        s, a, r, s2, done, valid = jax.vmap(
+            lambda t, act_: option_rows(t, act_, rm, opts, c, shaping))(tr, action)
+        flat = lambda x: x.reshape(-1)  # noqa: E731
+
+        def option_update(q, row):
+            s_, a_, r_, s2_, d_, v_ = row
+            td = r_ + c.gamma * jnp.where(d_, 0.0, jnp.max(q[s2_])) - q[s_, a_]
+            return q.at[s_, a_].add(jnp.where(v_, c.lr * td, 0.0)), jnp.where(v_, td, 0.0)
+
+        q_opt, td = jax.lax.scan(option_update, state.q_options,
+                                 tuple(map(flat, (s, a, r, s2, done, valid))))
+
+        # -- controller: the step's reward goes to each env's option; SMDP update at its end --
+        from rmjax.experience import cell_index
+
+        u, un = tr["rm_state"], tr["next_rm_state"]
+        terminated = tr["terminated"]
+        r_c = reward
+        if shaping:
+            pot = rm.potential
+            r_c = r_c + c.gamma * jnp.where(terminated, 0.0, pot[un]) - pot[u]
+        ret = actor_state.ret + c.gamma ** actor_state.steps.astype(jnp.float32) * r_c
+        k = actor_state.steps + 1
+        ends = (un != u) | terminated | tr["truncated"]
+        u_next = jnp.minimum(un, U - 1)
+        s_next = cell_index(tr["next_obs_env"]) * U + u_next
+
+        def controller_update(qc, row):
+            start, o, ret_, k_, s2_, u2_, term_, end_ = row
+            boot = _masked_max(qc[s2_], valid_j[u2_])
+            target = ret_ + jnp.where(term_, 0.0, c.gamma ** k_.astype(jnp.float32) * boot)
+            td = target - qc[start, o]
+            return qc.at[start, o].add(jnp.where(end_, c.controller_lr * td, 0.0)), \
+                jnp.where(end_, jnp.abs(td), 0.0)
+
+        q_ctrl, td_c = jax.lax.scan(controller_update, state.q_controller,
+                                    (actor_state.start, actor_state.option, ret, k, s_next,
+                                     u_next, terminated, ends))
+        new_actor = ActingState(jnp.where(ends, -1, actor_state.option), actor_state.start,
+                                jnp.where(ends, 0.0, ret), jnp.where(ends, 0, k))
+        n_rows = jnp.maximum(jnp.sum(valid), 1)
+        metrics = {"option_td_abs_mean": jnp.sum(jnp.abs(td)) / n_rows,
+                   "option_rows": jnp.sum(valid).astype(jnp.float32),
+                   "controller_updates": jnp.sum(ends).astype(jnp.float32),
+                   "controller_td_abs_mean": jnp.sum(td_c) / jnp.maximum(jnp.sum(ends), 1)}
+        new = state.replace(q_options=q_opt, q_controller=q_ctrl,
+                            updates=state.updates + jnp.sum(valid).astype(jnp.int32))
+        return new, new_actor, metrics
+
+    def no_update(state, batch, key):
+        raise TypeError("hrm learns through learn_record (the hierarchical driver)")
+
+    info = {"hrm": {**{k: float(getattr(cfg, k)) for k in
+                       ("lr", "controller_lr", "epsilon", "gamma", "init_value", "r_min",
+                        "r_max")},
+                    "use_self_loops": cfg.use_self_loops, "shaping": bool(shaping),
+                    "options": [[int(a_), int(b_)] for a_, b_ in zip(opts.u1, opts.u2)]}}
+    return Learner(init=init, act=act, update=no_update, gamma=cfg.gamma,
+                   init_actor_state=init_actor_state,
+                   is_finite=lambda st: all_finite((st.q_options, st.q_controller)),
+                   learn_record=learn_record, info=info)
+
+
+LEARNER = LearnerSpec(
+    name="hrm", table="hrm", config_cls=HRMConfig, build=build,
+    action_spaces=("discrete",), driver="hierarchical", obs_kind="index", schedule=(1, 1),
+    # The tabular tasks' run settings, as Q-learning's (SPEC 2.3).
+    task_defaults={
+        "steps": 100_000,
+        "steps_per_iteration": 1,
+        "updates_per_iteration": 1,
+        "eval_points": 50,
+        "eval_episodes": 1,
+        "stats_window": 100,
+        "replay_capacity": 1,
+        "hrm": {},
+    })
