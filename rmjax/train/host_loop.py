@@ -98,6 +98,9 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         raise UserError(f"environment '{config.env}' is not a host task")
     product = HostProduct(task)
     adapter = make_learner(config, product)
+    if adapter.learn_acting is not None:
+        raise UserError(f"learner '{adapter.name}' (a hierarchical learner) runs on the JAX "
+                        f"tasks only, not on the host task {config.env}")
     K = config.steps_per_iteration or adapter.steps_per_iteration
     schedule = make_schedule(config, K)
     N = config.num_envs
