@@ -31,6 +31,10 @@ class RMProductEnv(Env):
     """Product of ``task.env`` and ``task.rm``; see the module docstring."""
 
     def __init__(self, task: Task):
+        if task.env is None:  # rmjax.hostenv.HostTask: its env lives in a worker pool
+            raise UserError(f"task '{task.name}' is a host-environment task: it runs in "
+                            "worker processes (rmjax train; docs/host_envs.md), not as a "
+                            "JAX product env")
         self.task = task
         self.env = task.env
         self.rm = task.rm
