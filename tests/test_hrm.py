@@ -119,6 +119,13 @@ def test_controller_only_picks_valid_options(rm):
     _, actor2 = learner.act(state, jnp.asarray([3 * U + 0, 3 * U + 3], jnp.int32), actor,
                             jax.random.key(3), True)
     assert np.asarray(actor2.option).tolist() == [1, 4]
+    # Greedy evaluation with an actor state (the loop's init_greedy_state) commits too, and
+    # chooses again where the RM state left the running option's start state.
+    actor = learner.init_actor_state(state, None, 3)._replace(
+        option=jnp.asarray([1, 0, -1], jnp.int32))
+    _, actor3 = learner.act(state, jnp.asarray([3 * U + 0, 3 * U + 1, 3 * U + 2], jnp.int32),
+                            actor, jax.random.key(6), False)
+    assert np.asarray(actor3.option).tolist() == [1, 2, 3]
 
 
 def _record(rm_state, next_rm_state, label, reward, *, terminated=False, truncated=False,

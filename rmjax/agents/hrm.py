@@ -38,9 +38,11 @@ truncation bootstraps) makes the controller's SMDP update and clears the option,
 episode ends without the RM state changing (a time limit); here an episode's end always ends
 the option.
 
-**Greedy evaluation** (``explore=False``, no actor state, as the loop evaluates every
-learner) re-chooses the controller's greedy option at every step (options interrupted at each
-step, which is never worse than committing under exact values); ties go to the first option.
+**Greedy evaluation** (``explore=False``) commits to options too: the loop's evaluation
+starts from a fresh actor state (``LearnerAdapter.init_greedy_state``) and ``act`` chooses
+the controller's greedy option (ties: the first) where none runs or the RM state left the
+running option's start state. Called without an actor state (``None``, e.g. the sweep's
+plots), it re-chooses the greedy option at every step.
 
 Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr`` 0.5,
 ``epsilon`` 0.1, ``q_init`` 1.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
@@ -192,6 +194,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
     U, O, A = rm.num_states, int(opts.u1.shape[0]), int(sizes.num_actions)
     cells = int(sizes.obs_size) // U
     valid_j = jnp.asarray(opts.valid)
+    u1_j = jnp.asarray(opts.u1)
 
     def init(key):
         del key
@@ -211,16 +214,19 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         k_opt, k_act = jax.random.split(key)
         n = obs.shape[0]
         eps = state.config.epsilon
-        if explore is False or actor_state is None:
-            option = jax.vmap(lambda q, v, k: _choose(q, v, k, 0.0, False))(
-                state.q_controller[obs], valid_j[u], jax.random.split(k_opt, n))
-            new_actor, eps = actor_state, 0.0
+        greedy = explore is False
+        eps = 0.0 if greedy else jnp.where(jnp.asarray(explore), eps, 0.0)
+        chosen = jax.vmap(lambda q, v, k: _choose(q, v, k, eps, not greedy))(
+            state.q_controller[obs], valid_j[u], jax.random.split(k_opt, n))
+        if actor_state is None:
+            # Stateless greedy acting: the controller's greedy option at every step.
+            option, new_actor = chosen, None
         else:
-            eps = jnp.where(jnp.asarray(explore), eps, 0.0)
-            chosen = jax.vmap(lambda q, v, k: _choose(q, v, k, eps))(
-                state.q_controller[obs], valid_j[u], jax.random.split(k_opt, n))
-            need = actor_state.option < 0
-            option = jnp.where(need, chosen, actor_state.option)
+            # A new option where none runs, or where the RM left its start state (greedy
+            # evaluation: nothing else clears it; training: learn_record already has).
+            cur = actor_state.option
+            need = (cur < 0) | (u1_j[jnp.maximum(cur, 0)] != u)
+            option = jnp.where(need, chosen, cur)
             new_actor = ActingState(option, jnp.where(need, obs, actor_state.start),
                                     jnp.where(need, 0.0, actor_state.ret),
                                     jnp.where(need, 0, actor_state.steps))

@@ -79,6 +79,13 @@ class LearnerAdapter:
     info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
     # hierarchical driver: learn(state, actor_state, steps, key) -> (state, actor_state, m)
     learn_acting: Callable[..., tuple[Any, Any, dict]] | None = None
+    # greedy acting's state for E evaluation episodes (HRM: no option yet); None: stateless
+    greedy_state: Callable[[Any, int], Any] | None = None
+
+    def init_greedy_state(self, state, num_envs):
+        """What greedy evaluation starts its episodes with: ``None`` (greedy acting keeps no
+        state) unless the learner keeps one (HRM commits to its options while evaluating)."""
+        return None if self.greedy_state is None else self.greedy_state(state, num_envs)
 
     def learn_step(self, state, actor_state, steps, key):
         """What the loop calls once per iteration: ``(state, actor_state, metrics)``. The
@@ -341,7 +348,8 @@ def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAda
     act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
     return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
                           init_actor_state, end_episodes, info=dict(learner.info),
-                          learn_acting=learn_acting)
+                          learn_acting=learn_acting,
+                          greedy_state=lambda st, n: init_actor_state(st, None, n))
 
 
 def make_learner(config: TrainConfig, env) -> LearnerAdapter:

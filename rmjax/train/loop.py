@@ -183,18 +183,20 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
 
         def body(c, k):
-            state, ret, length, alive = c
+            state, ret, length, alive, greedy_state = c
             info = state.info
-            action, _ = learner.act(carry.learner, info["obs_env"], info["rm_state"], None, k,
-                                    False)
+            action, greedy_state = learner.act(carry.learner, info["obs_env"], info["rm_state"],
+                                               greedy_state, k, False)
             nxt = jax.vmap(env.step)(state, action)
             ret = ret + jnp.where(alive, nxt.reward, 0.0)
             length = length + alive.astype(jnp.int32)
             alive = alive & (nxt.done == 0)
-            return (nxt, ret, length, alive), None
+            return (nxt, ret, length, alive, greedy_state), None
 
-        init_c = (state, jnp.zeros(E), jnp.zeros(E, jnp.int32), jnp.ones(E, bool))
-        (_, ret, length, _), _ = jax.lax.scan(
+        # Greedy acting keeps no state (None), except a learner's own (HRM: the current option).
+        init_c = (state, jnp.zeros(E), jnp.zeros(E, jnp.int32), jnp.ones(E, bool),
+                  learner.init_greedy_state(carry.learner, E))
+        (_, ret, length, _, _), _ = jax.lax.scan(
             body, init_c, jax.random.split(k_act, episode_length))
         return {
             "eval_return": jnp.mean(ret),
