@@ -213,3 +213,33 @@ def test_experiment_file_lists():
     assert len(names) == 6 and all(r.config.seeds == 60 and r.config.steps == 100_000
                                    for r in exp.runs)
     assert {r.config.learner for r in exp.runs} == {"hrm", "qlearning"}
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    """The options' and controller's tables and the per-env option state are in the carry:
+    a run stopped after a chunk and resumed equals the uninterrupted one."""
+    from rmjax.train import checkpoint
+    from rmjax.train.config import merge, resolve_config
+    from rmjax.train.defaults import task_defaults
+    from rmjax.train.loop import make_train
+    from rmjax.train.run import train
+
+    cfg = resolve_config(merge(task_defaults("office-t3", "hrm"), {
+        "env": "office-t3", "algo": "rs", "learner": "hrm", "steps": 2_000, "seeds": 2,
+        "eval_points": 4}))
+    trainer = make_train(cfg)
+    strip = lambda rows: [{k: ("nan" if v != v else v) for k, v in r.items()  # noqa: E731
+                           if k != "wall_time_s"} for r in rows]
+    whole = train(cfg, trainer=trainer)
+    part = train(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=1)
+    assert not part.summary["complete"] and checkpoint.exists(tmp_path)
+    rest = train(cfg, trainer=trainer, out_dir=str(tmp_path))
+    assert rest.resumed_from_chunk == 1 and rest.summary["complete"]
+    assert strip(rest.rows) == strip(whole.rows)
+
+
+def test_craft_experiment_file_lists():
+    from rmjax.sweep.experiment import load_experiment
+
+    exp = load_experiment(ROOT / "experiments" / "hrm_craft.toml")
+    assert [r.name for r in exp.runs] == ["craft-m1__cpb__hrm", "craft-m1__cpb", "craft-m1__crm"]
