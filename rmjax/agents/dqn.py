@@ -128,6 +128,10 @@ class DQNConfig:
     head_hidden: tuple[int, ...] = ()  # Baselines' build_q_func ``hiddens`` ([256] there)
     dueling: bool = False
     matmul_dtype: str = "float32"
+    # a conv torso before the hidden layers, for frame observations: an
+    # rmjax.agents.conv.ConvConfig table (frame_shape, byte_inputs, convs, dense; "kind" =
+    # "nature", the only one); None: the MLP alone
+    torso: dict | None = None
     # learning
     double: bool = False
     loss: str = "huber"
@@ -188,11 +192,33 @@ class DQNConfig:
         for k, v in unit.items():
             if not (_is_number(v) and 0 <= v <= 1):
                 raise ValueError(f"{k} must be in [0, 1], got {v!r}")
+        if self.torso is not None:
+            self.torso_config()  # ValueError naming the bad field
         if self.exploration is not None:
             if not isinstance(self.exploration, dict):
                 raise ValueError(f"exploration must be a table (name, epsilon/temperature or "
                                  f"schedule, baseline_decay), got {self.exploration!r}")
             xp.ExplorationConfig.from_dict(self.exploration)  # ValueError naming the choices
+
+    def torso_config(self):
+        """The conv torso's :class:`rmjax.agents.conv.ConvConfig` (``None`` without one)."""
+        from rmjax.agents import conv
+
+        if self.torso is None:
+            return None
+        if not isinstance(self.torso, dict):
+            raise ValueError(f"torso must be a table (kind, frame_shape, ...), got "
+                             f"{self.torso!r}")
+        table = dict(self.torso)
+        kind = table.pop("kind", "nature")
+        if kind != "nature":
+            raise ValueError(f"torso.kind must be 'nature', got {kind!r}")
+        if "frame_shape" in table:
+            table["frame_shape"] = tuple(table["frame_shape"])
+        try:
+            return conv.ConvConfig.from_dict(table)
+        except TypeError as exc:
+            raise ValueError(f"torso: {exc}") from None
 
     @classmethod
     def from_options(cls, options: dict) -> "DQNConfig":
@@ -225,11 +251,14 @@ class QNetwork(nn.Module):
     head_hidden: tuple[int, ...] = ()
     dueling: bool = False
     matmul_dtype: str = "float32"
+    torso: Any = None  # an optional module applied first (the conv torso over frames)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = ACTIVATIONS[self.activation]
         dot = matmul_in(self.matmul_dtype)
+        if self.torso is not None:
+            x = self.torso(x)
         for i, width in enumerate(self.hidden):
             x = nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)),
                          bias_init=nn.initializers.zeros, dot_general=dot,
@@ -263,8 +292,12 @@ def dueling_combine(value: jax.Array, advantage: jax.Array) -> jax.Array:
 
 
 def make_network(cfg: DQNConfig, num_actions: int) -> QNetwork:
+    from rmjax.agents import conv
+
+    tcfg = cfg.torso_config()
+    torso = None if tcfg is None else conv.make_torso(tcfg)
     return QNetwork(tuple(cfg.hidden), int(num_actions), cfg.activation, cfg.layer_norm,
-                    tuple(cfg.head_hidden), cfg.dueling, cfg.matmul_dtype)
+                    tuple(cfg.head_hidden), cfg.dueling, cfg.matmul_dtype, torso)
 
 
 # -- state --------------------------------------------------------------------------------------

@@ -125,10 +125,12 @@ def run_defaults(name: str) -> dict:
     return out
 
 
-# The DQN family on the Doom tasks (the dqn table, over its own defaults). Until the DQN
-# learner takes a conv torso (docs/host_envs.md: ``torso = {kind = "nature", frame_shape =
-# [60, 80, 4], byte_inputs = ...}``) its MLP runs on the pixels with one hidden layer.
-DOOM_DQN = {"hidden": [512], "lr": 1e-4, "gamma": 0.99, "batch_size": 32,
+# The DQN family on the Doom tasks (the dqn table, over its own defaults): the Nature conv
+# torso over the 4 stacked 80 x 60 frames, then the Q head (no further hidden layers). With
+# ``obs_variables`` set, give ``dqn.torso.byte_inputs = 19200 + len(obs_variables)`` so the
+# variables are scaled as bytes too (otherwise they join after the convs unscaled).
+DOOM_DQN = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]},
+            "lr": 1e-4, "gamma": 0.99, "batch_size": 32,
             "learning_starts": 5_000, "target_update_every": 1_000,
             "exploration_fraction": 0.1, "exploration_final_eps": 0.05}
 
