@@ -208,3 +208,20 @@ algo = "crm"
     assert [o.status for o in result.outcomes] == ["done"], [o.error for o in result.outcomes]
     assert (result.directory / "plots" / "path_swimmer-circle__crm.png").is_file()
     assert "(plots/path_swimmer-circle__crm.png)" in (result.directory / "report.md").read_text()
+
+
+def test_first_lap_per_seed_table():
+    import pathlib
+
+    import pandas as pd
+
+    from rmjax.sweep.report import RunData, first_event_rows
+
+    df = pd.DataFrame({"seed": [0, 0, 0, 1, 1, 1], "step": [10, 20, 30, 10, 20, 30],
+                       "laps": [0.0, 2.0, 5.0, 0.0, 0.0, 0.0],
+                       "eval_reward_per_step": [0.0, 1.5, 2.0, 0.0, 0.0, -0.5]})
+    run = RunData("swimmer-circle__crm", pathlib.Path("."),
+                  {"config": {"env": "swimmer-circle", "algo": "crm"}}, {}, df)
+    rows = first_event_rows(run, "laps")
+    assert rows[0][1:4] == ["0", "20", "5"] and rows[1][1:4] == ["1", "never", "0"]
+    assert first_event_rows(run, "no_such_event") == []

@@ -213,6 +213,22 @@ def _swimmer_rollout_plot(run: RunData, metric: str, path: pathlib.Path) -> str 
     return None
 
 
+def first_event_rows(run: RunData, event: str) -> list[list[str]]:
+    """Per seed of ``run``: the first step at which the cumulative count ``event`` (e.g. the
+    swimmer's ``laps``) is at least 1, the count at the last point, and the last greedy
+    evaluation's reward per step. Empty when the metrics have no such column."""
+    df = run.metrics
+    if df is None or event not in df.columns or df.empty:
+        return []
+    out = []
+    for seed, g in df.sort_values("step").groupby("seed"):
+        hit = g[g[event] >= 1]
+        first = f"{int(hit['step'].iloc[0]):,}" if len(hit) else "never"
+        ev = g["eval_reward_per_step"].iloc[-1] if "eval_reward_per_step" in g else math.nan
+        out.append([run.algo, str(seed), first, f"{g[event].iloc[-1]:,.0f}", _fmt(ev)])
+    return out
+
+
 def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                  swimmer_path: bool | None = None) -> pathlib.Path:
     """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
@@ -291,6 +307,13 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                               curve_path, title=f"{env}: {metric.replace('_', ' ')}",
                               threshold=threshold)
         out += [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})", ""]
+
+        lap_rows = [row for r in env_runs for row in first_event_rows(r, "laps")]
+        if lap_rows:
+            out += ["Laps per seed (the RM's completed cycles; *first* is the first evaluation "
+                    "point at which the seed had completed one):", "",
+                    _markdown_table(["algo", "seed", "first lap at step", "laps by the end",
+                                     "final greedy reward per step"], lap_rows), ""]
 
         if "swimmer_path" in registry.entry_or_default(env).report_plots and do_path:
             for r in env_runs:
