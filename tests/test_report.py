@@ -64,6 +64,18 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
         assert f"(plots/{name})" in report
         assert (exp_dir / "plots" / name).read_bytes()[:4] == b"\x89PNG"
 
+    # The results as one tidy DataFrame (rmjax.results.load), for the whole experiment and for
+    # one run directory.
+    import rmjax.results
+
+    df = rmjax.results.load(exp_dir)
+    assert list(df.columns[:6]) == ["run", "env", "algo", "learner", "seed", "step"]
+    assert set(df["run"]) == {"office-t3__cpb", "office-t3__crm"}
+    assert set(df["env"]) == {"office-t3"} and set(df["learner"]) == {"qlearning"}
+    assert "normalized_reward_per_step" in df.columns
+    one = rmjax.results.load(exp_dir / "office-t3__crm")
+    assert len(one) == (df["run"] == "office-t3__crm").sum() and set(one["algo"]) == {"crm"}
+
     # `rmjax plot DIR` regenerates both from the stored results, without training.
     from rmjax.cli import main
 

@@ -1,0 +1,70 @@
+"""Results as data: every run of an experiment directory in one tidy pandas DataFrame.
+
+``load(exp_dir)`` reads each run directory's ``config.json`` and ``metrics.csv`` (the layout of
+:mod:`rmjax.sweep.store`) and returns one row per run, seed and evaluation point, with the
+columns ``run, env, algo, learner, seed, step`` first and then every metric. A single run
+directory (``rmjax train --out DIR``) loads too.
+
+    >>> import rmjax.results
+    >>> df = rmjax.results.load("results/cpu")
+    >>> df.groupby(["env", "algo", "step"]).reward_per_step.median()
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+from rmjax.errors import UserError
+
+ID_COLUMNS = ["run", "env", "algo", "learner", "seed", "step"]
+
+
+def _run_dirs(path: pathlib.Path) -> list[pathlib.Path]:
+    if (path / "config.json").is_file():
+        return [path]
+    return sorted(d for d in path.iterdir()
+                  if d.is_dir() and (d / "config.json").is_file() and (d / "metrics.csv").is_file())
+
+
+def load(exp_dir: str | pathlib.Path):
+    """One DataFrame of every run's metrics under ``exp_dir`` (see the module doc)."""
+    import pandas as pd
+
+    from rmjax.sweep.report import collect_runs
+    from rmjax.sweep import store
+    from rmjax.train.defaults import default_learner
+
+    path = pathlib.Path(exp_dir)
+    if not path.is_dir():
+        raise UserError(f"{path}: no such results directory")
+    if (path / "config.json").is_file():  # one run directory
+        import json
+
+        record = json.loads((path / "config.json").read_text())
+        runs = [(path.name, record, store.read_metrics(path))]
+    else:
+        runs = [(r.name, r.record, r.metrics) for r in collect_runs(path)]
+    frames = []
+    for name, record, metrics in runs:
+        if metrics is None or metrics.empty:
+            continue
+        cfg = record.get("config", {})
+        env = cfg.get("env", "?")
+        learner = cfg.get("learner")
+        if not learner:
+            try:
+                learner = default_learner(env)
+            except UserError:
+                learner = None
+        df = metrics.copy()
+        df.insert(0, "learner", learner)
+        df.insert(0, "algo", cfg.get("algo"))
+        df.insert(0, "env", env)
+        df.insert(0, "run", name)
+        frames.append(df)
+    if not frames:
+        raise UserError(f"{path}: no runs with results (expected <run>/config.json and "
+                        "<run>/metrics.csv)")
+    out = pd.concat(frames, ignore_index=True)
+    rest = [c for c in out.columns if c not in ID_COLUMNS]
+    return out[ID_COLUMNS + rest]
