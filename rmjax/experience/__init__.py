@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -71,6 +72,9 @@ def network_transition(batch: Batch, num_rm_states: int) -> Transition:
     """A network learner's view of experience rows: inputs ``obs_env ++ one_hot(rm_state)``."""
     f32 = jnp.float32
     U = num_rm_states
+    # Shapes are checked when traced (no run-time cost): rows and their next rows line up.
+    chex.assert_equal_shape([batch.obs_env, batch.next_obs_env])
+    chex.assert_equal_shape([batch.rm_state, batch.next_rm_state, batch.reward, batch.terminal])
     return Transition(
         obs=network_input(batch.rm_state, batch.obs_env.astype(f32), U),
         action=batch.action.astype(f32), reward=batch.reward,

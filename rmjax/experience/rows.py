@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -49,6 +50,7 @@ def counterfactual_rows(transition: dict, crm: dict, action: jax.Array) -> Batch
     leading ``[U]`` axis; vmap over steps for a batch of transitions.
     """
     num_states = crm["next_state"].shape[-1]
+    chex.assert_shape([crm["reward"], crm["done"]], (num_states,))  # one step, every RM state
     tile = lambda x: jnp.broadcast_to(x, (num_states,) + jnp.shape(x))  # noqa: E731
     return Batch(
         obs_env=tile(transition["obs_env"]),
