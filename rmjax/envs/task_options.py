@@ -97,6 +97,13 @@ def task_rm(task: str, option, default: Sequence[str], prop_names: Sequence[str]
     return compiled, sources
 
 
+def rm_description(world: str, sources: Sequence[str]) -> str:
+    """``"<world>, task <source>"``, or the round robin's size when there are several RMs."""
+    if len(sources) == 1:
+        return f"{world}, task {sources[0]}"
+    return f"{world}, round robin of {len(sources)} tasks (next task at every reset)"
+
+
 def map_path(task: str, option, kind: str, pattern: str, count: int) -> pathlib.Path:
     """The file of the ``map`` option: ``0 .. count-1`` (``assets/<kind>/<pattern>``) or a path."""
     if isinstance(option, int) and not isinstance(option, bool):

@@ -70,7 +70,6 @@ import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 
-from rmjax import rm as rm_lib
 from rmjax.envs import task_options
 from rmjax.envs.base import Task
 from rmjax.errors import UserError
@@ -312,15 +311,11 @@ def make_water_task(name: str, **options) -> Task:
         raise UserError(f"unknown water task '{name}': expected one of {list(TASK_NAMES)}")
     task_options.check_options(name, options, OPTIONS)
     world = load_map(options.get("map"), name)
-    machines, sources = task_options.load_rms(name, options.get("rm"), TASK_RMS[name])
     where = f"water map {world.name}"
-    task_options.check_rm_fits(name, machines, sources, world.prop_names, where)
-    compiled = rm_lib.compile_rm(machines[0] if len(machines) == 1 else machines,
-                                 gamma_rs=task_options.gamma_rs(name, options, GAMMA))
-    if len(machines) == 1:
-        desc = f"{where}, task {sources[0]}"
-    else:
-        desc = f"{where}, round robin of {len(machines)} tasks (next task at every reset)"
+    compiled, sources = task_options.task_rm(name, options.get("rm"), TASK_RMS[name],
+                                             world.prop_names, where,
+                                             gamma_rs=task_options.gamma_rs(name, options, GAMMA))
+    desc = task_options.rm_description(where, sources)
     env = WaterEnv(world)
     return Task(
         name=name,
