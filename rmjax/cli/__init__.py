@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "rmjax.cli.train_cmd",
     "rmjax.cli.sweep_cmd",
     "rmjax.cli.env_cmd",
+    "rmjax.cli.eval_cmd",
 ]
 
 for _name in COMMAND_MODULES:

@@ -143,54 +143,10 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
     last step, ``[T + 1, obs]``), ``rm_state`` (``[T + 1]``), ``reward`` and ``done``
     (``[T]``), where T is the episode's length.
     """
-    import json
+    from rmjax.train.greedy import greedy_episode, load_policy
 
-    import jax
-    import jax.numpy as jnp
-
-    from rmjax.train import checkpoint
-    from rmjax.train import processes as seed_processes
-    from rmjax.train.config import resolve_config
-    from rmjax.train.loop import make_train
-    from rmjax.train.run import seed_keys
-
-    run_dir = pathlib.Path(run_dir)
-    if config is None:
-        record = json.loads((run_dir / "config.json").read_text())
-        config = resolve_config(record["config"], source=str(run_dir / "config.json"))
-    ckpt_dir, config, seed_index = seed_processes.locate_seed(run_dir, config, seed_index)
-    if not checkpoint.exists(ckpt_dir):
-        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint")
-    trainer = make_train(config)
-    template = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))  # shapes only
-    carry, _ = checkpoint.restore(ckpt_dir, template)
-    lstate = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), carry.learner)
-    env, learner = trainer.env, trainer.learner
-    length = env.task.episode_length
-
-    @jax.jit
-    def episode(lstate, key):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(k_reset[None])
-
-        def body(state, k):
-            info = state.info
-            action, _ = learner.act(lstate, info["obs_env"], info["rm_state"], None, k, False)
-            nxt = jax.vmap(env.step)(state, action)
-            tr = nxt.info["transition"]
-            out = {"next_obs_env": tr["next_obs_env"][0], "next_rm_state": tr["next_rm_state"][0],
-                   "reward": nxt.reward[0], "done": nxt.done[0]}
-            return nxt, out
-
-        _, traj = jax.lax.scan(body, state, jax.random.split(k_act, length))
-        return state.info["obs_env"][0], state.info["rm_state"][0], traj
-
-    obs0, u0, traj = jax.device_get(episode(lstate, jax.random.PRNGKey(key)))
-    done = np.asarray(traj["done"]) > 0
-    T = int(np.argmax(done)) + 1 if done.any() else len(done)
-    return {"obs_env": np.concatenate([np.asarray(obs0)[None], traj["next_obs_env"][:T]]),
-            "rm_state": np.concatenate([np.asarray(u0).reshape(1), traj["next_rm_state"][:T]]),
-            "reward": np.asarray(traj["reward"][:T]), "done": done[:T]}
+    ep = greedy_episode(load_policy(run_dir, seed_index, config), key=key)
+    return {k: ep[k] for k in ("obs_env", "rm_state", "reward", "done")}
 
 
 def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,

@@ -1,0 +1,255 @@
+"""Frames of a greedy episode (:func:`rmjax.train.greedy.greedy_episode` with ``frames=True``)
+and the GIF that ``rmjax eval --video`` writes.
+
+- Grid worlds (office, craft: inner envs whose state is a cell index) are drawn with PIL: walls,
+  objects with their letters, the agent as a red disc.
+- MuJoCo tasks (swimmer, cheetah: inner envs with an ``mj_model``) replay each step's
+  ``qpos`` into the MuJoCo C model and render it with ``mujoco.Renderer``, headless through
+  ``MUJOCO_GL`` (``egl`` by default, set before mujoco is imported; ``osmesa`` also works where
+  Mesa's OSMesa is installed). Where no GL context can be made, the frames fall back to a 2-D
+  drawing of the bodies' positions (``xpos``, projected on x-y) with PIL.
+
+Every frame carries an overlay: the step, the reward of that step and the return so far, and
+the RM state's name (``u0``, ``wait_a`` ...).
+
+Only GIF (PIL) is written: MP4 needs ffmpeg (imageio-ffmpeg), which the environment does not
+install; :func:`check_video_path` says so in one line.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from typing import Any
+
+import numpy as np
+
+from rmjax.errors import UserError
+
+VIDEO_SUFFIXES = (".gif",)
+DEFAULT_MAX_FRAMES = 300
+
+
+def check_video_path(path: str | os.PathLike) -> pathlib.Path:
+    """The output path of ``--video``; UserError for a suffix that cannot be written."""
+    path = pathlib.Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise UserError(f"{path}: MP4 needs ffmpeg (the imageio and imageio-ffmpeg "
+                            "packages), which is not installed; write a .gif instead") from None
+        raise UserError(f"{path}: MP4 output is not implemented yet; write a .gif instead")
+    if suffix not in VIDEO_SUFFIXES:
+        raise UserError(f"{path}: unknown video format '{suffix or '(no suffix)'}'; "
+                        "expected .gif (or .mp4 where ffmpeg is installed)")
+    return path
+
+
+def _font(size: int = 12):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # older PIL
+        return ImageFont.load_default()
+
+
+def _overlay(img, lines: list[str]):
+    """``img`` under a header band holding ``lines`` (so the overlay hides nothing)."""
+    from PIL import Image, ImageDraw
+
+    h = 15 * len(lines) + 6
+    out = Image.new("RGB", (max(img.width, 320), img.height + h), "white")
+    out.paste(img, (0, h))
+    draw = ImageDraw.Draw(out)
+    font = _font(12)
+    for i, line in enumerate(lines):
+        draw.text((4, 3 + 15 * i), line, fill=(0, 0, 0), font=font)
+    return out
+
+
+# -- grid worlds ---------------------------------------------------------------------------------
+
+class _GridDrawer:
+    """Office or craft: a background image of the grid and the agent's pixel position."""
+
+    def __init__(self, inner, cell_px: int = 28):
+        from PIL import Image, ImageDraw
+
+        self.cell = cell_px
+        if hasattr(inner, "grid"):  # craft
+            grid = inner.grid
+            self.rows, self.cols = grid.height, grid.width
+            img = Image.new("RGB", (self.cols * cell_px, self.rows * cell_px), "white")
+            draw = ImageDraw.Draw(img)
+            font = _font(max(8, cell_px - 8))
+            for r, line in enumerate(grid.lines):
+                for c, ch in enumerate(line):
+                    box = [c * cell_px, r * cell_px, (c + 1) * cell_px - 1, (r + 1) * cell_px - 1]
+                    if ch == "X":
+                        draw.rectangle(box, fill=(60, 60, 60))
+                    elif ch.islower():
+                        draw.rectangle(box, fill=(230, 240, 255))
+                        draw.text((box[0] + cell_px // 4, box[1] + 2), ch, fill=(0, 0, 160),
+                                  font=font)
+            self.xy = lambda cell: (lambda rc: (rc[1], rc[0]))(grid.rowcol_of(int(cell)))
+        else:  # office: 12 x 9, y up
+            from rmjax.envs import office
+
+            self.rows, self.cols = office.HEIGHT, office.WIDTH
+            img = Image.new("RGB", (self.cols * cell_px, self.rows * cell_px), "white")
+            draw = ImageDraw.Draw(img)
+            font = _font(max(8, cell_px - 8))
+            top = lambda y: (office.HEIGHT - 1 - y) * cell_px  # noqa: E731
+            for name, cells in office.OBJECTS.items():
+                for x, y in cells:
+                    color = (200, 240, 200) if name == "n" else (230, 240, 255)
+                    draw.rectangle([x * cell_px, top(y), (x + 1) * cell_px - 1,
+                                    top(y) + cell_px - 1], fill=color)
+                    draw.text((x * cell_px + cell_px // 4, top(y) + 2),
+                              "*" if name == "n" else name, fill=(0, 0, 160), font=font)
+            wall = (40, 40, 40)
+            for x in range(office.WIDTH):
+                for y in range(office.HEIGHT):
+                    x0, y0 = x * cell_px, top(y)
+                    if not office._open(x, y, office.UP):
+                        draw.line([x0, y0, x0 + cell_px, y0], fill=wall, width=3)
+                    if not office._open(x, y, office.DOWN):
+                        draw.line([x0, y0 + cell_px, x0 + cell_px, y0 + cell_px], fill=wall,
+                                  width=3)
+                    if not office._open(x, y, office.LEFT):
+                        draw.line([x0, y0, x0, y0 + cell_px], fill=wall, width=3)
+                    if not office._open(x, y, office.RIGHT):
+                        draw.line([x0 + cell_px, y0, x0 + cell_px, y0 + cell_px], fill=wall,
+                                  width=3)
+            self.xy = lambda cell: (int(cell) % office.WIDTH,
+                                    office.HEIGHT - 1 - int(cell) // office.WIDTH)
+        self.background = img
+
+    def frame(self, cell) -> Any:
+        from PIL import ImageDraw
+
+        img = self.background.copy()
+        col, row = self.xy(cell)
+        c = self.cell
+        ImageDraw.Draw(img).ellipse([col * c + 3, row * c + 3, (col + 1) * c - 4,
+                                     (row + 1) * c - 4], fill=(220, 30, 30))
+        return img
+
+
+# -- MuJoCo ---------------------------------------------------------------------------------------
+
+def mujoco_backend() -> str:
+    """The GL backend ``mujoco.Renderer`` will use (``MUJOCO_GL``, default ``egl``)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return os.environ["MUJOCO_GL"]
+
+
+class _MujocoDrawer:
+    def __init__(self, mj_model, width: int = 480, height: int = 360):
+        mujoco_backend()
+        import mujoco
+
+        self.mujoco = mujoco
+        self.model = mj_model
+        self.data = mujoco.MjData(mj_model)
+        self.renderer = None
+        self.backend = "2-D fallback"
+        self.size = (width, height)
+        try:
+            self.renderer = mujoco.Renderer(mj_model, height, width)
+            self.backend = f"mujoco.Renderer ({os.environ['MUJOCO_GL']})"
+        except Exception:  # noqa: BLE001 - no GL context: draw the bodies instead
+            self.renderer = None
+        # A camera that follows the bodies from above (swimmer) or the side (cheetah).
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self.camera.distance = 4.0
+        self.camera.elevation = -60.0
+        self.camera.azimuth = 90.0
+        self._lim = None
+
+    def frame(self, qpos) -> Any:
+        from PIL import Image
+
+        mujoco = self.mujoco
+        self.data.qpos[:] = np.asarray(qpos, dtype=np.float64)
+        mujoco.mj_forward(self.model, self.data)
+        if self.renderer is not None:
+            self.camera.lookat[:] = self.data.subtree_com[0] if self.model.nbody > 1 else 0
+            self.renderer.update_scene(self.data, camera=self.camera)
+            return Image.fromarray(self.renderer.render())
+        return self._fallback()
+
+    def _fallback(self):
+        from PIL import Image, ImageDraw
+
+        w, h = self.size
+        img = Image.new("RGB", (w, h), "white")
+        draw = ImageDraw.Draw(img)
+        pos = np.asarray(self.data.xpos[1:, :2])  # bodies (world body 0 left out), x-y
+        centre = pos.mean(axis=0)
+        scale = min(w, h) / 4.0  # 4 m across, centred on the bodies
+        px = lambda p: (w / 2 + (p[0] - centre[0]) * scale,  # noqa: E731
+                        h / 2 - (p[1] - centre[1]) * scale)
+        pts = [px(p) for p in pos]
+        if len(pts) > 1:
+            draw.line(pts, fill=(30, 90, 200), width=6)
+        for p in pts:
+            draw.ellipse([p[0] - 5, p[1] - 5, p[0] + 5, p[1] + 5], fill=(200, 30, 30))
+        draw.text((4, h - 16), f"centre ({centre[0]:.2f}, {centre[1]:.2f})", fill=(0, 0, 0),
+                  font=_font(12))
+        return img
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+
+def drawer_for(env):
+    """A frame drawer for the product env ``env``'s inner environment; UserError if none."""
+    inner = env.unwrapped
+    if hasattr(inner, "mj_model"):
+        return _MujocoDrawer(inner.mj_model)
+    if hasattr(inner, "grid") or type(inner).__name__ == "OfficeEnv":
+        return _GridDrawer(inner)
+    raise UserError(f"no renderer for task '{env.task.name}' ({type(inner).__name__}); "
+                    "--video supports grid worlds (office, craft) and MuJoCo tasks")
+
+
+def episode_frames(env, episode: dict, max_frames: int = DEFAULT_MAX_FRAMES,
+                   drawer=None) -> tuple[list, str]:
+    """PIL images of ``episode`` (at most ``max_frames``, every k-th step) with the overlay,
+    and the backend that drew them."""
+    own = drawer is None
+    drawer = drawer_for(env) if own else drawer
+    names = list(env.rm.state_names) + ["(terminal)"]
+    states = episode["frame"]
+    T = len(states)
+    every = max(1, -(-T // max_frames))
+    ret = np.concatenate([[0.0], np.cumsum(episode["reward"])])
+    frames = []
+    try:
+        for t in list(range(0, T, every)) + ([T - 1] if (T - 1) % every else []):
+            u = int(episode["rm_state"][t])
+            img = drawer.frame(states[t]).convert("RGB")
+            lines = [f"{env.task.name}  step {t}/{T}  RM state: {names[min(u, len(names) - 1)]}",
+                     f"reward {float(episode['reward'][t]):+.3g}  return {ret[t + 1]:.4g}"]
+            frames.append(_overlay(img, lines))
+    finally:
+        if own and hasattr(drawer, "close"):
+            drawer.close()
+    return frames, getattr(drawer, "backend", "PIL grid")
+
+
+def write_gif(frames: list, path: str | os.PathLike, fps: float = 10.0) -> pathlib.Path:
+    path = pathlib.Path(path)
+    if not frames:
+        raise UserError(f"{path}: no frames to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pal = [f.quantize(colors=255) for f in frames]
+    pal[0].save(path, save_all=True, append_images=pal[1:], duration=int(1000 / fps), loop=0)
+    return path
