@@ -54,6 +54,12 @@ class TrainConfig(pydantic.BaseModel):
         "step), as the original code; false keeps all U rows. Tabular Q-learning always uses "
         "all U rows")
     gamma_rs: float = pydantic.Field(0.9, ge=0, lt=1, description="RS value-iteration discount")
+    shaping: Literal["none", "abstract-mdp"] = pydantic.Field(
+        "none", description="extra potential-based shaping: 'abstract-mdp' learns the potential "
+        "from an abstract MDP (settings: the abstract_mdp table; --algo cpb, tabular learners)")
+    abstract_mdp: dict[str, Any] = pydantic.Field(
+        default_factory=dict, description="abstract-MDP shaping settings "
+        "(rmjax.experience.abstract.AbstractMDPConfig)")
     # Learner settings, one table per learner config (LEARNER_TABLES).
     ddpg: dict[str, Any] = pydantic.Field(default_factory=dict)
     qlearning: dict[str, Any] = pydantic.Field(default_factory=dict)
@@ -115,6 +121,24 @@ def check_learner_keys(table: str, values: dict[str, Any], source: str) -> None:
                             f"{', '.join(table + '.' + v for v in valid)})")
 
 
+def check_abstract_mdp(cfg: TrainConfig, source: str = "config"):
+    """The ``abstract_mdp`` table, validated (``None`` unless ``shaping = "abstract-mdp"``)."""
+    from rmjax.experience.abstract import AbstractMDPConfig
+
+    if cfg.shaping != "abstract-mdp":
+        if cfg.abstract_mdp:
+            raise UserError(f"{source}: abstract_mdp.* settings are given but shaping is "
+                            f"'{cfg.shaping}' (set shaping = \"abstract-mdp\")")
+        return None
+    if cfg.algo != "cpb":
+        raise UserError(f"{source}: shaping = \"abstract-mdp\" combines with --algo cpb only "
+                        f"(got '{cfg.algo}'; RS already shapes with the RM's own potential)")
+    try:
+        return AbstractMDPConfig.from_dict(cfg.abstract_mdp)
+    except ValueError as exc:
+        raise UserError(f"{source}: {exc}") from None
+
+
 def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainConfig:
     """Validate ``values`` into a :class:`TrainConfig`; one-line UserError on bad input."""
     try:
@@ -125,6 +149,7 @@ def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainCo
         raise UserError(f"{source}: {exc}") from None
     for table in LEARNER_TABLES:
         check_learner_keys(table, getattr(cfg, table), source)
+    check_abstract_mdp(cfg, source)
     if cfg.learner is not None:
         from rmjax.agents import registry
 

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -60,8 +60,8 @@ from rmjax.agents import registry
 from rmjax.agents.base import TD_ABS_KEY, Learner, LearnerSpec, Sizes
 from rmjax.envs import registry as env_registry
 from rmjax.errors import UserError
-from rmjax.experience import prioritized, replay
-from rmjax.train.config import TrainConfig, check_learner_keys
+from rmjax.experience import abstract, prioritized, replay
+from rmjax.train.config import TrainConfig, check_abstract_mdp, check_learner_keys
 from rmjax.train.defaults import learner_name
 
 
@@ -185,17 +185,59 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         raise UserError(f"updates_per_iteration: {spec.name} learns online from every step "
                         f"(expected 1, got {M})")
 
+    shaper = _abstract_shaping(config, env, learner, spec)
+
     def learn(state, steps, key):
+        lstate = state.learner if shaper is not None else state
         if learner.count_steps is not None:
-            state = learner.count_steps(state, math.prod(jnp.shape(steps["reward"])))
+            lstate = learner.count_steps(lstate, math.prod(jnp.shape(steps["reward"])))
         # [K, N] steps -> rows in time order (env-major within a step), applied sequentially.
         rows = jax.vmap(jax.vmap(exp.step_rows))(steps["transition"], steps["crm"],
                                                 steps["action"], steps["reward"])
-        return learner.update(state, exp.transition(rows), key)
+        if shaper is None:
+            return learner.update(lstate, exp.transition(rows), key)
+        # Abstract-MDP shaping: count the steps, re-solve the abstract MDP when due, add F.
+        astate, rows = shaper.shape(state.shaping, steps, rows)
+        lstate, metrics = learner.update(lstate, exp.transition(rows), key)
+        return ShapedState(lstate, astate), metrics
 
-    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
-    return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
-                          init_actor_state, end_episodes, info=dict(learner.info))
+    if shaper is None:
+        act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
+        return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
+                              init_actor_state, end_episodes, info=dict(learner.info))
+    N = config.num_envs
+
+    def init(key):
+        return ShapedState(learner.init(key), shaper.init(N))
+
+    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
+    return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
+                          K, M, init_actor_state, end_episodes,
+                          info=dict(learner.info, abstract_mdp=shaper.info()))
+
+
+class ShapedState(NamedTuple):
+    """An online learner's state with abstract-MDP shaping's (:mod:`rmjax.experience.abstract`)."""
+
+    learner: Any
+    shaping: abstract.AbstractState
+
+
+def _abstract_shaping(config: TrainConfig, env, learner: Learner, spec: LearnerSpec):
+    """The run's :class:`~rmjax.experience.abstract.AbstractShaping`, or ``None``."""
+    acfg = check_abstract_mdp(config)
+    if acfg is None:
+        return None
+    try:
+        return abstract.make(acfg, env, learner.gamma)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _no_abstract_shaping(config: TrainConfig, spec: LearnerSpec) -> None:
+    if config.shaping != "none":
+        raise UserError(f"shaping = \"{config.shaping}\" is built for online (tabular) learners "
+                        f"so far; learner '{spec.name}' uses the {spec.driver} driver")
 
 
 def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
@@ -355,6 +397,8 @@ def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAda
 def make_learner(config: TrainConfig, env) -> LearnerAdapter:
     """The run's learner behind its driver."""
     spec = learner_spec(config, env)
+    if spec.driver != "online":
+        _no_abstract_shaping(config, spec)
     if spec.driver == "hierarchical":
         return make_hierarchical(spec, config, env)
     learner = _build(spec, config, env)

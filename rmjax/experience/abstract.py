@@ -1,0 +1,328 @@
+"""Abstract-MDP shaping (seed 000, SPEC 3; issue 12): a potential learned online from an
+abstraction of the state, added to the learner's reward as ``F = gamma * Phi(s') - Phi(s)``.
+
+**The abstraction** ``f`` maps a state to one of ``Z`` abstract states. It sees the state's
+environment observation, its RM state and the *label of the step that entered it* (``0`` on an
+episode's first state, as the product wrapper's reset records). Built in
+(:data:`ABSTRACTIONS`):
+
+- ``rm_state``: ``z = u`` (``Z = U``): the RM state is the abstraction;
+- ``labels``: ``z`` = the label bits (``Z = 2^P`` over the RM's ``P`` propositions): a
+  product of label predicates;
+- ``rm_state_labels``: their product (``Z = U * 2^P``).
+
+A user's abstraction is registered with :func:`register_abstraction` (``name -> factory``) or
+named by import path ``"package.module:factory"``: ``factory(env) -> Abstraction`` where
+``env`` is the product env and ``Abstraction(num_states, fn)`` holds ``fn(obs_env, rm_state,
+label) -> int32`` (one state, pure JAX; it is vmapped).
+
+**Learning the abstract MDP**, inside the jitted loop (the driver carries
+:class:`AbstractState`, so checkpoints and resume carry it too). Every real step from ``z`` to
+``z'`` with an action of category ``c`` adds one to ``N[z, c, z']`` and its reward (the RM's
+reward, unshaped) to ``reward_sum[z, c]``; a terminal step goes to the absorbing end state
+``z' = Z`` (value 0). With ``self_loops = false`` (the default) only steps that change the
+abstract state (or end the episode) are counted, so one abstract step is one abstract
+transition; their rewards on self-loop steps are then not counted (the office tasks reward
+only the step that completes a task, which always changes the RM state). The estimated MDP is
+``P(z'|z,c) = N[z,c,z'] / n[z,c]`` and ``R[z,c] = reward_sum[z,c] / n[z,c]`` (the running mean
+of the observed rewards), with ``n[z,c] = sum_z' N[z,c,z']``. Every ``update_every``
+iterations (``lax.cond`` on the iteration counter) value iteration is re-run over it:
+``V(z) = max_{c: n[z,c] > 0} R[z,c] + gamma * sum_z' P(z'|z,c) V(z')`` (``V = 0`` where no
+category was seen, and at the end state), ``vi_iterations`` sweeps from zero.
+
+**The shaping term** uses ``Phi(s) = V(f(s))`` and the learner's discount ``gamma_l``:
+``F = gamma_l * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` on terminal steps; it is computed
+after this iteration's counts and (when due) value iteration, and added to the row's reward.
+
+**Action categories** (seed 000's attack/defense ablation): ``categories`` maps each env
+action to a category (default: one category, ``0``); ``shape_categories`` keeps ``F`` only
+on rows whose action is in one of the listed categories (default: all).
+
+Scope: ``--algo cpb`` with an online (tabular) learner; other combinations give one-line
+errors (:mod:`rmjax.train.drivers`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rmjax.experience.rows import Batch
+
+
+# -- configuration ------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class AbstractMDPConfig:
+    """The ``abstract_mdp`` table (used with ``shaping = "abstract-mdp"``)."""
+
+    abstraction: str = "rm_state"
+    update_every: int = 1  # iterations between value-iteration runs
+    gamma: float = 0.9  # value-iteration discount (the abstract MDP's)
+    vi_iterations: int = 100  # value-iteration sweeps per run
+    self_loops: bool = False  # count steps that stay in their abstract state
+    categories: tuple[int, ...] | None = None  # category of each env action; None: all 0
+    shape_categories: tuple[int, ...] | None = None  # keep F only on these; None: all
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "AbstractMDPConfig":
+        """Validated config; ``ValueError`` with a one-line message on bad input."""
+        values = dict(values or {})
+        for key in values:
+            if key not in cls.keys():
+                raise ValueError(f"unknown key 'abstract_mdp.{key}' (valid keys: "
+                                 f"{', '.join('abstract_mdp.' + k for k in cls.keys())})")
+        out = dict(values)
+
+        def int_at_least(name, lo):
+            v = out.get(name)
+            if v is None:
+                return
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"abstract_mdp.{name} must be an integer >= {lo}, got {v!r}")
+
+        int_at_least("update_every", 1)
+        int_at_least("vi_iterations", 1)
+        if "abstraction" in out and not isinstance(out["abstraction"], str):
+            raise ValueError(f"abstract_mdp.abstraction must be a name, got "
+                             f"{out['abstraction']!r}")
+        if "gamma" in out:
+            g = out["gamma"]
+            if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0 <= g < 1:
+                raise ValueError(f"abstract_mdp.gamma must be in [0, 1), got {g!r}")
+            out["gamma"] = float(g)
+        if "self_loops" in out and not isinstance(out["self_loops"], bool):
+            raise ValueError(f"abstract_mdp.self_loops must be true or false, got "
+                             f"{out['self_loops']!r}")
+        for name in ("categories", "shape_categories"):
+            v = out.get(name)
+            if v is None:
+                continue
+            if (not isinstance(v, (list, tuple)) or not v
+                    or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
+                               for x in v)):
+                raise ValueError(f"abstract_mdp.{name} must be a non-empty list of category "
+                                 f"indices >= 0, got {v!r}")
+            out[name] = tuple(int(x) for x in v)
+        return cls(**out)
+
+    def num_categories(self) -> int:
+        return 1 if self.categories is None else max(self.categories) + 1
+
+    def category_table(self, num_actions: int) -> jax.Array:
+        """int32[num_actions]: each env action's category."""
+        if self.categories is None:
+            return jnp.zeros((num_actions,), jnp.int32)
+        if len(self.categories) != num_actions:
+            raise ValueError(f"abstract_mdp.categories has {len(self.categories)} entries but "
+                             f"the env has {num_actions} actions (one category per action)")
+        return jnp.asarray(self.categories, jnp.int32)
+
+    def shaped_mask(self) -> jax.Array:
+        """bool[C]: the categories whose rows keep F."""
+        C = self.num_categories()
+        if self.shape_categories is None:
+            return jnp.ones((C,), bool)
+        bad = [c for c in self.shape_categories if c >= C]
+        if bad:
+            raise ValueError(f"abstract_mdp.shape_categories {bad} name no category (there "
+                             f"are {C}: 0..{C - 1})")
+        return jnp.zeros((C,), bool).at[jnp.asarray(self.shape_categories)].set(True)
+
+
+# -- abstractions -------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Abstraction:
+    """``num_states`` abstract states; ``fn(obs_env, rm_state, label) -> int32`` for one state
+    (``label``: the label of the step that entered it, 0 on an episode's first state)."""
+
+    num_states: int
+    fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+def _rm_state(env) -> Abstraction:
+    U = env.rm.num_states
+    return Abstraction(U, lambda obs, u, label: jnp.minimum(jnp.asarray(u, jnp.int32), U - 1))
+
+
+def _labels(env) -> Abstraction:
+    L = 2 ** len(env.rm.props)
+    return Abstraction(L, lambda obs, u, label: jnp.asarray(label, jnp.int32) % L)
+
+
+def _rm_state_labels(env) -> Abstraction:
+    U, L = env.rm.num_states, 2 ** len(env.rm.props)
+    return Abstraction(U * L, lambda obs, u, label: (
+        jnp.minimum(jnp.asarray(u, jnp.int32), U - 1) * L + jnp.asarray(label, jnp.int32) % L))
+
+
+ABSTRACTIONS: dict[str, Callable[[Any], Abstraction]] = {
+    "rm_state": _rm_state,
+    "labels": _labels,
+    "rm_state_labels": _rm_state_labels,
+}
+
+
+def register_abstraction(name: str, factory: Callable[[Any], Abstraction]) -> None:
+    """Make ``factory(env) -> Abstraction`` available as ``abstract_mdp.abstraction = name``."""
+    ABSTRACTIONS[name] = factory
+
+
+def get_abstraction(name: str, env) -> Abstraction:
+    """A registered abstraction, or ``"package.module:factory"``; ``ValueError`` if unknown."""
+    if name in ABSTRACTIONS:
+        return ABSTRACTIONS[name](env)
+    if ":" in name:
+        module, func = name.split(":", 1)
+        try:
+            factory = getattr(importlib.import_module(module), func)
+        except (ImportError, AttributeError) as exc:
+            raise ValueError(f"abstract_mdp.abstraction '{name}' does not load: {exc}") from None
+        return factory(env)
+    raise ValueError(f"unknown abstract_mdp.abstraction '{name}' (valid: "
+                     f"{', '.join(ABSTRACTIONS)}, or 'package.module:factory')")
+
+
+# -- the abstract MDP ---------------------------------------------------------------------------
+class AbstractState(NamedTuple):
+    """What the driver carries (a pytree)."""
+
+    counts: jax.Array  # f32[Z, C, Z + 1]: N[z, c, z'] (z' = Z: the end state)
+    reward_sum: jax.Array  # f32[Z, C]
+    value: jax.Array  # f32[Z + 1]: V of the last value-iteration run (V[Z] = 0)
+    prev_label: jax.Array  # int32[N]: the label that entered each env's current state
+    iteration: jax.Array  # int32: iterations seen
+
+
+def estimate(counts: jax.Array, reward_sum: jax.Array):
+    """The estimated MDP: ``(P [Z, C, Z+1], R [Z, C], n [Z, C])``."""
+    n = counts.sum(-1)
+    safe = jnp.maximum(n, 1.0)
+    return counts / safe[..., None], reward_sum / safe, n
+
+
+def value_iteration(counts: jax.Array, reward_sum: jax.Array, gamma, iterations: int):
+    """``V [Z+1]`` of the estimated MDP (see the module docstring), ``iterations`` sweeps."""
+    P, R, n = estimate(counts, reward_sum)
+    seen = n > 0
+    any_seen = seen.any(-1)
+
+    def sweep(_, v):
+        q = R + gamma * jnp.einsum("zcy,y->zc", P, v)
+        vz = jnp.where(any_seen, jnp.max(jnp.where(seen, q, -jnp.inf), axis=-1), 0.0)
+        return jnp.concatenate([vz, jnp.zeros((1,), v.dtype)])
+
+    return jax.lax.fori_loop(0, iterations, sweep, jnp.zeros((counts.shape[0] + 1,), jnp.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class AbstractShaping:
+    """Abstract-MDP shaping of one run: the abstraction, the categories, the discounts."""
+
+    config: AbstractMDPConfig
+    abstraction: Abstraction
+    category_of: jax.Array  # int32[num_actions]
+    shaped: jax.Array  # bool[C]
+    learner_gamma: Any
+    num_rm_states: int
+
+    @property
+    def num_states(self) -> int:
+        return self.abstraction.num_states
+
+    def info(self) -> dict:
+        c = self.config
+        return {"abstraction": c.abstraction, "num_abstract_states": self.num_states,
+                "update_every": c.update_every, "gamma": c.gamma,
+                "vi_iterations": c.vi_iterations, "self_loops": c.self_loops,
+                "categories": None if c.categories is None else list(c.categories),
+                "shape_categories": (None if c.shape_categories is None
+                                     else list(c.shape_categories))}
+
+    def init(self, num_envs: int) -> AbstractState:
+        Z, C = self.num_states, self.config.num_categories()
+        return AbstractState(counts=jnp.zeros((Z, C, Z + 1), jnp.float32),
+                             reward_sum=jnp.zeros((Z, C), jnp.float32),
+                             value=jnp.zeros((Z + 1,), jnp.float32),
+                             prev_label=jnp.zeros((num_envs,), jnp.int32),
+                             iteration=jnp.int32(0))
+
+    def _abstract(self, obs, u, label):
+        f = self.abstraction.fn
+        lead = jnp.shape(u)
+        flat = lambda x: jnp.reshape(x, (-1,) + jnp.shape(x)[len(lead):])  # noqa: E731
+        z = jax.vmap(f)(flat(obs), flat(u), flat(label))
+        return jnp.reshape(z, lead).astype(jnp.int32)
+
+    def observe(self, state: AbstractState, steps: dict, rows: Batch):
+        """Count one iteration's real steps (``[K, N]``, in time order) into the abstract MDP.
+        Returns the new state and, per row, ``(z, z', category, terminal)``."""
+        Z = self.num_states
+        tr = steps["transition"]
+        terminal = rows.terminal | (rows.next_rm_state >= self.num_rm_states)
+
+        def one_step(carry, x):
+            counts, reward_sum, prev_label = carry
+            tr_k, action, reward, term = x
+            z = self._abstract(tr_k["obs_env"], tr_k["rm_state"], prev_label)
+            z2 = jnp.where(term, Z, self._abstract(tr_k["next_obs_env"], tr_k["next_rm_state"],
+                                                   tr_k["label"]))
+            c = self.category_of[jnp.asarray(action, jnp.int32)]
+            counted = jnp.ones_like(term) if self.config.self_loops else (z != z2)
+            w = counted.astype(jnp.float32)
+            counts = counts.at[z, c, z2].add(w)
+            reward_sum = reward_sum.at[z, c].add(w * jnp.asarray(reward, jnp.float32))
+            ended = tr_k["terminated"] | tr_k["truncated"]
+            prev_label = jnp.where(ended, 0, tr_k["label"]).astype(jnp.int32)
+            return (counts, reward_sum, prev_label), (z, z2, c, term)
+
+        (counts, reward_sum, prev_label), out = jax.lax.scan(
+            one_step, (state.counts, state.reward_sum, state.prev_label),
+            (tr, steps["action"], steps["reward"], terminal))
+        return state._replace(counts=counts, reward_sum=reward_sum, prev_label=prev_label), out
+
+    def solve(self, state: AbstractState) -> AbstractState:
+        """Count the iteration; re-run value iteration when ``iteration % update_every == 0``."""
+        it = state.iteration + 1
+        cfg = self.config
+
+        def rerun(s):
+            return value_iteration(s.counts, s.reward_sum, cfg.gamma, cfg.vi_iterations)
+
+        due = (it % cfg.update_every) == 0
+        value = (rerun(state) if cfg.update_every == 1
+                 else jax.lax.cond(due, rerun, lambda s: s.value, state))
+        return state._replace(value=value, iteration=it)
+
+    def shaping_term(self, value: jax.Array, z, z2, c, terminal) -> jax.Array:
+        """``F = gamma_l * Phi(s') - Phi(s)`` (``Phi(s') = 0`` when terminal), masked by
+        category."""
+        phi = value[z]
+        phi_next = jnp.where(terminal, 0.0, value[z2])
+        F = self.learner_gamma * phi_next - phi
+        return jnp.where(self.shaped[c], F, 0.0)
+
+    def shape(self, state: AbstractState, steps: dict, rows: Batch):
+        """Observe the iteration, update V when due, and add F to the rows' rewards."""
+        state, (z, z2, c, term) = self.observe(state, steps, rows)
+        state = self.solve(state)
+        F = self.shaping_term(state.value, z, z2, c, term)
+        return state, rows._replace(reward=rows.reward + F.astype(rows.reward.dtype))
+
+
+def make(config: AbstractMDPConfig, env, learner_gamma) -> AbstractShaping:
+    """The run's abstract-MDP shaping (``ValueError`` with a one-line message on bad config)."""
+    num_actions = getattr(env.unwrapped, "num_actions", None)
+    if num_actions is None:
+        raise ValueError("abstract-MDP shaping needs discrete actions (its categories map "
+                         "actions to categories)")
+    return AbstractShaping(config, get_abstraction(config.abstraction, env),
+                           config.category_table(int(num_actions)), config.shaped_mask(),
+                           learner_gamma, int(env.rm.num_states))
