@@ -148,7 +148,7 @@ def mujoco_backend() -> str:
 
 
 class _MujocoDrawer:
-    def __init__(self, mj_model, width: int = 480, height: int = 360):
+    def __init__(self, mj_model, width: int = 480, height: int = 360, side_view: bool = False):
         mujoco_backend()
         import mujoco
 
@@ -158,6 +158,7 @@ class _MujocoDrawer:
         self.renderer = None
         self.backend = "2-D fallback"
         self.size = (width, height)
+        self.side_view = side_view
         try:
             self.renderer = mujoco.Renderer(mj_model, height, width)
             self.backend = f"mujoco.Renderer ({os.environ['MUJOCO_GL']})"
@@ -167,7 +168,7 @@ class _MujocoDrawer:
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.camera.distance = 4.0
-        self.camera.elevation = -60.0
+        self.camera.elevation = -10.0 if side_view else -60.0  # cheetah: side; swimmer: above
         self.camera.azimuth = 90.0
         self._lim = None
 
@@ -182,6 +183,12 @@ class _MujocoDrawer:
             self.renderer.update_scene(self.data, camera=self.camera)
             return Image.fromarray(self.renderer.render())
         return self._fallback()
+
+    def caption(self, qpos) -> str:
+        """Where the body is: the root's x, y (the camera follows it)."""
+        q = np.asarray(qpos)
+        second = "z" if self.side_view else "y"  # the cheetah's root joints: x, z, angle
+        return f"root x {q[0]:+.2f}  {second} {q[1]:+.2f}" if len(q) > 1 else ""
 
     def _fallback(self):
         from PIL import Image, ImageDraw
@@ -213,7 +220,7 @@ def drawer_for(env):
     """A frame drawer for the product env ``env``'s inner environment; UserError if none."""
     inner = env.unwrapped
     if hasattr(inner, "mj_model"):
-        return _MujocoDrawer(inner.mj_model)
+        return _MujocoDrawer(inner.mj_model, side_view="cheetah" in type(inner).__name__.lower())
     if hasattr(inner, "grid") or type(inner).__name__ == "OfficeEnv":
         return _GridDrawer(inner)
     raise UserError(f"no renderer for task '{env.task.name}' ({type(inner).__name__}); "
@@ -237,7 +244,8 @@ def episode_frames(env, episode: dict, max_frames: int = DEFAULT_MAX_FRAMES,
             u = int(episode["rm_state"][t])
             img = drawer.frame(states[t]).convert("RGB")
             lines = [f"{env.task.name}  step {t}/{T}  RM state: {names[min(u, len(names) - 1)]}",
-                     f"reward {float(episode['reward'][t]):+.3g}  return {ret[t + 1]:.4g}"]
+                     f"reward {float(episode['reward'][t]):+.3g}  return {ret[t + 1]:.4g}  "
+                     + (drawer.caption(states[t]) if hasattr(drawer, "caption") else "")]
             frames.append(_overlay(img, lines))
     finally:
         if own and hasattr(drawer, "close"):

@@ -1,0 +1,107 @@
+"""`rmjax eval RUN_DIR`: greedy episodes of a stored policy, --json, --video GIF, errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from rmjax.cli import main
+from rmjax.sweep.runner import run_to_dir
+from rmjax.train.config import merge, resolve_config
+from rmjax.train.defaults import task_defaults
+
+
+def _config(env: str, **values):
+    return resolve_config(merge(task_defaults(env), {"env": env, **values}))
+
+
+def _eval(capsys, *args: str) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", *args])
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def office_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("office_t3")
+    run_to_dir(_config("office-t3", seeds=1, steps=3000), run_dir)
+    return run_dir
+
+
+def test_eval_json_episodes(office_run, capsys):
+    code, out, err = _eval(capsys, str(office_run), "--episodes", "2", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["env"] == "office-t3" and res["seed"] == 0
+    assert len(res["episodes"]) == 2
+    for ep in res["episodes"]:
+        assert math.isfinite(ep["return"]) and math.isfinite(ep["reward_per_step"])
+        assert 1 <= ep["steps"] <= 1000
+        assert ep["end"] in ("goal", "failure", "fall-off", "env", "time limit")
+    assert math.isfinite(res["mean"]["return"])
+
+
+def test_eval_table(office_run, capsys):
+    code, out, err = _eval(capsys, str(office_run))
+    assert code == 0, err
+    assert "reward/step" in out and "mean" in out
+
+
+def test_eval_video_gif(office_run, tmp_path, capsys):
+    from PIL import Image
+
+    gif = tmp_path / "x.gif"
+    code, out, err = _eval(capsys, str(office_run), "--video", str(gif), "--max-frames", "12",
+                           "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    with Image.open(gif) as im:
+        assert 2 <= im.n_frames <= 13
+        assert im.n_frames == res["video"]["frames"]
+        assert im.size[0] >= 300 and im.size[1] > 250
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{missing}"], "no such run directory"),
+    (["{empty}"], "no config.json"),
+    (["{run}", "--seed", "3"], "out of range"),
+    (["{run}", "--video", "out.avi"], "unknown video format"),
+    (["{run}", "--video", "out.mp4"], "MP4"),
+])
+def test_eval_errors(office_run, tmp_path, capsys, args, message):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    subs = {"missing": str(tmp_path / "nope"), "empty": str(empty), "run": str(office_run)}
+    code, out, err = _eval(capsys, *[a.format(**subs) for a in args])
+    assert code == 2
+    assert err.startswith("rmjax: error:") and message in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_eval_no_checkpoint(office_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text((office_run / "config.json").read_text())
+    code, _, err = _eval(capsys, str(run))
+    assert code == 2 and "no checkpoint" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_eval_swimmer_video(tmp_path, capsys):
+    """A tiny swimmer run, rendered through mujoco.Renderer (MUJOCO_GL=egl) or the 2-D
+    fallback where no GL context can be made."""
+    from PIL import Image
+
+    run_dir = tmp_path / "swim"
+    run_to_dir(_config("swimmer-circle", seeds=1, steps=2000), run_dir)
+    gif = tmp_path / "swim.gif"
+    code, out, err = _eval(capsys, str(run_dir), "--video", str(gif), "--max-frames", "8",
+                           "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert "laps" in res["episodes"][0]["events"]
+    with Image.open(gif) as im:
+        assert 2 <= im.n_frames <= 9
