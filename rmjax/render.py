@@ -75,12 +75,14 @@ def _overlay(img, lines: list[str]):
 class _GridDrawer:
     """Office or craft: a background image of the grid and the agent's pixel position."""
 
-    def __init__(self, inner, cell_px: int = 28):
+    def __init__(self, inner, cell_px: int | None = None):
         from PIL import Image, ImageDraw
 
-        self.cell = cell_px
         if hasattr(inner, "grid"):  # craft
             grid = inner.grid
+            # At most about 520 px across (41 x 41 built-in maps: 12 px cells).
+            cell_px = cell_px or max(8, min(28, 520 // max(grid.height, grid.width)))
+            self.cell = cell_px
             self.rows, self.cols = grid.height, grid.width
             img = Image.new("RGB", (self.cols * cell_px, self.rows * cell_px), "white")
             draw = ImageDraw.Draw(img)
@@ -98,6 +100,8 @@ class _GridDrawer:
         else:  # office: 12 x 9, y up
             from rmjax.envs import office
 
+            cell_px = cell_px or 28
+            self.cell = cell_px
             self.rows, self.cols = office.HEIGHT, office.WIDTH
             img = Image.new("RGB", (self.cols * cell_px, self.rows * cell_px), "white")
             draw = ImageDraw.Draw(img)
