@@ -146,7 +146,8 @@ class _GridDrawer:
 # -- MuJoCo ---------------------------------------------------------------------------------------
 
 def mujoco_backend() -> str:
-    """The GL backend ``mujoco.Renderer`` will use (``MUJOCO_GL``, default ``egl``)."""
+    """The GL backend ``mujoco.Renderer`` will use (``MUJOCO_GL``, default ``egl``). Only
+    effective before mujoco (and PyOpenGL) are imported: ``rmjax eval`` calls it first."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     return os.environ["MUJOCO_GL"]
 
@@ -166,8 +167,9 @@ class _MujocoDrawer:
         try:
             self.renderer = mujoco.Renderer(mj_model, height, width)
             self.backend = f"mujoco.Renderer ({os.environ['MUJOCO_GL']})"
-        except Exception:  # noqa: BLE001 - no GL context: draw the bodies instead
+        except Exception as exc:  # noqa: BLE001 - no GL context: draw the bodies instead
             self.renderer = None
+            self.backend = f"2-D fallback (mujoco.Renderer: {type(exc).__name__}: {exc})"[:200]
         # A camera that follows the bodies from above (swimmer) or the side (cheetah).
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE

@@ -30,6 +30,9 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
     """Run greedy episodes of seed SEED of the run in RUN_DIR; print return, reward per step
     and RM events (laps ...) per episode and their mean."""
     from rmjax import render
+
+    if video is not None:
+        render.mujoco_backend()  # MUJOCO_GL before anything imports mujoco or PyOpenGL
     from rmjax.cli.cache import enable_compilation_cache
     from rmjax.train.greedy import episode_summary, greedy_episode, load_policy
 
