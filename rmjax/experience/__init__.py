@@ -7,6 +7,10 @@ knows the algorithms.
   the reachable-state filter).
 - :mod:`rmjax.experience.prioritized`: prioritized replay over either mode (a sum tree, one
   priority per stored (step, RM state) pair).
+- :mod:`rmjax.experience.abstract`: abstract-MDP shaping (``shaping = "abstract-mdp"``): a
+  potential learned online from an abstraction of the state (counts of abstract transitions
+  per action category, value iteration every K iterations, inside jit), added to the rows'
+  reward by the online driver.
 - this module: the algorithm names, the RS potential (computed once, with the run's
   ``gamma_rs``), the learner's view of an observation (the network input
   ``obs_env ++ one_hot(rm_state)``, or a product-state index for tabular learners), and

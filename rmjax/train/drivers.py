@@ -3,7 +3,11 @@ whatever the learner (:class:`LearnerAdapter`), built by :func:`make_learner` fr
 config through the learner registry.
 
 - ``online`` (tabular Q-learning): every collected step's rows, applied in time order
-  (env-major within a step), as the original code loops over its experiences.
+  (env-major within a step), as the original code loops over its experiences. With
+  ``shaping = "abstract-mdp"`` (:mod:`rmjax.experience.abstract`) the driver's state is a
+  :class:`ShapedState` (the learner's and the abstract MDP's): each iteration's real steps are
+  counted into the abstract MDP, its value iteration re-run when due, and ``F`` added to the
+  rows before the update.
 - ``off-policy`` (DDPG, DQN, ...): store the iteration's steps in the replay (feeding the
   learner's input normaliser with the stored rows first), then ``updates_per_iteration``
   updates on sampled batches; with an ``adapt`` hook (DDPG's parameter noise) an adjustment
