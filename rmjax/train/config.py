@@ -58,8 +58,9 @@ class TrainConfig(pydantic.BaseModel):
         "none", description="extra potential-based shaping: 'abstract-mdp' learns the potential "
         "from an abstract MDP (settings: the abstract_mdp table; --algo cpb, tabular learners)")
     abstract_mdp: dict[str, Any] = pydantic.Field(
-        default_factory=dict, description="abstract-MDP shaping settings "
-        "(rmjax.experience.abstract.AbstractMDPConfig)")
+        default_factory=dict, description="abstract-MDP shaping settings: abstraction "
+        "(rm_state, labels, rm_state_labels or package.module:factory), update_every, gamma, "
+        "vi_iterations, self_loops, categories, shape_categories (docs/shaping.md)")
     # Learner settings, one table per learner config (LEARNER_TABLES).
     ddpg: dict[str, Any] = pydantic.Field(default_factory=dict)
     qlearning: dict[str, Any] = pydantic.Field(default_factory=dict)
