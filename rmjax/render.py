@@ -164,8 +164,12 @@ class _MujocoDrawer:
         self.backend = "2-D fallback"
         self.size = (width, height)
         self.side_view = side_view
+        import warnings
+
         try:
-            self.renderer = mujoco.Renderer(mj_model, height, width)
+            with warnings.catch_warnings():  # GLFW's "DISPLAY is missing" when it falls back
+                warnings.simplefilter("ignore")
+                self.renderer = mujoco.Renderer(mj_model, height, width)
             self.backend = f"mujoco.Renderer ({os.environ['MUJOCO_GL']})"
         except Exception as exc:  # noqa: BLE001 - no GL context: draw the bodies instead
             self.renderer = None

@@ -90,18 +90,30 @@ def test_eval_no_checkpoint(office_run, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_eval_swimmer_video(tmp_path, capsys):
-    """A tiny swimmer run, rendered through mujoco.Renderer (MUJOCO_GL=egl) or the 2-D
-    fallback where no GL context can be made."""
+def test_eval_swimmer_video(tmp_path):
+    """A tiny swimmer run, rendered by `rmjax eval --video` in its own process (MUJOCO_GL
+    must be set before mujoco is imported): mujoco.Renderer through EGL where libEGL is
+    installed, else the 2-D fallback."""
+    import ctypes.util
+    import os
+    import subprocess
+    import sys
+
     from PIL import Image
 
     run_dir = tmp_path / "swim"
     run_to_dir(_config("swimmer-circle", seeds=1, steps=2000), run_dir)
     gif = tmp_path / "swim.gif"
-    code, out, err = _eval(capsys, str(run_dir), "--video", str(gif), "--max-frames", "8",
-                           "--json")
-    assert code == 0, err
-    res = json.loads(out)
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    proc = subprocess.run([sys.executable, "-m", "rmjax", "eval", str(run_dir), "--video",
+                           str(gif), "--max-frames", "8", "--json"], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(proc.stdout)
     assert "laps" in res["episodes"][0]["events"]
+    backend = res["video"]["backend"]
+    if ctypes.util.find_library("EGL"):
+        assert backend == "mujoco.Renderer (egl)", backend
     with Image.open(gif) as im:
         assert 2 <= im.n_frames <= 9
+        assert im.size == (480, 396)
