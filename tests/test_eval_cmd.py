@@ -89,6 +89,13 @@ def test_eval_no_checkpoint(office_run, tmp_path, capsys):
     assert code == 2 and "no checkpoint" in err and len(err.strip().splitlines()) == 1
 
 
+def test_eval_round_robin_covers_every_task(tmp_path, capsys):
+    run_to_dir(_config("office", seeds=2, steps=2000), tmp_path)
+    code, out, err = _eval(capsys, str(tmp_path), "--seed", "1", "--episodes", "5", "--json")
+    assert code == 0, err
+    assert [ep["task"] for ep in json.loads(out)["episodes"]] == [0, 1, 2, 3, 0]
+
+
 @pytest.mark.slow
 def test_eval_swimmer_video(tmp_path):
     """A tiny swimmer run, rendered by `rmjax eval --video` in its own process (MUJOCO_GL
