@@ -296,7 +296,10 @@ def test_water_crm_run_and_resume_give_identical_rows(tmp_path, learner, options
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("algo", ["cpb", "rs", "crm-rs"])
+# crm-rs covers the shaped CRM path in the default run; cpb and rs compile two more water
+# programs, so they run with the slow tests (`make test-slow`) to keep the suite short.
+@pytest.mark.parametrize("algo", [pytest.param("cpb", marks=pytest.mark.slow),
+                                  pytest.param("rs", marks=pytest.mark.slow), "crm-rs"])
 def test_every_algorithm_runs_with_prioritized_replay(algo):
     cfg = resolve_config({**water_config("ddqn", algo, prioritized=True).model_dump(),
                           "steps": 40, "eval_points": 1, "eval_episodes": 0})
