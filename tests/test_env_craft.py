@@ -14,6 +14,7 @@ import rmjax.rm as rmlib
 from rmjax.envs import craft
 from rmjax.envs.craft import DOWN, LEFT, RIGHT, UP, CraftEnv, load_map, make_craft_task
 from rmjax.envs.office_oracle import greedy_steps, grid_oracle, product_mdp
+from rmjax.envs.grid import cell_label_fn
 from rmjax.envs.product import RMProductEnv
 from rmjax.errors import UserError
 
@@ -93,7 +94,7 @@ def test_moves_walls_and_labels(files):
     s = env.reset(jax.random.key(0))
     assert s.obs.dtype == jnp.float32 and float(s.obs.sum()) == 1.0
     step = jax.jit(env.step)
-    label = jax.jit(craft.make_label_fn(grid))
+    label = jax.jit(cell_label_fn(grid.label_table()))
     at = lambda st: grid.rowcol_of(int(st.pipeline_state))  # noqa: E731
     assert at(step(s, jnp.int32(UP))) == (1, 1)  # border
     assert at(step(s, jnp.int32(LEFT))) == (1, 1)

@@ -44,13 +44,11 @@ import functools
 import os
 import pathlib
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
 
 from rmjax.envs import task_options
 from rmjax.envs.base import Task
+from rmjax.envs.grid import GridEnv, cell_label_fn, no_features
 from rmjax.errors import UserError
 
 NUM_ACTIONS = 4
@@ -220,17 +218,12 @@ def load_map(option=None, task: str = "craft") -> CraftMap:
     return read_map(path)
 
 
-class CraftEnv(Env):
+class CraftEnv(GridEnv):
     """A craft map as a grid environment; see the module docstring for the conventions."""
-
-    num_actions = NUM_ACTIONS
-    discrete_actions = True
 
     def __init__(self, grid: CraftMap | None = None):
         self.grid = builtin_map(DEFAULT_MAP) if grid is None else grid
-        self.num_cells = self.grid.num_cells
-        self.start_cell = self.grid.start_cell
-        self._next = jnp.asarray(self.grid.transition_table())
+        super().__init__(self.grid.transition_table(), self.grid.start_cell)
 
     # The grid protocol of the exact oracle (rmjax.envs.office_oracle).
     def transition_table(self) -> np.ndarray:
@@ -238,46 +231,6 @@ class CraftEnv(Env):
 
     def label_bits_table(self, props: tuple[str, ...]) -> np.ndarray:
         return self.grid.label_bits_table(props)
-
-    def _obs(self, cell: jax.Array) -> jax.Array:
-        return jax.nn.one_hot(cell, self.num_cells, dtype=jnp.float32)
-
-    def reset(self, rng: jax.Array) -> State:
-        del rng  # deterministic start
-        cell = jnp.int32(self.start_cell)
-        return State(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
-                     done=jnp.float32(0), metrics={}, info={})
-
-    def step(self, state: State, action: jax.Array) -> State:
-        a = jnp.clip(jnp.reshape(jnp.asarray(action), ()).astype(jnp.int32), 0, NUM_ACTIONS - 1)
-        cell = self._next[state.pipeline_state, a]
-        return state.replace(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
-                             done=jnp.float32(0))
-
-    @property
-    def observation_size(self) -> int:
-        return self.num_cells
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def backend(self) -> str:
-        return "jax"
-
-
-def make_label_fn(grid: CraftMap):
-    labels = jnp.asarray(grid.label_table())
-
-    def label_fn(state: State, action: jax.Array, next_state: State) -> jax.Array:
-        return labels[next_state.pipeline_state]
-
-    return label_fn
-
-
-def _no_features(state, action, next_state):
-    return {}
 
 
 def make_craft_task(name: str, **options) -> Task:
@@ -300,8 +253,8 @@ def make_craft_task(name: str, **options) -> Task:
         name=name,
         env=CraftEnv(grid),
         prop_names=grid.prop_names,
-        label_fn=make_label_fn(grid),
-        feature_fn=_no_features,
+        label_fn=cell_label_fn(grid.label_table()),
+        feature_fn=no_features,
         rm=compiled,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         description=desc,

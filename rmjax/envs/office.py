@@ -37,10 +37,9 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
 
-from rmjax import rm as rm_lib
 from rmjax.envs.base import Task
+from rmjax.envs.grid import GridEnv, cell_label_fn, no_features
 from rmjax.errors import UserError
 
 WIDTH, HEIGHT = 12, 9
@@ -145,55 +144,11 @@ def cell_from_obs(obs_env: jax.Array) -> jax.Array:
     return jnp.argmax(obs_env, axis=-1).astype(jnp.int32)
 
 
-class OfficeEnv(Env):
+class OfficeEnv(GridEnv):
     """The office grid; see the module docstring for the conventions."""
 
-    num_actions = NUM_ACTIONS
-    discrete_actions = True
-    num_cells = NUM_CELLS
-
     def __init__(self):
-        self._next = jnp.asarray(transition_table())
-
-    def _obs(self, cell: jax.Array) -> jax.Array:
-        return jax.nn.one_hot(cell, NUM_CELLS, dtype=jnp.float32)
-
-    def reset(self, rng: jax.Array) -> State:
-        del rng  # deterministic start
-        cell = jnp.int32(START_CELL)
-        return State(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
-                     done=jnp.float32(0), metrics={}, info={})
-
-    def step(self, state: State, action: jax.Array) -> State:
-        a = jnp.clip(jnp.reshape(jnp.asarray(action), ()).astype(jnp.int32), 0, NUM_ACTIONS - 1)
-        cell = self._next[state.pipeline_state, a]
-        return state.replace(pipeline_state=cell, obs=self._obs(cell), reward=jnp.float32(0),
-                             done=jnp.float32(0))
-
-    @property
-    def observation_size(self) -> int:
-        return NUM_CELLS
-
-    @property
-    def action_size(self) -> int:
-        return 1
-
-    @property
-    def backend(self) -> str:
-        return "jax"
-
-
-def make_label_fn():
-    labels = jnp.asarray(label_table())
-
-    def label_fn(state: State, action: jax.Array, next_state: State) -> jax.Array:
-        return labels[next_state.pipeline_state]
-
-    return label_fn
-
-
-def _no_features(state, action, next_state):
-    return {}
+        super().__init__(transition_table(), START_CELL)
 
 
 OPTIONS = ("episode_length", "gamma_rs", "rm")
@@ -226,8 +181,8 @@ def make_office_task(name: str, **options) -> Task:
         name=name,
         env=OfficeEnv(),
         prop_names=PROP_NAMES,
-        label_fn=make_label_fn(),
-        feature_fn=_no_features,
+        label_fn=cell_label_fn(label_table()),
+        feature_fn=no_features,
         rm=compiled,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         description=desc,

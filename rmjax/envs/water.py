@@ -72,6 +72,7 @@ from flax import struct
 
 from rmjax.envs import task_options
 from rmjax.envs.base import Task
+from rmjax.envs.grid import no_features
 from rmjax.errors import UserError
 
 SIZE = 400.0  # the box is [0, SIZE]^2
@@ -296,10 +297,6 @@ def make_label_fn(env: WaterEnv):
     return label_fn
 
 
-def _no_features(state, action, next_state):
-    return {}
-
-
 def make_water_task(name: str, **options) -> Task:
     """The water task ``name`` (``water-m1`` or ``water-single-m1``); see the module doc.
 
@@ -322,7 +319,7 @@ def make_water_task(name: str, **options) -> Task:
         env=env,
         prop_names=world.prop_names,
         label_fn=make_label_fn(env),
-        feature_fn=_no_features,
+        feature_fn=no_features,
         rm=compiled,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         description=desc,
