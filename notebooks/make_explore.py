@@ -84,9 +84,10 @@ wrapper (`RMProductEnv`) appends the one-hot RM state to the observation, pays t
 and exposes what CRM needs (`info["crm"]`: the RM step from *every* RM state)."""),
     ("code", """from rmjax.envs import RMProductEnv, Task, register
 from rmjax.envs import office
+from rmjax.envs.grid import cell_label_fn
 
 task = Task(name="office-deliver-mail", env=office.OfficeEnv(), prop_names=office.PROP_NAMES,
-            label_fn=office.make_label_fn(), feature_fn=lambda s, a, s2: {},
+            label_fn=cell_label_fn(office.label_table()), feature_fn=lambda s, a, s2: {},
             rm=rm_lib.compile_rm(machine), episode_length=1000,
             description="office world: mail, then the office")
 env = RMProductEnv(task)
