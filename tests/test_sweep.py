@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import signal
@@ -124,6 +125,15 @@ def test_changed_config_is_refused(tmp_path):
                                                                        "eval_points = 2"))
     exp = load_experiment(exp_file)
     run_sweep(exp, tmp_path, only=["*__crm"], write_report=False)
+    # A run stored before a config key existed counts as having that key's default (upgrading
+    # rmjax must not orphan a half-finished sweep); any other difference is refused.
+    cfg_file = tmp_path / exp.name / "office-t3__crm" / "config.json"
+    record = json.loads(cfg_file.read_text())
+    for key in ("hrm", "shaping", "abstract_mdp"):
+        del record["config"][key]
+    cfg_file.write_text(json.dumps(record))
+    again = run_sweep(exp, tmp_path, only=["*__crm"], write_report=False)
+    assert [o.status for o in again.outcomes] == ["skipped"]
     exp_file.write_text(exp_file.read_text().replace("1_000", "1_500"))
     with pytest.raises(UserError, match="different config .*steps: 1000 -> 1500"):
         run_sweep(load_experiment(exp_file), tmp_path, only=["office-t3__crm"])

@@ -9,7 +9,7 @@ from typing import Callable
 
 from rmjax.sweep import store
 from rmjax.train import checkpoint, processes as seed_processes
-from rmjax.train.config import TrainConfig
+from rmjax.train.config import TrainConfig, config_differences
 from rmjax.train.loop import make_train
 from rmjax.train.run import TrainResult, summarize_rows, train
 
@@ -80,10 +80,9 @@ def _refuse_other_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
         stored = json.loads(path.read_text())["config"]
     except (OSError, ValueError, KeyError):
         return
-    current = config.model_dump(mode="json")
-    differing = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+    differing = config_differences(stored, config)
     if differing:
-        k = differing[0]
+        k, there, now = differing[0]
         raise UserError(f"{run_dir} holds a run with another configuration ({k}: "
-                        f"{stored.get(k)!r} there, {current.get(k)!r} now); choose another "
+                        f"{there!r} there, {now!r} now); choose another "
                         f"output directory or delete that one to start over")

@@ -24,6 +24,7 @@ from rmjax.errors import UserError
 from rmjax.sweep import store
 from rmjax.sweep.experiment import Experiment, Run
 from rmjax.train import processes as seed_processes
+from rmjax.train.config import config_differences
 from rmjax.train.checkpoint import atomic_write_text
 
 EXPERIMENT_COPY = "experiment.toml"
@@ -54,12 +55,9 @@ def experiment_dir(experiment: Experiment, results: str | pathlib.Path) -> pathl
     return pathlib.Path(results) / experiment.name
 
 
-def _config_diff(stored: dict, new: dict) -> str:
-    diffs = []
-    for k in sorted(set(stored) | set(new)):
-        if stored.get(k) != new.get(k):
-            diffs.append(f"{k}: {stored.get(k)!r} -> {new.get(k)!r}")
-    return "; ".join(diffs[:3]) + ("; ..." if len(diffs) > 3 else "")
+def _describe(diffs: list[tuple[str, Any, Any]]) -> str:
+    text = [f"{k}: {old!r} -> {new!r}" for k, old, new in diffs]
+    return "; ".join(text[:3]) + ("; ..." if len(text) > 3 else "")
 
 
 def check_existing(run: Run, run_dir: pathlib.Path) -> str:
@@ -78,11 +76,11 @@ def check_existing(run: Run, run_dir: pathlib.Path) -> str:
             stored = json.loads(cfg_path.read_text()).get("config", {})
         except json.JSONDecodeError:
             stored = None
-        new = run.config.model_dump(mode="json")
-        if stored is not None and stored != new:
+        diffs = config_differences(stored, run.config) if stored is not None else []
+        if diffs:
             raise UserError(
                 f"{run_dir}: stored run '{run.name}' was made with a different config "
-                f"({_config_diff(stored, new)}); delete the directory or use another --results")
+                f"({_describe(diffs)}); delete the directory or use another --results")
     return "complete" if complete else "partial"
 
 

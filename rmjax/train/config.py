@@ -79,6 +79,19 @@ class TrainConfig(pydantic.BaseModel):
         return self.algo in ("rs", "crm-rs")
 
 
+def config_differences(stored: dict[str, Any], current: TrainConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, stored value, current value)`` for each top-level key where a stored run's
+    config (``config.json``) differs from ``current``.
+
+    A key the stored config lacks counts as its default: it was added to rmjax after that run
+    was made, and new keys default to the old behaviour, so such a run can still resume.
+    """
+    defaults = TrainConfig(env=current.env).model_dump(mode="json")
+    new = current.model_dump(mode="json")
+    old = {k: stored.get(k, defaults.get(k)) for k in set(stored) | set(new)}
+    return [(k, old[k], new.get(k)) for k in sorted(old) if old[k] != new.get(k)]
+
+
 def config_keys() -> list[str]:
     return sorted(TrainConfig.model_fields)
 
