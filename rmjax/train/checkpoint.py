@@ -1,14 +1,36 @@
-"""Checkpoints of the whole training carry, written atomically.
+"""Checkpoints of the whole training carry, written atomically and incrementally.
 
-A checkpoint is one msgpack file (``flax.serialization``) holding the carry of every seed
-(learner, replay buffer, environment states, RNG keys, statistics) plus host-side progress
-(chunks done, metric rows so far). It is written to a temporary file in the same directory
-and moved into place with ``os.replace``, so a run killed at any moment leaves either the
-previous checkpoint or the new one, never a torn file.
+A checkpoint holds the carry of every seed (learner, replay buffer, environment states, RNG
+keys, statistics) plus host-side progress (chunks done, metric rows so far). Only the leaves
+are stored, in ``jax.tree.leaves`` order; the structure comes back from the template given to
+:func:`restore` (the same config builds the same structure).
+
+Layout in the run directory:
+
+- ``checkpoint.msgpack``: the manifest (``flax.serialization`` msgpack): progress, every small
+  leaf inline, and for each large leaf (the replay buffer's arrays) its dtype, shape and the
+  names of its blocks.
+- ``checkpoint.blocks/<hash>``: the large leaves' bytes in fixed-size blocks, named by their
+  content hash.
+
+Why blocks: the replay buffer is most of a checkpoint (about 100 MB per swimmer seed at
+capacity 1e6), and a chunk changes only the rows it wrote (a ring buffer), plus nothing at all
+of the part not yet filled. A save writes only the blocks whose content is not already on
+disk, so after the first save a chunk costs a few MB instead of the whole buffer.
+
+Atomicity: new blocks are written first (each to a temporary file, then renamed), then the
+manifest is replaced with ``os.replace``; blocks no longer referenced are deleted only after
+that. A process killed at any moment leaves the previous manifest and all of its blocks, or the
+new ones. A full disk raises :class:`CheckpointWriteError` (one line) and also leaves the
+previous checkpoint intact.
+
+Checkpoints of the earlier single-file format (every leaf inline) still restore.
 """
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
 import os
 import pathlib
@@ -22,11 +44,27 @@ from flax import serialization
 from rmjax.errors import UserError
 
 CHECKPOINT_NAME = "checkpoint.msgpack"
+BLOCKS_DIR = "checkpoint.blocks"
+BLOCK_BYTES = 1 << 20  # leaves of at least this size are stored in blocks of this size
+FORMAT = 2
 _UMASK = os.umask(0)
 os.umask(_UMASK)
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+class CheckpointWriteError(UserError):
+    """The disk is full (or over quota); what was on disk before the write is intact."""
+
+
+def _no_space(path: pathlib.Path, exc: OSError) -> CheckpointWriteError:
+    return CheckpointWriteError(
+        f"{path}: no space left on the device ({exc.strerror}); the previous checkpoint and "
+        "results are intact: free some space and rerun the same command to resume")
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview, *,
+                       sync_dir: bool = False) -> None:
+    """Write ``data`` to ``path`` via a temporary file and ``os.replace`` (never torn)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -37,9 +75,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+        if sync_dir:
+            _fsync_dir(path.parent)
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno in _NO_SPACE:
+            raise _no_space(path, exc) from None
         raise
 
 
@@ -47,30 +89,96 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def save(directory: str | os.PathLike, carry: Any, progress: dict) -> None:
-    """Write ``carry`` (any pytree of arrays, e.g. MJX data inside) and ``progress``.
+def _fsync_dir(directory: pathlib.Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
-    Only the leaves are stored, in ``jax.tree.leaves`` order; the structure comes back from the
-    template given to :func:`restore` (the same config builds the same structure).
-    """
+
+def _block_name(block: memoryview) -> str:
+    return hashlib.blake2b(block, digest_size=20).hexdigest()
+
+
+def _store_blocks(blocks_dir: pathlib.Path, leaf: np.ndarray, written: set[str]) -> dict:
+    """Write the blocks of ``leaf`` not yet on disk; return its manifest entry."""
+    flat = memoryview(np.ascontiguousarray(leaf).reshape(-1).view(np.uint8))
+    names = []
+    for start in range(0, len(flat), BLOCK_BYTES):
+        block = flat[start:start + BLOCK_BYTES]
+        name = _block_name(block)
+        if name not in written and not (blocks_dir / name).is_file():
+            atomic_write_bytes(blocks_dir / name, block)
+        written.add(name)
+        names.append(name)
+    return {"dtype": leaf.dtype.str, "shape": list(leaf.shape), "blocks": names}
+
+
+def save(directory: str | os.PathLike, carry: Any, progress: dict) -> None:
+    """Write ``carry`` (any pytree of arrays, e.g. MJX data inside) and ``progress``."""
+    directory = pathlib.Path(directory)
+    blocks_dir = directory / BLOCKS_DIR
     leaves = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(carry))]
-    state = {"leaves": {str(i): leaf for i, leaf in enumerate(leaves)},
-             "num_leaves": len(leaves),
-             "progress_json": json.dumps(progress)}
-    atomic_write_bytes(pathlib.Path(directory) / CHECKPOINT_NAME,
-                       serialization.msgpack_serialize(state))
+    inline, blocked, referenced = {}, {}, set()
+    for i, leaf in enumerate(leaves):
+        if leaf.nbytes >= BLOCK_BYTES:
+            blocks_dir.mkdir(parents=True, exist_ok=True)
+            blocked[str(i)] = _store_blocks(blocks_dir, leaf, referenced)
+        else:
+            inline[str(i)] = leaf
+    if blocked:
+        _fsync_dir(blocks_dir)  # the blocks' names are durable before the manifest names them
+    state = {"format": FORMAT, "leaves": inline, "blocked_json": json.dumps(blocked),
+             "num_leaves": len(leaves), "progress_json": json.dumps(progress)}
+    atomic_write_bytes(directory / CHECKPOINT_NAME, serialization.msgpack_serialize(state),
+                       sync_dir=True)
+    _remove_unreferenced(blocks_dir, referenced)
+
+
+def _remove_unreferenced(blocks_dir: pathlib.Path, referenced: set[str]) -> None:
+    """Delete blocks (and temporary files of killed saves) the current manifest does not use."""
+    if not blocks_dir.is_dir():
+        return
+    for entry in os.scandir(blocks_dir):
+        if entry.name not in referenced:
+            try:
+                os.unlink(entry.path)
+            except FileNotFoundError:
+                pass
 
 
 def exists(directory: str | os.PathLike) -> bool:
     return (pathlib.Path(directory) / CHECKPOINT_NAME).is_file()
 
 
+def _load_blocked(path: pathlib.Path, blocks_dir: pathlib.Path, entry: dict) -> np.ndarray:
+    dtype = np.dtype(entry["dtype"])
+    out = np.empty(int(np.prod(entry["shape"], dtype=np.int64)) * dtype.itemsize, np.uint8)
+    pos = 0
+    for name in entry["blocks"]:
+        try:
+            data = (blocks_dir / name).read_bytes()
+        except FileNotFoundError:
+            raise UserError(f"{path}: block {name} of the checkpoint is missing from "
+                            f"{blocks_dir}; the checkpoint is damaged (delete the run "
+                            "directory to start over)") from None
+        out[pos:pos + len(data)] = np.frombuffer(data, np.uint8)
+        pos += len(data)
+    if pos != out.size:
+        raise UserError(f"{path}: blocks hold {pos} bytes, the array needs {out.size}; the "
+                        "checkpoint is damaged (delete the run directory to start over)")
+    return out.view(dtype).reshape(entry["shape"])
+
+
 def restore(directory: str | os.PathLike, carry_template: Any) -> tuple[Any, dict]:
     """Load a checkpoint into the structure of ``carry_template`` (arrays, or shapes from
     ``jax.eval_shape``); UserError on a mismatch."""
-    path = pathlib.Path(directory) / CHECKPOINT_NAME
+    directory = pathlib.Path(directory)
+    path = directory / CHECKPOINT_NAME
     try:
         state = serialization.msgpack_restore(path.read_bytes())
+        blocked = json.loads(state.get("blocked_json", "{}"))
     except Exception as exc:  # a torn or foreign file: never silently start over
         raise UserError(f"{path}: not a readable rmjax checkpoint ({exc})") from None
     template, treedef = jax.tree.flatten(carry_template)
@@ -80,9 +188,12 @@ def restore(directory: str | os.PathLike, carry_template: Any) -> tuple[Any, dic
                         f"(delete it to start over)")
     leaves = []
     for i, t in enumerate(template):  # arrays or jax.ShapeDtypeStruct (from jax.eval_shape)
-        x = np.asarray(state["leaves"][str(i)])
+        if str(i) in blocked:
+            x = _load_blocked(path, directory / BLOCKS_DIR, blocked[str(i)])
+        else:
+            x = np.asarray(state["leaves"][str(i)])
         if x.shape != tuple(t.shape):
             raise UserError(f"{path}: array {i} has shape {x.shape}, this config needs "
                             f"{tuple(t.shape)} (written by another config?)")
-        leaves.append(x.astype(t.dtype))
+        leaves.append(x.astype(t.dtype, copy=False))
     return jax.tree.unflatten(treedef, leaves), json.loads(state["progress_json"])
