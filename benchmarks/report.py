@@ -23,7 +23,7 @@ README = common.ROOT / "README.md"
 PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
 START, END = "<!-- performance:start -->", "<!-- performance:end -->"
 NAMES = ("training", "seed_scaling", "breakdown", "crm_scaling", "learner", "compile", "physics",
-         "sample_efficiency", "peer",
+         "sample_efficiency", "peer", "checkpoint",
          "env_throughput")
 
 
@@ -208,6 +208,22 @@ def compile_section(doc: dict) -> str:
                   "to first chunk s"], rows)
 
 
+def checkpoint_section(doc: dict) -> str:
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        rows.append([p["env"], p["seeds"], size(p["carry_bytes"]), p["how"], spread(m["seconds"]),
+                     size(m["written_bytes"]) if p["how"] != "restore" else "–",
+                     f"{100 * m['written_fraction']:.1f}%" if p["how"] != "restore" else "–"])
+    note = ("\n\nCRM, the task's replay capacity (1e6 real transitions per seed), buffers full; "
+            "one chunk = one evaluation point's new rows per seed. `single file`: the earlier "
+            "format, the whole carry rewritten per chunk; `blocks`: content-addressed blocks of "
+            f"{size(doc.get('notes', {}).get('block_bytes'))}, only changed blocks written "
+            "(`rmjax/train/checkpoint.py`). Times include fsync.")
+    return table(["task", "seeds", "carry", "save", "seconds", "written", "of carry"],
+                 rows) + note
+
+
 def physics_section(doc: dict) -> str:
     rows = []
     for r in doc["records"]:
@@ -352,6 +368,7 @@ SECTIONS = {
                        env_throughput_section),
     "sample_efficiency": ("Sample efficiency: CPB against CRM", sample_section),
     "peer": ("Against a peer: Stable-Baselines3 DDPG at equal work (swimmer)", peer_section),
+    "checkpoint": ("Checkpoint cost per chunk (full replay buffers)", checkpoint_section),
 }
 
 

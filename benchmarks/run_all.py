@@ -43,6 +43,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "physics": ("bench_training.py", ["--physics"]),
     "compile": ("bench_compile.py", []),
     "peer": ("bench_peer.py", []),
+    "checkpoint": ("bench_checkpoint.py", []),
 }
 
 
