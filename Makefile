@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 EXPERIMENT ?= cpu
 JOBS   ?= 2
 
-.PHONY: venv venv-doom test test-slow sweep bench bench-quick clean
+.PHONY: venv venv-doom venv-gpu test test-slow sweep bench bench-quick clean
 
 venv: $(STAMP)
 
@@ -29,6 +29,19 @@ $(DOOM_STAMP): $(STAMP)
 
 ifeq ($(DOOM),1)
 test test-slow bench bench-quick: $(DOOM_STAMP)
+endif
+
+# The CUDA 12 jaxlib plugin for an NVIDIA GPU (docs/gpu.md): `make venv GPU=1`, or GPU=1 on
+# any target. Without GPU=1 nothing changes: the CPU install is the default.
+GPU_STAMP := $(VENV)/.installed-gpu
+venv-gpu: $(GPU_STAMP)
+
+$(GPU_STAMP): $(STAMP) requirements-gpu.lock
+	$(PY) -m pip install -q -r requirements-gpu.lock
+	touch $(GPU_STAMP)
+
+ifeq ($(GPU),1)
+venv test test-slow sweep bench bench-quick: $(GPU_STAMP)
 endif
 
 test: $(STAMP)

@@ -64,3 +64,22 @@ def test_train_help_lists_tasks_and_keys(capsys):
         if key not in LEARNER_TABLES:
             assert f"\n  {key} " in keys, key
     assert "actor_lr" in text.split("\nLearner settings")[1]
+
+
+def test_processes_auto_is_inline_when_a_gpu_is_visible(monkeypatch):
+    from rmjax.cli import layout
+    from rmjax.train import processes
+
+    monkeypatch.setattr(layout, "accelerator_visible", lambda: True)
+    assert layout.resolve_processes("auto") is None
+    monkeypatch.setattr(layout, "accelerator_visible", lambda: False)
+    assert layout.resolve_processes("auto") == processes.default_processes()
+    assert layout.resolve_processes("inline") is None and layout.resolve_processes("3") == 3
+    # JAX_PLATFORMS=cpu wins over an installed plugin.
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    assert processes.accelerator_visible() is False
+    monkeypatch.delenv("JAX_PLATFORMS")
+    import importlib.util
+
+    if importlib.util.find_spec("jax_cuda12_plugin") is None:  # the CPU install
+        assert processes.accelerator_visible() is False

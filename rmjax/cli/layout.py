@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import click
 
-from rmjax.train.processes import DEFAULT_WATCHDOG_S, default_processes
+from rmjax.train.processes import DEFAULT_WATCHDOG_S, accelerator_visible, default_processes
 
 
 def resolve_processes(value: str) -> int | None:
-    """``auto`` (one per core), ``inline`` (this process, no workers) or a count."""
+    """``auto`` (one per core on a CPU; with a GPU, this process: every seed vmapped on the
+    one device), ``inline`` (this process, no workers) or a count."""
     if value == "auto":
-        return default_processes()
+        return None if accelerator_visible() else default_processes()
     if value == "inline":
         return None
     try:
@@ -31,6 +32,6 @@ def layout_options(fn):
              "chunk); give up after 2 restarts")(fn)
     fn = click.option(
         "--processes", default="auto", show_default=True, metavar="N|auto|inline",
-        help="worker processes the seeds are spread over (auto: one per core; inline: "
-             "train in this process)")(fn)
+        help="worker processes the seeds are spread over (auto: one per core, or this "
+             "process when a GPU is visible; inline: train in this process)")(fn)
     return fn

@@ -65,6 +65,22 @@ class SeedGroup:
     real: int  # of those, seeds that belong to the run (the rest is padding)
 
 
+def accelerator_visible() -> bool:
+    """Whether JAX will run on an NVIDIA GPU here: a CUDA plugin is installed (``make venv
+    GPU=1``), a device node exists and ``JAX_PLATFORMS`` does not ask for the CPU.
+
+    Checked without starting JAX's backends: that would make this process claim most of the
+    GPU's memory before any worker could."""
+    import importlib.util
+
+    platforms = os.environ.get("JAX_PLATFORMS", "").lower()
+    if platforms and "cuda" not in platforms and "gpu" not in platforms:
+        return False
+    plugin = any(importlib.util.find_spec(name) is not None
+                 for name in ("jax_cuda12_plugin", "jax_cuda13_plugin"))
+    return plugin and os.path.exists("/dev/nvidiactl")
+
+
 def default_processes() -> int:
     """One process per core this process may run on."""
     try:
@@ -137,6 +153,7 @@ class _Worker:
     chunks_done: int = 0
     num_chunks: int | None = None
     rows: list = dataclasses.field(default_factory=list)
+    learner_rows: list = dataclasses.field(default_factory=list)
     rows_mtime: float = 0.0
     last_progress: float = 0.0
     slowest_chunk: float = 0.0  # seconds; chunks that include a start-up are not counted
@@ -194,6 +211,7 @@ def _poll_rows(worker: _Worker) -> bool:
                                    / (data["chunks_done"] - worker.chunks_done))
     worker.chunks_done, worker.num_chunks = data["chunks_done"], data["num_chunks"]
     worker.rows, worker.last_progress = data["rows"], now
+    worker.learner_rows = data.get("learner_rows", [])
     return True
 
 
@@ -216,9 +234,9 @@ def _worker_error(worker: _Worker) -> UserError:
 
 
 def _real_rows(worker: _Worker, config: TrainConfig, upto_chunk: int,
-               steps_per_chunk: int) -> list[dict]:
+               steps_per_chunk: int, kind: str = "rows") -> list[dict]:
     last_seed = config.seed + config.seeds - 1
-    return [r for r in worker.rows if r["seed"] <= last_seed
+    return [r for r in getattr(worker, kind) if r["seed"] <= last_seed
             and r["step"] <= upto_chunk * steps_per_chunk]
 
 
@@ -277,11 +295,15 @@ def train_in_processes(config: TrainConfig, out_dir: str | os.PathLike | None = 
                 continue
             chunk, per_chunk = state["reported"], state["steps_per_chunk"]
             rows = _merged(workers, config, chunk, per_chunk)
+            learner_rows = _merged(workers, config, chunk, per_chunk, "learner_rows")
             progress_fn({"rows_so_far": rows, "config": config, "chunk": chunk,
                          "num_chunks": num_chunks, "step": chunk * per_chunk,
                          "total_steps": per_chunk * num_chunks,
                          "elapsed_s": max(r["wall_time_s"] for r in rows),
-                         "rows": [r for r in rows if r["step"] == chunk * per_chunk]})
+                         "rows": [r for r in rows if r["step"] == chunk * per_chunk],
+                         "learner_rows_so_far": learner_rows,
+                         "learner_rows": [r for r in learner_rows
+                                          if r["step"] == chunk * per_chunk]})
 
     try:
         for w in workers:
@@ -322,12 +344,13 @@ def train_in_processes(config: TrainConfig, out_dir: str | os.PathLike | None = 
         steps_per_chunk = _steps_per_chunk(workers)
     done = min(w.chunks_done for w in workers)
     rows = _merged(workers, config, done, steps_per_chunk)
+    learner_rows = _merged(workers, config, done, steps_per_chunk, "learner_rows")
     num_chunks = next((w.num_chunks for w in workers if w.num_chunks), None)
     summary = summarize_rows(rows, config)
     summary.update(chunks_done=done, num_chunks=num_chunks, complete=done == num_chunks,
                    processes=len(workers), padding_seeds=sum(g.count - g.real for g in groups),
                    restarts=sum(w.restarts for w in workers))
-    return TrainResult(config, rows, summary, None, start_chunk)
+    return TrainResult(config, rows, summary, None, start_chunk, learner_rows)
 
 
 def _steps_per_chunk(workers) -> int:
@@ -337,6 +360,7 @@ def _steps_per_chunk(workers) -> int:
     raise RuntimeError("no rows from any worker")
 
 
-def _merged(workers, config, upto_chunk, steps_per_chunk) -> list[dict]:
-    rows = [r for w in workers for r in _real_rows(w, config, upto_chunk, steps_per_chunk)]
+def _merged(workers, config, upto_chunk, steps_per_chunk, kind="rows") -> list[dict]:
+    rows = [r for w in workers
+            for r in _real_rows(w, config, upto_chunk, steps_per_chunk, kind)]
     return sorted(rows, key=lambda r: (r["step"], r["seed"]))
