@@ -12,8 +12,11 @@ and the GIF that ``rmjax eval --video`` writes.
 Every frame carries an overlay: the step, the reward of that step and the return so far, and
 the RM state's name (``u0``, ``wait_a`` ...).
 
-Only GIF (PIL) is written: MP4 needs ffmpeg (imageio-ffmpeg), which the environment does not
-install; :func:`check_video_path` says so in one line.
+The path's suffix picks the format (:func:`write_video`): ``.gif`` is written with PIL,
+``.mp4`` (H.264, ``yuv420p``, so that browsers and ordinary players show it) with the ffmpeg
+binary that the ``imageio-ffmpeg`` wheel ships; any other suffix is a one-line
+:class:`~rmjax.errors.UserError` (:func:`check_video_path`), as is MP4 where imageio-ffmpeg is
+missing.
 """
 
 from __future__ import annotations
@@ -26,24 +29,37 @@ import numpy as np
 
 from rmjax.errors import UserError
 
-VIDEO_SUFFIXES = (".gif",)
+VIDEO_SUFFIXES = (".gif", ".mp4")
 DEFAULT_MAX_FRAMES = 300
+
+
+def _ffmpeg():
+    """The imageio_ffmpeg module with its ffmpeg binary; UserError naming what is missing."""
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise UserError("MP4 needs the imageio-ffmpeg package (pinned in requirements.lock; "
+                        "`make venv` installs it), which is not installed; write a .gif "
+                        "instead") from None
+    try:
+        imageio_ffmpeg.get_ffmpeg_exe()
+    except RuntimeError as exc:  # no bundled binary for this platform, none on PATH
+        raise UserError(f"MP4 needs an ffmpeg binary: {exc}; write a .gif instead") from None
+    return imageio_ffmpeg
 
 
 def check_video_path(path: str | os.PathLike) -> pathlib.Path:
     """The output path of ``--video``; UserError for a suffix that cannot be written."""
     path = pathlib.Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".mp4":
-        try:
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            raise UserError(f"{path}: MP4 needs ffmpeg (the imageio and imageio-ffmpeg "
-                            "packages), which is not installed; write a .gif instead") from None
-        raise UserError(f"{path}: MP4 output is not implemented yet; write a .gif instead")
     if suffix not in VIDEO_SUFFIXES:
         raise UserError(f"{path}: unknown video format '{suffix or '(no suffix)'}'; "
-                        "expected .gif (or .mp4 where ffmpeg is installed)")
+                        "expected .gif or .mp4")
+    if suffix == ".mp4":
+        try:
+            _ffmpeg()
+        except UserError as exc:
+            raise UserError(f"{path}: {exc}") from None
     return path
 
 
@@ -263,6 +279,14 @@ def episode_frames(env, episode: dict, max_frames: int = DEFAULT_MAX_FRAMES,
     return frames, getattr(drawer, "backend", "PIL grid")
 
 
+def write_video(frames: list, path: str | os.PathLike, fps: float = 10.0) -> pathlib.Path:
+    """``frames`` (PIL images) as a GIF or an MP4, by ``path``'s suffix."""
+    path = check_video_path(path)
+    if path.suffix.lower() == ".mp4":
+        return write_mp4(frames, path, fps=fps)
+    return write_gif(frames, path, fps=fps)
+
+
 def write_gif(frames: list, path: str | os.PathLike, fps: float = 10.0) -> pathlib.Path:
     path = pathlib.Path(path)
     if not frames:
@@ -270,4 +294,51 @@ def write_gif(frames: list, path: str | os.PathLike, fps: float = 10.0) -> pathl
     path.parent.mkdir(parents=True, exist_ok=True)
     pal = [f.quantize(colors=255) for f in frames]
     pal[0].save(path, save_all=True, append_images=pal[1:], duration=int(1000 / fps), loop=0)
+    return path
+
+
+MP4_BLOCK = 16  # H.264 works on 16 x 16 macroblocks: frames are padded to a multiple of it
+
+
+def write_mp4(frames: list, path: str | os.PathLike, fps: float = 10.0) -> pathlib.Path:
+    """``frames`` as an H.264 MP4 (``yuv420p``) through imageio-ffmpeg's ffmpeg binary.
+
+    Every frame is padded with white on the right and bottom to the largest frame's size
+    rounded up to a multiple of 16 (H.264's macroblock; yuv420p needs even sizes), so ffmpeg
+    never rescales. Written to a temporary file and moved into place, so a failed encode
+    leaves no half-written video."""
+    from PIL import Image
+
+    path = pathlib.Path(path)
+    if not frames:
+        raise UserError(f"{path}: no frames to write")
+    ffmpeg = _ffmpeg()
+    up = lambda n: -(-n // MP4_BLOCK) * MP4_BLOCK  # noqa: E731
+    width = up(max(f.width for f in frames))
+    height = up(max(f.height for f in frames))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    writer = ffmpeg.write_frames(str(tmp), (width, height), fps=float(fps), codec="libx264",
+                                 pix_fmt_in="rgb24", pix_fmt_out="yuv420p", quality=7,
+                                 macro_block_size=MP4_BLOCK, ffmpeg_log_level="error")
+    try:
+        import warnings
+
+        with warnings.catch_warnings():  # JAX warns of any fork; ffmpeg's is a fork + exec
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                                    category=RuntimeWarning)
+            writer.send(None)  # start ffmpeg
+        for f in frames:
+            canvas = Image.new("RGB", (width, height), "white")
+            canvas.paste(f.convert("RGB"), (0, 0))
+            writer.send(np.ascontiguousarray(np.asarray(canvas, dtype=np.uint8)))
+        writer.close()
+        os.replace(tmp, path)
+    except Exception as exc:  # noqa: BLE001 - ffmpeg failed: one line
+        raise UserError(f"{path}: ffmpeg could not write the video "
+                        f"({type(exc).__name__}: {str(exc).strip()[:200]})") from None
+    finally:  # no half-written video, whatever stopped the encode
+        writer.close()
+        if tmp.exists():
+            tmp.unlink()
     return path

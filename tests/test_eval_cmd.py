@@ -1,4 +1,5 @@
-"""`rmjax eval RUN_DIR`: greedy episodes of a stored policy, --json, --video GIF, errors."""
+"""`rmjax eval RUN_DIR`: greedy episodes of a stored policy, --json, --video GIF and MP4,
+errors."""
 
 from __future__ import annotations
 
@@ -64,12 +65,49 @@ def test_eval_video_gif(office_run, tmp_path, capsys):
         assert im.size[0] >= 300 and im.size[1] > 250
 
 
+def mp4_frames(path) -> tuple[int, tuple[int, int], float]:
+    """Decode an MP4 with ffmpeg: (frames, (width, height), fps)."""
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    w, h = meta["size"]
+    n = 0
+    for frame in reader:
+        assert len(frame) == w * h * 3  # rgb24
+        n += 1
+    return n, (w, h), float(meta["fps"])
+
+
+def test_eval_video_mp4(office_run, tmp_path, capsys):
+    mp4 = tmp_path / "sub" / "x.mp4"
+    code, out, err = _eval(capsys, str(office_run), "--video", str(mp4), "--max-frames", "12",
+                           "--fps", "5", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    n, (w, h), fps = mp4_frames(mp4)
+    assert 2 <= n <= 13 and n == res["video"]["frames"]
+    assert w % 16 == 0 and h % 16 == 0 and w >= 320 and h > 250  # padded, never rescaled
+    assert fps == pytest.approx(5.0)
+    assert [p.name for p in mp4.parent.iterdir()] == ["x.mp4"]  # no temporary left behind
+
+
+def test_eval_mp4_without_ffmpeg_is_one_line(office_run, tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # as if not installed
+    code, out, err = _eval(capsys, str(office_run), "--video", str(tmp_path / "x.mp4"))
+    assert code == 2 and "imageio-ffmpeg" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.mp4").exists()
+
+
 @pytest.mark.parametrize("args, message", [
     (["{missing}"], "no such run directory"),
     (["{empty}"], "no config.json"),
     (["{run}", "--seed", "3"], "out of range"),
     (["{run}", "--video", "out.avi"], "unknown video format"),
-    (["{run}", "--video", "out.mp4"], "MP4"),
+    (["{run}", "--video", "out"], "unknown video format"),
 ])
 def test_eval_errors(office_run, tmp_path, capsys, args, message):
     empty = tmp_path / "empty"
@@ -124,3 +162,12 @@ def test_eval_swimmer_video(tmp_path):
     with Image.open(gif) as im:
         assert 2 <= im.n_frames <= 9
         assert im.size == (480, 396)
+    # The same episode as MP4 (the Done-when of issue 13: a watchable swimmer video).
+    mp4 = tmp_path / "swim.mp4"
+    proc = subprocess.run([sys.executable, "-m", "rmjax", "eval", str(run_dir), "--video",
+                           str(mp4), "--max-frames", "8", "--json"], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    n, size, _ = mp4_frames(mp4)
+    assert n == json.loads(proc.stdout)["video"]["frames"] and 2 <= n <= 9
+    assert size == (480, 400)  # 396 padded to the macroblock

@@ -1,4 +1,4 @@
-"""``rmjax eval RUN_DIR [--seed i] [--episodes N] [--video out.gif] [--json]``: greedy
+"""``rmjax eval RUN_DIR [--seed i] [--episodes N] [--video out.gif|out.mp4] [--json]``: greedy
 episodes of a stored policy (see docs/eval.md)."""
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from rmjax.cli import cli
 @click.option("--key", type=int, default=0, show_default=True,
               help="PRNG key of the first episode (episode i uses key + i)")
 @click.option("--video", type=click.Path(dir_okay=False), default=None,
-              help="write the first episode as a GIF (grid image or MuJoCo render with the "
-                   "RM state overlaid)")
+              help="write the first episode as a video, .gif or .mp4 by the suffix (grid "
+                   "image or MuJoCo render with the RM state overlaid)")
 @click.option("--max-frames", type=click.IntRange(min=1), default=300, show_default=True,
               help="video: at most this many frames (every k-th step)")
 @click.option("--fps", type=click.FloatRange(min=0.1), default=10.0, show_default=True)
@@ -55,7 +55,7 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
            "seed": seed_index, "episodes": rows, "mean": mean}
     if video is not None:
         frames, backend = render.episode_frames(policy.env, first, max_frames=max_frames)
-        render.write_gif(frames, video, fps=fps)
+        render.write_video(frames, video, fps=fps)
         out["video"] = {"path": str(video), "frames": len(frames), "backend": backend}
     if as_json:
         click.echo(json.dumps(out, indent=2))
