@@ -29,6 +29,7 @@ COMMAND_MODULES = [
     "rmjax.cli.sweep_cmd",
     "rmjax.cli.env_cmd",
     "rmjax.cli.eval_cmd",
+    "rmjax.cli.export_cmd",
 ]
 
 for _name in COMMAND_MODULES:
