@@ -53,7 +53,7 @@ def eval_and_host_seconds(seeds: int, repeats: int) -> tuple[float, float, int]:
     config = common.train_config("swimmer-circle", "crm", seeds, iterations=ITERATIONS)
     trainer = make_train(config)
     init, chunk, evaluate, summarize, sharding = trainer.batched(seeds)
-    carry = common.block(chunk(init(jax.device_put(seed_keys(config), sharding))))
+    carry = common.block(chunk(init(jax.device_put(seed_keys(config), sharding)))[0])
     keys = jax.device_put(seed_keys(config), sharding)
     common.block(evaluate(carry, keys))
     t_eval = common.time_calls(lambda: common.block(evaluate(carry, keys)), repeats)

@@ -201,7 +201,7 @@ def measure_chunk(trainer, repeats: int) -> dict:
     state = {"carry": carry}
 
     def call():
-        state["carry"] = block(compiled(state["carry"]))
+        state["carry"] = block(compiled(state["carry"])[0])  # (carry, learner diagnostics)
 
     with Stopwatch() as t_first:
         call()

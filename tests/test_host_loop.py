@@ -114,6 +114,11 @@ def test_qlearning_crm_on_host_corridor_checkpoint_and_resume(tmp_path):
     assert json.dumps(done.rows[0]) == json.dumps(first.rows[0])  # (NaN eval columns)
     assert done.summary["interrupted_episodes"] == 4  # the episodes running at the checkpoint
     assert done.rows[-1]["episodes"] > done.rows[0]["episodes"] > 5
+    # the learner's diagnostics resume with the rows: none lost, none twice
+    assert [r["step"] for r in done.learner_rows] == [400, 800, 1200]
+    assert done.learner_rows[0] == first.learner_rows[0]
+    assert {"epsilon", "q_mean", "td_abs_mean"} <= set(done.learner_rows[-1])
+    assert all(np.isfinite(v) for v in done.learner_rows[-1].values())
     assert done.rows[-1]["coins"] > 0 and done.rows[-1]["env_terminations"] > 0  # goal reached
     q = np.asarray(done.carry.learner.q if hasattr(done.carry.learner, "q")
                    else jax.tree.leaves(done.carry.learner)[0])

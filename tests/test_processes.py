@@ -49,6 +49,10 @@ def test_processes_give_the_rows_of_one_process(tmp_path):
     assert spread.summary["complete"] and spread.summary["processes"] == 2
     assert spread.summary["padding_seeds"] == 1
     assert _without_time(spread.rows) == _without_time(alone.rows)  # padding seed dropped
+    # the same diagnostics; a reduction over 2 seeds' Q-tables may round unlike one over 3
+    assert [list(r.items())[:2] for r in spread.learner_rows] == [
+        list(r.items())[:2] for r in alone.learner_rows]
+    assert spread.learner_rows == [pytest.approx(r, rel=1e-6) for r in alone.learner_rows]
     assert seen == [1, 2, 3]
     assert [p.name for p in worker_dirs(tmp_path / "run")] == ["0", "1"]
     # Where each seed's carry lives (what the report's swimmer-path rollout loads).
@@ -67,7 +71,9 @@ def test_processes_resume_where_they_stopped(tmp_path):
     assert not first.summary["complete"] and first.summary["chunks_done"] == 2
     rest = train_in_processes(config, tmp_path, processes=2)
     assert rest.resumed_from_chunk == 2 and rest.summary["complete"]
-    assert _without_time(rest.rows) == _without_time(train(config).rows)
+    alone = train(config)
+    assert _without_time(rest.rows) == _without_time(alone.rows)
+    assert rest.learner_rows == alone.learner_rows
 
 
 def _worker_pids() -> list[int]:
@@ -139,3 +145,8 @@ def test_cli_trains_in_processes(tmp_path):
     assert summary["complete"] and summary["processes"] == 2
     metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     assert len(metrics) == 1 + 3 * 2  # header + 3 seeds x 2 points
+    # the parent writes the merged learner rows and one event directory per real seed
+    learner = (tmp_path / "run" / "learner.csv").read_text().splitlines()
+    assert learner[0] == "seed,step,epsilon,q_mean,td_abs_mean" and len(learner) == 1 + 3 * 2
+    assert sorted(p.name for p in (tmp_path / "run" / "tb").iterdir()) == [
+        "seed_0", "seed_1", "seed_2"]

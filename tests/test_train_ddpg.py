@@ -117,11 +117,11 @@ def test_each_env_keeps_its_perturbed_actor_for_a_whole_episode():
     hidden = lambda params: np.asarray(params["params"]["mlp"]["hidden_0"]["kernel"])  # noqa
     k0 = hidden(carry.actor_state.params)
     assert not np.allclose(k0[0], k0[1])  # one actor per env
-    c1 = chunk(carry)
+    c1, _ = chunk(carry)
     assert not np.allclose(hidden(c1.learner.learner.actor_params),
                            hidden(carry.learner.learner.actor_params))  # the actor learned, ...
     np.testing.assert_array_equal(hidden(c1.actor_state.params), k0)  # ... exploration kept
-    c2 = chunk(c1)
+    c2, _ = chunk(c1)
     assert int(c2.stats.episodes) == 2
     k2 = hidden(c2.actor_state.params)
     assert not np.allclose(k2[0], k0[0]) and not np.allclose(k2[1], k0[1])

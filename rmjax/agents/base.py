@@ -103,6 +103,9 @@ class Learner:
       key) -> (state, actor_state, metrics)``: learns from the loop's record of one iteration
       itself (labels, every RM state's step) and keeps its per-environment bookkeeping (the
       current option) in the actor state; ``update`` is then unused.
+    - ``diagnostics(state, actor_state) -> dict name -> f32 scalar``: values of the state worth
+      tracking (the Q-table's mean, the exploration parameter now), read once per chunk for
+      ``learner.csv`` beside the chunk's mean of ``update``'s metrics; ``None``: none.
     """
 
     init: Callable[[jax.Array], Any]
@@ -120,6 +123,7 @@ class Learner:
     learning_starts: int = 0
     priorities: PrioritySpec | None = None
     learn_record: Callable[..., tuple[Any, Any, dict]] | None = None
+    diagnostics: Callable[[Any, Any], dict] | None = None
     info: dict = dataclasses.field(default_factory=dict)  # static facts for the run record
 
 

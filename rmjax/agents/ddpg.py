@@ -398,7 +398,6 @@ def update(state: DDPGState, batch: Transition,
         "actor_loss": actor_loss,
         "q_mean": jnp.mean(q),
         "target_mean": jnp.mean(y),
-        "param_noise_stddev": state.param_noise_stddev,
     }
     return new_state, metrics
 
@@ -438,12 +437,16 @@ def build(options: dict, sizes: Sizes) -> Learner:
     def adapt(state, obs, key):
         return adapt_param_noise(state, obs, key)[0]
 
+    def diagnostics(state, actor_state):
+        # Gaussian action noise keeps its configured stddev: nothing to track.
+        return {"param_noise_stddev": state.param_noise_stddev} if param_noise else {}
+
     return Learner(
         init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
         is_finite=lambda s: all_finite((s.actor_params, s.critic_params)),
         init_actor_state=init_actor_state, end_episodes=end_episodes,
         observe=update_obs_normaliser if cfg.normalize_obs else None,
-        adapt=adapt if param_noise else None,
+        adapt=adapt if param_noise else None, diagnostics=diagnostics,
         info={"ddpg": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
 
 

@@ -436,13 +436,20 @@ def build(options: dict, sizes: Sizes) -> Learner:
     def count_steps(state, n):
         return state._replace(env_steps=state.env_steps + n)
 
+    param = xp.PARAMETERS[xcfg.name]
+    param_schedule = xp.parameter_schedule(xcfg)
+
+    def diagnostics(state, actor_state):
+        # The exploration parameter acting uses now (epsilon, or softmax's temperature).
+        return {} if param is None else {param: param_schedule(state.env_steps)}
+
     info = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
     info["exploration_policy"] = xcfg.name
     return Learner(
         init=init_fn, act=act_fn, update=lambda s, b, k: update(s, b, cfg, net),
         is_finite=lambda s: all_finite(s.params), batch_size=cfg.batch_size, gamma=cfg.gamma,
         init_actor_state=init_actor_state, count_steps=count_steps,
-        learning_starts=cfg.learning_starts,
+        learning_starts=cfg.learning_starts, diagnostics=diagnostics,
         priorities=(PrioritySpec(cfg.alpha, cfg.beta0, cfg.eps) if cfg.prioritized else None),
         info={"dqn": info})
 

@@ -187,10 +187,23 @@ def build(options: dict, sizes: Sizes) -> Learner:
 
     def update_fn(state, batch, key):
         state, metrics = update(state, batch, key)
-        return state, metrics._asdict()
+        # The table's mean is read once per chunk (diagnostics), not after every step.
+        return state, {"td_abs_mean": metrics.td_abs_mean}
+
+    schedule = None if policy is None else exploration.parameter_schedule(policy)
+    param = None if policy is None else exploration.PARAMETERS[policy.name]
+
+    def diagnostics(state, actor_state):
+        out = {"q_mean": jnp.mean(state.q)}
+        if policy is None:
+            out["epsilon"] = state.config.epsilon
+        elif schedule is not None:  # every env has taken the same number of steps
+            out[param] = schedule(jnp.max(actor_state.step))
+        return out
 
     return Learner(init=lambda key: init(key, spec, qcfg), act=act_fn, update=update_fn,
                    gamma=qcfg.gamma, init_actor_state=init_actor_state,
+                   diagnostics=diagnostics,
                    is_finite=lambda s: all_finite(s.q),
                    info={"qlearning": {**{k: float(getattr(qcfg, k)) for k in
                                           ("lr", "epsilon", "gamma", "init_value")},

@@ -53,8 +53,10 @@ def _final_table(result, console) -> None:
 @click.option("--no-progress", is_flag=True, help="no progress bars")
 @click.option("--no-report", is_flag=True, help="do not write report.md and plots at the end")
 @click.option("--list", "list_runs", is_flag=True, help="list the runs and their state; train nothing")
+@click.option("--no-tensorboard", is_flag=True,
+              help="no TensorBoard event files in the runs' tb/ (local launcher)")
 def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_per_run,
-                  processes, watchdog, no_progress, no_report, list_runs):
+                  processes, watchdog, no_progress, no_report, list_runs, no_tensorboard):
     """Run every run of EXPERIMENT_FILE (TOML) into the result store, then write the report.
 
     Finished runs are skipped and unfinished ones resume from their checkpoint, so an
@@ -94,7 +96,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
                        launcher=None if launcher == "local" else launcher, address=address,
                        ray_options={"cpus_per_run": ray_cpus_per_run},
                        write_report=not no_report, processes=resolve_processes(processes),
-                       watchdog_s=watchdog)
+                       watchdog_s=watchdog, tensorboard=not no_tensorboard)
     _final_table(result, console)
     if not no_report:
         click.echo(f"report: {result.directory / 'report.md'}")

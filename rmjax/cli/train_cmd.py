@@ -33,8 +33,10 @@ from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
               help="override a config key, e.g. --set ddpg.actor_lr=1e-3 (repeatable)")
 @layout_options
 @click.option("--no-progress", is_flag=True, help="no progress bar")
+@click.option("--no-tensorboard", is_flag=True,
+              help="no TensorBoard event files (DIR/tb/); learner.csv is written anyway")
 def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processes, watchdog,
-                  no_progress):
+                  no_progress, no_tensorboard):
     """Train ALGO on ENV for several seeds in parallel; write config, metrics and summary.
 
     ENV: a registered task (rmjax env list) or a user task's import path,
@@ -62,7 +64,8 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     slug = re.sub(r"[^A-Za-z0-9._-]+", "-", env).strip("-")  # an import path: no '/', ':'
     out = pathlib.Path(out_dir or f"results/train/{slug}-{algo}{suffix}")
 
-    layout = {"processes": resolve_processes(processes), "watchdog_s": watchdog}
+    layout = {"processes": resolve_processes(processes), "watchdog_s": watchdog,
+              "tensorboard": not no_tensorboard}
     if no_progress:
         result = run_to_dir(config, out, **layout)
     else:

@@ -258,3 +258,24 @@ def update(pri: Priorities, leaves: jax.Array, td_abs: jax.Array, alpha, eps) ->
     p = jnp.reshape(jnp.abs(td_abs), (-1,)).astype(jnp.float32) + eps
     tree = tree_set(pri.tree, leaves, jnp.power(p, alpha))
     return pri.replace(tree=tree, max_priority=jnp.maximum(pri.max_priority, jnp.max(p)))
+
+
+def spread(pri: Priorities, alpha: float) -> dict:
+    """The spread of the stored rows' priorities ``p`` (leaves holding ``p^alpha > 0``):
+    ``priority_mean``, ``priority_std``, ``priority_min``, ``priority_max`` (NaN while nothing
+    is stored; with ``alpha = 0`` the leaves themselves, as ``p`` cannot be recovered). One
+    pass over the leaves, for a once-per-chunk diagnostic."""
+    leaves = tree_leaves(pri.tree)
+    stored = leaves > 0
+    p = jnp.where(stored, leaves, 1.0)
+    if alpha > 0:
+        p = jnp.power(p, jnp.float32(1.0 / alpha))
+    n = jnp.sum(stored)
+    mean = jnp.sum(jnp.where(stored, p, 0.0)) / jnp.maximum(n, 1)
+    var = jnp.sum(jnp.where(stored, jnp.square(p - mean), 0.0)) / jnp.maximum(n, 1)
+    none = n == 0
+    nan = jnp.float32(jnp.nan)
+    return {"priority_mean": jnp.where(none, nan, mean),
+            "priority_std": jnp.where(none, nan, jnp.sqrt(var)),
+            "priority_min": jnp.where(none, nan, jnp.min(jnp.where(stored, p, jnp.inf))),
+            "priority_max": jnp.where(none, nan, jnp.max(jnp.where(stored, p, -jnp.inf)))}

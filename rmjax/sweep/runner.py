@@ -19,11 +19,14 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
                extra_record: dict | None = None,
                stop_after_chunks: int | None = None,
                processes: int | None = None,
-               watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S) -> TrainResult:
+               watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S,
+               tensorboard: bool = True) -> TrainResult:
     """Train ``config`` writing config/metrics/summary/checkpoint under ``run_dir``.
 
-    Metrics and a partial summary (``"complete": false``) are rewritten after every chunk, so
-    an interrupted run shows what it had done; rerunning resumes from the checkpoint.
+    Metrics, the learner's diagnostics (``learner.csv``) and a partial summary (``"complete":
+    false``) are rewritten after every chunk, so an interrupted run shows what it had done;
+    rerunning resumes from the checkpoint. With ``tensorboard`` both also go to TensorBoard
+    event files under ``run_dir/tb/`` (:mod:`rmjax.sweep.tracking`).
 
     ``processes``: None trains every seed in this process; a number spreads the seeds over
     that many worker processes (:mod:`rmjax.train.processes`, with its no-progress watchdog).
@@ -40,33 +43,58 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
         from rmjax.train import host_loop
 
         return host_loop.run_to_dir(config, run_dir, progress_fn, extra_record=extra_record,
-                                    stop_after_chunks=stop_after_chunks)
+                                    stop_after_chunks=stop_after_chunks,
+                                    tensorboard=tensorboard)
     trainer = make_train(config)
     # What the run really used: effective replay sizes (CRM's x U scaling), learner settings
     # and the chunk schedule, next to the config that produced them.
     record = {"learner": {"name": trainer.learner.name, **trainer.learner.info},
               "schedule": dataclasses.asdict(trainer.schedule), **(extra_record or {})}
     store.write_config(run_dir, config, record)
+    on_chunk, close = chunk_writer(run_dir, config, progress_fn, tensorboard)
+
+    in_workers = seed_processes.uses_processes(run_dir) or (
+        processes is not None and not checkpoint.exists(run_dir))
+    try:
+        if in_workers:
+            result = seed_processes.train_in_processes(
+                config, run_dir, processes=processes, progress_fn=on_chunk,
+                watchdog_s=watchdog_s, stop_after_chunks=stop_after_chunks)
+        else:
+            result = train(config, out_dir=str(run_dir), progress_fn=on_chunk,
+                           trainer=trainer, stop_after_chunks=stop_after_chunks)
+    finally:
+        close()
+    store.write_results(run_dir, result.rows, result.summary)
+    store.write_learner(run_dir, result.learner_rows)
+    return result
+
+
+def chunk_writer(run_dir: pathlib.Path, config: TrainConfig,
+                 progress_fn: Callable[[dict], None] | None, tensorboard: bool):
+    """``(on_chunk, close)``: the ``progress_fn`` that writes a run's results after every
+    chunk (metrics, partial summary, ``learner.csv``, TensorBoard events), then calls
+    ``progress_fn``; ``close()`` ends the event files."""
+    from rmjax.sweep.tracking import TensorBoardLog
+
+    events = TensorBoardLog(run_dir) if tensorboard else None
 
     def on_chunk(info: dict) -> None:
         partial = summarize_rows(info["rows_so_far"], config)
         partial.update(chunks_done=info["chunk"], num_chunks=info["num_chunks"],
                        complete=info["chunk"] == info["num_chunks"])
         store.write_results(run_dir, info["rows_so_far"], partial)
+        store.write_learner(run_dir, info.get("learner_rows_so_far", []))
+        if events is not None:
+            events.on_chunk(info)
         if progress_fn is not None:
             progress_fn(info)
 
-    in_workers = seed_processes.uses_processes(run_dir) or (
-        processes is not None and not checkpoint.exists(run_dir))
-    if in_workers:
-        result = seed_processes.train_in_processes(
-            config, run_dir, processes=processes, progress_fn=on_chunk, watchdog_s=watchdog_s,
-            stop_after_chunks=stop_after_chunks)
-    else:
-        result = train(config, out_dir=str(run_dir), progress_fn=on_chunk, trainer=trainer,
-                       stop_after_chunks=stop_after_chunks)
-    store.write_results(run_dir, result.rows, result.summary)
-    return result
+    def close() -> None:
+        if events is not None:
+            events.close()
+
+    return on_chunk, close
 
 
 def _refuse_other_config(run_dir: pathlib.Path, config: TrainConfig) -> None:

@@ -2,6 +2,8 @@
 
 ``<run>/config.json``   the full resolved config, library versions, git commit, machine
 ``<run>/metrics.csv``   long format, one row per seed and evaluation point
+``<run>/learner.csv``   the learner's diagnostics, one row per seed and chunk (docs/tracking.md)
+``<run>/tb/seed_<s>/``  TensorBoard event files of both (rmjax.sweep.tracking)
 ``<run>/summary.json``  final-point statistics over seeds; ``"complete": true`` once done
 ``<run>/checkpoint.msgpack``  the training carry (see rmjax.train.checkpoint)
 """
@@ -20,6 +22,7 @@ from typing import Any
 from rmjax.train.checkpoint import atomic_write_text
 from rmjax.train.config import TrainConfig
 
+LEARNER_CSV = "learner.csv"
 FIRST_COLUMNS = ["seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
                  "eval_reward_per_step", "normalized_reward_per_step",
                  "normalized_eval_reward_per_step"]
@@ -82,6 +85,27 @@ def metrics_csv(rows: list[dict]) -> str:
     for r in rows:
         writer.writerow({k: r.get(k, "") for k in ordered})
     return buf.getvalue()
+
+
+def learner_csv(rows: list[dict]) -> str:
+    """``seed, step``, then the diagnostics in name order; NaN (no update in that chunk) and
+    missing values are empty cells."""
+    names = sorted({k for r in rows for k in r} - {"seed", "step"})
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["seed", "step", *names])
+    for r in rows:
+        cells = [r.get(k) for k in names]
+        writer.writerow([r["seed"], r["step"],
+                         *("" if v is None or v != v else v for v in cells)])
+    return buf.getvalue()
+
+
+def write_learner(run_dir: str | os.PathLike, rows: list[dict]) -> None:
+    """``learner.csv`` from every learner row so far (nothing without rows: a run resumed
+    from a checkpoint older than the tracking has none before its resume point)."""
+    if rows:
+        atomic_write_text(pathlib.Path(run_dir) / LEARNER_CSV, learner_csv(rows))
 
 
 def write_config(run_dir: str | os.PathLike, config: TrainConfig, extra: dict | None = None):

@@ -111,14 +111,16 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
               ray_options: dict | None = None,
               write_report: bool = True, keep_going: bool = True,
               processes: int | None = None,
-              watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S) -> SweepResult:
+              watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S,
+              tensorboard: bool = True) -> SweepResult:
     """Run the selected runs of ``experiment`` (skipping finished ones) and write the report.
 
     ``progress(run)`` returns a context manager yielding a ``progress_fn`` for that run (or
     None). ``launcher="ray"`` runs each run as a Ray task (``address``: ``"local"`` or a
     cluster address); otherwise runs execute here, one after the other, each with its seeds
     spread over ``processes`` worker processes (None: in this process; see
-    :func:`rmjax.sweep.runner.run_to_dir`).
+    :func:`rmjax.sweep.runner.run_to_dir`); ``tensorboard=False`` writes no event files
+    (local runs; Ray tasks always write them).
     """
     exp_dir, runs, states = prepare(experiment, results, only)
     progress = progress or _no_progress
@@ -154,7 +156,8 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
                 with progress(run) as progress_fn:
                     result = run_to_dir(run.config, exp_dir / run.name, progress_fn,
                                         extra_record=run_record(experiment, run),
-                                        processes=processes, watchdog_s=watchdog_s)
+                                        processes=processes, watchdog_s=watchdog_s,
+                                        tensorboard=tensorboard)
             except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
                 if not keep_going:
                     raise

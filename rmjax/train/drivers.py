@@ -48,6 +48,11 @@ The adapter the loop drives:
   wrapper recorded over one iteration (``transition``, ``crm``, ``action``, ``reward``; leading
   axes ``[K, N]``).
 - ``is_finite(state) -> bool``: no NaN/inf in the parameters.
+- ``diagnostics(state, actor_state) -> dict``: scalars of the state read once per chunk for
+  the learner's tracking (``learner.csv``): the learner's own (``Learner.diagnostics``) and,
+  with prioritized replay, the spread of the priorities
+  (:func:`rmjax.experience.prioritized.spread`). :func:`chunk_diagnostics` adds the chunk's
+  mean of ``learn``'s metrics.
 """
 
 from __future__ import annotations
@@ -85,6 +90,14 @@ class LearnerAdapter:
     learn_acting: Callable[..., tuple[Any, Any, dict]] | None = None
     # greedy acting's state for E evaluation episodes (HRM: no option yet); None: stateless
     greedy_state: Callable[[Any, int], Any] | None = None
+    # scalars of (state, actor_state) tracked once per chunk; None: none
+    state_diagnostics: Callable[[Any, Any], dict] | None = None
+
+    def diagnostics(self, state, actor_state) -> dict:
+        """Scalars of the state for the learner's tracking (see the module doc)."""
+        if self.state_diagnostics is None:
+            return {}
+        return self.state_diagnostics(state, actor_state)
 
     def init_greedy_state(self, state, num_envs):
         """What greedy evaluation starts its episodes with: ``None`` (greedy acting keeps no
@@ -99,6 +112,23 @@ class LearnerAdapter:
             return self.learn_acting(state, actor_state, steps, key)
         state, metrics = self.learn(state, steps, key)
         return state, actor_state, metrics
+
+
+def chunk_diagnostics(metrics: dict, state_values: dict) -> dict:
+    """One chunk's learner diagnostics: the mean over its iterations of each of ``learn``'s
+    metrics (``metrics``: leading axis = iterations), skipping NaN (an iteration with no
+    update, before ``learning_starts``: NaN when no iteration of the chunk updated), and the
+    ``state_values`` (:meth:`LearnerAdapter.diagnostics` at the chunk's end), which win a
+    name clash. All float32 scalars."""
+    out = {k: jnp.nanmean(jnp.asarray(v, jnp.float32)) for k, v in metrics.items()}
+    out.update({k: jnp.asarray(v, jnp.float32).reshape(()) for k, v in state_values.items()})
+    return out
+
+
+def _learner_diagnostics(learner: Learner, learner_of: Callable):
+    if learner.diagnostics is None:
+        return None
+    return lambda state, actor_state: learner.diagnostics(learner_of(state), actor_state)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,7 +238,8 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
     if shaper is None:
         act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
         return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
-                              init_actor_state, end_episodes, info=dict(learner.info))
+                              init_actor_state, end_episodes, info=dict(learner.info),
+                              state_diagnostics=_learner_diagnostics(learner, lambda s: s))
     N = config.num_envs
 
     def init(key):
@@ -217,7 +248,8 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
     act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
     return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
                           K, M, init_actor_state, end_episodes,
-                          info=dict(learner.info, abstract_mdp=shaper.info()))
+                          info=dict(learner.info, abstract_mdp=shaper.info()),
+                          state_diagnostics=_learner_diagnostics(learner, lambda s: s.learner))
 
 
 class ShapedState(NamedTuple):
@@ -360,8 +392,18 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
     if pcfg is not None:
         replay_info["prioritized"] = dataclasses.asdict(pcfg)
     info = dict(learner.info, replay=replay_info)
+    own = _learner_diagnostics(learner, lambda s: s.learner)
+
+    def diagnostics(state, actor_state):
+        out = {} if own is None else dict(own(state, actor_state))
+        if pcfg is not None:
+            out.update(prioritized.spread(state.priorities, pcfg.alpha))
+        return out
+
     return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
-                          K, M, init_actor_state, end_episodes, info=info)
+                          K, M, init_actor_state, end_episodes, info=info,
+                          state_diagnostics=(diagnostics if own is not None or pcfg is not None
+                                             else None))
 
 
 def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAdapter:
@@ -395,7 +437,8 @@ def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAda
     return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
                           init_actor_state, end_episodes, info=dict(learner.info),
                           learn_acting=learn_acting,
-                          greedy_state=lambda st, n: init_actor_state(st, None, n))
+                          greedy_state=lambda st, n: init_actor_state(st, None, n),
+                          state_diagnostics=_learner_diagnostics(learner, lambda s: s))
 
 
 def make_learner(config: TrainConfig, env) -> LearnerAdapter:

@@ -17,8 +17,10 @@ through :class:`rmjax.experience.Experience`). What differs is where a step runs
 
 After ``steps_per_iteration`` steps, ``learn`` (jitted, the learner state donated) stores the
 iteration's steps and runs the driver's updates. A chunk is ``iterations_per_chunk``
-iterations (:func:`rmjax.train.loop.make_schedule`); after each one the metric row is
-recorded, the checkpoint written and ``progress_fn`` called, as :func:`rmjax.train.run.train`.
+iterations (:func:`rmjax.train.loop.make_schedule`); after each one the metric row and the
+learner's diagnostics (:func:`rmjax.train.drivers.chunk_diagnostics`, from the iterations'
+``learn`` metrics) are recorded, the checkpoint written and ``progress_fn`` called, as
+:func:`rmjax.train.run.train`.
 
 Checkpoints hold the learner (with its replay), the RNG key, the statistics and the acting
 state, plus the pool's episode counters; environment states are not checkpointed (a ViZDoom
@@ -44,9 +46,10 @@ import numpy as np
 from rmjax.errors import UserError
 from rmjax.train import checkpoint
 from rmjax.train.config import TrainConfig
-from rmjax.train.drivers import LearnerAdapter, make_learner
+from rmjax.train.drivers import LearnerAdapter, chunk_diagnostics, make_learner
 from rmjax.train.loop import Schedule, make_schedule
-from rmjax.train.run import TrainingDiverged, TrainResult, _rows_for_chunk, summarize_rows
+from rmjax.train.run import (TrainingDiverged, TrainResult, _rows_for_chunk,
+                             learner_rows_for_chunk, summarize_rows)
 from rmjax.train.stats import EpisodeStats, init_stats, summarize, update_stats
 
 HOST_COUNTERS = ("worker_restarts", "dropped_episodes", "interrupted_episodes")
@@ -73,6 +76,7 @@ class HostTrainer:
     post: Callable
     learn: Callable
     summary: Callable
+    diagnostics: Callable  # (stacked iteration metrics, learner, actor state) -> dict
 
     def make_pool(self, episode_counts=None):
         from rmjax.hostenv.pool import HostEnvPool
@@ -146,8 +150,12 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         out["learner_finite"] = adapter.is_finite(carry.learner)
         return out
 
+    @jax.jit
+    def diagnostics(metrics, lstate, actor_state):
+        return chunk_diagnostics(metrics, adapter.diagnostics(lstate, actor_state))
+
     return HostTrainer(config, task, product, adapter, schedule, init, act, post, learn,
-                       summary)
+                       summary, diagnostics)
 
 
 def _restart_episodes(stats: EpisodeStats) -> EpisodeStats:
@@ -169,6 +177,7 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
     resuming = out_dir is not None and checkpoint.exists(out_dir)
     carry = jax.eval_shape(trainer.init, key0) if resuming else trainer.init(key0)
     rows: list[dict] = []
+    learner_rows: list[dict] = []
     start_chunk, elapsed_before = 0, 0.0
     counters = {k: 0 for k in HOST_COUNTERS}
     episode_counts = None
@@ -176,6 +185,7 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
         carry, progress = checkpoint.restore(out_dir, carry)
         carry = jax.tree.map(jnp.asarray, carry)
         rows, start_chunk = progress["rows"], progress["chunks_done"]
+        learner_rows = progress.get("learner_rows", [])
         elapsed_before = progress.get("wall_time_s", 0.0)
         host = progress.get("host", {})
         counters.update({k: host.get(k, 0) for k in HOST_COUNTERS})
@@ -202,6 +212,7 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
             if stop_after_chunks is not None and chunks_this_call >= stop_after_chunks:
                 break
             t_chunk = time.perf_counter()
+            learn_metrics = []
             for _ in range(schedule.iterations_per_chunk):
                 records = []
                 for _ in range(K):
@@ -218,7 +229,8 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
                     if reset.any():
                         fresh = pool.reset(reset)
                         obs = np.where(reset.reshape((N,) + (1,) * (obs.ndim - 1)), fresh, obs)
-                lstate, _, key = trainer.learn(lstate, tuple(records), key)
+                lstate, metrics, key = trainer.learn(lstate, tuple(records), key)
+                learn_metrics.append(metrics)
             carry = HostCarry(lstate, key, stats, actor_state)
             summary = jax.device_get(trainer.summary(carry))
             chunk_s = time.perf_counter() - t_chunk
@@ -240,16 +252,23 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
                 row.update(counters)
                 row["env_steps_per_s"] = schedule.steps_per_chunk / max(chunk_s, 1e-9)
             rows.extend(new_rows)
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *learn_metrics)
+            diag = trainer.diagnostics(stacked, lstate, actor_state)
+            new_learner_rows = learner_rows_for_chunk(
+                config, steps, {k: np.asarray(v)[None] for k, v in diag.items()})
+            learner_rows.extend(new_learner_rows)
             chunks_this_call += 1
             if out_dir is not None:
                 checkpoint.save(out_dir, carry, {
                     "rows": rows, "chunks_done": c + 1, "wall_time_s": elapsed,
-                    "host": {**counters, "episodes": list(pool.episodes)}})
+                    "host": {**counters, "episodes": list(pool.episodes)},
+                    "learner_rows": learner_rows})
             if progress_fn is not None:
                 progress_fn({"rows_so_far": rows, "config": config, "chunk": c + 1,
                              "num_chunks": schedule.num_chunks, "step": steps,
                              "total_steps": schedule.total_steps, "elapsed_s": elapsed,
-                             "rows": new_rows})
+                             "rows": new_rows, "learner_rows_so_far": learner_rows,
+                             "learner_rows": new_learner_rows})
         carry = HostCarry(lstate, key, stats, actor_state)
     finally:
         if pool is not None:
@@ -259,14 +278,16 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
     summary["num_chunks"] = schedule.num_chunks
     summary["complete"] = summary["chunks_done"] == schedule.num_chunks
     summary.update(counters)
-    return TrainResult(config, rows, summary, carry, start_chunk)
+    return TrainResult(config, rows, summary, carry, start_chunk, learner_rows)
 
 
 def run_to_dir(config: TrainConfig, run_dir, progress_fn=None, *, extra_record=None,
-               stop_after_chunks=None) -> TrainResult:
-    """:func:`rmjax.sweep.runner.run_to_dir` for host tasks (config, metrics, summary and
-    checkpoint under ``run_dir``; rerunning resumes)."""
+               stop_after_chunks=None, tensorboard=True) -> TrainResult:
+    """:func:`rmjax.sweep.runner.run_to_dir` for host tasks (config, metrics, learner
+    diagnostics, TensorBoard events, summary and checkpoint under ``run_dir``; rerunning
+    resumes)."""
     from rmjax.sweep import store
+    from rmjax.sweep.runner import chunk_writer
 
     run_dir = pathlib.Path(run_dir)
     trainer = make_host_train(config)
@@ -276,16 +297,12 @@ def run_to_dir(config: TrainConfig, run_dir, progress_fn=None, *, extra_record=N
                        "rm": list(trainer.task.rm_sources)},
               **(extra_record or {})}
     store.write_config(run_dir, config, record)
-
-    def on_chunk(info: dict) -> None:
-        partial = summarize_rows(info["rows_so_far"], config)
-        partial.update(chunks_done=info["chunk"], num_chunks=info["num_chunks"],
-                       complete=info["chunk"] == info["num_chunks"])
-        store.write_results(run_dir, info["rows_so_far"], partial)
-        if progress_fn is not None:
-            progress_fn(info)
-
-    result = train_host(config, out_dir=str(run_dir), progress_fn=on_chunk, trainer=trainer,
-                        stop_after_chunks=stop_after_chunks)
+    on_chunk, close = chunk_writer(run_dir, config, progress_fn, tensorboard)
+    try:
+        result = train_host(config, out_dir=str(run_dir), progress_fn=on_chunk,
+                            trainer=trainer, stop_after_chunks=stop_after_chunks)
+    finally:
+        close()
     store.write_results(run_dir, result.rows, result.summary)
+    store.write_learner(run_dir, result.learner_rows)
     return result

@@ -5,7 +5,9 @@ environments, then lets the learner learn from them (replay add + gradient steps
 direct updates for tabular Q-learning). A *chunk* scans a fixed number of iterations; it is
 jitted once and vmapped over seeds, with the seed axis sharded over the available devices.
 The carry holds everything (learner, replay, environment states, RNG, episode statistics),
-so a run resumed from a checkpoint continues bit-identically.
+so a run resumed from a checkpoint continues bit-identically. A chunk also returns the
+learner's diagnostics over it (:func:`rmjax.train.drivers.chunk_diagnostics`: the mean of the
+update metrics over its iterations and state values such as epsilon at its end).
 
 The host side (:mod:`rmjax.train.run`) calls the chunk repeatedly, evaluates, records
 metrics, checkpoints and reports progress.
@@ -23,7 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from rmjax.train.config import TrainConfig
-from rmjax.train.drivers import LearnerAdapter, make_learner
+from rmjax.train.drivers import LearnerAdapter, chunk_diagnostics, make_learner
 from rmjax.train.stats import EpisodeStats, init_stats, summarize, update_stats
 
 
@@ -79,7 +81,7 @@ class Trainer:
     learner: LearnerAdapter
     schedule: Schedule
     init: Callable[[jax.Array], Carry]  # per-seed key -> carry
-    chunk: Callable[[Carry], Carry]  # per seed
+    chunk: Callable[[Carry], tuple[Carry, dict]]  # per seed: (carry, learner diagnostics)
     evaluate: Callable[[Carry, jax.Array], dict]  # per seed
     summary: Callable[[Carry], dict]  # per seed
     _batched: dict = dataclasses.field(default_factory=dict, repr=False)
@@ -172,9 +174,11 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                                                           k_learn)
         return Carry(lstate, env_state, key, stats, carry.iteration + 1, actor_state), metrics
 
-    def chunk(carry: Carry) -> Carry:
-        carry, _ = jax.lax.scan(iteration, carry, None, length=schedule.iterations_per_chunk)
-        return carry
+    def chunk(carry: Carry) -> tuple[Carry, dict]:
+        carry, metrics = jax.lax.scan(iteration, carry, None,
+                                      length=schedule.iterations_per_chunk)
+        return carry, chunk_diagnostics(metrics, learner.diagnostics(carry.learner,
+                                                                     carry.actor_state))
 
     def evaluate(carry: Carry, key: jax.Array) -> dict:
         """Greedy episodes from fresh resets: mean return and reward per step."""

@@ -32,6 +32,8 @@ class TrainResult:
     summary: dict
     carry: Any
     resumed_from_chunk: int
+    # one per seed and chunk: the learner's diagnostics (learner_rows_for_chunk)
+    learner_rows: list[dict] = dataclasses.field(default_factory=list)
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:
@@ -89,6 +91,15 @@ def _rows_for_chunk(config, steps, summary, evals, elapsed, reference) -> list[d
     return rows
 
 
+def learner_rows_for_chunk(config, steps, diagnostics) -> list[dict]:
+    """``{seed, step, <diagnostic>...}`` per seed from a chunk's learner diagnostics
+    (:func:`rmjax.train.drivers.chunk_diagnostics`; NaN: no update in the chunk)."""
+    diagnostics = jax.device_get(diagnostics)
+    return [{"seed": config.seed + i, "step": int(steps),
+             **{k: float(np.asarray(v[i])) for k, v in sorted(diagnostics.items())}}
+            for i in range(config.seeds)]
+
+
 def train(config: TrainConfig, keys: jax.Array | None = None, *,
           out_dir: str | None = None,
           progress_fn: Callable[[dict], None] | None = None,
@@ -108,12 +119,14 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
 
     carry = init(jax.device_put(keys, sharding))
     rows: list[dict] = []
+    learner_rows: list[dict] = []
     start_chunk = 0
     elapsed_before = 0.0
     if out_dir is not None and checkpoint.exists(out_dir):
         host_carry, progress = checkpoint.restore(out_dir, carry)
         carry = jax.device_put(host_carry, sharding)
         rows = progress["rows"]
+        learner_rows = progress.get("learner_rows", [])  # none in older checkpoints
         start_chunk = progress["chunks_done"]
         elapsed_before = progress.get("wall_time_s", 0.0)
 
@@ -122,7 +135,7 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
     for c in range(start_chunk, schedule.num_chunks):
         if stop_after_chunks is not None and chunks_this_call >= stop_after_chunks:
             break
-        carry = chunk(carry)
+        carry, diagnostics = chunk(carry)
         if config.eval_episodes > 0:
             eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, c))(keys)
             evals = evaluate(carry, jax.device_put(eval_keys, sharding))
@@ -144,20 +157,24 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
         elapsed = elapsed_before + time.perf_counter() - t0
         new_rows = _rows_for_chunk(config, steps, summary, evals, elapsed, reference)
         rows.extend(new_rows)
+        new_learner_rows = learner_rows_for_chunk(config, steps, diagnostics)
+        learner_rows.extend(new_learner_rows)
         chunks_this_call += 1
         if out_dir is not None:
             checkpoint.save(out_dir, carry, {"rows": rows, "chunks_done": c + 1,
-                                             "wall_time_s": elapsed})
+                                             "wall_time_s": elapsed,
+                                             "learner_rows": learner_rows})
         if progress_fn is not None:
             progress_fn({"rows_so_far": rows, "config": config,
                          "chunk": c + 1, "num_chunks": schedule.num_chunks, "step": steps,
                          "total_steps": schedule.total_steps, "elapsed_s": elapsed,
-                         "rows": new_rows})
+                         "rows": new_rows, "learner_rows_so_far": learner_rows,
+                         "learner_rows": new_learner_rows})
     summary = summarize_rows(rows, config)
     summary["chunks_done"] = start_chunk + chunks_this_call
     summary["num_chunks"] = schedule.num_chunks
     summary["complete"] = summary["chunks_done"] == schedule.num_chunks
-    return TrainResult(config, rows, summary, carry, start_chunk)
+    return TrainResult(config, rows, summary, carry, start_chunk, learner_rows)
 
 
 def summarize_rows(rows: list[dict], config: TrainConfig) -> dict:

@@ -51,7 +51,7 @@ def main(spec_path: str) -> int:
     def write_rows(info: dict) -> None:
         atomic_write_text(out / processes.ROWS_NAME, json.dumps({
             "chunks_done": info["chunk"], "num_chunks": info["num_chunks"],
-            "rows": info["rows_so_far"]}))
+            "rows": info["rows_so_far"], "learner_rows": info["learner_rows_so_far"]}))
 
     try:
         train(config, out_dir=str(out), progress_fn=write_rows,
