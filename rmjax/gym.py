@@ -102,13 +102,8 @@ class RMJaxEnv(gymnasium.Env):
     # -- jitted pieces -----------------------------------------------------------------------
     def _reset_impl(self, key: jax.Array, task_index: jax.Array):
         p = self.product
-        state = p.reset(key)  # always task 0: start the chosen task's RM state instead
-        u0 = p.rm.initial_states[task_index]
-        info = dict(state.info)
-        transition = dict(info["transition"])
-        transition.update(rm_state=u0, next_rm_state=u0)
-        info.update(rm_state=u0, task_index=task_index, transition=transition)
-        state = state.replace(obs=p.observe(info["obs_env"], u0), info=info)
+        state = p.reset_task(key, task_index)
+        u0 = state.info["rm_state"]
         out = {"obs": state.obs.astype(jnp.float32), "rm_state": u0, "task_index": task_index}
         return state, out
 

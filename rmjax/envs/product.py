@@ -6,6 +6,9 @@ environment terminates, or at the time limit (a *truncation*, recorded separatel
 ``info["truncation"]`` because the learner must still bootstrap through it). The wrapper
 auto-resets both the environment and the RM state.
 
+A round robin (an RM compiled from several, ``rm.initial_states[t]`` task t's start) moves to
+the next task at every reset; ``reset`` starts task 0 and ``reset_task(rng, t)`` task ``t``.
+
 Every step also records, under ``info["transition"]``, the ground transition a learner needs
 to build counterfactual experiences (``obs_env``, ``next_obs_env`` before the auto-reset,
 ``label``, ``features``, ``env_terminated``, ``truncated``) and, under ``info["crm"]``, the RM's
@@ -127,9 +130,21 @@ class RMProductEnv(Env):
         rm_state = self.rm.initial_states[task_index]
         return inner, rm_state
 
+    @property
+    def num_tasks(self) -> int:
+        """Tasks of the round robin (the RM's initial states; 1 for a single task)."""
+        return int(self.rm.initial_states.shape[0])
+
     def reset(self, rng: jax.Array) -> State:
+        """A fresh episode of the cycle's first task (task 0)."""
+        return self.reset_task(rng, jnp.int32(0))
+
+    def reset_task(self, rng: jax.Array, task_index: jax.Array) -> State:
+        """A fresh episode of the round robin's task ``task_index`` (``0 .. num_tasks - 1``);
+        later auto-resets go on round the cycle from there. What greedy evaluation and
+        ``rmjax eval`` use to start every task of the cycle, and ``rmjax.gym``'s reset."""
         key_env, key_next = jax.random.split(rng)
-        task_index = jnp.int32(0)
+        task_index = jnp.asarray(task_index, jnp.int32)
         inner, rm_state = self._reset_env(key_env, task_index)
         transition, crm = self._empty_transition(inner.obs, rm_state)
         info = dict(inner.info)

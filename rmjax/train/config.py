@@ -40,7 +40,8 @@ class TrainConfig(pydantic.BaseModel):
         None, ge=1, description="environment steps between evaluation points, at most (the "
         "DDPG tasks' default: 10000); used when eval_points is not set")
     eval_episodes: int = pydantic.Field(
-        1, ge=0, description="greedy evaluation episodes per point (0: no evaluation)")
+        1, ge=0, description="greedy evaluation episodes per point (0: no evaluation); a "
+        "round robin rounds it up to whole cycles, episode i running task i mod n")
     stats_window: int = pydantic.Field(
         10, ge=1, description="episodes in the running average of reward per step")
     replay_mode: Literal["rows", "ground"] = "ground"

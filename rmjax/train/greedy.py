@@ -106,11 +106,9 @@ def _episode_fn(policy: Policy, frames: bool):
 
     def episode(lstate, key, task_index):
         k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(k_reset[None])
-        # Start the cycle's task ``task_index`` (the product env's own reset starts task 0).
-        u0 = env.rm.initial_states[task_index][None]
-        info = dict(state.info, rm_state=u0, task_index=jnp.full((1,), task_index, jnp.int32))
-        state = state.replace(obs=jax.vmap(env.observe)(info["obs_env"], u0), info=info)
+        # The cycle's task ``task_index`` (the product env's plain reset starts task 0).
+        state = jax.vmap(env.reset_task)(k_reset[None], jnp.full((1,), task_index, jnp.int32))
+        u0 = state.info["rm_state"]
 
         def body(c, k):
             state, gstate = c

@@ -121,6 +121,13 @@ class Trainer:
         return init, chunk, evaluate, summary, sharding
 
 
+def eval_episode_count(eval_episodes: int, num_tasks: int) -> int:
+    """Greedy episodes per evaluation point: ``eval_episodes``, rounded up to a multiple of a
+    round robin's ``num_tasks`` so that every task of the cycle is evaluated equally often
+    (episode ``i`` runs task ``i mod num_tasks``, as ``rmjax eval`` does); 0 stays 0."""
+    return -(-eval_episodes // num_tasks) * num_tasks
+
+
 def make_train(config: TrainConfig, env=None) -> Trainer:
     """Build the per-seed pure functions of a training run (PureJaxRL's ``make_train``)."""
     import rmjax.envs
@@ -133,6 +140,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     N = config.num_envs
     event_names = env.event_names()
     episode_length = env.task.episode_length
+    num_tasks = int(rm.initial_states.shape[0])  # > 1: a round robin
 
     def init(key: jax.Array) -> Carry:
         k_learn, k_env, k_run = jax.random.split(key, 3)
@@ -145,7 +153,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
             learner=lstate,
             env_state=env_state,
             key=k_run,
-            stats=init_stats(N, config.stats_window, event_names),
+            stats=init_stats(N, config.stats_window, event_names, num_tasks),
             iteration=jnp.int32(0),
             actor_state=learner.init_actor_state(lstate, k_actor, N),
         )
@@ -159,7 +167,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         ended = nxt.done > 0
         actor_state = learner.end_episodes(lstate, actor_state, ended)
         tr = nxt.info["transition"]
-        stats = update_stats(stats, nxt.reward, ended, tr)
+        stats = update_stats(stats, nxt.reward, ended, tr,
+                             info["task_index"] if num_tasks > 1 else None)
         record = {"transition": tr, "crm": nxt.info["crm"], "action": action,
                   "reward": nxt.reward}
         return (nxt, actor_state, stats), record
@@ -180,11 +189,19 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return carry, chunk_diagnostics(metrics, learner.diagnostics(carry.learner,
                                                                      carry.actor_state))
 
+    E = eval_episode_count(config.eval_episodes, num_tasks)
+
     def evaluate(carry: Carry, key: jax.Array) -> dict:
-        """Greedy episodes from fresh resets: mean return and reward per step."""
-        E = config.eval_episodes
+        """Greedy episodes from fresh resets: mean return and reward per step. Episode ``i``
+        of a round robin runs task ``i mod n`` (:func:`eval_episode_count`), and
+        ``eval_reward_per_step_parts`` f32[n] splits the mean reward per step by task."""
         k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+        reset_keys = jax.random.split(k_reset, E)
+        if num_tasks > 1:
+            tasks = jnp.arange(E, dtype=jnp.int32) % num_tasks
+            state = jax.vmap(env.reset_task)(reset_keys, tasks)
+        else:
+            state = jax.vmap(env.reset)(reset_keys)
 
         def body(c, k):
             state, ret, length, alive, greedy_state = c
@@ -202,14 +219,19 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                   learner.init_greedy_state(carry.learner, E))
         (_, ret, length, _, _), _ = jax.lax.scan(
             body, init_c, jax.random.split(k_act, episode_length))
-        return {
+        per_step = ret / jnp.maximum(length, 1)
+        out = {
             "eval_return": jnp.mean(ret),
-            "eval_reward_per_step": jnp.mean(ret / jnp.maximum(length, 1)),
+            "eval_reward_per_step": jnp.mean(per_step),
             "eval_length": jnp.mean(length.astype(jnp.float32)),
         }
+        if num_tasks > 1:
+            out["eval_reward_per_step_parts"] = (
+                jnp.zeros((num_tasks,), jnp.float32).at[tasks].add(per_step) / E)
+        return out
 
     def summary(carry: Carry) -> dict:
-        out = summarize(carry.stats)
+        out = summarize(carry.stats, num_tasks)
         out["learner_finite"] = learner.is_finite(carry.learner)
         return out
 

@@ -59,18 +59,49 @@ def grid_oracle_of(env):
 
 def reference_rates(env) -> dict | None:
     """Oracle reward rates used to normalise grid-world metrics (None for other tasks): the
-    oracle of the env's own task (:func:`grid_oracle_of`)."""
+    oracle of the env's own task (:func:`grid_oracle_of`), and per task of a round robin
+    (``task_*``: one entry per task of the cycle; a single task's one entry equals the
+    total)."""
     oracle = grid_oracle_of(env)
     if oracle is None:
         return None
     return {"optimal_reward_per_step": float(oracle.optimal_reward_per_step),
-            "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step)}
+            "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step),
+            "task_optimal_reward_per_step": [1.0 / s for s in oracle.task_optimal_steps],
+            "task_epsilon_reward_per_step": [float(r) for r in
+                                             oracle.task_epsilon_reward_per_step]}
+
+
+# Per-task parts of a round robin's reward per step (f32[seeds, tasks]), from the loop's
+# summary and evaluation: read by the normalisation, not written as metric columns.
+PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts")
+
+
+def normalized_metrics(row: dict, parts: dict, reference: dict) -> dict:
+    """``normalized_reward_per_step`` (training, by the epsilon-greedy optimum, SPEC 2.3 b)
+    and ``normalized_eval_reward_per_step`` (greedy, by the greedy optimum, a) of one metric
+    row. For a round robin, ``parts`` holds each task's share of the row's mean reward per
+    step (:data:`PARTS_KEYS`): every episode is divided by its own task's optimum and then
+    averaged, as the original code's export does (``export_results.py``: episode ``i``'s
+    reward per step over ``optimal_rewards[i % n]``). A single task divides the mean."""
+    out = {}
+    for metric, ref in (("reward_per_step", "epsilon_reward_per_step"),
+                        ("eval_reward_per_step", "optimal_reward_per_step")):
+        shares = parts.get(f"{metric}_parts")
+        if shares is not None:
+            value = float(np.sum(np.asarray(shares, np.float64)
+                                 / np.asarray(reference[f"task_{ref}"], np.float64)))
+        else:
+            value = row[metric] / reference[ref]
+        out[f"normalized_{metric}"] = value
+    return out
 
 
 def _rows_for_chunk(config, steps, summary, evals, elapsed, reference) -> list[dict]:
     rows = []
-    summary = jax.device_get(summary)
-    evals = jax.device_get(evals)
+    summary = dict(jax.device_get(summary))
+    evals = dict(jax.device_get(evals))
+    parts = {k: d.pop(k) for d in (summary, evals) for k in list(d) if k in PARTS_KEYS}
     for i in range(config.seeds):
         row = {"seed": config.seed + i, "step": int(steps)}
         for k, v in summary.items():
@@ -81,11 +112,8 @@ def _rows_for_chunk(config, steps, summary, evals, elapsed, reference) -> list[d
         for k, v in evals.items():
             row[k] = float(np.asarray(v[i]))
         if reference is not None:
-            rps = row["reward_per_step"]
-            row["normalized_reward_per_step"] = (
-                rps / reference["epsilon_reward_per_step"] if rps == rps else float("nan"))
-            row["normalized_eval_reward_per_step"] = (
-                row["eval_reward_per_step"] / reference["optimal_reward_per_step"])
+            row.update(normalized_metrics(row, {k: v[i] for k, v in parts.items()},
+                                          reference))
         row["wall_time_s"] = elapsed
         rows.append(row)
     return rows

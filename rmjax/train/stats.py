@@ -9,6 +9,12 @@ How an episode ends, counted per step of the real transition:
   cost would count as failures).
 - ``fall_offs``: no RM edge matched the label; ``env_terminations``: the environment ended
   the episode itself (e.g. NaN physics). Time-limit truncations are not counted.
+
+Round robins (``num_tasks > 1``: office, craft-m1, several RM files) also keep each recent
+episode's task (``recent_tasks``), so that :func:`summarize` can split the window's mean
+reward per step into each task's share (``reward_per_step_parts``) and the host normalise
+every episode by its own task's optimum (:func:`rmjax.train.run.reference_rates`). A single
+task keeps no such field (``None``: no leaf, so its carry and checkpoints are unchanged).
 """
 
 from __future__ import annotations
@@ -33,9 +39,11 @@ class EpisodeStats(NamedTuple):
     fall_offs: jax.Array  # i32
     env_terminations: jax.Array  # i32: the environment's own ends (e.g. NaN physics)
     events: dict  # name -> f32 totals (e.g. laps)
+    recent_tasks: jax.Array | None = None  # i32[W]: each recent episode's task (round robins)
 
 
-def init_stats(num_envs: int, window: int, event_names: tuple[str, ...]) -> EpisodeStats:
+def init_stats(num_envs: int, window: int, event_names: tuple[str, ...],
+               num_tasks: int = 1) -> EpisodeStats:
     z = jnp.int32(0)
     return EpisodeStats(
         episode_return=jnp.zeros((num_envs,), jnp.float32),
@@ -45,13 +53,15 @@ def init_stats(num_envs: int, window: int, event_names: tuple[str, ...]) -> Epis
         total_reward=jnp.float32(0), rm_goal_terminals=z, rm_failure_terminals=z,
         fall_offs=z, env_terminations=z,
         events={k: jnp.float32(0) for k in event_names},
+        recent_tasks=jnp.zeros((window,), jnp.int32) if num_tasks > 1 else None,
     )
 
 
 def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
-                 transition: dict) -> EpisodeStats:
+                 transition: dict, task_index: jax.Array | None = None) -> EpisodeStats:
     """Fold one step of ``num_envs`` environments into the statistics (``reward``: the RM
-    reward of the real transition, unshaped)."""
+    reward of the real transition, unshaped; ``task_index``: i32[num_envs], the task of each
+    env's episode, needed for a round robin's statistics)."""
     ret = stats.episode_return + reward
     length = stats.episode_length + 1
     window = stats.recent_returns.shape[0]
@@ -61,6 +71,9 @@ def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
     slots = jnp.where(ended, slots, window)  # out of range -> dropped
     recent_returns = stats.recent_returns.at[slots].set(ret, mode="drop")
     recent_lengths = stats.recent_lengths.at[slots].set(length, mode="drop")
+    recent_tasks = stats.recent_tasks
+    if recent_tasks is not None:
+        recent_tasks = recent_tasks.at[slots].set(task_index, mode="drop")
     n_ended = jnp.sum(ended.astype(jnp.int32))
     env_term = transition["env_terminated"]
     rm_terminal = transition["terminated"] & ~transition["fell_off"] & ~env_term
@@ -80,11 +93,15 @@ def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
         fall_offs=stats.fall_offs + jnp.sum(transition["fell_off"].astype(jnp.int32)),
         env_terminations=stats.env_terminations + jnp.sum(env_term.astype(jnp.int32)),
         events={k: v + jnp.sum(transition["events"][k]) for k, v in stats.events.items()},
+        recent_tasks=recent_tasks,
     )
 
 
-def summarize(stats: EpisodeStats) -> dict[str, jax.Array]:
-    """Scalars per seed: mean return and reward per step over the recent window."""
+def summarize(stats: EpisodeStats, num_tasks: int = 1) -> dict[str, jax.Array]:
+    """Scalars per seed: mean return and reward per step over the recent window; for a round
+    robin (``num_tasks > 1``) also ``reward_per_step_parts`` f32[num_tasks]: task t's
+    episodes' sum of reward per step over the window's episode count (the parts add up to
+    ``reward_per_step``; NaN before the first episode)."""
     window = stats.recent_returns.shape[0]
     filled = jnp.arange(window) < stats.recent_count
     n = jnp.maximum(stats.recent_count, 1)
@@ -104,4 +121,8 @@ def summarize(stats: EpisodeStats) -> dict[str, jax.Array]:
         "env_terminations": stats.env_terminations,
     }
     out.update({k: v for k, v in stats.events.items()})
+    if stats.recent_tasks is not None:
+        shares = jnp.where(filled, per_step, 0.0)
+        sums = jnp.zeros((num_tasks,), jnp.float32).at[stats.recent_tasks].add(shares)
+        out["reward_per_step_parts"] = jnp.where(has, sums / n, jnp.nan)
     return out
