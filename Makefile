@@ -19,7 +19,9 @@ $(STAMP): requirements.lock pyproject.toml
 	touch $(STAMP)
 
 # The optional ViZDoom extra (pyproject's `doom`; about 10 s from a wheel): the doom-* tasks
-# and their tests, skipped without it.  `make test DOOM=1` installs it first.
+# and their tests, skipped without it. `make test` (and test-slow, bench) install it first so
+# that CI runs the Doom tests; `DOOM=0` leaves it out. `make sweep` never needs it.
+DOOM ?= 1
 DOOM_STAMP := $(VENV)/.installed-doom
 venv-doom: $(DOOM_STAMP)
 

@@ -23,7 +23,7 @@ README = common.ROOT / "README.md"
 PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
 START, END = "<!-- performance:start -->", "<!-- performance:end -->"
 NAMES = ("training", "seed_scaling", "breakdown", "crm_scaling", "learner", "compile", "physics",
-         "sample_efficiency", "peer", "checkpoint",
+         "sample_efficiency", "peer", "checkpoint", "doom_pool",
          "env_throughput")
 
 
@@ -224,6 +224,21 @@ def checkpoint_section(doc: dict) -> str:
                  rows) + note
 
 
+def doom_pool_section(doc: dict) -> str:
+    if not doc["records"]:
+        return f"Not measured: {doc.get('notes', {}).get('skipped', 'no records')}."
+    rows = []
+    for r in doc["records"]:
+        p, m = r["params"], r["metrics"]
+        eff = m.get("per_core_efficiency")
+        rows.append([r["case"], p.get("workers", "–"), p.get("num_envs", 1),
+                     spread(m["env_steps_per_s"]), f"{100 * eff:.0f}%" if eff is not None else "–"])
+    return table(["case", "workers", "envs", "env steps/s", "of single rate per core used"],
+                 rows) + ("\n\nViZDoom basic, random actions, grey 80 x 60, frame skip 4, 4 "
+                          "stacked frames, game-variable labels. Goal: a pool reaches at least "
+                          "80% of the single-game rate per core it uses.")
+
+
 def physics_section(doc: dict) -> str:
     rows = []
     for r in doc["records"]:
@@ -369,6 +384,7 @@ SECTIONS = {
     "sample_efficiency": ("Sample efficiency: CPB against CRM", sample_section),
     "peer": ("Against a peer: Stable-Baselines3 DDPG at equal work (swimmer)", peer_section),
     "checkpoint": ("Checkpoint cost per chunk (full replay buffers)", checkpoint_section),
+    "doom_pool": ("ViZDoom host-environment pool against one game", doom_pool_section),
 }
 
 

@@ -44,6 +44,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "compile": ("bench_compile.py", []),
     "peer": ("bench_peer.py", []),
     "checkpoint": ("bench_checkpoint.py", []),
+    "doom_pool": ("bench_doom_pool.py", []),  # no records (and says so) without vizdoom
 }
 
 
