@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 ACTION_SPACES = ("discrete", "continuous")
-DRIVERS = ("online", "off-policy", "hierarchical")
+DRIVERS = ("online", "off-policy", "hierarchical", "on-policy")
 
 
 class Transition(NamedTuple):
@@ -34,6 +34,9 @@ class Transition(NamedTuple):
     terminal: jax.Array  # bool[...]: the target must not bootstrap
     # f32[...] importance-sampling weights of the rows (prioritized replay); None: all 1
     weight: jax.Array | None = None
+    # bool[...]: on-policy rollouts ([K, N] in time order): the episode ended after this row
+    # (terminal, or truncated by the time limit); None elsewhere
+    ended: jax.Array | None = None
 
 
 # Reserved metrics key: a learner that trains on prioritized replay returns the per-row |TD
@@ -65,6 +68,7 @@ class Sizes:
     action_size: int  # continuous: action dimensions; discrete: 1
     num_actions: int | None = None  # discrete action spaces only
     total_steps: int | None = None  # environment steps the run trains for (schedules)
+    num_envs: int | None = None  # parallel environments per seed (on-policy rollouts' width)
 
 
 def _no_actor_state(state, key, num_envs):

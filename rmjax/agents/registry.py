@@ -22,6 +22,7 @@ _LEARNERS: dict[str, tuple[str, dict]] = {
     "td3": ("rmjax.agents.td3", {}),
     "sac": ("rmjax.agents.sac", {}),
     "hrm": ("rmjax.agents.hrm", {}),
+    "ppo": ("rmjax.agents.ppo", {}),
 }
 
 

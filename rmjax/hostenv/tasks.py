@@ -134,11 +134,21 @@ DOOM_DQN = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]
             "learning_starts": 5_000, "target_update_every": 1_000,
             "exploration_fraction": 0.1, "exploration_final_eps": 0.05}
 
+# PPO on the Doom tasks (the ppo table, over its own defaults): CleanRL's Atari PPO
+# (``ppo_atari.py``): the Nature torso shared by the policy and value heads, lr 2.5e-4 annealed,
+# 4 epochs of 4 minibatches, clip 0.1, entropy 0.01; inputs not normalised (the torso scales
+# the bytes), rewards by the ppo default (Atari clips their sign instead). Its rollout is 128
+# steps per environment: give ``steps_per_iteration = 128`` (these tasks' run defaults set 1,
+# DQN's schedule, for every learner).
+DOOM_PPO = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]},
+            "normalize_obs": False, "lr": 2.5e-4, "epochs": 4, "minibatches": 4,
+            "clip_eps": 0.1, "ent_coef": 0.01}
+
 
 def register_builtin() -> None:
     for name in DOOM_TASKS:
         register_host_task(name, functools.partial(make_doom_task, name),
                            default_learner="ddqn", run_defaults=run_defaults(name),
-                           learner_defaults={"dqn": dict(DOOM_DQN)})
+                           learner_defaults={"dqn": dict(DOOM_DQN), "ppo": dict(DOOM_PPO)})
     register_host_task("host-corridor", make_corridor_task, default_learner="qlearning",
                        run_defaults=run_defaults("host-corridor"))

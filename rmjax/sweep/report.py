@@ -165,6 +165,8 @@ def _replay_desc(run: RunData) -> str:
     spec = _learner_spec(cfg)
     if spec is not None and spec.driver == "online":  # tabular Q-learning: no replay
         return "tabular"
+    if spec is not None and spec.driver == "on-policy":  # PPO: a rollout per iteration
+        return "on-policy"
     scaled = cfg.get("scale_with_rm_states", True) and cfg.get("algo") in ("crm", "crm-rs")
     return f"{cfg.get('replay_mode', '?')}" + (", x U (original)" if scaled else "")
 

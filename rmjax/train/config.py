@@ -69,6 +69,7 @@ class TrainConfig(pydantic.BaseModel):
     td3: dict[str, Any] = pydantic.Field(default_factory=dict)
     sac: dict[str, Any] = pydantic.Field(default_factory=dict)
     hrm: dict[str, Any] = pydantic.Field(default_factory=dict)
+    ppo: dict[str, Any] = pydantic.Field(default_factory=dict)
     env_options: dict[str, Any] = pydantic.Field(default_factory=dict)
 
     @property
@@ -107,7 +108,7 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
 
 
-LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac", "hrm")  # a TrainConfig field each; see rmjax.agents.registry
+LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac", "hrm", "ppo")  # a TrainConfig field each; see rmjax.agents.registry
 
 
 def learner_keys(table: str) -> list[str]:

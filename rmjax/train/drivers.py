@@ -30,6 +30,12 @@ never built (the uniform path is unchanged, bit for bit).
   the loop's raw record (labels, every RM state's step) itself, one step per iteration; the
   loop hands it the actor state too (its current option per environment) and takes back the
   updated one (:meth:`LearnerAdapter.learn_step`).
+- ``on-policy`` (PPO, :mod:`rmjax.agents.ppo`): the iteration's rollout (``steps_per_iteration``
+  steps of ``num_envs`` environments, collected with the current policy) goes to the
+  learner's ``update`` once, as a ``Transition`` with leading axes ``[K, N]`` in time order and
+  ``ended`` marking episode ends (terminated or truncated); ``cpb`` and ``rs`` rewards, plus
+  abstract-MDP shaping as the online driver applies it; ``crm`` / ``crm-rs`` are refused (the
+  counterfactual rows are not the policy's own experience). :func:`make_on_policy`.
 
 Every learner with a ``count_steps`` hook (a DQN's epsilon schedule) is told, once per
 iteration and before learning, how many environment steps were just collected.
@@ -188,7 +194,7 @@ def _build(spec: LearnerSpec, config: TrainConfig, env, **build_kwargs) -> Learn
     else:
         sizes = Sizes(obs_size=int(env.observation_size), action_size=int(env.action_size),
                       num_actions=getattr(env.unwrapped, "num_actions", None),
-                      total_steps=config.steps)
+                      total_steps=config.steps, num_envs=config.num_envs)
     try:
         return spec.build(options, sizes, **build_kwargs)
     except (ValueError, TypeError) as exc:
@@ -441,9 +447,63 @@ def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAda
                           state_diagnostics=_learner_diagnostics(learner, lambda s: s))
 
 
+def make_on_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
+                   env) -> LearnerAdapter:
+    """An on-policy learner (PPO): each iteration's rollout (``steps_per_iteration`` steps of
+    ``num_envs`` environments, collected with the current policy) goes to ``update`` once, as
+    one :class:`~rmjax.agents.base.Transition` with leading axes ``[K, N]`` in time order and
+    ``ended`` set where an episode ended (terminated or truncated). The rewards are the
+    algorithm's: the RM's (``cpb``) or RM-potential shaped (``rs``), plus abstract-MDP shaping
+    (``shaping = "abstract-mdp"``, counted and re-solved from the rollout as the online driver
+    does; the state is a :class:`ShapedState`). CRM does not apply: its counterfactual rows
+    are not experience of the policy being improved."""
+    if experience.base_algorithm(config.algo) == "crm":
+        raise UserError(f"--algo {config.algo}: CRM needs an off-policy learner (its "
+                        f"counterfactual rows are not the current policy's experience); "
+                        f"learner '{spec.name}' is on-policy: use --algo cpb or rs")
+    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
+                          gamma_rs=config.gamma_rs)
+    K = config.steps_per_iteration or spec.schedule[0]
+    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
+    if M != 1:
+        raise UserError(f"updates_per_iteration: {spec.name} learns once per rollout (its own "
+                        f"table sets the epochs and minibatches; expected 1, got {M})")
+    shaper = _abstract_shaping(config, env, learner, spec)
+    learner_of = (lambda s: s) if shaper is None else (lambda s: s.learner)
+
+    def learn(state, steps, key):
+        lstate = learner_of(state)
+        if learner.count_steps is not None:
+            lstate = learner.count_steps(lstate, math.prod(jnp.shape(steps["reward"])))
+        rows = jax.vmap(jax.vmap(exp.step_rows))(steps["transition"], steps["crm"],
+                                                steps["action"], steps["reward"])
+        if shaper is not None:
+            astate, rows = shaper.shape(state.shaping, steps, rows)
+        tr = steps["transition"]
+        rollout = exp.transition(rows)._replace(ended=tr["terminated"] | tr["truncated"])
+        lstate, metrics = learner.update(lstate, rollout, key)
+        return (lstate if shaper is None else ShapedState(lstate, astate)), metrics
+
+    init, info = learner.init, dict(learner.info)
+    if shaper is not None:
+        N = config.num_envs
+
+        def init(key):
+            return ShapedState(learner.init(key), shaper.init(N))
+
+        info["abstract_mdp"] = shaper.info()
+    act, init_actor_state, end_episodes = _acting(exp, learner, learner_of)
+    return LearnerAdapter(spec.name, init, act, learn,
+                          lambda s: learner.is_finite(learner_of(s)), K, M, init_actor_state,
+                          end_episodes, info=info,
+                          state_diagnostics=_learner_diagnostics(learner, learner_of))
+
+
 def make_learner(config: TrainConfig, env) -> LearnerAdapter:
     """The run's learner behind its driver."""
     spec = learner_spec(config, env)
+    if spec.driver == "on-policy":
+        return make_on_policy(spec, _build(spec, config, env), config, env)
     if spec.driver != "online":
         _no_abstract_shaping(config, spec)
     if spec.driver == "hierarchical":

@@ -1,0 +1,570 @@
+"""PPO (Schulman et al. 2017, "Proximal Policy Optimization Algorithms"), the clipped-surrogate
+actor-critic, in pure JAX in the PureJaxRL style: one rollout per iteration, GAE, then several
+epochs of shuffled minibatches, all inside the jitted loop and vmapped over seeds.
+
+Everything is a pure function of a :class:`PPOState` pytree (jit, scan and vmap it over seeds
+and over the array-valued hyperparameters of :class:`PPOConfig`). It runs on the
+``on-policy`` driver (:func:`rmjax.train.drivers.make_on_policy`), which hands :func:`update`
+the whole rollout of one iteration: a :class:`~rmjax.agents.base.Transition` with leading axes
+``[K, N]`` (time, environment) in time order, whose ``ended`` marks the steps after which an
+episode ended (terminated or truncated by the time limit) and ``terminal`` those that must
+not bootstrap (the RM's terminal, a fall-off, the environment's termination).
+
+**The update** (:func:`update`), on the rollout collected with the current parameters:
+
+1. the old policy's log-probabilities ``log pi_old(a|s)``, values ``V(s)`` and the values of
+   the true next states ``V(s')`` (``next_obs`` is the state before the auto-reset), all
+   recomputed from the rollout with the parameters and normaliser the actions were taken
+   with (nothing changes them during collection), so the loop's record needs no extra fields;
+2. optionally (``normalize_reward``) the rewards divided by the running stddev of each
+   environment's discounted return (gymnasium's ``NormalizeReward``, as CleanRL runs it:
+   the return ``g <- gamma g + r`` restarts after an episode ends; the statistics absorb the
+   rollout's returns, then every reward of the rollout is divided by
+   ``sqrt(var + 1e-8)``), clipped to ``[-reward_clip, reward_clip]``;
+3. GAE(lambda) (:func:`gae`)::
+
+       delta_t = r_t + gamma * (1 - terminal_t) * V(s'_t) - V(s_t)
+       A_t     = delta_t + gamma * lambda * (1 - ended_t) * A_{t+1}      (A_K = 0)
+       R_t     = A_t + V(s_t)                                            (value targets)
+
+   A time-limit truncation bootstraps from ``V(s'_t)`` of the state it stopped in and cuts the
+   advantage's sum there (the next row is a new episode); the last step of a rollout
+   bootstraps the same way, so no separate "last value" is needed;
+4. ``epochs`` passes, each over a fresh random permutation of the ``K * N`` rows cut into
+   ``minibatches`` minibatches of ``K * N // minibatches`` rows (at least 1; the remainder of
+   each permutation is left out of that epoch), one Adam step per minibatch
+   (:func:`loss`): the clipped surrogate
+   ``-mean(min(rho A, clip(rho, 1 - clip_eps, 1 + clip_eps) A))`` with ``rho = pi/pi_old``
+   and ``A`` normalised per minibatch (``normalize_advantages``), plus ``vf_coef`` times the
+   value loss ``0.5 mean(max((V - R)^2, (V_clip - R)^2))`` with
+   ``V_clip = V_old + clip(V - V_old, -clip_eps, clip_eps)`` (``clip_value_loss``; else the
+   plain squared error), minus ``ent_coef`` times the entropy; the gradient is clipped to
+   global norm ``max_grad_norm``; Adam (eps 1e-5) at ``lr``, annealed linearly to 0 over the
+   run's environment steps (``anneal_lr``; the fraction left when the update starts);
+5. the observation normaliser (``normalize_obs``: running mean and variance of the network
+   input, DDPG's code, inputs clipped to ``[-obs_clip, obs_clip]``) absorbs the rollout's
+   inputs *after* the update, so the next rollout acts with, and its update recomputes the old
+   log-probabilities with, the same statistics.
+
+**Policies.** Continuous actions (a Box ``[-1, 1]^A``): a Gaussian with mean ``MLP(s)`` and a
+state-independent log-std (a parameter vector, ``init_log_std``), no tanh. The action sent to
+the environment (and recorded) is the sample clipped to the bounds; its log-likelihood is that
+of the *clipped* distribution (Fujita and Maeda 2018, "Clipped Action Policy Gradient"):
+the Gaussian density inside the bounds and the tail mass ``P(x >= 1)`` / ``P(x <= -1)`` at a
+bound (:func:`gaussian_log_prob`), so the recorded action's probability ratio is exact. The
+entropy bonus uses the unclipped Gaussian's entropy. Greedy acting: the mean, clipped.
+Discrete actions: a categorical over ``MLP(s)``'s logits; greedy acting: the argmax.
+
+**Networks**: separate actor and critic MLPs (``hidden``, default 64 x 64 tanh) with the
+orthogonal initialisation of CleanRL / PureJaxRL (hidden layers gain ``sqrt 2``, the policy
+output 0.01, the value output 1, zero biases; rmjax's LAPACK-free
+:func:`~rmjax.agents.networks.orthogonal`); with ``torso`` (the Nature conv torso of
+:mod:`rmjax.agents.conv`, for frames: the Doom tasks) it is shared by both heads, as CleanRL's
+Atari PPO.
+
+**Defaults** are CleanRL's ``ppo_continuous_action.py`` (its MuJoCo settings, which PureJaxRL's
+``ppo_continuous_action.py`` shares except the rollout shape: 2048 envs x 10 steps, 4 epochs):
+a rollout of 2048 steps per environment (``steps_per_iteration``, the schedule below; with
+``num_envs = 1``, as rmjax's default, that is CleanRL's batch of 2048), 10 epochs of 32
+minibatches (64 rows each), lr 3e-4 annealed to 0, gamma 0.99, lambda 0.95, clip 0.2 (the
+value clipped too), value coefficient 0.5, entropy coefficient 0, gradient norm 0.5,
+observation and reward normalisation with clips at 10, log-std initialised at 0. With more
+environments, keep ``steps_per_iteration x num_envs`` near 2048 (e.g. 16 envs x 128 steps) or
+raise ``minibatches`` to keep the minibatch size. For discrete tasks CleanRL's ``ppo.py``
+(CartPole) uses 4 envs x 128 steps, 4 epochs of 4 minibatches, lr 2.5e-4, entropy 0.01 and no
+normalisation; its Atari PPO (the Doom tasks' table, :mod:`rmjax.hostenv.tasks`) the same with
+clip 0.1 and the conv torso.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax.scipy.special import log_ndtr
+
+from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
+from rmjax.agents.ddpg import RunningMeanStd, normalize_obs, update_obs_normaliser
+from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, matmul_in, orthogonal
+from rmjax.agents.td3 import as_leaves, check_int, check_number, init_rms
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _torso_config(value):
+    """The ``torso`` table (``kind = "nature"``, ``frame_shape``, ``byte_inputs``, ``convs``,
+    ``dense``) as a :class:`rmjax.agents.conv.ConvConfig`; ``None`` stays ``None``."""
+    from rmjax.agents import conv
+
+    if value is None or isinstance(value, conv.ConvConfig):
+        return value
+    if not isinstance(value, dict):
+        raise ValueError(f"torso must be a table (kind, frame_shape, ...), got {value!r}")
+    table = dict(value)
+    kind = table.pop("kind", "nature")
+    if kind != "nature":
+        raise ValueError(f"torso.kind must be 'nature', got {kind!r}")
+    if "frame_shape" in table:
+        table["frame_shape"] = tuple(table["frame_shape"])
+    try:
+        return conv.ConvConfig.from_dict(table)
+    except TypeError as exc:
+        raise ValueError(f"torso: {exc}") from None
+
+
+@struct.dataclass
+class PPOConfig:
+    """PPO hyperparameters (defaults and their source: the module doc). Static (shape- or
+    code-changing) fields are hashable metadata; the rest are array leaves a sweep may vmap."""
+
+    # -- static -------------------------------------------------------------------------------
+    hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(64, 64))
+    activation: str = struct.field(pytree_node=False, default="tanh")
+    layer_norm: bool = struct.field(pytree_node=False, default=False)
+    matmul_dtype: str = struct.field(pytree_node=False, default="float32")
+    # the Nature conv torso for frame inputs (an rmjax.agents.conv.ConvConfig table), shared by
+    # the actor and the critic; None: the MLPs alone
+    torso: Any = struct.field(pytree_node=False, default=None)
+    epochs: int = struct.field(pytree_node=False, default=10)  # passes over each rollout
+    minibatches: int = struct.field(pytree_node=False, default=32)  # per pass
+    normalize_obs: bool = struct.field(pytree_node=False, default=True)
+    normalize_reward: bool = struct.field(pytree_node=False, default=True)
+    normalize_advantages: bool = struct.field(pytree_node=False, default=True)
+    clip_value_loss: bool = struct.field(pytree_node=False, default=True)
+    anneal_lr: bool = struct.field(pytree_node=False, default=True)
+    # -- array leaves -------------------------------------------------------------------------
+    lr: Any = 3e-4
+    gamma: Any = 0.99
+    gae_lambda: Any = 0.95
+    clip_eps: Any = 0.2  # the surrogate's ratio clip (and the value clip)
+    vf_coef: Any = 0.5
+    ent_coef: Any = 0.0
+    max_grad_norm: Any = 0.5
+    init_log_std: Any = 0.0  # continuous actions: the log-std vector's initial value
+    obs_clip: Any = 10.0  # normalised inputs are clipped to [-obs_clip, obs_clip]
+    reward_clip: Any = 10.0  # normalised rewards are clipped to [-reward_clip, reward_clip]
+
+    def __post_init__(self):
+        hidden = self.hidden
+        if (not isinstance(hidden, tuple)
+                or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0
+                           for h in hidden)):
+            raise ValueError(f"hidden must be a list of positive layer widths, got {hidden!r}")
+        if not hidden and self.torso is None:
+            raise ValueError("hidden must not be empty without a conv torso")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
+                             f"got {self.activation!r}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
+                             f"got {self.matmul_dtype!r}")
+        for name in ("layer_norm", "normalize_obs", "normalize_reward", "normalize_advantages",
+                     "clip_value_loss", "anneal_lr"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        check_int("epochs", self.epochs, 1)
+        check_int("minibatches", self.minibatches, 1)
+        object.__setattr__(self, "torso", _torso_config(self.torso))
+        if self.torso is not None and self.normalize_obs:
+            raise ValueError("normalize_obs must be false with a conv torso (the torso scales "
+                             "the frame bytes itself)")
+        check_number("lr", self.lr, 0.0, low_open=True)
+        check_number("gamma", self.gamma, 0.0, 1.0)
+        check_number("gae_lambda", self.gae_lambda, 0.0, 1.0)
+        check_number("clip_eps", self.clip_eps, 0.0, low_open=True)
+        for name in ("vf_coef", "ent_coef"):
+            check_number(name, getattr(self, name), 0.0)
+        for name in ("max_grad_norm", "obs_clip", "reward_clip"):
+            check_number(name, getattr(self, name), 0.0, low_open=True)
+        check_number("init_log_std", self.init_log_std)
+
+    def table(self) -> dict:
+        """The config as its table (JSON-able: the torso as a table)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if self.torso is not None:
+            out["torso"] = {"kind": "nature", **dataclasses.asdict(self.torso)}
+        return out
+
+
+@struct.dataclass
+class PPOState:
+    params: Any  # {"net": actor-critic parameters, "log_std": f32[A] (continuous only)}
+    opt_state: Any
+    obs_rms: RunningMeanStd  # the network input's (normalize_obs)
+    ret_rms: RunningMeanStd  # the discounted return's, scalars (normalize_reward)
+    returns: jax.Array  # f32[N]: each environment's discounted return so far
+    steps: jax.Array  # f32: environment steps trained on (the lr schedule)
+    config: PPOConfig
+    obs_size: int = struct.field(pytree_node=False, default=0)
+    action_size: int = struct.field(pytree_node=False, default=0)
+    num_actions: int | None = struct.field(pytree_node=False, default=None)  # discrete
+    total_steps: int | None = struct.field(pytree_node=False, default=None)
+
+    @property
+    def discrete(self) -> bool:
+        return self.num_actions is not None
+
+
+# -- networks ---------------------------------------------------------------------------------
+class Tower(nn.Module):
+    """``hidden`` dense layers (+ layer norm) and a linear output with an orthogonal kernel
+    of gain ``out_scale`` (CleanRL's ``layer_init(..., std=out_scale)``)."""
+
+    hidden: tuple[int, ...]
+    out: int
+    out_scale: float
+    activation: str = "tanh"
+    layer_norm: bool = False
+    matmul_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        act = ACTIVATIONS[self.activation]
+        dot = matmul_in(self.matmul_dtype)
+        for i, width in enumerate(self.hidden):
+            x = nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)),
+                         bias_init=nn.initializers.zeros, dot_general=dot,
+                         name=f"hidden_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"layer_norm_{i}")(x)
+            x = act(x)
+        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale),
+                        bias_init=nn.initializers.zeros, dot_general=dot, name="output")(x)
+
+
+class ActorCritic(nn.Module):
+    """``(policy outputs [..., outputs], V [...])``: separate actor and critic towers over an
+    optional shared torso."""
+
+    hidden: tuple[int, ...]
+    outputs: int
+    activation: str = "tanh"
+    layer_norm: bool = False
+    matmul_dtype: str = "float32"
+    torso: Any = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array):
+        if self.torso is not None:
+            x = self.torso(x)
+        out = Tower(self.hidden, self.outputs, 0.01, self.activation, self.layer_norm,
+                    self.matmul_dtype, name="actor")(x)
+        value = Tower(self.hidden, 1, 1.0, self.activation, self.layer_norm,
+                      self.matmul_dtype, name="critic")(x)
+        return out, value[..., 0]
+
+
+def _net(config: PPOConfig, outputs: int) -> ActorCritic:
+    torso = None
+    if config.torso is not None:
+        from rmjax.agents import conv
+
+        torso = conv.make_torso(config.torso)
+    return ActorCritic(tuple(config.hidden), outputs, config.activation, config.layer_norm,
+                       config.matmul_dtype, torso)
+
+
+def _outputs(state: PPOState) -> int:
+    return state.num_actions if state.discrete else state.action_size
+
+
+def forward(state: PPOState, params, obs: jax.Array):
+    """``(policy outputs, V)`` for network inputs ``obs`` (normalised inside)."""
+    x = normalize_obs(state, jnp.asarray(obs, jnp.float32))
+    return _net(state.config, _outputs(state)).apply(params["net"], x)
+
+
+# -- distributions ------------------------------------------------------------------------------
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """Log-likelihood of ``action`` (already clipped to ``[-1, 1]``) under ``N(mean, std)``
+    clipped to the bounds, summed over the last axis: the density inside, ``log P(x >= 1)``
+    at 1 and ``log P(x <= -1)`` at -1 (see the module doc)."""
+    std = jnp.exp(log_std)
+    z = (action - mean) / std
+    inside = -0.5 * jnp.square(z) - log_std - 0.5 * LOG_2PI
+    upper = log_ndtr((mean - 1.0) / std)  # P(x >= 1) = Phi((mean - 1) / std)
+    lower = log_ndtr((-1.0 - mean) / std)  # P(x <= -1)
+    lp = jnp.where(action >= 1.0, upper, jnp.where(action <= -1.0, lower, inside))
+    return jnp.sum(lp, axis=-1)
+
+
+def log_prob(state: PPOState, params, out: jax.Array, action: jax.Array) -> jax.Array:
+    if state.discrete:
+        logp = jax.nn.log_softmax(out, axis=-1)
+        a = jnp.reshape(action, out.shape[:-1]).astype(jnp.int32)
+        return jnp.take_along_axis(logp, a[..., None], axis=-1)[..., 0]
+    log_std = jnp.broadcast_to(params["log_std"], out.shape)
+    return gaussian_log_prob(out, log_std, jnp.asarray(action, jnp.float32))
+
+
+def entropy(state: PPOState, params, out: jax.Array) -> jax.Array:
+    """The policy's entropy per row (continuous: the unclipped Gaussian's)."""
+    if state.discrete:
+        logp = jax.nn.log_softmax(out, axis=-1)
+        return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+    per_dim = params["log_std"] + 0.5 * (LOG_2PI + 1.0)
+    return jnp.broadcast_to(jnp.sum(per_dim), out.shape[:-1])
+
+
+# -- init and acting ----------------------------------------------------------------------------
+def _adam():
+    """Adam's direction (CleanRL and PureJaxRL: eps 1e-5); lr applied by the caller."""
+    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-5)
+
+
+def init(key: jax.Array, config: PPOConfig, obs_size: int, action_size: int,
+         num_actions: int | None = None, num_envs: int = 1,
+         total_steps: int | None = None) -> PPOState:
+    """Fresh learner; ``obs_size`` is the network input size (env obs + U)."""
+    config = as_leaves(config)
+    outputs = num_actions if num_actions is not None else action_size
+    net_params = _net(config, outputs).init(key, jnp.zeros((1, obs_size), jnp.float32))
+    params = {"net": net_params}
+    if num_actions is None:
+        params["log_std"] = jnp.full((action_size,), config.init_log_std, jnp.float32)
+    scalar = RunningMeanStd(mean=jnp.float32(0.0), var=jnp.float32(1.0),
+                            count=jnp.float32(1e-4))  # gymnasium's RunningMeanStd start
+    return PPOState(params=params, opt_state=_adam().init(params), obs_rms=init_rms(obs_size),
+                    ret_rms=scalar, returns=jnp.zeros((num_envs,), jnp.float32),
+                    steps=jnp.float32(0.0), config=config, obs_size=obs_size,
+                    action_size=action_size, num_actions=num_actions, total_steps=total_steps)
+
+
+def act(state: PPOState, obs: jax.Array, key: jax.Array, explore: bool | jax.Array) -> jax.Array:
+    """Actions for network inputs ``obs [N, D]``: sampled from the policy when exploring,
+    else greedy (the mean, clipped; the argmax). ``explore`` may be a Python or traced bool."""
+    out, _ = forward(state, state.params, obs)
+    if state.discrete:
+        greedy = jnp.argmax(out, axis=-1).astype(jnp.int32)
+        sample = (None if explore is False
+                  else jax.random.categorical(key, out, axis=-1).astype(jnp.int32))
+    else:
+        greedy = jnp.clip(out, -1.0, 1.0)
+        std = jnp.exp(state.params["log_std"])
+        sample = (None if explore is False else
+                  jnp.clip(out + std * jax.random.normal(key, out.shape, out.dtype), -1.0, 1.0))
+    if explore is False:
+        return greedy
+    if explore is True:
+        return sample
+    return jnp.where(explore, sample, greedy)
+
+
+# -- the update ---------------------------------------------------------------------------------
+def gae(reward, value, next_value, terminal, ended, gamma, lam):
+    """GAE(lambda) over a rollout with leading axes ``[K, N]`` in time order (module doc):
+    ``(advantages, value targets)``. ``next_value`` is ``V`` of each step's own next state;
+    ``terminal`` stops the bootstrap, ``ended`` (terminal or truncated) the sum."""
+    f32 = jnp.float32
+    not_term = 1.0 - jnp.asarray(terminal, f32)
+    not_end = 1.0 - jnp.asarray(ended, f32)
+    delta = reward + gamma * not_term * next_value - value
+
+    def back(adv_next, x):
+        d, cont = x
+        adv = d + gamma * lam * cont * adv_next
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(delta[0]), (delta, not_end), reverse=True)
+    return adv, adv + value
+
+
+def _rms_update(rms: RunningMeanStd, x: jax.Array) -> RunningMeanStd:
+    """Fold the samples ``x`` (any shape) into scalar running statistics."""
+    x = jnp.reshape(x, (-1,)).astype(jnp.float32)
+    n = jnp.float32(x.shape[0])
+    b_mean = jnp.mean(x)
+    b_var = jnp.mean(jnp.square(x - b_mean))
+    total = rms.count + n
+    delta = b_mean - rms.mean
+    mean = rms.mean + delta * n / total
+    m2 = rms.var * rms.count + b_var * n + jnp.square(delta) * rms.count * n / total
+    return RunningMeanStd(mean=mean, var=m2 / total, count=total)
+
+
+def scale_rewards(state: PPOState, reward: jax.Array, ended: jax.Array):
+    """gymnasium's ``NormalizeReward`` over a rollout ``[K, N]`` (module doc): ``(scaled
+    rewards, ret_rms, returns)``."""
+    cfg = state.config
+    if reward.shape[1:] != state.returns.shape:
+        raise ValueError(f"ppo: a rollout of {reward.shape[1:]} environments, but the learner "
+                         f"was built for {state.returns.shape} (Sizes.num_envs)")
+
+    def step(g, x):
+        r, end = x
+        g = cfg.gamma * g + r
+        return jnp.where(end, 0.0, g), g
+
+    returns, seen = jax.lax.scan(step, state.returns, (reward, ended))
+    ret_rms = _rms_update(state.ret_rms, seen)
+    scaled = jnp.clip(reward / jnp.sqrt(ret_rms.var + 1e-8), -cfg.reward_clip, cfg.reward_clip)
+    return scaled, ret_rms, returns
+
+
+def clipped_surrogate_loss(ratio, advantage, clip_eps) -> jax.Array:
+    """``-mean(min(rho A, clip(rho, 1 - eps, 1 + eps) A))``."""
+    clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
+    return -jnp.mean(jnp.minimum(ratio * advantage, clipped * advantage))
+
+
+def value_loss_fn(value, value_old, target, clip_eps, clip: bool = True) -> jax.Array:
+    """``0.5 mean(max((V - R)^2, (V_clip - R)^2))`` with ``V_clip = V_old + clip(V - V_old,
+    -eps, eps)``; ``0.5 mean((V - R)^2)`` when not ``clip``."""
+    if not clip:
+        return 0.5 * jnp.mean(jnp.square(value - target))
+    v_clip = value_old + jnp.clip(value - value_old, -clip_eps, clip_eps)
+    return 0.5 * jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(v_clip - target)))
+
+
+def loss(state: PPOState, params, obs, action, logp_old, value_old, advantage, target):
+    """The PPO loss of one minibatch and its parts (module doc, step 4)."""
+    cfg = state.config
+    out, value = forward(state, params, obs)
+    logp = log_prob(state, params, out, action)
+    log_ratio = logp - logp_old
+    ratio = jnp.exp(log_ratio)
+    adv = advantage
+    if cfg.normalize_advantages:
+        adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+    policy_loss = clipped_surrogate_loss(ratio, adv, cfg.clip_eps)
+    value_loss = value_loss_fn(value, value_old, target, cfg.clip_eps, cfg.clip_value_loss)
+    ent = jnp.mean(entropy(state, params, out))
+    total = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * ent
+    parts = {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent,
+             "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
+             "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > cfg.clip_eps)
+                                       .astype(jnp.float32))}
+    return total, parts
+
+
+def current_lr(state: PPOState) -> jax.Array:
+    """``lr``, annealed linearly to 0 over the run's environment steps when ``anneal_lr``."""
+    cfg = state.config
+    if not cfg.anneal_lr or not state.total_steps:
+        return jnp.asarray(cfg.lr, jnp.float32)
+    frac = jnp.clip(1.0 - state.steps / float(state.total_steps), 0.0, 1.0)
+    return (cfg.lr * frac).astype(jnp.float32)
+
+
+def minibatch_step(state: PPOState, params, opt_state, lr, batch):
+    """One Adam step on one minibatch: ``(params, opt_state, metrics)``."""
+    cfg = state.config
+    (total, parts), grads = jax.value_and_grad(
+        lambda p: loss(state, p, *batch), has_aux=True)(params)
+    norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+    scale = jnp.where(norm < cfg.max_grad_norm, 1.0, cfg.max_grad_norm / norm)
+    grads = jax.tree.map(lambda g: g * scale, grads)
+    updates, opt_state = _adam().update(grads, opt_state)
+    params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
+    return params, opt_state, dict(parts, loss=total, grad_norm=norm)
+
+
+def update(state: PPOState, rollout: Transition,
+           key: jax.Array) -> tuple[PPOState, dict[str, jax.Array]]:
+    """One PPO update on one rollout (``[K, N]`` rows in time order; see the module doc)."""
+    cfg = state.config
+    f32 = jnp.float32
+    obs = rollout.obs.astype(f32)
+    K, N = rollout.reward.shape[:2]
+    terminal = rollout.terminal.astype(bool)
+    ended = terminal if rollout.ended is None else (rollout.ended.astype(bool) | terminal)
+    action = rollout.action.astype(jnp.int32) if state.discrete else rollout.action.astype(f32)
+    if state.discrete:
+        action = jnp.reshape(action, (K, N))
+
+    # 1. what the policy that collected the rollout says about it
+    out_old, value_old = forward(state, state.params, obs)
+    _, next_value = forward(state, state.params, rollout.next_obs.astype(f32))
+    logp_old = log_prob(state, state.params, out_old, action)
+    # 2. reward scaling, 3. advantages
+    reward = rollout.reward.astype(f32)
+    ret_rms, returns = state.ret_rms, state.returns
+    if cfg.normalize_reward:
+        reward, ret_rms, returns = scale_rewards(state, reward, ended)
+    advantage, target = gae(reward, value_old, next_value, terminal, ended, cfg.gamma,
+                            cfg.gae_lambda)
+    # 4. epochs of shuffled minibatches
+    B = K * N
+    size = max(1, B // cfg.minibatches)
+    count = B // size
+    flat = jax.tree.map(lambda x: jnp.reshape(x, (B,) + x.shape[2:]),
+                        (obs, action, logp_old, value_old, advantage, target))
+    flat = jax.lax.stop_gradient(flat)
+    lr = current_lr(state)
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, B)[:count * size].reshape(count, size)
+        batches = jax.tree.map(lambda x: x[perm], flat)
+
+        def one(c, batch):
+            params, opt_state, m = minibatch_step(state, c[0], c[1], lr, batch)
+            return (params, opt_state), m
+
+        return jax.lax.scan(one, carry, batches)
+
+    (params, opt_state), metrics = jax.lax.scan(
+        epoch, (state.params, state.opt_state), jax.random.split(key, cfg.epochs))
+    metrics = {k: jnp.mean(v) for k, v in metrics.items()}
+    metrics.update(lr=lr, value_mean=jnp.mean(value_old), advantage_mean=jnp.mean(advantage))
+    new = state.replace(params=params, opt_state=opt_state, ret_rms=ret_rms, returns=returns,
+                        steps=state.steps + f32(B))
+    # 5. the normaliser learns the rollout's inputs for the next one
+    new = update_obs_normaliser(new, obs)
+    return new, metrics
+
+
+def diagnostics(state: PPOState, actor_state) -> dict:
+    out = {"lr": current_lr(state)}
+    if not state.discrete:
+        out["log_std_mean"] = jnp.mean(state.params["log_std"])
+    return out
+
+
+# -- the learner as the registry knows it -------------------------------------------------------
+def config_from_options(options: dict) -> PPOConfig:
+    """The ``ppo`` config table (the ``PPOConfig`` fields; ``hidden`` as a list)."""
+    opts = dict(options)
+    if "hidden" in opts and isinstance(opts["hidden"], (list, tuple)):
+        opts["hidden"] = tuple(opts["hidden"])
+    return PPOConfig(**opts)
+
+
+def build(options: dict, sizes: Sizes) -> Learner:
+    """PPO for network inputs of ``sizes.obs_size``: a Gaussian over ``sizes.action_size``
+    continuous actions, or a categorical over ``sizes.num_actions`` discrete ones."""
+    cfg = config_from_options(options)
+    num_envs = int(getattr(sizes, "num_envs", None) or 1)
+
+    def init_fn(key):
+        return init(key, cfg, sizes.obs_size, sizes.action_size, sizes.num_actions, num_envs,
+                    sizes.total_steps)
+
+    def act_fn(state, obs, actor_state, key, explore):
+        return act(state, obs, key, explore), actor_state
+
+    return Learner(
+        init=init_fn, act=act_fn, update=update, gamma=cfg.gamma,
+        is_finite=lambda s: all_finite(s.params), diagnostics=diagnostics,
+        info={"ppo": cfg.table()})
+
+
+# On-policy: one rollout of ``steps_per_iteration`` steps per environment, then one update
+# (its epochs and minibatches are the table's); the DDPG tasks' run settings otherwise.
+LEARNER = LearnerSpec(
+    name="ppo", table="ppo", config_cls=PPOConfig, build=build,
+    action_spaces=("continuous", "discrete"), driver="on-policy",
+    schedule=(2048, 1),
+    task_defaults={
+        "steps": 3_000_000,
+        "steps_per_iteration": 2048,
+        "updates_per_iteration": 1,
+        "eval_every": 10_000,
+        "eval_episodes": 5,
+        "stats_window": 10,
+    })
