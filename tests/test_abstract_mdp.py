@@ -1,12 +1,17 @@
 """Abstract-MDP shaping (issue 12, seed 000): the counts and the estimated MDP on a tiny hand
 sequence, value iteration on a known abstract MDP, ``Phi(s') = 0`` on terminal steps, the
-category mask, the config errors, and short office-t3 runs (learning, resume)."""
+category mask, the config errors, and short office-t3 runs (learning, resume). Replay
+learners: rows stored with their tags and shaped at sample time with the current potential
+(both replay modes, CPB and CRM, uniform and prioritized; continuous-action categories by a
+factory), CRM rows' own abstract states, a tiny water DQN run that resumes bit-identically,
+and tiny DDPG runs on the slider task."""
 
 from __future__ import annotations
 
 import types
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -57,7 +62,8 @@ def test_counts_and_estimated_mdp_by_hand():
         (0, 1, 0, 0, 0.0, False, False),  # next episode: 0 -c0-> 1
         (0, 1, 0, 3, 1.0, False, False),  # 0 -c1-> 1 again, reward 1
     ])
-    state, (z, z2, c, term) = sh.observe(sh.init(1), steps, rows)
+    state, tags = sh.observe(sh.init(1), steps)
+    z2, c = tags.next_z, tags.category
     want = np.zeros((3, 2, 4))
     want[0, 1, 1] = 2
     want[1, 0, 2] = 1
@@ -73,7 +79,7 @@ def test_counts_and_estimated_mdp_by_hand():
     np.testing.assert_array_equal(c[:, 0], [0, 1, 0, 0, 0, 1])
     # With self-loops the first step counts too.
     sh_loops = shaping(abstraction="rm_state", categories=[0, 0, 1, 1], self_loops=True)
-    state2, _ = sh_loops.observe(sh_loops.init(1), steps, rows)
+    state2, _ = sh_loops.observe(sh_loops.init(1), steps)
     assert float(state2.counts[0, 0, 0]) == 1.0
     assert float(state2.counts.sum()) == float(state.counts.sum()) + 1
 
@@ -86,7 +92,8 @@ def test_label_abstraction_uses_the_label_that_entered_the_state():
         (0, 0, 2, 0, 0.0, False, True),   # to b, then truncated (not terminal): 1 -> 2
         (0, 0, 0, 0, 0.0, False, False),  # new episode starts with label 0: 0 -> 0
     ])
-    state, (z, z2, _, _) = sh.observe(sh.init(1), steps, rows)
+    state, tags = sh.observe(sh.init(1), steps)
+    z, z2 = tags.z, tags.next_z
     np.testing.assert_array_equal(z[:, 0], [0, 1, 1, 0])
     np.testing.assert_array_equal(z2[:, 0], [1, 1, 2, 0])
     assert float(state.counts[0, 0, 1]) == 1 and float(state.counts[1, 0, 2]) == 1
@@ -156,7 +163,10 @@ def test_category_mask_keeps_f_on_chosen_categories_only():
 
 @pytest.mark.parametrize("values, message", [
     ({"abstract_mdp": {"gamma": 0.9}}, "shaping is 'none'"),
-    ({"shaping": "abstract-mdp", "algo": "crm"}, "--algo cpb only"),
+    ({"shaping": "abstract-mdp", "algo": "rs"}, "--algo cpb or crm only"),
+    ({"shaping": "abstract-mdp", "algo": "crm-rs"}, "--algo cpb or crm only"),
+    ({"shaping": "abstract-mdp", "algo": "cpb", "abstract_mdp": {"categories": "nocolon"}},
+     "abstract_mdp.categories must be a list of category indices or 'package.module:factory'"),
     ({"shaping": "abstract-mdp", "algo": "cpb", "abstract_mdp": {"k": 1}},
      "unknown key 'abstract_mdp.k'"),
     ({"shaping": "abstract-mdp", "algo": "cpb", "abstract_mdp": {"gamma": 1.0}},
@@ -199,7 +209,7 @@ def test_a_user_abstraction_by_registry():
         sh = shaping(abstraction="test-coarse")
         assert sh.num_states == 2
         steps, rows = record([(0, 1, 0, 0, 0.0, False, False), (1, 2, 0, 0, 0.0, False, False)])
-        state, _ = sh.observe(sh.init(1), steps, rows)
+        state, _ = sh.observe(sh.init(1), steps)
         assert float(state.counts.sum()) == 1 and float(state.counts[0, 0, 1]) == 1
     finally:
         abstract.ABSTRACTIONS.pop("test-coarse")
@@ -259,6 +269,21 @@ def test_resume_gives_identical_rows(tmp_path):
     assert trainer.learner.info["abstract_mdp"]["update_every"] == 7
 
 
+def test_office_t3_crm_with_abstract_mdp_shaping_runs():
+    """Tabular CRM: every counterfactual row is shaped with its own RM state's potential; the
+    abstract MDP counts the real steps only (as under CPB)."""
+    from rmjax.train.run import train
+
+    cfg = office_config(algo="crm", shaping="abstract-mdp", seeds=1, steps=5_000,
+                        eval_points=1, abstract_mdp={"abstraction": "rm_state"})
+    result = train(cfg)
+    assert result.summary["complete"]
+    shaping = result.carry.learner.shaping
+    assert 0 < float(shaping.counts.sum()) <= 5_000
+    assert np.all(np.isfinite(np.asarray(shaping.value)))
+    assert all(np.isfinite(r["reward_per_step"]) for r in result.rows)
+
+
 def test_shaping_off_leaves_the_learner_state_alone():
     from rmjax.train.loop import make_train
 
@@ -280,3 +305,212 @@ def test_experiment_file_lists():
     assert all(r.config.seeds == 60 and r.config.steps == 100_000 for r in exp.runs)
     shaped = [r.config for r in exp.runs if r.config.shaping == "abstract-mdp"]
     assert len(shaped) == 2 and all(c.abstract_mdp["abstraction"] == "rm_state" for c in shaped)
+
+
+# -- replay learners: shaping at sample time ------------------------------------------------------
+def sign_categories(env):
+    """Continuous actions: category 1 where the first action component is positive (the import
+    path ``test_abstract_mdp:sign_categories``)."""
+    return abstract.ActionCategories(2, lambda a: (a[0] > 0).astype(jnp.int32))
+
+
+def replay_shaping(rm, **cfg):
+    env = types.SimpleNamespace(rm=rm, unwrapped=types.SimpleNamespace())  # continuous actions
+    return abstract.make(abstract.AbstractMDPConfig.from_dict(cfg), env, 0.9)
+
+
+@pytest.mark.parametrize("prioritized", [False, True])
+@pytest.mark.parametrize("algo", ["cpb", "crm"])
+@pytest.mark.parametrize("mode", ["ground", "rows"])
+def test_replay_rows_are_shaped_at_sample_time_with_the_current_potential(mode, algo,
+                                                                        prioritized):
+    """Rows go into the replay with their abstract states and category; a sampled batch's F is
+    ``gamma * V(u') - V(u)`` of each row's own RM states under the potential of sample time
+    (``V(u') = 0`` on terminal rows), 0 on category-0 rows. Checked by hand from the rows
+    themselves, for two potentials set after the rows were stored."""
+    from rmjax.experience import prioritized as pr
+    from rmjax.experience import replay
+    from test_replay import U, synthetic_steps, tiny_rm
+
+    rm = tiny_rm()
+    sh = replay_shaping(rm, abstraction="rm_state", categories="test_abstract_mdp:sign_categories",
+                        shape_categories=[1])
+    assert sh.num_categories == 2 and sh.shaped.tolist() == [False, True]
+    t0, _, a0, _ = synthetic_steps(rm, 0, batch_shape=(1,))
+    buf = replay.init(mode, 64, jax.tree.map(lambda x: x[0], t0), rm, example_action=a0[0],
+                      algo=algo, tags_example=sh.tags_example())
+    pri = pr.init(buf, U, algo) if prioritized else None
+    astate = sh.init(2)
+    for i in range(3):
+        t, c, a, r = synthetic_steps(rm, 8 * i, batch_shape=(4, 2), seed=i)
+        steps = {"transition": t, "crm": c, "action": a, "reward": r}
+        astate, tags = sh.update(astate, steps, crm=algo == "crm")
+        if pri is not None:
+            pri = pr.add_steps(pri, buf, t, 0.6)
+        buf = replay.add_steps(buf, t, c, a, rm, tags)
+    assert float(astate.counts.sum()) > 0 and int(astate.iteration) == 3
+    for i, value in enumerate([jnp.asarray([0.5, 0.7, 1.3, 0.0]),
+                               jnp.asarray([2.0, -1.0, 0.25, 0.0])]):
+        key = jax.random.PRNGKey(i)
+        if pri is None:
+            rows = replay.sample(buf, key, 256, rm, algo)
+        else:
+            rows, _, _ = pr.sample(pri, buf, key, 256, rm, algo, 0.4)
+        shaped = sh.shape_rows(value, rows)
+        v, u, u2 = np.asarray(value), np.asarray(rows.rm_state), np.asarray(rows.next_rm_state)
+        terminal = np.asarray(rows.terminal) | (u2 >= U)
+        attack = np.asarray(rows.action)[:, 0] > 0
+        want = np.where(attack, 0.9 * np.where(terminal, 0.0, v[np.minimum(u2, U)]) - v[u], 0.0)
+        np.testing.assert_allclose(np.asarray(shaped.reward - rows.reward), want, rtol=1e-6,
+                                   atol=1e-6)
+        assert terminal.any() and (~terminal).any() and attack.any() and (~attack).any()
+        # the tags name the rows' own abstract states (rm_state: z = u; the end state Z = U)
+        np.testing.assert_array_equal(np.asarray(rows.tags.z), u)
+        np.testing.assert_array_equal(np.asarray(rows.tags.next_z), np.where(terminal, U, u2))
+        if algo == "crm":
+            assert len(np.unique(u)) == U  # counterfactual rows of every RM state drawn
+
+
+def test_crm_rows_get_their_own_abstract_states():
+    """Under CRM row u of a step is the state (obs, u, entry label): with the product
+    abstraction each row has its own z; z' is the row's next RM state with the step's label,
+    or the end state where that row is terminal. Only the real steps are counted."""
+    from test_replay import U, synthetic_steps, tiny_rm
+
+    rm = tiny_rm()
+    sh = replay_shaping(rm, abstraction="rm_state_labels")
+    L, Z = 4, U * 4
+    t, c, a, r = synthetic_steps(rm, 0, batch_shape=(4, 2), seed=3)
+    steps = {"transition": t, "crm": c, "action": a, "reward": r}
+    state, step_tags = sh.observe(sh.init(2), steps)
+    real = sh.row_tags(steps, step_tags, crm=False)
+    rows = sh.row_tags(steps, step_tags, crm=True)
+    assert rows.z.shape == (4, 2, U) and real.z.shape == (4, 2)
+    label = np.asarray(t["label"])
+    ended = np.asarray(t["terminated"] | t["truncated"])
+    entry = np.concatenate([np.zeros((1, 2), int), np.where(ended[:-1], 0, label[:-1])])
+    np.testing.assert_array_equal(np.asarray(step_tags.entry_label), entry)
+    np.testing.assert_array_equal(np.asarray(rows.z),
+                                  np.arange(U)[None, None, :] * L + entry[..., None])
+    nxt = np.asarray(c["next_state"])
+    row_terminal = np.asarray(c["done"]) | np.asarray(t["env_terminated"])[..., None]
+    np.testing.assert_array_equal(np.asarray(rows.next_z),
+                                  np.where(row_terminal, Z, nxt * L + label[..., None]))
+    # the real row of each step is among them, with the tags the counts used
+    u = np.asarray(t["rm_state"])
+    pick = lambda x: np.take_along_axis(np.asarray(x), u[..., None], -1)[..., 0]  # noqa: E731
+    np.testing.assert_array_equal(pick(rows.z), np.asarray(real.z))
+    np.testing.assert_array_equal(pick(rows.next_z), np.asarray(real.next_z))
+    assert float(state.counts.sum()) <= 8  # real steps only
+
+
+def test_continuous_categories_need_a_factory():
+    from test_replay import tiny_rm
+
+    with pytest.raises(ValueError, match="as a list needs discrete actions"):
+        replay_shaping(tiny_rm(), categories=[0, 1])
+    one = replay_shaping(tiny_rm())
+    assert one.num_categories == 1
+    np.testing.assert_array_equal(one.categorize(jnp.ones((3, 2, 2))), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="does not load"):
+        replay_shaping(tiny_rm(), categories="no.such.module:f")
+
+
+def water_shaped_config(**values):
+    from test_dqn import water_config
+
+    base = water_config(**values).model_dump()
+    return resolve_config({**base, "shaping": "abstract-mdp",
+                           "abstract_mdp": {"abstraction": "rm_state_labels", "update_every": 3}})
+
+
+@pytest.mark.parametrize("learner, algo, mode, options", [
+    ("ddqn", "crm", "rows", {"prioritized": True}),
+    pytest.param("dqn", "cpb", "ground", {}, marks=pytest.mark.slow),
+])
+def test_water_dqn_with_abstract_mdp_shaping_runs_and_resumes(tmp_path, learner, algo, mode,
+                                                              options):
+    """A tiny DQN run on water-single-m1 with abstract-MDP shaping runs, stays finite, keeps
+    the abstract MDP and the rows' tags in its carry, and a run resumed from a checkpoint
+    equals the uninterrupted one leaf for leaf."""
+    cfg = water_shaped_config(learner=learner, algo=algo, replay_mode=mode, **options)
+    trainer = make_train_(cfg)
+    whole = train_(cfg, trainer=trainer)
+    assert whole.summary["complete"]
+    assert all(np.isfinite(r["reward_per_step"]) and np.isfinite(r["eval_return"])
+               for r in whole.rows)
+    state = whole.carry.learner
+    assert bool(trainer.learner.is_finite(jax.tree.map(lambda x: x[0], state)))
+    shaping = state.shaping
+    assert np.asarray(shaping.iteration).tolist() == [120, 120]
+    counts = np.asarray(shaping.counts)  # [seeds, Z, C, Z + 1]: Z = U * 2^P
+    assert counts.shape[1:] == (192, 1, 193) and counts.sum() > 0 and counts.min() >= 0
+    tags = state.replay.data.tags if mode == "rows" else state.replay.data["tags"]
+    assert tags.z.shape[0] == 2  # per seed
+    assert trainer.learner.info["abstract_mdp"]["abstraction"] == "rm_state_labels"
+    train_(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=2)
+    resumed = train_(cfg, trainer=trainer, out_dir=str(tmp_path))
+    assert resumed.resumed_from_chunk == 2
+    strip = lambda rows: [{k: ("nan" if v != v else v) for k, v in r.items()  # noqa: E731
+                           if k != "wall_time_s"} for r in rows]
+    assert strip(resumed.rows) == strip(whole.rows)
+    for a, b in zip(jax.tree.leaves(whole.carry.learner), jax.tree.leaves(resumed.carry.learner)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def make_train_(cfg):
+    from rmjax.train.loop import make_train
+
+    return make_train(cfg)
+
+
+def train_(cfg, **kw):
+    from rmjax.train.run import train
+
+    return train(cfg, **kw)
+
+
+SLIDER = f"{ROOT / 'tests' / 'data' / 'slider_task.py'}:make_task"
+# Every step pays: a -> b (0.5), b -> end (1): two-step episodes, so the abstract MDP learns
+# V(b) = 1, V(a) = 0.5 + 0.9 * 1 within a few iterations, whatever the policy does.
+EVERY_STEP_RM = """rm every_step
+props left right
+states a b
+initial a
+terminal done
+a -> b : true reward 0.5
+b -> done : true reward 1
+"""
+
+
+def slider_config(rm_file, **values):
+    return resolve_config(merge(task_defaults(SLIDER, "ddpg"), {
+        "env": SLIDER, "learner": "ddpg", "algo": "cpb", "seeds": 2, "steps": 200,
+        "steps_per_iteration": 20, "updates_per_iteration": 4, "eval_points": 1,
+        "eval_episodes": 1, "replay_capacity": 200, "env_options": {"rm": str(rm_file)},
+        "ddpg": {"hidden": [8], "batch_size": 8, "noise": "normal_0.2",
+                 "normalize_obs": False}, **values}))
+
+
+def test_ddpg_on_the_slider_with_abstract_mdp_shaping(tmp_path):
+    """DDPG (continuous actions, two categories by a factory, F on category 1 only) learns the
+    abstract MDP of a task that pays every step and trains on the shaped rewards: its critic
+    differs from the unshaped CPB run's, which has the same keys."""
+    rm_file = tmp_path / "every_step.rm"
+    rm_file.write_text(EVERY_STEP_RM)
+    shaped_cfg = slider_config(rm_file, shaping="abstract-mdp", abstract_mdp={
+        "update_every": 1, "categories": "test_abstract_mdp:sign_categories",
+        "shape_categories": [1]})
+    shaped = train_(shaped_cfg)
+    plain = train_(slider_config(rm_file))
+    assert shaped.summary["complete"] and plain.summary["complete"]
+    assert all(np.isfinite(r["reward_per_step"]) for r in shaped.rows)
+    shaping = shaped.carry.learner.shaping
+    counts = np.asarray(shaping.counts)  # [seeds, Z=2, C=2, Z+1]
+    assert counts.shape == (2, 2, 2, 3)
+    assert np.all(counts[:, :, 0].sum(axis=(1, 2)) > 0) and np.all(counts[:, :, 1].sum(axis=(1, 2)) > 0)
+    np.testing.assert_allclose(np.asarray(shaping.value), [[1.4, 1.0, 0.0]] * 2, rtol=1e-6)
+    a = jax.tree.leaves(shaped.carry.learner.learner.critic_params)
+    b = jax.tree.leaves(plain.carry.learner.learner.critic_params)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in a)
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))

@@ -117,6 +117,8 @@ def _assert_rows_equal(batch, want):
     in one program and not in another)."""
     for name, got in batch._asdict().items():
         exp = getattr(want, name)
+        if exp is None and got is None:  # no row tags
+            continue
         if np.issubdtype(exp.dtype, np.floating):
             np.testing.assert_allclose(np.asarray(got), exp, rtol=1e-6, atol=1e-7, err_msg=name)
         else:

@@ -10,7 +10,9 @@ knows the algorithms.
 - :mod:`rmjax.experience.abstract`: abstract-MDP shaping (``shaping = "abstract-mdp"``): a
   potential learned online from an abstraction of the state (counts of abstract transitions
   per action category, value iteration every K iterations, inside jit), added to the rows'
-  reward by the online driver.
+  reward by the online driver as they are learnt and by the off-policy driver when they are
+  sampled (each stored row keeps its abstract states and category as replay row tags, so the
+  replay is shaped with the potential of sample time).
 - this module: the algorithm names, the RS potential (computed once, with the run's
   ``gamma_rs``), the learner's view of an observation (the network input
   ``obs_env ++ one_hot(rm_state)``, or a product-state index for tabular learners), and
@@ -172,10 +174,13 @@ class Experience:
             raise ValueError("this experience path has no replay (an online learner)")
         return dataclasses.replace(self.replay, crm_reachable_only=self.reachable_only)
 
-    def init_replay(self, example_transition: dict, example_action) -> replay.ReplayBuffer:
+    def init_replay(self, example_transition: dict, example_action,
+                    tags_example=None) -> replay.ReplayBuffer:
+        """An empty replay; ``tags_example``: one row's tags (stored with every row and
+        returned in sampled rows' ``tags``; ``None``: none)."""
         return replay.init(self.replay.mode, self.sizes()["capacity_steps"], example_transition,
                            self.rm, example_action=example_action, algo=self.base,
-                           crm_reachable_only=self.reachable_only)
+                           crm_reachable_only=self.reachable_only, tags_example=tags_example)
 
     def stored_inputs(self, transition: dict):
         """The learner inputs of the rows the rows layout stores, and which of them count
@@ -191,10 +196,11 @@ class Experience:
         inputs = self.learner_obs(obs_env, states)  # [..., U, D]: every row u of every step
         return inputs, (tr["crm_valid"] if self.reachable_only else None)
 
-    def add(self, buf: replay.ReplayBuffer, steps: dict) -> replay.ReplayBuffer:
-        """Store one iteration's steps (the loop's record: leading axes ``[K, N]``)."""
+    def add(self, buf: replay.ReplayBuffer, steps: dict, tags=None) -> replay.ReplayBuffer:
+        """Store one iteration's steps (the loop's record: leading axes ``[K, N]``), with
+        their rows' ``tags`` when the buffer keeps them (``[K, N]``, ``[K, N, U]`` under CRM)."""
         return replay.add_steps(buf, steps["transition"], steps["crm"], steps["action"],
-                                self.rm)
+                                self.rm, tags)
 
     def row_index(self, buf: replay.ReplayBuffer):
         """Ground-mode sampling over valid (step, state) pairs: index the buffer once for all
@@ -206,9 +212,12 @@ class Experience:
         gamma = self.gamma if (shaped and uses_shaping(self.algo)) else None
         return replay.sample(buf, key, n, self.rm, self.base, shaping_gamma=gamma, index=index)
 
-    def sample(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None) -> Transition:
-        """``n`` rows as the learner trains on them (shaped under RS)."""
-        return self.transition(self.sample_rows(buf, key, n, index))
+    def sample(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None, *,
+               shape=None) -> Transition:
+        """``n`` rows as the learner trains on them (shaped under RS; ``shape(rows) -> rows``
+        applied before the learner's view when given: abstract-MDP shaping at sample time)."""
+        rows = self.sample_rows(buf, key, n, index)
+        return self.transition(rows if shape is None else shape(rows))
 
     # -- prioritized replay (rmjax.experience.prioritized) -----------------------------------
     def init_priorities(self, buf: replay.ReplayBuffer) -> prioritized.Priorities:
@@ -221,12 +230,15 @@ class Experience:
         return prioritized.add_steps(pri, buf, steps["transition"], alpha)
 
     def sample_prioritized(self, pri: prioritized.Priorities, buf: replay.ReplayBuffer,
-                           key: jax.Array, n: int, beta) -> tuple[Transition, jax.Array]:
-        """``n`` rows drawn by priority as the learner trains on them (shaped under RS), with
-        their importance-sampling weights in ``Transition.weight``; and their leaves."""
+                           key: jax.Array, n: int, beta, *,
+                           shape=None) -> tuple[Transition, jax.Array]:
+        """``n`` rows drawn by priority as the learner trains on them (shaped under RS, and by
+        ``shape`` as :meth:`sample`), with their importance-sampling weights in
+        ``Transition.weight``; and their leaves."""
         gamma = self.gamma if uses_shaping(self.algo) else None
         rows, weights, leaves = prioritized.sample(pri, buf, key, n, self.rm, self.base, beta,
                                                    shaping_gamma=gamma)
+        rows = rows if shape is None else shape(rows)
         return self.transition(rows)._replace(weight=weights), leaves
 
     def num_rows(self, buf: replay.ReplayBuffer, index=None) -> jax.Array:

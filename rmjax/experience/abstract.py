@@ -31,15 +31,34 @@ iterations (``lax.cond`` on the iteration counter) value iteration is re-run ove
 category was seen, and at the end state), ``vi_iterations`` sweeps from zero.
 
 **The shaping term** uses ``Phi(s) = V(f(s))`` and the learner's discount ``gamma_l``:
-``F = gamma_l * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` on terminal steps; it is computed
-after this iteration's counts and (when due) value iteration, and added to the row's reward.
+``F = gamma_l * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` on terminal steps
+(:func:`potential_shaping`, :meth:`AbstractShaping.shaping_term`). Only real steps are
+counted; the rows shaped are the algorithm's: under ``cpb`` the real row, under ``crm`` every
+counterfactual row with its own abstract states (row ``u`` is the state ``(obs, u, label)``,
+so ``f`` of it is defined whatever ``f`` is: :meth:`AbstractShaping.row_tags`).
+
+- Online learners (tabular): F is computed after this iteration's counts and (when due) value
+  iteration, and added to the rows before the update (:meth:`AbstractShaping.shape`).
+- Replay learners: the potential changes while rows wait in the replay, so a reward shaped
+  when stored would go stale (shaped with a potential that has since been re-estimated, the
+  oldest rows with a ``Phi`` of nearly 0). Each stored row keeps its :class:`RowTags` (``z``,
+  ``z'``, category) instead, and F is computed when the row is *sampled*, with the current V
+  (:meth:`AbstractShaping.shape_rows`). Every row of a batch is then shaped by one potential,
+  which is what makes the shaping potential-based for the update that uses it.
+- An on-policy driver: :meth:`AbstractShaping.update` on the collected steps, then
+  :meth:`AbstractShaping.shaping_term` with the returned tags.
 
 **Action categories** (seed 000's attack/defense ablation): ``categories`` maps each env
-action to a category (default: one category, ``0``); ``shape_categories`` keeps ``F`` only
-on rows whose action is in one of the listed categories (default: all).
+action to a category: a list (discrete actions: one category per action) or the import path
+``"package.module:factory"`` of ``factory(env) -> ActionCategories(num_categories, fn)`` with
+``fn(action) -> int32`` for one action (pure JAX; the only way to split continuous actions;
+values are clipped to ``0 .. num_categories - 1``). Default: one category, ``0``, for every
+action, discrete or continuous. ``shape_categories`` keeps ``F`` only on rows whose action
+is in one of the listed categories (default: all).
 
-Scope: ``--algo cpb`` with an online (tabular) learner; other combinations give one-line
-errors (:mod:`rmjax.train.drivers`).
+Scope: ``--algo cpb`` or ``crm`` with an online (tabular) or off-policy (replay) learner;
+other combinations give one-line errors (:mod:`rmjax.train.config`,
+:mod:`rmjax.train.drivers`).
 """
 
 from __future__ import annotations
@@ -64,7 +83,8 @@ class AbstractMDPConfig:
     gamma: float = 0.9  # value-iteration discount (the abstract MDP's)
     vi_iterations: int = 100  # value-iteration sweeps per run
     self_loops: bool = False  # count steps that stay in their abstract state
-    categories: tuple[int, ...] | None = None  # category of each env action; None: all 0
+    # category of each env action (a list), or "package.module:factory"; None: all 0
+    categories: tuple[int, ...] | str | None = None
     shape_categories: tuple[int, ...] | None = None  # keep F only on these; None: all
 
     @classmethod
@@ -101,9 +121,13 @@ class AbstractMDPConfig:
         if "self_loops" in out and not isinstance(out["self_loops"], bool):
             raise ValueError(f"abstract_mdp.self_loops must be true or false, got "
                              f"{out['self_loops']!r}")
+        if isinstance(out.get("categories"), str):
+            if ":" not in out["categories"]:
+                raise ValueError(f"abstract_mdp.categories must be a list of category indices "
+                                 f"or 'package.module:factory', got {out['categories']!r}")
         for name in ("categories", "shape_categories"):
             v = out.get(name)
-            if v is None:
+            if v is None or (name == "categories" and isinstance(v, str)):
                 continue
             if (not isinstance(v, (list, tuple)) or not v
                     or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
@@ -113,11 +137,8 @@ class AbstractMDPConfig:
             out[name] = tuple(int(x) for x in v)
         return cls(**out)
 
-    def num_categories(self) -> int:
-        return 1 if self.categories is None else max(self.categories) + 1
-
     def category_table(self, num_actions: int) -> jax.Array:
-        """int32[num_actions]: each env action's category."""
+        """int32[num_actions]: each discrete env action's category (a list or none given)."""
         if self.categories is None:
             return jnp.zeros((num_actions,), jnp.int32)
         if len(self.categories) != num_actions:
@@ -125,9 +146,9 @@ class AbstractMDPConfig:
                              f"the env has {num_actions} actions (one category per action)")
         return jnp.asarray(self.categories, jnp.int32)
 
-    def shaped_mask(self) -> jax.Array:
+    def shaped_mask(self, num_categories: int) -> jax.Array:
         """bool[C]: the categories whose rows keep F."""
-        C = self.num_categories()
+        C = num_categories
         if self.shape_categories is None:
             return jnp.ones((C,), bool)
         bad = [c for c in self.shape_categories if c >= C]
@@ -145,6 +166,15 @@ class Abstraction:
 
     num_states: int
     fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionCategories:
+    """``num_categories`` action categories; ``fn(action) -> int32`` for one env action (a
+    discrete action's int32, or a continuous action's float vector)."""
+
+    num_categories: int
+    fn: Callable[[jax.Array], jax.Array]
 
 
 def _rm_state(env) -> Abstraction:
@@ -175,17 +205,20 @@ def register_abstraction(name: str, factory: Callable[[Any], Abstraction]) -> No
     ABSTRACTIONS[name] = factory
 
 
+def _import(key: str, name: str):
+    module, func = name.split(":", 1)
+    try:
+        return getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"abstract_mdp.{key} '{name}' does not load: {exc}") from None
+
+
 def get_abstraction(name: str, env) -> Abstraction:
     """A registered abstraction, or ``"package.module:factory"``; ``ValueError`` if unknown."""
     if name in ABSTRACTIONS:
         return ABSTRACTIONS[name](env)
     if ":" in name:
-        module, func = name.split(":", 1)
-        try:
-            factory = getattr(importlib.import_module(module), func)
-        except (ImportError, AttributeError) as exc:
-            raise ValueError(f"abstract_mdp.abstraction '{name}' does not load: {exc}") from None
-        return factory(env)
+        return _import("abstraction", name)(env)
     raise ValueError(f"unknown abstract_mdp.abstraction '{name}' (valid: "
                      f"{', '.join(ABSTRACTIONS)}, or 'package.module:factory')")
 
@@ -199,6 +232,25 @@ class AbstractState(NamedTuple):
     value: jax.Array  # f32[Z + 1]: V of the last value-iteration run (V[Z] = 0)
     prev_label: jax.Array  # int32[N]: the label that entered each env's current state
     iteration: jax.Array  # int32: iterations seen
+
+
+class StepTags(NamedTuple):
+    """The real steps of one iteration as the abstract MDP saw them (``[K, N]`` each)."""
+
+    z: jax.Array  # int32: f(s)
+    next_z: jax.Array  # int32: f(s'), Z (the end state) on terminal steps
+    category: jax.Array  # int32: the action's category
+    terminal: jax.Array  # bool
+    entry_label: jax.Array  # int32: the label that entered s (0 on an episode's first state)
+
+
+class RowTags(NamedTuple):
+    """What shaping needs of one experience row: its abstract states and action category
+    (``next_z = Z`` where the row is terminal). Stored with each row in the replay."""
+
+    z: jax.Array  # int32
+    next_z: jax.Array  # int32
+    category: jax.Array  # int32
 
 
 def estimate(counts: jax.Array, reward_sum: jax.Array):
@@ -222,16 +274,38 @@ def value_iteration(counts: jax.Array, reward_sum: jax.Array, gamma, iterations:
     return jax.lax.fori_loop(0, iterations, sweep, jnp.zeros((counts.shape[0] + 1,), jnp.float32))
 
 
+def potential_shaping(value: jax.Array, z, next_z, terminal, gamma) -> jax.Array:
+    """``F = gamma * Phi(s') - Phi(s)`` with ``Phi = value[z]`` and ``Phi(s') = 0`` where
+    ``terminal``; any batch shape (``value``: ``[Z + 1]``)."""
+    phi = value[z]
+    phi_next = jnp.where(terminal, 0.0, value[next_z])
+    return gamma * phi_next - phi
+
+
+def _broadcast_rows(x: jax.Array, lead: tuple[int, ...], num_rows: int) -> jax.Array:
+    """``x [*lead, ...]`` -> ``[*lead, num_rows, ...]`` (the same value for every row)."""
+    x = jnp.asarray(x)
+    k = len(lead)
+    return jnp.broadcast_to(jnp.expand_dims(x, k), lead + (num_rows,) + x.shape[k:])
+
+
 @dataclasses.dataclass(frozen=True)
 class AbstractShaping:
-    """Abstract-MDP shaping of one run: the abstraction, the categories, the discounts."""
+    """Abstract-MDP shaping of one run: the abstraction, the categories, the discounts.
+
+    ``category_of`` (int32[num_actions]) maps discrete actions by table; otherwise
+    ``category_fn`` (one action -> int32, or ``None``: every action is category 0) maps
+    actions with ``action_ndim`` trailing axes (1 for continuous actions)."""
 
     config: AbstractMDPConfig
     abstraction: Abstraction
-    category_of: jax.Array  # int32[num_actions]
+    category_of: jax.Array | None  # int32[num_actions], or None: category_fn
     shaped: jax.Array  # bool[C]
     learner_gamma: Any
     num_rm_states: int
+    num_categories: int = 1
+    category_fn: Callable[[jax.Array], jax.Array] | None = None
+    action_ndim: int = 0
 
     @property
     def num_states(self) -> int:
@@ -239,20 +313,39 @@ class AbstractShaping:
 
     def info(self) -> dict:
         c = self.config
+        cats = c.categories if c.categories is None or isinstance(c.categories, str) \
+            else list(c.categories)
         return {"abstraction": c.abstraction, "num_abstract_states": self.num_states,
                 "update_every": c.update_every, "gamma": c.gamma,
                 "vi_iterations": c.vi_iterations, "self_loops": c.self_loops,
-                "categories": None if c.categories is None else list(c.categories),
+                "categories": cats, "num_categories": self.num_categories,
                 "shape_categories": (None if c.shape_categories is None
                                      else list(c.shape_categories))}
 
     def init(self, num_envs: int) -> AbstractState:
-        Z, C = self.num_states, self.config.num_categories()
+        Z, C = self.num_states, self.num_categories
         return AbstractState(counts=jnp.zeros((Z, C, Z + 1), jnp.float32),
                              reward_sum=jnp.zeros((Z, C), jnp.float32),
                              value=jnp.zeros((Z + 1,), jnp.float32),
                              prev_label=jnp.zeros((num_envs,), jnp.int32),
                              iteration=jnp.int32(0))
+
+    def tags_example(self) -> RowTags:
+        """One row's :class:`RowTags` as shapes (the replay's ``tags_example``)."""
+        i32 = jax.ShapeDtypeStruct((), jnp.int32)
+        return RowTags(i32, i32, i32)
+
+    def categorize(self, actions: jax.Array) -> jax.Array:
+        """int32 category of each action (any leading batch shape)."""
+        if self.category_of is not None:
+            return self.category_of[jnp.asarray(actions, jnp.int32)]
+        actions = jnp.asarray(actions)
+        lead = jnp.shape(actions)[:actions.ndim - self.action_ndim]
+        if self.category_fn is None:
+            return jnp.zeros(lead, jnp.int32)
+        flat = jnp.reshape(actions, (-1,) + actions.shape[len(lead):])
+        c = jax.vmap(self.category_fn)(flat).astype(jnp.int32)
+        return jnp.reshape(jnp.clip(c, 0, self.num_categories - 1), lead)
 
     def _abstract(self, obs, u, label):
         f = self.abstraction.fn
@@ -261,31 +354,32 @@ class AbstractShaping:
         z = jax.vmap(f)(flat(obs), flat(u), flat(label))
         return jnp.reshape(z, lead).astype(jnp.int32)
 
-    def observe(self, state: AbstractState, steps: dict, rows: Batch):
-        """Count one iteration's real steps (``[K, N]``, in time order) into the abstract MDP.
-        Returns the new state and, per row, ``(z, z', category, terminal)``."""
+    def observe(self, state: AbstractState, steps: dict) -> tuple[AbstractState, StepTags]:
+        """Count one iteration's real steps (the loop's record, ``[K, N]``, in time order) into
+        the abstract MDP. Returns the new state and the steps' :class:`StepTags`."""
         Z = self.num_states
         tr = steps["transition"]
-        terminal = rows.terminal | (rows.next_rm_state >= self.num_rm_states)
+        terminal = tr["terminated"] | (tr["next_rm_state"] >= self.num_rm_states)
+        category = self.categorize(steps["action"])
 
         def one_step(carry, x):
             counts, reward_sum, prev_label = carry
-            tr_k, action, reward, term = x
+            tr_k, c, reward, term = x
             z = self._abstract(tr_k["obs_env"], tr_k["rm_state"], prev_label)
             z2 = jnp.where(term, Z, self._abstract(tr_k["next_obs_env"], tr_k["next_rm_state"],
                                                    tr_k["label"]))
-            c = self.category_of[jnp.asarray(action, jnp.int32)]
             counted = jnp.ones_like(term) if self.config.self_loops else (z != z2)
             w = counted.astype(jnp.float32)
             counts = counts.at[z, c, z2].add(w)
             reward_sum = reward_sum.at[z, c].add(w * jnp.asarray(reward, jnp.float32))
             ended = tr_k["terminated"] | tr_k["truncated"]
+            entry = prev_label
             prev_label = jnp.where(ended, 0, tr_k["label"]).astype(jnp.int32)
-            return (counts, reward_sum, prev_label), (z, z2, c, term)
+            return (counts, reward_sum, prev_label), StepTags(z, z2, c, term, entry)
 
         (counts, reward_sum, prev_label), out = jax.lax.scan(
             one_step, (state.counts, state.reward_sum, state.prev_label),
-            (tr, steps["action"], steps["reward"], terminal))
+            (tr, category, steps["reward"], terminal))
         return state._replace(counts=counts, reward_sum=reward_sum, prev_label=prev_label), out
 
     def solve(self, state: AbstractState) -> AbstractState:
@@ -301,28 +395,75 @@ class AbstractShaping:
                  else jax.lax.cond(due, rerun, lambda s: s.value, state))
         return state._replace(value=value, iteration=it)
 
+    def row_tags(self, steps: dict, tags: StepTags, crm: bool = False) -> RowTags:
+        """The :class:`RowTags` of the algorithm's rows of these steps: the real rows'
+        (``[K, N]``) under CPB; under CRM every counterfactual row's (``[K, N, U]``: row ``u``
+        is the state ``(obs, u, entry label)``, its next state ``(obs', u'_u, label)``, the end
+        state where that row is terminal, as :func:`rmjax.experience.rows.counterfactual_rows`)."""
+        if not crm:
+            return RowTags(tags.z, tags.next_z, tags.category)
+        tr, rec = steps["transition"], steps["crm"]
+        U, Z = self.num_rm_states, self.num_states
+        lead = tuple(jnp.shape(tr["rm_state"]))
+        rows = lambda x: _broadcast_rows(x, lead, U)  # noqa: E731
+        u = jnp.broadcast_to(jnp.arange(U, dtype=jnp.int32), lead + (U,))
+        next_u = jnp.asarray(rec["next_state"], jnp.int32)
+        terminal = rec["done"] | rows(tr["env_terminated"]) | (next_u >= U)
+        z = self._abstract(rows(tr["obs_env"]), u, rows(tags.entry_label))
+        z2 = jnp.where(terminal, Z, self._abstract(rows(tr["next_obs_env"]), next_u,
+                                                   rows(tr["label"])))
+        return RowTags(z, z2, rows(tags.category))
+
+    def update(self, state: AbstractState, steps: dict,
+               crm: bool = False) -> tuple[AbstractState, RowTags]:
+        """One iteration: count the real steps, re-solve when due, and return the rows' tags
+        (:meth:`row_tags`). Drivers call this once per iteration, then shape with the new
+        ``state.value`` (:meth:`shape_rows` or :meth:`shaping_term`)."""
+        state, tags = self.observe(state, steps)
+        return self.solve(state), self.row_tags(steps, tags, crm)
+
     def shaping_term(self, value: jax.Array, z, z2, c, terminal) -> jax.Array:
         """``F = gamma_l * Phi(s') - Phi(s)`` (``Phi(s') = 0`` when terminal), masked by
-        category."""
-        phi = value[z]
-        phi_next = jnp.where(terminal, 0.0, value[z2])
-        F = self.learner_gamma * phi_next - phi
+        category: the reusable part (``value``: an :class:`AbstractState`'s)."""
+        F = potential_shaping(value, z, z2, terminal, self.learner_gamma)
         return jnp.where(self.shaped[c], F, 0.0)
 
-    def shape(self, state: AbstractState, steps: dict, rows: Batch):
-        """Observe the iteration, update V when due, and add F to the rows' rewards."""
-        state, (z, z2, c, term) = self.observe(state, steps, rows)
-        state = self.solve(state)
-        F = self.shaping_term(state.value, z, z2, c, term)
-        return state, rows._replace(reward=rows.reward + F.astype(rows.reward.dtype))
+    def shape_rows(self, value: jax.Array, rows: Batch) -> Batch:
+        """``rows`` (with their :class:`RowTags` in ``rows.tags``) with ``F`` under the
+        potential ``value`` added to their rewards: the replay's rows at sample time."""
+        t = rows.tags
+        terminal = rows.terminal | (rows.next_rm_state >= self.num_rm_states)
+        F = self.shaping_term(value, t.z, t.next_z, t.category, terminal)
+        return rows._replace(reward=rows.reward + F.astype(rows.reward.dtype))
+
+    def shape(self, state: AbstractState, steps: dict, rows: Batch, crm: bool = False):
+        """Online learners: observe the iteration, update V when due, and add F to the rows'
+        rewards (``rows``: the real rows ``[K, N]``, or ``[K, N, U]`` under CRM)."""
+        state, tags = self.update(state, steps, crm)
+        return state, self.shape_rows(state.value, rows._replace(tags=tags))
 
 
 def make(config: AbstractMDPConfig, env, learner_gamma) -> AbstractShaping:
     """The run's abstract-MDP shaping (``ValueError`` with a one-line message on bad config)."""
     num_actions = getattr(env.unwrapped, "num_actions", None)
-    if num_actions is None:
-        raise ValueError("abstract-MDP shaping needs discrete actions (its categories map "
-                         "actions to categories)")
-    return AbstractShaping(config, get_abstraction(config.abstraction, env),
-                           config.category_table(int(num_actions)), config.shaped_mask(),
-                           learner_gamma, int(env.rm.num_states))
+    abstraction = get_abstraction(config.abstraction, env)
+    U = int(env.rm.num_states)
+    if isinstance(config.categories, str):
+        cats = _import("categories", config.categories)(env)
+        if (not isinstance(cats, ActionCategories) or isinstance(cats.num_categories, bool)
+                or not isinstance(cats.num_categories, int) or cats.num_categories < 1):
+            raise ValueError(f"abstract_mdp.categories '{config.categories}' must return "
+                             "ActionCategories(num_categories >= 1, fn)")
+        C = cats.num_categories
+        return AbstractShaping(config, abstraction, None, config.shaped_mask(C), learner_gamma,
+                               U, C, cats.fn, 0 if num_actions is not None else 1)
+    if num_actions is None:  # continuous actions: one category unless a factory is given
+        if config.categories is not None:
+            raise ValueError("abstract_mdp.categories as a list needs discrete actions; for "
+                             "continuous actions give 'package.module:factory' (default: one "
+                             "category)")
+        return AbstractShaping(config, abstraction, None, config.shaped_mask(1), learner_gamma,
+                               U, 1, None, 1)
+    C = 1 if config.categories is None else max(config.categories) + 1
+    return AbstractShaping(config, abstraction, config.category_table(int(num_actions)),
+                           config.shaped_mask(C), learner_gamma, U, C)

@@ -41,6 +41,13 @@ RS shaping is not applied here unless asked: ``sample(..., shaping_gamma=g)`` re
 ``experience.shape_rewards(batch, rm.potential, g)`` (the potential is fixed, so shaping at
 sample time equals shaping at insertion).
 
+Row tags (``tags_example`` / ``tags``): per-row values stored beside the rows and returned in
+the sampled :class:`~rmjax.experience.rows.Batch`'s ``tags`` (abstract-MDP shaping stores each
+row's abstract states and action category, to shape it with the potential of *sample* time).
+``rows`` mode stores one per stored row; ``ground`` mode one per step under CPB and ``[U]``
+per step under CRM (one per RM state; the drawn state's is returned). Without them the buffer
+is exactly as before (no extra leaves).
+
 Sampling an empty buffer returns garbage rows; start updating once ``buffer.size > 0`` (the
 loop's warm-up).
 """
@@ -65,6 +72,7 @@ ALGOS = ("cpb", "crm")
 GROUND_FIELDS = ("obs_env", "action", "next_obs_env", "label", "features", "env_terminated",
                  "rm_state")
 VALID = "crm_valid"  # ground field with crm_reachable_only: bool[U] valid counterfactual rows
+TAGS = "tags"  # ground field with row tags (see the module doc)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,13 +138,16 @@ def _zeros(slots: int, example) -> jax.Array:
 
 
 def init(mode: str, capacity: int, example_transition: dict, rm: CompiledRM, *,
-         example_action, algo: str = "crm", crm_reachable_only: bool = True) -> ReplayBuffer:
+         example_action, algo: str = "crm", crm_reachable_only: bool = True,
+         tags_example=None) -> ReplayBuffer:
     """Empty buffer holding ``capacity`` environment steps.
 
     ``example_transition`` is one step's ``info["transition"]`` (no batch axes; arrays or
     ``jax.ShapeDtypeStruct``), ``example_action`` one action. ``algo`` fixes what ``rows``
     mode stores (U counterfactual rows for ``crm``, the real row for ``cpb``); a ``ground``
-    buffer serves both. ``crm_reachable_only``: see the module doc.
+    buffer serves both (a ground buffer with row tags serves the ``algo`` it was made for).
+    ``crm_reachable_only``: see the module doc. ``tags_example``: one row's tags (a pytree,
+    no batch axes), or ``None`` for none (module doc).
     """
     if mode not in MODES:
         raise ValueError(f"replay mode must be one of {MODES}, got {mode!r}")
@@ -145,6 +156,11 @@ def init(mode: str, capacity: int, example_transition: dict, rm: CompiledRM, *,
     if mode == "ground":
         fields = GROUND_FIELDS + ((VALID,) if crm_reachable_only else ())
         data = {k: _zeros(capacity, example_action if k == "action" else t[k]) for k in fields}
+        if tags_example is not None:
+            per_state = (rm.num_states,) if algo == "crm" else ()
+            data[TAGS] = jax.tree.map(
+                lambda e: _zeros(capacity, jax.ShapeDtypeStruct(per_state + tuple(e.shape),
+                                                                e.dtype)), tags_example)
         rows_per_step = 1
     else:
         rows_per_step = rm.num_states if algo == "crm" else 1
@@ -159,18 +175,20 @@ def init(mode: str, capacity: int, example_transition: dict, rm: CompiledRM, *,
             next_obs_env=_zeros(slots, t["next_obs_env"]),
             next_rm_state=_zeros(slots, i32),
             terminal=_zeros(slots, jax.ShapeDtypeStruct((), jnp.bool_)),
+            tags=(None if tags_example is None
+                  else jax.tree.map(lambda e: _zeros(slots, e), tags_example)),
         )
     return ReplayBuffer(data=data, index=jnp.int32(0), size=jnp.int32(0), mode=mode, algo=algo,
                         rows_per_step=rows_per_step, crm_reachable_only=crm_reachable_only)
 
 
 def from_config(config: ReplayConfig, algo: str, example_transition: dict,
-                example_action, rm: CompiledRM) -> tuple[ReplayBuffer, int]:
+                example_action, rm: CompiledRM, tags_example=None) -> tuple[ReplayBuffer, int]:
     """``init`` with :func:`effective_sizes`; returns the buffer and the batch size to sample."""
     sizes = effective_sizes(config, rm.num_states, algo)
     buf = init(config.mode, sizes["capacity_steps"], example_transition, rm,
                example_action=example_action, algo=algo,
-               crm_reachable_only=config.crm_reachable_only)
+               crm_reachable_only=config.crm_reachable_only, tags_example=tags_example)
     return buf, sizes["batch_size"]
 
 
@@ -202,29 +220,41 @@ def _flatten_steps(tree, batch_shape: tuple[int, ...]):
     return jax.tree.map(lambda x: jnp.reshape(x, (n,) + jnp.shape(x)[k:]), tree)
 
 
+def has_tags(buffer: ReplayBuffer) -> bool:
+    """Whether ``buffer`` stores row tags (module doc)."""
+    return (TAGS in buffer.data) if buffer.mode == "ground" else (buffer.data.tags is not None)
+
+
 def add_steps(buffer: ReplayBuffer, transitions: dict, crm: dict, actions: jax.Array,
-              rm: CompiledRM) -> ReplayBuffer:
+              rm: CompiledRM, tags=None) -> ReplayBuffer:
     """Store a batch of environment steps recorded by the product wrapper.
 
     ``transitions`` = ``info["transition"]``, ``crm`` = ``info["crm"]``, ``actions`` the actions
     taken, all with the same leading batch axes (e.g. ``[K, num_envs]``; any number, taken
     from ``transitions["label"]``'s shape). Rows are written step-major (step ``i``'s U
-    counterfactual rows are contiguous).
+    counterfactual rows are contiguous). ``tags`` (a buffer made with ``tags_example``): the
+    rows' tags with the same leading axes, plus a trailing ``[U]`` axis (one per RM state)
+    when the buffer serves ``crm``.
     """
+    if has_tags(buffer) != (tags is not None):
+        raise ValueError("row tags must be given exactly when the buffer was made with them")
     batch_shape = tuple(jnp.shape(transitions["label"]))
     t = _flatten_steps(transitions, batch_shape)
     c = _flatten_steps(crm, batch_shape)
     a = _flatten_steps(actions, batch_shape)
+    g = None if tags is None else _flatten_steps(tags, batch_shape)
     if buffer.mode == "ground":
-        rows = {k: (a if k == "action" else t[k]) for k in buffer.data}
+        rows = {k: (a if k == "action" else t[k]) for k in buffer.data if k != TAGS}
+        if g is not None:
+            rows[TAGS] = g
         return add(buffer, rows)
     if buffer.algo == "crm":
-        rows = jax.vmap(counterfactual_rows)(t, c, a)  # [n, U, ...]
+        rows = jax.vmap(counterfactual_rows)(t, c, a)._replace(tags=g)  # [n, U, ...]
         rows = jax.tree.map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), rows)
         keep = jnp.reshape(t[VALID], (-1,)) if buffer.crm_reachable_only else None
         return add(buffer, rows, keep)
     reward = rm.step(t["rm_state"], t["label"], t["features"]).reward
-    return add(buffer, real_row(t, a, reward))
+    return add(buffer, real_row(t, a, reward)._replace(tags=g))
 
 
 def uses_row_index(buffer: ReplayBuffer, algo: str) -> bool:
@@ -263,6 +293,19 @@ def _valid_pairs(buffer: ReplayBuffer, key: jax.Array, n: int, index: jax.Array)
     return slot, u.astype(jnp.int32)
 
 
+def ground_rows(buffer: ReplayBuffer, rm: CompiledRM, u: jax.Array, g: dict) -> Batch:
+    """The rows for RM states ``u`` of the gathered ground slots ``g`` (with their tags: the
+    drawn state's under CRM)."""
+    batch = expand_ground(rm, u, g["obs_env"], g["action"], g["next_obs_env"], g["label"],
+                          g["features"], g["env_terminated"])
+    if TAGS not in g:
+        return batch
+    tags = g[TAGS]
+    if buffer.algo == "crm":  # [n, U, ...]: the drawn RM state's
+        tags = jax.tree.map(lambda x: jax.vmap(lambda row, i: row[i])(x, u), tags)
+    return batch._replace(tags=tags)
+
+
 def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: str, *,
            shaping_gamma: float | jax.Array | None = None,
            index: jax.Array | None = None) -> Batch:
@@ -286,8 +329,7 @@ def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: s
             u = g["rm_state"]
         elif u is None:
             u = jax.random.randint(k_u, (n,), 0, rm.num_states, dtype=jnp.int32)
-        batch = expand_ground(rm, u, g["obs_env"], g["action"], g["next_obs_env"], g["label"],
-                              g["features"], g["env_terminated"])
+        batch = ground_rows(buffer, rm, u, g)
     if shaping_gamma is not None:
         batch = shape_rewards(batch, rm.potential, shaping_gamma)
     return batch

@@ -11,7 +11,7 @@ computed by the product wrapper as ``info["crm"]``), never a Python loop over st
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import chex
 import jax
@@ -28,6 +28,10 @@ class Batch(NamedTuple):
     next_obs_env: jax.Array
     next_rm_state: jax.Array  # int32[...]
     terminal: jax.Array  # bool[...]: no bootstrap
+    # Per-row values that ride along through the replay (None: none). Abstract-MDP shaping
+    # stores each row's abstract states and action category here
+    # (:class:`rmjax.experience.abstract.RowTags`) to shape the row when it is sampled.
+    tags: Any = None
 
 
 def real_row(transition: dict, action: jax.Array, reward: jax.Array) -> Batch:

@@ -57,7 +57,8 @@ class TrainConfig(pydantic.BaseModel):
     gamma_rs: float = pydantic.Field(0.9, ge=0, lt=1, description="RS value-iteration discount")
     shaping: Literal["none", "abstract-mdp"] = pydantic.Field(
         "none", description="extra potential-based shaping: 'abstract-mdp' learns the potential "
-        "from an abstract MDP (settings: the abstract_mdp table; --algo cpb, tabular learners)")
+        "from an abstract MDP (settings: the abstract_mdp table; --algo cpb or crm; tabular and "
+        "replay learners)")
     abstract_mdp: dict[str, Any] = pydantic.Field(
         default_factory=dict, description="abstract-MDP shaping settings: abstraction "
         "(rm_state, labels, rm_state_labels or package.module:factory), update_every, gamma, "
@@ -146,9 +147,9 @@ def check_abstract_mdp(cfg: TrainConfig, source: str = "config"):
             raise UserError(f"{source}: abstract_mdp.* settings are given but shaping is "
                             f"'{cfg.shaping}' (set shaping = \"abstract-mdp\")")
         return None
-    if cfg.algo != "cpb":
-        raise UserError(f"{source}: shaping = \"abstract-mdp\" combines with --algo cpb only "
-                        f"(got '{cfg.algo}'; RS already shapes with the RM's own potential)")
+    if cfg.algo not in ("cpb", "crm"):
+        raise UserError(f"{source}: shaping = \"abstract-mdp\" combines with --algo cpb or crm "
+                        f"only (got '{cfg.algo}'; RS already shapes with the RM's own potential)")
     try:
         return AbstractMDPConfig.from_dict(cfg.abstract_mdp)
     except ValueError as exc:

@@ -15,6 +15,11 @@ config through the learner registry.
   ``learning_starts > 0`` no update (nor adaption) happens until the replay has stored that
   many environment steps (the whole update phase is skipped: ``lax.cond``, a select under the
   seeds' vmap, so the skipped results are computed and dropped; the metrics are NaN).
+  With ``shaping = "abstract-mdp"`` the abstract MDP (``OffPolicyState.shaping``) counts the
+  iteration's real steps and re-solves when due before the replay add; every stored row keeps
+  its abstract states and category (replay row tags), and each sampled batch is shaped with
+  the potential of that moment (a reward shaped when stored would go stale as the potential
+  is re-estimated).
 
 Prioritized replay (the learner's ``priorities``, :mod:`rmjax.experience.prioritized`): the
 driver keeps a priority per stored (step, RM state) pair beside the replay. Per iteration:
@@ -64,6 +69,7 @@ The adapter the loop drives:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Callable, NamedTuple
 
@@ -142,16 +148,20 @@ class OffPolicyState:
     """An off-policy learner's state and its replay buffer (a pytree). ``steps`` (int32: the
     environment steps stored so far) is kept only when something needs it (the learner's
     ``learning_starts``, prioritized replay's beta schedule); ``priorities`` only with
-    prioritized replay. ``None`` fields hold no arrays, so a DDPG checkpoint is unchanged."""
+    prioritized replay; ``shaping`` (an :class:`~rmjax.experience.abstract.AbstractState`)
+    only with abstract-MDP shaping. ``None`` fields hold no arrays, so a DDPG checkpoint is
+    unchanged."""
 
     learner: Any
     replay: replay.ReplayBuffer
     steps: Any = None
     priorities: Any = None
+    shaping: Any = None
 
 
 jax.tree_util.register_dataclass(OffPolicyState,
-                                 data_fields=["learner", "replay", "steps", "priorities"],
+                                 data_fields=["learner", "replay", "steps", "priorities",
+                                              "shaping"],
                                  meta_fields=[])
 
 
@@ -237,7 +247,7 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         if shaper is None:
             return learner.update(lstate, exp.transition(rows), key)
         # Abstract-MDP shaping: count the steps, re-solve the abstract MDP when due, add F.
-        astate, rows = shaper.shape(state.shaping, steps, rows)
+        astate, rows = shaper.shape(state.shaping, steps, rows, crm=exp.base == "crm")
         lstate, metrics = learner.update(lstate, exp.transition(rows), key)
         return ShapedState(lstate, astate), metrics
 
@@ -276,10 +286,14 @@ def _abstract_shaping(config: TrainConfig, env, learner: Learner, spec: LearnerS
         raise UserError(str(exc)) from None
 
 
+SHAPING_DRIVERS = ("online", "off-policy", "on-policy")  # the drivers with abstract-MDP shaping
+
+
 def _no_abstract_shaping(config: TrainConfig, spec: LearnerSpec) -> None:
     if config.shaping != "none":
-        raise UserError(f"shaping = \"{config.shaping}\" is built for online (tabular) learners "
-                        f"so far; learner '{spec.name}' uses the {spec.driver} driver")
+        raise UserError(f"shaping = \"{config.shaping}\" is built for the "
+                        f"{', '.join(SHAPING_DRIVERS)} drivers; learner '{spec.name}' uses the "
+                        f"{spec.driver} driver")
 
 
 def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
@@ -308,12 +322,16 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         beta_steps=int(config.steps)))
     starts = int(learner.learning_starts)
     counts_steps = starts > 0 or pcfg is not None
+    shaper = _abstract_shaping(config, env, learner, spec)
+    N = config.num_envs
 
     def init(key):
-        buf = exp.init_replay(example, example_action)
+        buf = exp.init_replay(example, example_action,
+                              None if shaper is None else shaper.tags_example())
         return OffPolicyState(learner.init(key), buf,
                               steps=jnp.int32(0) if counts_steps else None,
-                              priorities=None if pcfg is None else exp.init_priorities(buf))
+                              priorities=None if pcfg is None else exp.init_priorities(buf),
+                              shaping=None if shaper is None else shaper.init(N))
 
     def adapt(state, buf, index, key):
         # Baselines: once the memory holds a batch (``nb_entries >= batch_size``).
@@ -330,9 +348,15 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
             state = learner.count_steps(state, num_steps)
         if learner.observe is not None:
             state = learner.observe(state, *exp.stored_inputs(steps["transition"]))
+        astate, tags, shape = lstate.shaping, None, None
+        if shaper is not None:
+            # Abstract-MDP shaping: count the real steps, re-solve when due; the rows are
+            # stored with their tags and shaped when sampled, with the potential of now.
+            astate, tags = shaper.update(astate, steps, crm=exp.base == "crm")
+            shape = functools.partial(shaper.shape_rows, astate.value)
         if pri is not None:
             pri = exp.add_priorities(pri, buf, steps, pcfg.alpha)  # before the add moves it
-        buf = exp.add(buf, steps)
+        buf = exp.add(buf, steps, tags)
         stored = None if lstate.steps is None else lstate.steps + num_steps
         index = exp.row_index(buf) if (pri is None or learner.adapt is not None) else None
         beta = None if pri is None else pcfg.beta(lstate.steps)
@@ -341,12 +365,13 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
             state, pri = carry
             k_sample, k_update = jax.random.split(k)
             if pri is None:
-                state, m = learner.update(state, exp.sample(buf, k_sample, batch_size, index),
-                                          k_update)
+                state, m = learner.update(
+                    state, exp.sample(buf, k_sample, batch_size, index, shape=shape), k_update)
                 m = dict(m)
                 m.pop(TD_ABS_KEY, None)
                 return (state, pri), m
-            batch, leaves = exp.sample_prioritized(pri, buf, k_sample, batch_size, beta)
+            batch, leaves = exp.sample_prioritized(pri, buf, k_sample, batch_size, beta,
+                                                   shape=shape)
             state, m = learner.update(state, batch, k_update)
             m = dict(m)
             if TD_ABS_KEY not in m:
@@ -389,7 +414,7 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                                                  (state, pri), key)
         else:
             (state, pri), metrics = run_updates((state, pri), key)
-        return OffPolicyState(state, buf, stored, pri), metrics
+        return OffPolicyState(state, buf, stored, pri, astate), metrics
 
     act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
     replay_info = dict(sizes, mode=rcfg.mode, crm_reachable_only=exp.reachable_only)
@@ -398,6 +423,8 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
     if pcfg is not None:
         replay_info["prioritized"] = dataclasses.asdict(pcfg)
     info = dict(learner.info, replay=replay_info)
+    if shaper is not None:
+        info["abstract_mdp"] = shaper.info()
     own = _learner_diagnostics(learner, lambda s: s.learner)
 
     def diagnostics(state, actor_state):
@@ -504,7 +531,7 @@ def make_learner(config: TrainConfig, env) -> LearnerAdapter:
     spec = learner_spec(config, env)
     if spec.driver == "on-policy":
         return make_on_policy(spec, _build(spec, config, env), config, env)
-    if spec.driver != "online":
+    if spec.driver not in SHAPING_DRIVERS:
         _no_abstract_shaping(config, spec)
     if spec.driver == "hierarchical":
         return make_hierarchical(spec, config, env)
