@@ -514,3 +514,17 @@ def test_ddpg_on_the_slider_with_abstract_mdp_shaping(tmp_path):
     b = jax.tree.leaves(plain.carry.learner.learner.critic_params)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in a)
     assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+
+
+def test_water_experiment_file_lists():
+    from rmjax.sweep.experiment import load_experiment
+
+    exp = load_experiment(ROOT / "experiments" / "abstract_mdp_water.toml")
+    names = sorted(r.name for r in exp.runs)
+    assert names == ["water-single-m1__cpb", "water-single-m1__cpb__abstract-mdp",
+                     "water-single-m1__rs"]
+    for run in exp.runs:
+        c = run.config
+        assert c.learner == "dqn" and c.seeds == 2 and c.steps == 2_000_000
+    shaped = [r.config for r in exp.runs if r.config.shaping == "abstract-mdp"]
+    assert len(shaped) == 1 and shaped[0].abstract_mdp["update_every"] == 1000
