@@ -158,6 +158,9 @@ class LearnerSpec:
     schedule: tuple[int, int] = (1, 1)  # default (steps_per_iteration, updates_per_iteration)
     task_defaults: dict = dataclasses.field(default_factory=dict)
     option_defaults: dict = dataclasses.field(default_factory=dict)  # e.g. ddqn: double=True
+    # a family of specs (HRM: tabular or deep): variant(task name | None, action space | None,
+    # the learner's table) -> the spec a run uses (its build, obs_kind, task_defaults)
+    variant: Callable[[Any, Any, dict], "LearnerSpec"] | None = None
 
     def __post_init__(self):
         assert self.driver in DRIVERS, self.driver

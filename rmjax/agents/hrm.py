@@ -44,6 +44,11 @@ the controller's greedy option (ties: the first) where none runs or the RM state
 running option's start state. Called without an actor state (``None``, e.g. the sweep's
 plots), it re-chooses the greedy option at every step.
 
+**Tabular or deep.** ``--learner hrm`` stands for both: :func:`variant` (the spec's
+``LearnerSpec.variant``) picks this tabular learner or deep HRM (:mod:`rmjax.agents.hrm_deep`)
+by ``hrm.kind`` (``auto``: :func:`kind_for`); both share :func:`rm_options` and
+:func:`option_targets`.
+
 Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr`` 0.5,
 ``epsilon`` 0.1, ``q_init`` 1.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
 ``r_max`` 1 (its command-line defaults).
@@ -51,6 +56,7 @@ Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr``
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -140,13 +146,13 @@ class ActingState(NamedTuple):
     steps: jax.Array  # int32[N]: steps so far
 
 
-def option_rows(transition: dict, action, rm: CompiledRM, opts: Options, cfg: HRMConfig,
-                shaping: bool = False):
-    """The option rows of one step: ``(s, a, r, s2, done, valid)``, each ``[O]``; ``s`` and
-    ``s2`` are option-table indices ``cell * O + o``."""
-    from rmjax.experience import cell_index
-
-    O = opts.u1.shape[0]
+def option_targets(transition: dict, rm: CompiledRM, opts: Options, cfg, shaping: bool = False):
+    """Every option's experience of one step, shared by tabular and deep HRM: ``(reward,
+    done, valid)``, each ``[O]``. ``reward = R(u1, label)`` (RS-shaped under ``shaping``)
+    ``+ r_max`` if the option's edge was taken, ``+ r_min`` if it ended any other way;
+    ``done`` when the environment terminated or the RM left ``u1``; ``valid``: the step's
+    reachable-state filter (``crm_valid``) at ``u1``. ``cfg``: anything with ``gamma``,
+    ``r_min`` and ``r_max``."""
     u1, u2 = jnp.asarray(opts.u1), jnp.asarray(opts.u2)
     label = transition["label"]
     un = rm.next_state[u1, label]
@@ -158,11 +164,22 @@ def option_rows(transition: dict, action, rm: CompiledRM, opts: Options, cfg: HR
     done = env_done | (un != u1)
     taken = (u1 != u2) & (un == u2) & ~rm.falls_off[u1, label]
     r = r + jnp.where(taken, cfg.r_max, jnp.where(done, cfg.r_min, 0.0))
+    return r.astype(jnp.float32), done, transition["crm_valid"][u1]
+
+
+def option_rows(transition: dict, action, rm: CompiledRM, opts: Options, cfg: HRMConfig,
+                shaping: bool = False):
+    """The option rows of one step: ``(s, a, r, s2, done, valid)``, each ``[O]``; ``s`` and
+    ``s2`` are option-table indices ``cell * O + o``."""
+    from rmjax.experience import cell_index
+
+    O = opts.u1.shape[0]
+    r, done, valid = option_targets(transition, rm, opts, cfg, shaping)
     o = jnp.arange(O, dtype=jnp.int32)
     s = cell_index(transition["obs_env"]) * O + o
     s2 = cell_index(transition["next_obs_env"]) * O + o
     a = jnp.broadcast_to(jnp.asarray(action, jnp.int32), (O,))
-    return s, a, r.astype(jnp.float32), s2, done, transition["crm_valid"][u1]
+    return s, a, r, s2, done, valid
 
 
 def _masked_max(q_rows, valid):
@@ -189,6 +206,12 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
     product states (``cells * U``) and ``sizes.num_actions`` actions."""
     if rm is None:
         raise ValueError("HRM is built with the task's reward machine (the hierarchical driver)")
+    options = dict(options)
+    options.pop("kind", None)
+    deep_only = sorted(set(options) - {f.name for f in dataclasses.fields(HRMConfig)})
+    if deep_only:
+        raise ValueError(f"{', '.join(deep_only)}: deep HRM settings (this run is tabular HRM; "
+                         "hrm.kind = \"deep\" picks deep HRM)")
     cfg = HRMConfig.make(**options)
     opts = rm_options(rm, cfg.use_self_loops)
     U, O, A = rm.num_states, int(opts.u1.shape[0]), int(sizes.num_actions)
@@ -308,9 +331,64 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
                    learn_record=learn_record, info=info)
 
 
+KINDS = ("auto", "tabular", "deep")
+
+
+def kind_for(task: str | None, space: str | None, table: dict) -> str:
+    """``"tabular"`` or ``"deep"``: ``hrm.kind`` when it is set, else (``auto``) deep for
+    continuous actions and for tasks whose own learner is a network learner (water), tabular
+    for the grid worlds (office, craft: a tabular default learner) and for discrete-action
+    tasks of unknown kind."""
+    kind = table.get("kind", "auto")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if kind != "auto":
+        return kind
+    if task:
+        from rmjax.agents import registry
+        from rmjax.envs.registry import default_learner
+
+        try:
+            own = registry.get(default_learner(task))
+        except Exception:  # noqa: BLE001 - an unknown task: decide by the action space
+            own = None
+        if own is not None and own.name != "hrm":
+            if space is None:
+                space = own.action_spaces[0]
+            if space == "discrete":
+                return "tabular" if own.obs_kind == "index" else "deep"
+    return "deep" if space == "continuous" else "tabular"
+
+
+def variant(task: str | None, space: str | None, table: dict) -> LearnerSpec:
+    """The HRM spec a run uses (:func:`kind_for`): tabular (this module) or deep
+    (:mod:`rmjax.agents.hrm_deep`), whose run defaults follow the action space."""
+    if kind_for(task, space, table) == "tabular":
+        return TABULAR
+    from rmjax.agents import dqn, ddpg, hrm_deep
+
+    if space is None and task:
+        try:
+            from rmjax.agents import registry
+            from rmjax.envs.registry import default_learner
+
+            space = registry.get(default_learner(task)).action_spaces[0]
+        except Exception:  # noqa: BLE001
+            space = None
+    base = ddpg.LEARNER if space == "continuous" else dqn.LEARNER
+    defaults = {k: v for k, v in base.task_defaults.items() if k not in ("ddpg", "dqn")}
+    defaults.update(steps_per_iteration=1, updates_per_iteration=1, hrm={})
+    return dataclasses.replace(
+        LEARNER, build=hrm_deep.build, obs_kind="vector", variant=None,
+        action_spaces=("continuous",) if space == "continuous" else ("discrete",),
+        task_defaults=defaults)
+
+
 LEARNER = LearnerSpec(
     name="hrm", table="hrm", config_cls=HRMConfig, build=build,
-    action_spaces=("discrete",), driver="hierarchical", obs_kind="index", schedule=(1, 1),
+    action_spaces=("discrete", "continuous"), driver="hierarchical", obs_kind="index",
+    schedule=(1, 1), variant=variant,
+    extra_keys=("kind", "buffer_size", "options", "controller"),
     # The tabular tasks' run settings, as Q-learning's (SPEC 2.3).
     task_defaults={
         "steps": 100_000,
@@ -322,3 +400,5 @@ LEARNER = LearnerSpec(
         "replay_capacity": 1,
         "hrm": {},
     })
+
+TABULAR = dataclasses.replace(LEARNER, action_spaces=("discrete",), variant=None)

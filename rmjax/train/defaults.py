@@ -39,6 +39,8 @@ def task_defaults(env_name: str, learner: str | None = None) -> dict[str, Any]:
         spec = registry.get(learner)
     except KeyError:
         return {}  # resolve_config reports the unknown learner
+    if spec.variant is not None:  # a family (HRM): the member for this task's default kind
+        spec = spec.variant(env_name, None, {})
     out = merge(spec.task_defaults, {})
     if spec.name != learner or spec.option_defaults:
         out[spec.table] = {**spec.option_defaults, **out.get(spec.table, {})}

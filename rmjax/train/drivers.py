@@ -183,6 +183,12 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
         spec = registry.get(name)
     except KeyError as exc:
         raise UserError(f"learner: {exc.args[0]}") from None
+    if spec.variant is not None:  # a family (HRM: tabular or deep): the one for this task
+        try:
+            spec = spec.variant(config.env if known else None, space,
+                                dict(getattr(config, spec.table)))
+        except ValueError as exc:
+            raise UserError(f"{spec.table}: {exc}") from None
     if space not in spec.action_spaces:
         fits = [n for n in registry.names() if space in registry.get(n).action_spaces]
         raise UserError(f"learner '{name}' does not support the {space} actions of "
