@@ -218,3 +218,14 @@ def test_short_doom_ppo_run():
     res = train_host(cfg)
     assert res.summary["complete"] and res.rows[-1]["step"] == 32
     assert all(np.isfinite(v) for k, v in res.learner_rows[-1].items() if isinstance(v, float))
+
+
+def test_experiment_file():
+    from rmjax.sweep.experiment import load_experiment
+
+    exp = load_experiment(ROOT / "experiments" / "ppo_swimmer.toml")
+    assert [r.name for r in exp.runs] == ["swimmer-circle__cpb__ppo", "swimmer-circle__rs__ppo",
+                                          "swimmer-circle__crm"]
+    ppo_runs = [r.config for r in exp.runs if r.config.learner == "ppo"]
+    assert len(ppo_runs) == 2 and all(c.steps_per_iteration == 2048 and c.seeds == 5
+                                      for c in ppo_runs)

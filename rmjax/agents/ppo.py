@@ -62,8 +62,9 @@ output 0.01, the value output 1, zero biases; rmjax's LAPACK-free
 :mod:`rmjax.agents.conv`, for frames: the Doom tasks) it is shared by both heads, as CleanRL's
 Atari PPO.
 
-**Defaults** are CleanRL's ``ppo_continuous_action.py`` (its MuJoCo settings, which PureJaxRL's
-``ppo_continuous_action.py`` shares except the rollout shape: 2048 envs x 10 steps, 4 epochs):
+**Defaults** are CleanRL's ``ppo_continuous_action.py`` (its MuJoCo settings, whose losses and
+coefficients PureJaxRL's brax ``ppo_continuous_action.py`` shares, with thousands of
+environments x 10 steps and 4 epochs instead):
 a rollout of 2048 steps per environment (``steps_per_iteration``, the schedule below; with
 ``num_envs = 1``, as rmjax's default, that is CleanRL's batch of 2048), 10 epochs of 32
 minibatches (64 rows each), lr 3e-4 annealed to 0, gamma 0.99, lambda 0.95, clip 0.2 (the
