@@ -204,7 +204,6 @@ def test_host_corridor_through_the_host_loop(tmp_path):
                if isinstance(v, float))
 
 
-@pytest.mark.slow
 def test_short_doom_ppo_run():
     pytest.importorskip("vizdoom")
     from rmjax.train.host_loop import train_host
