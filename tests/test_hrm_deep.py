@@ -209,3 +209,20 @@ def test_experiment_files_list():
     assert [r.name for r in cheetah.runs] == ["cheetah-rm2__cpb__hrm", "cheetah-rm2__crm"]
     c = cheetah.runs[0].config
     assert c.hrm == {"r_max": 1000} and c.steps_per_iteration == 1 and c.seeds == 20
+
+
+def test_deep_hrm_errors_are_one_line():
+    from rmjax.errors import UserError
+    from rmjax.train.loop import make_train
+
+    tiny = {"options": {"hidden": [4]}, "controller": {"hidden": [4]}}
+    for algo in ("crm", "crm-rs"):
+        with pytest.raises(UserError, match="does not combine") as exc:
+            make_train(_run(SLIDER, algo, 10, tiny))
+        assert "\n" not in str(exc.value)
+    with pytest.raises(UserError, match="continuous actions"):
+        make_train(_run(SLIDER, "cpb", 10, {"kind": "tabular"}))
+    with pytest.raises(UserError, match="tabular HRM settings"):
+        make_train(_run(SLIDER, "cpb", 10, {"lr": 0.1}))
+    with pytest.raises(UserError, match="parameter noise"):
+        make_train(_run(SLIDER, "cpb", 10, {"options": {"noise": "adaptive-param_0.2"}}))
