@@ -63,6 +63,26 @@ class ConvConfig:
         return cls(**dict(table))
 
 
+def parse_torso(value) -> "ConvConfig | None":
+    """A learner's ``torso`` table (``kind = "nature"``, ``frame_shape``, ``byte_inputs``,
+    ``convs``, ``dense``) as a :class:`ConvConfig`; ``None`` stays ``None``. ValueError names
+    the bad field."""
+    if value is None or isinstance(value, ConvConfig):
+        return value
+    if not isinstance(value, dict):
+        raise ValueError(f"torso must be a table (kind, frame_shape, ...), got {value!r}")
+    table = dict(value)
+    kind = table.pop("kind", "nature")
+    if kind != "nature":
+        raise ValueError(f"torso.kind must be 'nature', got {kind!r}")
+    if "frame_shape" in table:
+        table["frame_shape"] = tuple(table["frame_shape"])
+    try:
+        return ConvConfig.from_dict(table)
+    except TypeError as exc:
+        raise ValueError(f"torso: {exc}") from None
+
+
 def conv_output_shape(frame_shape, convs=NATURE_CONVS) -> tuple[int, int, int]:
     """``[H', W', C']`` after the VALID conv stack (raises if the frames are too small)."""
     h, w, c = frame_shape

@@ -204,21 +204,7 @@ class DQNConfig:
         """The conv torso's :class:`rmjax.agents.conv.ConvConfig` (``None`` without one)."""
         from rmjax.agents import conv
 
-        if self.torso is None:
-            return None
-        if not isinstance(self.torso, dict):
-            raise ValueError(f"torso must be a table (kind, frame_shape, ...), got "
-                             f"{self.torso!r}")
-        table = dict(self.torso)
-        kind = table.pop("kind", "nature")
-        if kind != "nature":
-            raise ValueError(f"torso.kind must be 'nature', got {kind!r}")
-        if "frame_shape" in table:
-            table["frame_shape"] = tuple(table["frame_shape"])
-        try:
-            return conv.ConvConfig.from_dict(table)
-        except TypeError as exc:
-            raise ValueError(f"torso: {exc}") from None
+        return conv.parse_torso(self.torso)
 
     @classmethod
     def from_options(cls, options: dict) -> "DQNConfig":

@@ -139,6 +139,9 @@ class MLP(nn.Module):
     layer_norm: bool = False
     out_init_scale: float = 3e-3
     matmul_dtype: str = "float32"
+    # None: the output kernel is uniform in +-out_init_scale (the Baselines DDPG init); a
+    # number: orthogonal with that gain (CleanRL's PPO ``layer_init(..., std=gain)``).
+    out_orthogonal_gain: float | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -151,8 +154,10 @@ class MLP(nn.Module):
             if self.layer_norm:
                 x = nn.LayerNorm(name=f"layer_norm_{i}")(x)
             x = act(x)
-        return nn.Dense(self.out, kernel_init=symmetric_uniform(self.out_init_scale),
-                        bias_init=nn.initializers.zeros, dot_general=dot, name="output")(x)
+        out_init = (symmetric_uniform(self.out_init_scale) if self.out_orthogonal_gain is None
+                    else orthogonal(self.out_orthogonal_gain))
+        return nn.Dense(self.out, kernel_init=out_init, bias_init=nn.initializers.zeros,
+                        dot_general=dot, name="output")(x)
 
 
 class Actor(nn.Module):

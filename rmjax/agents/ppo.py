@@ -92,31 +92,17 @@ from jax.scipy.special import log_ndtr
 
 from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
 from rmjax.agents.ddpg import RunningMeanStd, normalize_obs, update_obs_normaliser
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, matmul_in, orthogonal
+from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, MLP
 from rmjax.agents.td3 import as_leaves, check_int, check_number, init_rms
 
 LOG_2PI = math.log(2.0 * math.pi)
 
 
 def _torso_config(value):
-    """The ``torso`` table (``kind = "nature"``, ``frame_shape``, ``byte_inputs``, ``convs``,
-    ``dense``) as a :class:`rmjax.agents.conv.ConvConfig`; ``None`` stays ``None``."""
+    """The ``torso`` table as a :class:`rmjax.agents.conv.ConvConfig` (``None`` stays ``None``)."""
     from rmjax.agents import conv
 
-    if value is None or isinstance(value, conv.ConvConfig):
-        return value
-    if not isinstance(value, dict):
-        raise ValueError(f"torso must be a table (kind, frame_shape, ...), got {value!r}")
-    table = dict(value)
-    kind = table.pop("kind", "nature")
-    if kind != "nature":
-        raise ValueError(f"torso.kind must be 'nature', got {kind!r}")
-    if "frame_shape" in table:
-        table["frame_shape"] = tuple(table["frame_shape"])
-    try:
-        return conv.ConvConfig.from_dict(table)
-    except TypeError as exc:
-        raise ValueError(f"torso: {exc}") from None
+    return conv.parse_torso(value)
 
 
 @struct.dataclass
@@ -213,32 +199,6 @@ class PPOState:
 
 
 # -- networks ---------------------------------------------------------------------------------
-class Tower(nn.Module):
-    """``hidden`` dense layers (+ layer norm) and a linear output with an orthogonal kernel
-    of gain ``out_scale`` (CleanRL's ``layer_init(..., std=out_scale)``)."""
-
-    hidden: tuple[int, ...]
-    out: int
-    out_scale: float
-    activation: str = "tanh"
-    layer_norm: bool = False
-    matmul_dtype: str = "float32"
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        act = ACTIVATIONS[self.activation]
-        dot = matmul_in(self.matmul_dtype)
-        for i, width in enumerate(self.hidden):
-            x = nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)),
-                         bias_init=nn.initializers.zeros, dot_general=dot,
-                         name=f"hidden_{i}")(x)
-            if self.layer_norm:
-                x = nn.LayerNorm(name=f"layer_norm_{i}")(x)
-            x = act(x)
-        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale),
-                        bias_init=nn.initializers.zeros, dot_general=dot, name="output")(x)
-
-
 class ActorCritic(nn.Module):
     """``(policy outputs [..., outputs], V [...])``: separate actor and critic towers over an
     optional shared torso."""
@@ -254,10 +214,11 @@ class ActorCritic(nn.Module):
     def __call__(self, x: jax.Array):
         if self.torso is not None:
             x = self.torso(x)
-        out = Tower(self.hidden, self.outputs, 0.01, self.activation, self.layer_norm,
-                    self.matmul_dtype, name="actor")(x)
-        value = Tower(self.hidden, 1, 1.0, self.activation, self.layer_norm,
-                      self.matmul_dtype, name="critic")(x)
+        # Separate towers with CleanRL's output gains: 0.01 for the policy, 1 for the value.
+        out = MLP(self.hidden, self.outputs, self.activation, self.layer_norm,
+                  matmul_dtype=self.matmul_dtype, out_orthogonal_gain=0.01, name="actor")(x)
+        value = MLP(self.hidden, 1, self.activation, self.layer_norm,
+                    matmul_dtype=self.matmul_dtype, out_orthogonal_gain=1.0, name="critic")(x)
         return out, value[..., 0]
 
 
