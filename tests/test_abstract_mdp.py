@@ -424,6 +424,7 @@ def water_shaped_config(**values):
                            "abstract_mdp": {"abstraction": "rm_state_labels", "update_every": 3}})
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 @pytest.mark.parametrize("learner, algo, mode, options", [
     ("ddqn", "crm", "rows", {"prioritized": True}),
     pytest.param("dqn", "cpb", "ground", {}, marks=pytest.mark.slow),
@@ -492,6 +493,7 @@ def slider_config(rm_file, **values):
                  "normalize_obs": False}, **values}))
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_ddpg_on_the_slider_with_abstract_mdp_shaping(tmp_path):
     """DDPG (continuous actions, two categories by a factory, F on category 1 only) learns the
     abstract MDP of a task that pays every step and trains on the shaped rewards: its critic

@@ -355,6 +355,7 @@ def test_water_experiment_protocol():
         assert c.replay_capacity == 50_000
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_conv_torso_option_builds_the_nature_network_and_checks_its_table():
     from rmjax.agents import dqn
     from rmjax.agents.base import Sizes

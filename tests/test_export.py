@@ -107,7 +107,11 @@ def _export(learner: str, tmp_path_factory):
     return _EXPORTS[learner]
 
 
-@pytest.fixture(scope="module", params=list(RUNS))
+# DDPG and Q-learning run by default; the other learners' exports with the slow tests
+# (each is a compile of its own).
+@pytest.fixture(scope="module", params=[
+    name if name in ("ddpg", "qlearning") else pytest.param(name, marks=pytest.mark.slow)
+    for name in RUNS])
 def exported(request, tmp_path_factory):
     return _export(request.param, tmp_path_factory)
 

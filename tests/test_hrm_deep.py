@@ -161,6 +161,7 @@ def _strip(rows):
             for r in rows]
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_water_deep_hrm_runs_and_resumes(tmp_path):
     from rmjax.train.loop import make_train
     from rmjax.train.run import train
@@ -183,6 +184,7 @@ def test_water_deep_hrm_runs_and_resumes(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_slider_deep_hrm_ddpg_options_run():
     from rmjax.train.run import train
 

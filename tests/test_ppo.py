@@ -170,6 +170,7 @@ def test_ppo_learns_the_line_task():
         assert l["eval_return"] == 1.0
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_abstract_mdp_shaping_with_ppo():
     from rmjax.train.run import train
 
@@ -184,6 +185,7 @@ def test_abstract_mdp_shaping_with_ppo():
     assert all(np.isfinite(v) for k, v in res.learner_rows[-1].items() if isinstance(v, float))
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_host_corridor_through_the_host_loop(tmp_path):
     from rmjax.train.host_loop import make_host_train, train_host
 
@@ -204,6 +206,7 @@ def test_host_corridor_through_the_host_loop(tmp_path):
                if isinstance(v, float))
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_short_doom_ppo_run():
     pytest.importorskip("vizdoom")
     from rmjax.train.host_loop import train_host

@@ -141,6 +141,7 @@ def test_changed_config_is_refused(tmp_path):
         run_sweep(exp, tmp_path, only=["nope"])
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 def test_ray_launcher(tmp_path):
     ray = pytest.importorskip("ray")

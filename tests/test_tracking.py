@@ -111,6 +111,7 @@ def test_learner_csv_leaves_missing_and_nan_cells_empty():
     assert text.splitlines() == ["seed,step,epsilon,loss", "0,10,0.5,", "0,20,,1.5"]
 
 
+@pytest.mark.slow  # heavy compile; `make test-slow`
 def test_ddpg_diagnostics_of_the_golden_swimmer_run(tmp_path):
     # swimmer/crm of golden_runs (adaptive parameter noise): its compiled program is reused.
     cfg = resolve_config(merge(task_defaults("swimmer-circle"), CASES["swimmer/crm"]))
