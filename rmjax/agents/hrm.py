@@ -65,6 +65,7 @@ import numpy as np
 from flax import struct
 
 from rmjax.agents.base import Learner, LearnerSpec, Sizes, all_finite
+from rmjax.agents.qlearning import TABULAR_RUN_DEFAULTS
 from rmjax.rm.compiled import CompiledRM
 
 
@@ -390,15 +391,6 @@ LEARNER = LearnerSpec(
     schedule=(1, 1), variant=variant,
     extra_keys=("kind", "buffer_size", "options", "controller"),
     # The tabular tasks' run settings, as Q-learning's (SPEC 2.3).
-    task_defaults={
-        "steps": 100_000,
-        "steps_per_iteration": 1,
-        "updates_per_iteration": 1,
-        "eval_points": 50,
-        "eval_episodes": 1,
-        "stats_window": 100,
-        "replay_capacity": 1,
-        "hrm": {},
-    })
+    task_defaults={**TABULAR_RUN_DEFAULTS, "hrm": {}})
 
 TABULAR = dataclasses.replace(LEARNER, action_spaces=("discrete",), variant=None)

@@ -210,19 +210,21 @@ def build(options: dict, sizes: Sizes) -> Learner:
                                        "exploration": table}})
 
 
+# The tabular tasks' run settings (also HRM's on them).
+TABULAR_RUN_DEFAULTS = {
+    "steps": 100_000,
+    "steps_per_iteration": 1,
+    "updates_per_iteration": 1,
+    "eval_points": 50,
+    "eval_episodes": 1,
+    "stats_window": 100,
+    "replay_capacity": 1,
+}
+
 LEARNER = LearnerSpec(
     name="qlearning", table="qlearning", config_cls=QConfig, build=build,
     action_spaces=("discrete",), driver="online", obs_kind="index", schedule=(1, 1),
     extra_keys=("exploration",),
     # SPEC 2.3: lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps; training curves
     # use a running mean over the last 100 episodes (400 for the office round robin).
-    task_defaults={
-        "steps": 100_000,
-        "steps_per_iteration": 1,
-        "updates_per_iteration": 1,
-        "eval_points": 50,
-        "eval_episodes": 1,
-        "stats_window": 100,
-        "replay_capacity": 1,
-        "qlearning": {},
-    })
+    task_defaults={**TABULAR_RUN_DEFAULTS, "qlearning": {}})
