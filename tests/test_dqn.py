@@ -272,7 +272,10 @@ def strip_time(rows):
 
 @pytest.mark.parametrize("learner, options, mode", [
     ("dqn", {}, "ground"),
-    ("ddqn", {"dueling": True, "prioritized": True, "head_hidden": [4]}, "rows"),
+    # dueling + prioritized + rows compiles a second water program: `make test-slow`
+    # (prioritized CRM replay stays in the default run through the crm-rs case below).
+    pytest.param("ddqn", {"dueling": True, "prioritized": True, "head_hidden": [4]}, "rows",
+                 marks=pytest.mark.slow),
 ])
 def test_water_crm_run_and_resume_give_identical_rows(tmp_path, learner, options, mode):
     cfg = water_config(learner, replay_mode=mode, **options)

@@ -100,6 +100,7 @@ def _teleport(s, xs, nan_rows=()):
     return s.replace(pipeline_state=ps.replace(qpos=qpos, qvel=qvel))
 
 
+@pytest.mark.slow
 def test_scripted_positions_rm_and_nan(product):
     env, reset, step = product
     s = reset(jax.random.split(jax.random.PRNGKey(0), B))

@@ -11,7 +11,9 @@ import pytest
 from golden_runs import CASES, GOLDEN, run_case
 
 RECORDED = json.loads(GOLDEN.read_text())
-SLOW = {"swimmer/rs"}  # a second MJX program; swimmer/crm shares test_train_swimmer's
+# swimmer/rs: a second MJX program (swimmer/crm shares test_train_swimmer's); toy/crm-rs-rows:
+# toy/crm-ground keeps the toy path in the default run.
+SLOW = {"swimmer/rs", "toy/crm-rs-rows"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n

@@ -87,6 +87,7 @@ def _learner(rm, cells=10, **options):
     return hrm.build(options, Sizes(obs_size=cells * U, action_size=1, num_actions=4), rm=rm)
 
 
+@pytest.mark.slow
 def test_controller_only_picks_valid_options(rm):
     U, O = rm.num_states, 5
     learner = _learner(rm, epsilon=1.0)

@@ -48,6 +48,7 @@ def _record(rm_state, next_rm_state, label, reward, *, valid=(True,) * 4,
             "action": jnp.asarray([[2]], jnp.int32), "reward": jnp.asarray([[reward]])}
 
 
+@pytest.mark.slow
 def test_option_experience_by_hand_shared_with_tabular(rm):
     """office-t3: 0 -e-> 1, 0 -f-> 2, 1 -f-> 3, 2 -e-> 3, 3 -g-> goal: label e from every
     state takes options 0 (0 -> 1) and 3 (2 -> 3), ends option 1 (0 -> 2) otherwise."""

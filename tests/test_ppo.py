@@ -128,6 +128,7 @@ def test_crm_is_refused_in_one_line():
         make_train(_config(LINE, algo="cpb", updates_per_iteration=4))
 
 
+@pytest.mark.slow
 def test_slider_end_to_end_with_two_seeds():
     from rmjax.train.run import train
 

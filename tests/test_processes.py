@@ -40,6 +40,7 @@ def test_plan_groups_pads_to_equal_groups():
     assert sum(g.real for g in plan_groups(7, 3)) == 7
 
 
+@pytest.mark.slow
 def test_processes_give_the_rows_of_one_process(tmp_path):
     config = _office_config(seeds=3)
     seen = []
@@ -65,6 +66,7 @@ def test_processes_give_the_rows_of_one_process(tmp_path):
         locate_seed(tmp_path / "run", config, 3)  # the padding seed is not the run's
 
 
+@pytest.mark.slow
 def test_processes_resume_where_they_stopped(tmp_path):
     config = _office_config(seeds=2, eval_points=4)
     first = train_in_processes(config, tmp_path, processes=2, stop_after_chunks=2)

@@ -231,6 +231,7 @@ def test_init_alpha_config_errors_and_registry():
     assert cfg.sac == {"alpha_lr": 1e-3}
 
 
+@pytest.mark.slow
 def test_learns_continuous_bandit_and_vmaps_over_seeds():
     """1-step bandit: r = -(a - target(s))^2, terminal. The greedy action must be target(s),
     and the temperature must fall as the policy narrows."""

@@ -218,6 +218,7 @@ def test_rejected_for_discrete_actions():
         learner_spec(cfg, rmjax.envs.make("office-t3"))
 
 
+@pytest.mark.slow
 def test_learns_continuous_bandit_and_vmaps_over_seeds():
     """1-step bandit: r = -(a - target(s))^2, terminal. The actor must output target(s)."""
     O, U, A = 2, 2, 1

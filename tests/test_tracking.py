@@ -126,6 +126,7 @@ def test_ddpg_diagnostics_of_the_golden_swimmer_run(tmp_path):
     check_events_match(tmp_path / "run", rows, result.rows, seeds=(0, 1))
 
 
+@pytest.mark.slow
 def test_dqn_diagnostics_with_prioritized_replay(tmp_path):
     # test_dqn's prioritized ddqn water run (learning starts at 20 of 40 steps per chunk)
     cfg = water_config("ddqn", replay_mode="rows", dueling=True, prioritized=True,

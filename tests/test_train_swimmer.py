@@ -31,6 +31,7 @@ def strip_time(rows):
             for r in rows]
 
 
+@pytest.mark.slow
 def test_swimmer_crm_resume_equals_uninterrupted(tmp_path, swimmer_trainer):
     cfg, trainer = swimmer_trainer
     whole = train(cfg, trainer=trainer)
