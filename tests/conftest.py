@@ -4,6 +4,12 @@
   second run of the suite skips most XLA compilation (MJX functions take 10-40 s each).
 - One CPU device per process, as the library uses (several devices in one process hang
   under jaxlib 0.10.2; the seeds use every core through worker processes instead).
+- XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``):
+  the tests run tiny shapes, so compilation is most of the suite's time, and an unoptimised
+  build compiles about twice as fast. It computes the same functions up to float rounding
+  (FMA contraction, reassociation), so bit-exact recordings (``golden_runs.py``) are taken
+  under the same flag. Worker processes the tests start inherit it through ``XLA_FLAGS``.
+  ``RMJAX_TEST_XLA_OPT=1`` keeps XLA's default optimisation instead.
 """
 
 from __future__ import annotations
@@ -17,6 +23,10 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
+if os.environ.get("RMJAX_TEST_XLA_OPT", "0") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in _flags:
+        os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
 
 import jax  # noqa: E402
 

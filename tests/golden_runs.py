@@ -1,7 +1,8 @@
 """Short fixed-seed runs whose metrics and final parameters were recorded before the learner
 seam refactor (issue 10): the learners must give bit-identical results after it.
 
-``python tests/golden_runs.py`` rewrites ``tests/data/golden_runs.json``; only do that when a
+``python tests/golden_runs.py`` rewrites ``tests/data/golden_runs.json`` (with
+``RMJAX_TEST_XLA_OPT=1``: ``golden_runs_xla_opt.json``); only do that when a
 change is *meant* to change the numbers, and say so in the commit.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import pathlib
 import sys
 
@@ -16,7 +18,10 @@ import jax
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
-GOLDEN = HERE / "data" / "golden_runs.json"
+# Bit-exact results depend on XLA's LLVM optimisation level (conftest.py compiles the suite
+# unoptimised): one recording per setting, both from the same code.
+GOLDEN = HERE / "data" / ("golden_runs_xla_opt.json" if os.environ.get("RMJAX_TEST_XLA_OPT") == "1"
+                          else "golden_runs.json")
 
 OFFICE = {"env": "office-t3", "seeds": 2, "steps": 3000, "eval_points": 3}
 SWIMMER = {"env": "swimmer-circle", "seeds": 2, "steps": 120, "steps_per_iteration": 20,
