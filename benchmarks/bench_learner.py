@@ -17,6 +17,11 @@ Precision: each batch runs in float32 and with ``matmul_dtype="bfloat16"`` (bflo
 operands, float32 accumulation, parameters and optimiser; ``rmjax.agents.networks``). Both are
 measured in float32-equivalent FLOPs against the float32 peak.
 
+Layouts: one process on the whole machine (XLA's intra-op threads on every core), and one
+process per core, pinned, all running at once (what ``rmjax train`` does with seeds: one
+worker process per core). In the second the per-core rates are summed, and the peak is the sum
+of the per-core peaks measured by the same processes at the same time.
+
 Peak: the best median rate of square float32 ``jnp.matmul`` (1024, 2048, and 4096 in full
 mode), measured in the same process before and after the learner (the load of a shared machine
 drifts); also the rate of a matmul of the learner's own hidden-layer
@@ -25,6 +30,9 @@ shape (``rows x 256 @ 256 x 256``), the best a layer of that size can do here.
 
 from __future__ import annotations
 
+import argparse
+import concurrent.futures
+import os
 import pathlib
 import sys
 import time
@@ -151,11 +159,41 @@ def worker(opts: common.Options) -> list[dict]:
     return records
 
 
+def per_core_records(opts: common.Options) -> list[dict]:
+    """Run :func:`worker` in one pinned process per core, all at once; their records, tagged
+    with the core."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cores) < 2:
+        common.log("learner: one core only, no per-core layout")
+        return []
+    args = [*common.forwarded_args(opts), "--devices", "1"]
+    with concurrent.futures.ThreadPoolExecutor(len(cores)) as pool:
+        futures = [pool.submit(common.run_worker, "bench_learner.py",
+                               [*args, "--pin-core", str(core)]) for core in cores]
+        per_core = [f.result() for f in futures]
+    records = []
+    for core, recs in zip(cores, per_core):
+        for r in recs:
+            r["case"] += f"/core={core}"
+            r["params"].update(layout="process per core", core=core, cores=len(cores))
+            records.append(r)
+    return records
+
+
 def main(argv=None) -> None:
     started = time.perf_counter()
-    opts = common.parse_args("learner", __doc__, argv=argv)
+    opts = common.parse_args("learner", __doc__, argv=argv, extend=lambda p: p.add_argument(
+        "--pin-core", type=int, default=None, help=argparse.SUPPRESS))
+    pin = opts.extra.get("pin_core")
+    if pin is not None:
+        os.sched_setaffinity(0, {pin})  # before JAX sizes its thread pools
+    records = per_core_records(opts) if opts.worker_out is None else []
     common.configure(devices=opts.devices or 1, cache_dir=opts.cache_dir)
-    common.finish(opts, worker(opts), started, notes={
+    own = worker(opts)
+    if pin is None:
+        for r in own:
+            r["params"]["layout"] = "one process"
+    common.finish(opts, own + records, started, notes={
         "flops": "analytic, dense-layer matmuls only (see bench_learner.py)"})
 
 

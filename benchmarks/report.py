@@ -144,26 +144,55 @@ def scaling_section(doc: dict) -> str:
             + f"\n\nBatch: {note.get('batch', '?')}; replay: {note.get('replay', '?')}.")
 
 
-def learner_section(doc: dict) -> str:
-    peak = [r for r in doc["records"] if r["params"]["kind"] == "peak matmul"]
-    rows = []
+def learner_rows(doc: dict) -> list[dict]:
+    """One entry per (layout, batch rows, matmul dtype): rates and the fraction of the float32
+    peak; in the process-per-core layout the cores' rates and peaks are summed."""
+    groups: dict[tuple, list[dict]] = {}
     for r in doc["records"]:
-        if r["params"]["kind"] != "ddpg update":
-            continue
-        m = r["metrics"]
-        rows.append([r["params"]["batch_rows"], r["params"].get("matmul_dtype", "float32"),
-                     spread(m["updates_per_s"]), num(m.get("speedup_over_float32", 1.0)),
-                     num(m["flops_per_update"] / 1e6), num(m["flops_per_s"]["median"] / 1e9),
-                     f"{100 * m['fraction_of_peak']:.0f}%",
-                     num(m["layer_matmul_flops_per_s"]["median"] / 1e9),
-                     f"{100 * m['fraction_of_layer_matmul']:.0f}%"])
-    peaks = ", ".join(f"{p['metrics']['shape'][0][0]}² {p['params'].get('when', '')} "
+        if r["params"]["kind"] == "ddpg update":
+            p = r["params"]
+            key = (p.get("layout", "one process"), p["batch_rows"],
+                   p.get("matmul_dtype", "float32"))
+            groups.setdefault(key, []).append(r)
+    out = []
+    for (layout, batch, dtype), recs in groups.items():
+        ms = [r["metrics"] for r in recs]
+        updates = sum(m["updates_per_s"]["median"] for m in ms)
+        flops = sum(m["flops_per_s"]["median"] for m in ms)
+        peak = sum(m["peak_flops_per_s"] for m in ms)
+        f32 = [r for (l2, b2, d2), rs in groups.items() if (l2, b2, d2) == (layout, batch, "float32")
+               for r in rs]
+        f32_updates = sum(r["metrics"]["updates_per_s"]["median"] for r in f32) or None
+        out.append({"layout": layout, "processes": len(recs), "batch": batch, "dtype": dtype,
+                    "updates_per_s": updates, "spread": ms[0]["updates_per_s"] if len(ms) == 1
+                    else None, "speedup": updates / f32_updates if f32_updates else None,
+                    "mflop": ms[0]["flops_per_update"] / 1e6, "flops": flops, "peak": peak,
+                    "fraction": flops / peak,
+                    "layer": sum(m["layer_matmul_flops_per_s"]["median"] for m in ms)})
+    return out
+
+
+def learner_section(doc: dict) -> str:
+    rows = [[e["layout"], e["processes"], e["batch"], e["dtype"],
+             spread(e["spread"]) if e["spread"] else num(e["updates_per_s"]),
+             num(e["speedup"]) if e["speedup"] else "–", num(e["mflop"]),
+             num(e["flops"] / 1e9), num(e["peak"] / 1e9), f"{100 * e['fraction']:.0f}%",
+             num(e["layer"] / 1e9), f"{100 * e['flops'] / e['layer']:.0f}%"]
+            for e in learner_rows(doc)]
+    peak = [r for r in doc["records"] if r["params"]["kind"] == "peak matmul"]
+    peaks = ", ".join(f"{p['params'].get('layout', 'one process')}"
+                      f"{' core ' + str(p['params']['core']) if 'core' in p['params'] else ''} "
+                      f"{p['metrics']['shape'][0][0]}² {p['params'].get('when', '')} "
                       f"{num(p['metrics']['flops_per_s']['median'] / 1e9)}" for p in peak)
-    return (table(["batch rows", "matmuls", "updates/s", "x float32", "MFLOP / update",
-                   "GFLOP/s", "of float32 peak", "layer matmul GFLOP/s", "of layer matmul"],
-                  rows)
-            + f"\n\nFloat32 matmul GFLOP/s in the same process (peak = best): {peaks}. "
-            "bfloat16 rows count float32-equivalent FLOPs (the same matmuls).")
+    return (table(["layout", "processes", "batch rows", "matmuls", "updates/s (total)",
+                   "x float32", "MFLOP / update", "GFLOP/s (total)", "float32 peak GFLOP/s",
+                   "of float32 peak", "layer matmul GFLOP/s", "of layer matmul"], rows)
+            + "\n\nLayouts: `one process`: one process on every core (XLA's intra-op threads); "
+            "`process per core`: one pinned process per core, all at once (the layout "
+            "`rmjax train` gives seeds), rates and peaks summed over the cores. Peak: the best "
+            "square float32 matmul measured by the same process(es) before and after. Float32 "
+            f"matmul GFLOP/s measured: {peaks}. bfloat16 rows count float32-equivalent FLOPs "
+            "(the same matmuls).")
 
 
 def seed_scaling_section(doc: dict) -> str:
@@ -406,7 +435,9 @@ def time_split(docs: dict) -> list[str]:
     mjx = [r for r in docs["physics"]["records"] if r["params"].get("engine") == "mjx"
            and r["params"].get("num_envs") == 1]
     learner = {r["params"]["batch_rows"]: median_of(r, "updates_per_s")
-               for r in docs["learner"]["records"] if r["params"]["kind"] == "ddpg update"}
+               for r in docs["learner"]["records"] if r["params"]["kind"] == "ddpg update"
+               and r["params"].get("matmul_dtype", "float32") == "float32"
+               and r["params"].get("layout", "one process") == "one process"}
     if not mjx:
         return []
     physics_s = 1.0 / median_of(mjx[0], "env_steps_per_s")
@@ -587,18 +618,12 @@ def readme_bullets(docs: dict) -> list[str]:
                        "finished, " + f"{sum(r['metrics']['restarts'] for r in recs)} "
                        "watchdog restarts.")
     if "learner" in docs:
-        parts = []
-        for r in docs["learner"]["records"]:
-            if r["params"]["kind"] == "ddpg update":
-                m = r["metrics"]
-                parts.append(f"batch {r['params']['batch_rows']} "
-                             f"{r['params'].get('matmul_dtype', 'float32')}: "
-                             f"{num(m['updates_per_s']['median'])} updates/s = "
-                             f"{100 * m['fraction_of_peak']:.0f}%")
-                peak = m["peak_flops_per_s"]
+        parts = [f"{e['layout']}, batch {e['batch']} {e['dtype']}: {num(e['updates_per_s'])} "
+                 f"updates/s = {100 * e['fraction']:.0f}% of {num(e['peak'] / 1e9)} GFLOP/s"
+                 for e in learner_rows(docs["learner"])]
         if parts:
-            bullets.append(f"DDPG learner (2 x 256) against the measured float32 matmul peak "
-                           f"({num(peak / 1e9)} GFLOP/s): {'; '.join(parts)}.")
+            bullets.append("DDPG learner (2 x 256) against the measured float32 matmul peak: "
+                           + "; ".join(parts) + ".")
     if "compile" in docs:
         by = {(r["params"]["env"], r["params"]["cache"]): r["metrics"]["time_to_first_chunk_s"]
               for r in docs["compile"]["records"]}
