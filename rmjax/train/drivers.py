@@ -104,6 +104,9 @@ class LearnerAdapter:
     greedy_state: Callable[[Any, int], Any] | None = None
     # scalars of (state, actor_state) tracked once per chunk; None: none
     state_diagnostics: Callable[[Any, Any], dict] | None = None
+    # off-policy: environment steps stored before the first update; a caller that counts
+    # the steps itself passes learn(..., updates=bool) (see make_off_policy); 0: no gate
+    learning_starts: int = 0
 
     def diagnostics(self, state, actor_state) -> dict:
         """Scalars of the state for the learner's tracking (see the module doc)."""
@@ -302,6 +305,16 @@ def _no_abstract_shaping(config: TrainConfig, spec: LearnerSpec) -> None:
                         f"{spec.driver} driver")
 
 
+def scan_or_call(f, carry, xs):
+    """``lax.scan(f, carry, xs)``, or for a single step ``f`` called directly (its outputs
+    given the scan's leading axis): a loop of one trip is still a loop to XLA, and XLA CPU
+    runs convolutions inside loop bodies far slower than at the top level."""
+    if jax.tree.leaves(xs)[0].shape[0] != 1:
+        return jax.lax.scan(f, carry, xs)
+    carry, out = f(carry, jax.tree.map(lambda x: x[0], xs))
+    return carry, jax.tree.map(lambda y: jnp.asarray(y)[None], out)
+
+
 def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                     env) -> LearnerAdapter:
     rcfg = replay.ReplayConfig(mode=config.replay_mode, capacity=config.replay_capacity,
@@ -347,7 +360,11 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         ready = exp.num_rows(buf, index) >= batch_size
         return jax.tree.map(lambda new, old: jnp.where(ready, new, old), adapted, state)
 
-    def learn(lstate, steps, key):
+    def learn(lstate, steps, key, *, updates: bool | None = None):
+        # ``updates``: None decides inside jit whether the replay holds ``learning_starts``
+        # steps yet (a lax.cond); True / False: the caller knows (the host loop counts the
+        # steps), so the program is straight-line code. XLA CPU (jaxlib 0.10.2) runs
+        # convolutions inside a cond or loop body about 15x slower than at the top level.
         state, buf, pri = lstate.learner, lstate.replay, lstate.priorities
         num_steps = math.prod(jnp.shape(steps["reward"]))
         if learner.count_steps is not None:
@@ -392,14 +409,14 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
             state, pri = carry
             if learner.adapt is not None:
                 state = adapt(state, buf, index, k_adapt)
-            return jax.lax.scan(one_update, (state, pri), jax.random.split(k_updates, n))
+            return scan_or_call(one_update, (state, pri), jax.random.split(k_updates, n))
 
         def run_updates(carry, key):
             full, rest = divmod(M, interval)
             k_full, k_rest = jax.random.split(key)
             metrics = []
             if full:
-                carry, m = jax.lax.scan(lambda c, k: adapt_then_update(c, k, interval), carry,
+                carry, m = scan_or_call(lambda c, k: adapt_then_update(c, k, interval), carry,
                                         jax.random.split(k_full, full))
                 metrics.append(jax.tree.map(lambda x: x.reshape(-1), m))
             if rest:
@@ -409,15 +426,18 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                        if metrics else {})
             return carry, metrics
 
-        if starts > 0:
+        if starts > 0 or updates is False:
             # No updates until the replay has stored ``learning_starts`` environment steps.
             shapes = jax.eval_shape(run_updates, (state, pri), key)[1]
 
             def skip(carry, key):
                 return carry, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
 
-            (state, pri), metrics = jax.lax.cond(stored >= starts, run_updates, skip,
-                                                 (state, pri), key)
+            if updates is None:
+                (state, pri), metrics = jax.lax.cond(stored >= starts, run_updates, skip,
+                                                     (state, pri), key)
+            else:
+                (state, pri), metrics = (run_updates if updates else skip)((state, pri), key)
         else:
             (state, pri), metrics = run_updates((state, pri), key)
         return OffPolicyState(state, buf, stored, pri, astate), metrics
@@ -441,6 +461,7 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
 
     return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
                           K, M, init_actor_state, end_episodes, info=info,
+                          learning_starts=starts,
                           state_diagnostics=(diagnostics if own is not None or pcfg is not None
                                              else None))
 

@@ -136,13 +136,16 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         actor_state = adapter.end_episodes(lstate, actor_state, ended)
         return hs, stats, actor_state, tr, crm, reward, ended
 
-    def _learn(lstate, records, key):
+    def _learn(lstate, records, key, updates=None):
         key, k = jax.random.split(key)
         steps = jax.tree.map(lambda *xs: jnp.stack(xs), *records)  # [K, N, ...]
-        lstate, metrics = adapter.learn(lstate, steps, k)
+        gate = {} if updates is None else {"updates": updates}
+        lstate, metrics = adapter.learn(lstate, steps, k, **gate)
         return lstate, metrics, key
 
-    learn = jax.jit(_learn, donate_argnums=0)
+    # ``updates`` (static): whether the replay holds ``learning_starts`` steps, counted here on
+    # the host, so that the program has no cond around the update (see drivers.make_off_policy)
+    learn = jax.jit(_learn, donate_argnums=0, static_argnames="updates")
 
     @jax.jit
     def summary(carry: HostCarry):
@@ -207,6 +210,8 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
         obs = pool.obs if pool is not None else None
         hs = product.init_state(N)
         lstate, key, stats, actor_state = carry
+        # steps in the replay so far, as the learner counts them (OffPolicyState.steps)
+        stored = (int(jax.device_get(lstate.steps)) if trainer.learner.learning_starts else 0)
         t0 = time.perf_counter()
         for c in range(start_chunk, schedule.num_chunks):
             if stop_after_chunks is not None and chunks_this_call >= stop_after_chunks:
@@ -229,7 +234,11 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
                     if reset.any():
                         fresh = pool.reset(reset)
                         obs = np.where(reset.reshape((N,) + (1,) * (obs.ndim - 1)), fresh, obs)
-                lstate, metrics, key = trainer.learn(lstate, tuple(records), key)
+                gate = {}
+                if trainer.learner.learning_starts:
+                    stored += K * N
+                    gate["updates"] = stored >= trainer.learner.learning_starts
+                lstate, metrics, key = trainer.learn(lstate, tuple(records), key, **gate)
                 learn_metrics.append(metrics)
             carry = HostCarry(lstate, key, stats, actor_state)
             summary = jax.device_get(trainer.summary(carry))
