@@ -179,3 +179,21 @@ def test_cli_list(tmp_path, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out == ["office-t3__cpb\tnew\t2 seeds x 2,000 steps",
                    "office-t3__crm\tnew\t2 seeds x 2,000 steps"]
+
+
+def test_algo_defaults_to_crm_or_cpb_by_learner(tmp_path):
+    from rmjax.train.defaults import default_algo
+
+    # CRM does not combine with on-policy (PPO) or hierarchical (HRM) learners: cpb for them.
+    assert default_algo("swimmer-circle") == "crm"  # its own learner, ddpg
+    assert default_algo("swimmer-circle", "ppo") == "cpb"
+    assert default_algo("office-t3", "hrm") == "cpb"
+    assert default_algo("office-t3", "qlearning") == "crm"
+    exp = load_experiment(_write(tmp_path, """
+name = "d"
+[[grid]]
+env = "office-t3"
+learner = ["qlearning", "hrm"]
+"""))
+    assert {r.config.learner: r.config.algo for r in exp.runs} == {"qlearning": "crm",
+                                                                   "hrm": "cpb"}

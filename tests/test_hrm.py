@@ -188,13 +188,14 @@ def test_hrm_learns_office_t3():
 def test_cli_hrm_and_crm_error(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "rmjax", "train", "office-t3", "--learner", "hrm", "--algo",
-         "cpb", "--steps", "5000", "--processes", "inline", "--no-progress", "--out", str(out),
+        [sys.executable, "-m", "rmjax", "train", "office-t3", "--learner", "hrm",  # algo: cpb
+         "--steps", "5000", "--processes", "inline", "--no-progress", "--out", str(out),
          "--set", "eval_points=1", "--set", "hrm.r_max=2"],
         capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     record = json.loads((out / "config.json").read_text())
     assert record["learner"]["name"] == "hrm" and record["config"]["hrm"]["r_max"] == 2
+    assert record["config"]["algo"] == "cpb"  # the default for a learner CRM does not fit
     assert json.loads((out / "summary.json").read_text())["complete"] is True
     for algo in ("crm", "crm-rs"):
         bad = subprocess.run(

@@ -21,7 +21,9 @@ from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
 
 @cli.command("train")
 @click.argument("env")
-@click.option("--algo", type=click.Choice(ALGOS), default="crm", show_default=True)
+@click.option("--algo", type=click.Choice(ALGOS), default=None,
+              help="[default: crm; cpb for the learners CRM does not combine with: on-policy "
+                   "(ppo) and hierarchical (hrm)]")
 @click.option("--learner", type=click.Choice(learner_names()), default=None,
               help="learner (default: the task's own, e.g. ddpg for swimmer-circle)")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
@@ -43,7 +45,7 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     package.module:function or path/to/file.py:function."""
     import rmjax.envs
     from rmjax.sweep.runner import run_to_dir
-    from rmjax.train.defaults import task_defaults
+    from rmjax.train.defaults import default_algo, task_defaults
 
     from rmjax.envs import registry
 
@@ -53,6 +55,8 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     if learner is not None:
         overrides["learner"] = learner
     learner = overrides.get("learner")
+    if algo is None:
+        algo = default_algo(env, learner if isinstance(learner, str) else None)  # crm or cpb
     values = merge(task_defaults(env, learner if isinstance(learner, str) else None),
                    {"env": env, "algo": algo, "seeds": seeds})
     if steps is not None:

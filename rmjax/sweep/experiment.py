@@ -38,7 +38,7 @@ import pydantic
 from rmjax.errors import UserError
 from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_keys, config_keys,
                                 merge, resolve_config)
-from rmjax.train.defaults import default_learner, task_defaults
+from rmjax.train.defaults import default_algo, default_learner, task_defaults
 
 GRID_META_KEYS = ("tag",)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -319,6 +319,9 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
                                 "(set it in [defaults] or in the [[grid]] table)")
             _check_env(env, where)
             merged = _check_learner_table_matches(merged, table, where)
+            if "algo" not in merged:
+                learner = merged.get("learner")
+                merged["algo"] = default_algo(env, learner if isinstance(learner, str) else None)
             full = merge(task_defaults(env, merged.get("learner")), merged)
             cfg = resolve_config(full, source=f"{where} ({env}, {merged.get('algo', 'crm')})")
             rname = run_name(cfg, parts, tag)
