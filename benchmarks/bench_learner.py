@@ -79,17 +79,14 @@ def matmul_rate(shape_a, shape_b, repeats: int) -> dict:
             "flops_per_s": common.rate(flops, t)}
 
 
-def update_rate(batch: int, repeats: int, matmul_dtype: str = "float32") -> dict:
+def swimmer_rows(key, batch: int):
+    """A random batch of ``batch`` network-input rows of the swimmer's shapes."""
     import jax
     import jax.numpy as jnp
 
-    from rmjax.agents import ddpg
     from rmjax.experience import network_transition
     from rmjax.experience.rows import Batch
 
-    key = jax.random.PRNGKey(0)
-    state = ddpg.init(key, ddpg.DDPGConfig(hidden=HIDDEN, matmul_dtype=matmul_dtype),
-                      OBS + RM_STATES, ACTIONS)
     k = jax.random.split(key, 4)
     rows = Batch(obs_env=jax.random.normal(k[0], (batch, OBS)),
                  rm_state=jax.random.randint(k[1], (batch,), 0, RM_STATES),
@@ -97,7 +94,18 @@ def update_rate(batch: int, repeats: int, matmul_dtype: str = "float32") -> dict
                  reward=jnp.zeros((batch,)), next_obs_env=jax.random.normal(k[3], (batch, OBS)),
                  next_rm_state=jax.random.randint(k[1], (batch,), 0, RM_STATES),
                  terminal=jnp.zeros((batch,), bool))
-    rows = network_transition(rows, RM_STATES)
+    return network_transition(rows, RM_STATES)
+
+
+def update_rate(batch: int, repeats: int, matmul_dtype: str = "float32") -> dict:
+    import jax
+
+    from rmjax.agents import ddpg
+
+    key = jax.random.PRNGKey(0)
+    state = ddpg.init(key, ddpg.DDPGConfig(hidden=HIDDEN, matmul_dtype=matmul_dtype),
+                      OBS + RM_STATES, ACTIONS)
+    rows = swimmer_rows(key, batch)
 
     def many(state, keys):
         return jax.lax.scan(lambda s, kk: (ddpg.update(s, rows, kk)[0], None),

@@ -30,6 +30,7 @@ import rmjax
 import rmjax.envs  # noqa: F401  (registers the host tasks the conv probe's defaults come from)
 
 HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 
 
 def median_time(fn, *args, repeats: int = 5, inner: int = 1) -> float:
@@ -66,29 +67,17 @@ def matmul_forms(n: int = 256) -> dict:
 
 
 def ddpg_seeds(updates: int = 20) -> dict:
+    from bench_learner import ACTIONS, HIDDEN, OBS, RM_STATES, swimmer_rows
+
     from rmjax.agents import ddpg
-    from rmjax.experience import network_transition
-    from rmjax.experience.rows import Batch
-
-    obs, u, act, rows = 10, 4, 2, 256
-
-    def batch(key):
-        k = jax.random.split(key, 4)
-        b = Batch(obs_env=jax.random.normal(k[0], (rows, obs)),
-                  rm_state=jax.random.randint(k[1], (rows,), 0, u),
-                  action=jax.random.uniform(k[2], (rows, act), minval=-1, maxval=1),
-                  reward=jnp.zeros((rows,)), next_obs_env=jax.random.normal(k[3], (rows, obs)),
-                  next_rm_state=jax.random.randint(k[1], (rows,), 0, u),
-                  terminal=jnp.zeros((rows,), bool))
-        return network_transition(b, u)
 
     out = {}
     for dtype in ("float32", "bfloat16"):
-        cfg = ddpg.DDPGConfig(hidden=(256, 256), matmul_dtype=dtype)
+        cfg = ddpg.DDPGConfig(hidden=HIDDEN, matmul_dtype=dtype)
         for seeds, mode in ((1, "vmap"), (4, "vmap"), (4, "lax.map")):
             keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-            state = jax.vmap(lambda k: ddpg.init(k, cfg, obs + u, act))(keys)
-            batches = jax.vmap(batch)(keys)
+            state = jax.vmap(lambda k: ddpg.init(k, cfg, OBS + RM_STATES, ACTIONS))(keys)
+            batches = jax.vmap(lambda k: swimmer_rows(k, 256))(keys)
 
             def many(s, b):
                 return jax.lax.scan(lambda s, _: (ddpg.update(s, b, None)[0], None), s, None,

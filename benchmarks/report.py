@@ -160,9 +160,8 @@ def learner_rows(doc: dict) -> list[dict]:
         updates = sum(m["updates_per_s"]["median"] for m in ms)
         flops = sum(m["flops_per_s"]["median"] for m in ms)
         peak = sum(m["peak_flops_per_s"] for m in ms)
-        f32 = [r for (l2, b2, d2), rs in groups.items() if (l2, b2, d2) == (layout, batch, "float32")
-               for r in rs]
-        f32_updates = sum(r["metrics"]["updates_per_s"]["median"] for r in f32) or None
+        f32_updates = sum(r["metrics"]["updates_per_s"]["median"]
+                          for r in groups.get((layout, batch, "float32"), [])) or None
         out.append({"layout": layout, "processes": len(recs), "batch": batch, "dtype": dtype,
                     "updates_per_s": updates, "spread": ms[0]["updates_per_s"] if len(ms) == 1
                     else None, "speedup": updates / f32_updates if f32_updates else None,
