@@ -523,18 +523,19 @@ rate, not with the physics; `ddpg.matmul_dtype = "bfloat16"` is the lever for th
 What limits the learner on this CPU (jaxlib 0.10.2; microbenchmarks on one pinned core,
 `taskset -c 1 python benchmarks/probe_xla_cpu.py`, which writes
 `benchmarks/results/xla_cpu_probe.json`):
-- One seed's DDPG update at 256 rows already runs near a core's float32 peak when the process
-  is pinned to that core (about 95 GFLOP/s against about 110-140 for a 256³ float32 matmul);
-  in one unpinned process XLA's intra-op threads make it slower, not faster (the "one
-  process" rows). Vmapping 4 seeds costs 4 times one seed (3.8 against 3.7 ms per
-  seed-update; `lax.map` 3.3): the work is linear in the seeds, so seeds scale with cores.
-- bfloat16: only the forward form `x @ W` reaches XLA's YNNPACK bfloat16 kernel (230-320
+- One seed's DDPG update at 256 rows takes 3.7-5.8 ms on one pinned core (60-95 GFLOP/s,
+  against 115-140 for a 256³ float32 matmul there; the range is between runs and cores of
+  the shared machine); in one unpinned process XLA's intra-op threads make it slower, not
+  faster (the "one process" rows). Vmapping 4 seeds costs about 4 times one seed (3.8-6.6 ms
+  per seed-update; `lax.map` 3.3-5.7): the work is linear in the seeds, so seeds scale with
+  cores, not with batching.
+- bfloat16: only the forward form `x @ W` reaches XLA's YNNPACK bfloat16 kernel (210-320
   GFLOP/s at 256³ on one core). XLA CPU upcasts the backward products, which contract a
   transposed operand (`x^T g` for the weight gradient, `g W^T` for the input gradient), to
-  float32 dots (the optimised HLO shows convert-to-float32 before a plain dot), so bfloat16
-  speeds a whole update by about 1.4x on one core, not the 3-7x of large matmuls.
-  Materialising the transposes (an optimization barrier, a runtime multiply) and XLA's
-  XNNPACK / oneDNN / YNNPACK dot flags did not change that.
+  float32 dots (the optimised HLO shows convert-to-float32 before a plain dot; 86-123
+  GFLOP/s), so bfloat16 speeds a whole update by 1.3-1.5x on one core, not the 3-7x of large
+  matmuls. Materialising the transposes (an optimization barrier, a runtime multiply) and
+  XLA's XNNPACK / oneDNN / YNNPACK dot flags did not change that.
 - Convolutions inside a `cond` or a loop body run about 15x slower than at the top level of a
   program (the Doom DQN update: 68 ms alone, 1,060 ms inside a cond or a one-trip scan), so
   the host loop gates `learning_starts` on the host and one-trip scans are plain calls.
