@@ -319,9 +319,14 @@ def replay_shaping(rm, **cfg):
     return abstract.make(abstract.AbstractMDPConfig.from_dict(cfg), env, 0.9)
 
 
-@pytest.mark.parametrize("prioritized", [False, True])
-@pytest.mark.parametrize("algo", ["cpb", "crm"])
-@pytest.mark.parametrize("mode", ["ground", "rows"])
+# Two of the eight cases in the default run cover both modes, both algorithms and both
+# replays; the other six compile their own programs and run with `make test-slow`.
+_DEFAULT_SHAPED_ROWS = {("ground", "crm", False), ("rows", "cpb", True)}
+
+
+@pytest.mark.parametrize("mode, algo, prioritized", [
+    pytest.param(m, a, p, marks=() if (m, a, p) in _DEFAULT_SHAPED_ROWS else pytest.mark.slow)
+    for m in ("ground", "rows") for a in ("cpb", "crm") for p in (False, True)])
 def test_replay_rows_are_shaped_at_sample_time_with_the_current_potential(mode, algo,
                                                                         prioritized):
     """Rows go into the replay with their abstract states and category; a sampled batch's F is

@@ -332,6 +332,7 @@ def run_x64_script(*extra):
     return json.loads(line[len("RESULT "):])
 
 
+@pytest.mark.slow
 def test_mjx_float64_matches_mujoco_c():
     """In a JAX_ENABLE_X64 subprocess: the shipped settings vs MuJoCo C on brax's model.
 

@@ -177,6 +177,7 @@ def test_twin_critics_are_two_independent_networks():
     assert q.shape == (2, 7)
 
 
+@pytest.mark.slow
 def test_normaliser_is_ddpgs_and_optional():
     learner = td3.build({"hidden": [4]}, Sizes(obs_size=3, action_size=1))
     assert learner.observe is None and learner.batch_size == 100  # off by default (TD3)

@@ -121,6 +121,7 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(tmp_path, small_off
     assert (tmp_path / checkpoint.CHECKPOINT_NAME).read_bytes() == before
 
 
+@pytest.mark.slow
 def test_checkpoint_from_another_config_is_refused(tmp_path, small_office_trainer):
     cfg, trainer = small_office_trainer
     train(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=1)
