@@ -84,6 +84,7 @@ def test_option_experience_by_hand_shared_with_tabular(rm):
     assert np.asarray(state3.option_replay.data["done"][:5]).tolist() == [True] * 5
 
 
+@pytest.mark.slow  # heavy compile (about 30 s); `make test-slow`
 def test_controller_valid_options_and_smdp_rows(rm):
     U = rm.num_states
     learner = _learner(rm, controller={**TINY["controller"], "epsilon": 1.0})
