@@ -55,10 +55,10 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     if learner is not None:
         overrides["learner"] = learner
     learner = overrides.get("learner")
+    learner = learner if isinstance(learner, str) else None
     if algo is None:
-        algo = default_algo(env, learner if isinstance(learner, str) else None)  # crm or cpb
-    values = merge(task_defaults(env, learner if isinstance(learner, str) else None),
-                   {"env": env, "algo": algo, "seeds": seeds})
+        algo = default_algo(env, learner)  # crm, or cpb for a learner CRM does not fit
+    values = merge(task_defaults(env, learner), {"env": env, "algo": algo, "seeds": seeds})
     if steps is not None:
         values["steps"] = steps
     values = merge(values, overrides)

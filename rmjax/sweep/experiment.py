@@ -323,7 +323,7 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
                 learner = merged.get("learner")
                 merged["algo"] = default_algo(env, learner if isinstance(learner, str) else None)
             full = merge(task_defaults(env, merged.get("learner")), merged)
-            cfg = resolve_config(full, source=f"{where} ({env}, {merged.get('algo', 'crm')})")
+            cfg = resolve_config(full, source=f"{where} ({env}, {merged['algo']})")
             rname = run_name(cfg, parts, tag)
             if rname in origin:
                 other = origin[rname]
