@@ -1,4 +1,4 @@
-"""Where one swimmer CRM iteration's time goes: physics, RM and CRM rows, replay, updates, noise
+"""Where one DDPG iteration's time goes: physics, RM and CRM rows, replay, updates, noise
 adaptation, evaluation and host work, measured by ablation on one single-device process.
 
 An iteration is the Baselines schedule: 100 environment steps, then 50 updates of ``U x 64``
@@ -18,7 +18,9 @@ XLA fuses around it:
   evaluation point;
 - ``host``: a checkpoint of the whole carry (replay included) and a metrics fetch, per chunk.
 
-Per seed and per env step; a ``seeds`` argument of 4 shows a worker's share of 8 seeds.
+Per seed and per env step; a ``seeds`` argument of 4 shows a worker's share of 8 seeds. Cases:
+swimmer-circle CRM (1 seed; 1 and 4 in full mode) and, in full mode, cheetah-rm1 CPB and CRM at
+2 seeds (a worker's share of the 4 seeds of the cheetah goal); ``--env``/``--algo`` pick one.
 """
 
 from __future__ import annotations
@@ -34,23 +36,24 @@ import common  # noqa: E402
 ITERATIONS = 2
 
 
-def chunk_seconds(seeds: int, repeats: int, **overrides) -> float:
+def chunk_seconds(env: str, algo: str, seeds: int, repeats: int, **overrides) -> float:
     from rmjax.train.loop import make_train
 
-    config = common.train_config("swimmer-circle", "crm", seeds, iterations=ITERATIONS,
+    config = common.train_config(env, algo, seeds, iterations=ITERATIONS,
                                  eval_episodes=0, **overrides)
     m = common.measure_chunk(make_train(config), repeats)
     return m["chunk_s"]["median"] / (ITERATIONS * 100)
 
 
-def eval_and_host_seconds(seeds: int, repeats: int) -> tuple[float, float, int]:
+def eval_and_host_seconds(env: str, algo: str, seeds: int,
+                          repeats: int) -> tuple[float, float, int]:
     import jax
 
     from rmjax.train import checkpoint
     from rmjax.train.loop import make_train
     from rmjax.train.run import seed_keys
 
-    config = common.train_config("swimmer-circle", "crm", seeds, iterations=ITERATIONS)
+    config = common.train_config(env, algo, seeds, iterations=ITERATIONS)
     trainer = make_train(config)
     init, chunk, evaluate, summarize, sharding = trainer.batched(seeds)
     carry = common.block(chunk(init(jax.device_put(seed_keys(config), sharding)))[0])
@@ -68,23 +71,34 @@ def eval_and_host_seconds(seeds: int, repeats: int) -> tuple[float, float, int]:
 
 
 def main() -> None:
-    opts = common.parse_args("breakdown", __doc__, extend=lambda p: p.add_argument(
-        "--seeds", type=int, default=None, help="seeds in the process (default 1; 1 and 4 "
-                                                "in full mode)"))
+    def extend(p):
+        p.add_argument("--seeds", type=int, default=None,
+                       help="seeds in the process (default 1; 1 and 4 in full mode)")
+        p.add_argument("--env", default=None, help="one task (default: swimmer-circle CRM, "
+                                                   "and cheetah-rm1 CPB and CRM in full mode)")
+        p.add_argument("--algo", default="crm", help="with --env (default crm)")
+
+    opts = common.parse_args("breakdown", __doc__, extend=extend)
     common.configure(devices=1, cache_dir=opts.cache_dir)
     import env_throughput as et
 
     started = time.perf_counter()
     repeats = opts.pick(3, 5)
     records = []
-    for seeds in ([opts.extra["seeds"]] if opts.extra.get("seeds") else opts.pick((1,), (1, 4))):
-        full = chunk_seconds(seeds, repeats)
-        no_updates = chunk_seconds(seeds, repeats, updates_per_iteration=0)
-        collect = chunk_seconds(seeds, repeats, updates_per_iteration=0,
+    seed_counts = [opts.extra["seeds"]] if opts.extra.get("seeds") else opts.pick((1,), (1, 4))
+    if opts.extra.get("env"):
+        cases = [(opts.extra["env"], opts.extra["algo"], s) for s in seed_counts]
+    else:  # cheetah: a worker's share (2) of the 4 seeds of issue 9's cheetah goal
+        cases = [("swimmer-circle", "crm", s) for s in seed_counts]
+        cases += opts.pick([], [("cheetah-rm1", "cpb", 2), ("cheetah-rm1", "crm", 2)])
+    for env, algo, seeds in cases:
+        full = chunk_seconds(env, algo, seeds, repeats)
+        no_updates = chunk_seconds(env, algo, seeds, repeats, updates_per_iteration=0)
+        collect = chunk_seconds(env, algo, seeds, repeats, updates_per_iteration=0,
                                 ddpg={"noise": "none"})
-        physics = 1.0 / et.product_case("swimmer-circle", seeds, 100 * seeds,
+        physics = 1.0 / et.product_case(env, seeds, 100 * seeds,
                                         repeats)["env_steps_per_s"]["median"] * seeds
-        t_eval, t_host, episodes = eval_and_host_seconds(seeds, repeats)
+        t_eval, t_host, episodes = eval_and_host_seconds(env, algo, seeds, repeats)
         per_step = {  # seconds per env step of every seed together
             "iteration": full, "collect": collect, "physics": physics,
             "rm_rows_replay_acting": max(collect - physics, 0.0),
@@ -94,11 +108,11 @@ def main() -> None:
              "share_of_iteration": {k: v / full for k, v in per_step.items()},
              "evaluation_call_s": t_eval, "eval_episodes": episodes,
              "host_per_chunk_s": t_host}
-        common.log(f"breakdown seeds={seeds}: " + ", ".join(
+        common.log(f"breakdown {env} {algo} seeds={seeds}: " + ", ".join(
             f"{k} {1e3 * v:.3f} ms" for k, v in per_step.items())
             + f"; eval call {t_eval:.2f} s; host {t_host:.2f} s")
-        records.append(common.record(opts, f"swimmer-circle/crm/seeds={seeds}",
-                                     {"env": "swimmer-circle", "algo": "crm", "seeds": seeds,
+        records.append(common.record(opts, f"{env}/{algo}/seeds={seeds}",
+                                     {"env": env, "algo": algo, "seeds": seeds,
                                       "iterations": ITERATIONS}, m))
     common.finish(opts, records, started)
 

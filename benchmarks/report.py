@@ -22,7 +22,7 @@ import common  # noqa: E402
 README = common.ROOT / "README.md"
 PERFORMANCE_DOC = common.ROOT / "docs" / "performance.md"
 START, END = "<!-- performance:start -->", "<!-- performance:end -->"
-NAMES = ("training", "seed_scaling", "breakdown", "crm_scaling", "learner", "compile", "physics",
+NAMES = ("training", "seed_scaling", "cheetah", "breakdown", "crm_scaling", "learner", "compile", "physics",
          "sample_efficiency", "peer", "checkpoint", "doom_pool",
          "env_throughput")
 
@@ -318,6 +318,32 @@ def sample_section(doc: dict) -> str:
             + "\n\nFinal point (median over seeds): " + "; ".join(finals) + ".")
 
 
+CHEETAH_GOAL = 1500  # issue 9: cheetah-rm1, 4 seeds, env steps/s in total on the 2 cores
+
+
+def cheetah_section(doc: dict) -> str:
+    rows = []
+    for r in sorted(doc["records"], key=lambda r: (r["params"]["matmul_dtype"] != "float32",
+                                                   r["params"]["algo"])):
+        p, m = r["params"], r["metrics"]
+        rate = m.get("env_steps_per_s")
+        chunks = m.get("chunk_s") or []
+        rows.append([p["algo"].upper(), p["matmul_dtype"], p["seeds"], m.get("processes"),
+                     m.get("batch_size"), num(rate),
+                     f"{num(min(chunks))}–{num(max(chunks))}" if chunks else "–",
+                     ("yes" if rate >= CHEETAH_GOAL else "no") if rate else "–",
+                     m["outcome"]])
+    return (table(["algo", "matmuls", "seeds", "processes", "batch (rows per RM state)",
+                   "env steps/s (total)", "chunk s (min–max)", f">= {CHEETAH_GOAL}",
+                   "outcome"], rows)
+            + "\n\ncheetah-rm1, the whole training loop as `rmjax train cheetah-rm1 --seeds 4` "
+            "runs it (one single-device process per core, 2 seeds each), the task's defaults "
+            "(DDPG 2 x 256, batch 100, Baselines schedule: 100 env steps + 50 updates per "
+            "iteration; CRM batches 2 x 100 rows), no evaluation. The rate is between the first "
+            "and the last chunk of 1,000 steps per seed; this machine's speed varies by up to "
+            "1.3x between runs minutes apart, so read a single row with that in mind.")
+
+
 def breakdown_section(doc: dict) -> str:
     parts = ["iteration", "collect", "physics", "rm_rows_replay_acting", "noise", "updates"]
     labels = {"iteration": "whole iteration", "collect": "collect (no updates, no noise)",
@@ -325,7 +351,11 @@ def breakdown_section(doc: dict) -> str:
               "  of which RM, CRM rows, replay add, acting", "noise":
               "parameter noise (perturbed acting, redraws)",
               "updates": "50 updates (sampling, noise adaptation included)"}
-    records = sorted(doc["records"], key=lambda r: r["params"]["seeds"])
+    records = sorted(doc["records"], key=lambda r: (r["params"].get("env", "swimmer-circle")
+                                                    != "swimmer-circle",
+                                                    r["params"].get("env", ""),
+                                                    r["params"].get("algo", ""),
+                                                    r["params"]["seeds"]))
     rows = []
     for part in parts:
         row = [labels[part]]
@@ -334,11 +364,16 @@ def breakdown_section(doc: dict) -> str:
             row += [f"{1e3 * m['seconds_per_env_step'][part]:.3f}",
                     f"{100 * m['share_of_iteration'][part]:.0f}%"]
         rows.append(row)
+    def label(r):
+        p = r["params"]
+        return (f"{p.get('env', 'swimmer-circle')} {p.get('algo', 'crm').upper()}, "
+                f"{p['seeds']} seed(s)")
+
     header = ["part (per env step of all seeds)"]
     for r in records:
-        header += [f"ms, {r['params']['seeds']} seed(s)", "share"]
+        header += [f"ms, {label(r)}", "share"]
     extra = "; ".join(
-        f"{r['params']['seeds']} seed(s): one evaluation call ({r['metrics']['eval_episodes']} "
+        f"{label(r)}: one evaluation call ({r['metrics']['eval_episodes']} "
         f"greedy episodes) {num(r['metrics']['evaluation_call_s'])} s, host work per chunk "
         f"(checkpoint + metrics) {num(r['metrics']['host_per_chunk_s'])} s" for r in records)
     return table(header, rows) + f"\n\nPer evaluation point / chunk: {extra}."
@@ -403,7 +438,8 @@ SECTIONS = {
                     scaling_section),
     "seed_scaling": ("Seeds over processes: swimmer CRM scaling and repeated multi-seed runs",
                      seed_scaling_section),
-    "breakdown": ("Where a swimmer CRM iteration's time goes (one process)", breakdown_section),
+    "cheetah": ("Half-cheetah whole loop: cheetah-rm1, 4 seeds over the cores", cheetah_section),
+    "breakdown": ("Where a DDPG iteration's time goes (one process)", breakdown_section),
     "learner": ("Learner: DDPG updates (2 x 256, swimmer shapes)", learner_section),
     "compile": ("Compile time of the training chunk", compile_section),
     "physics": ("Physics: MJX swimmer against MuJoCo C", physics_section),
@@ -545,11 +581,10 @@ What limits the learner on this CPU (jaxlib 0.10.2; microbenchmarks on one pinne
 def readme_section(docs: dict) -> str:
     """The short version for the top-level README: headline numbers and ratios."""
     lines = ["## Performance", ""]
-    run = docs.get("run_all")
-    how = (f"`{run['command']}` ({run['mode']} mode, {num(run['wall_time_s'])} s)" if run
-           else "`make bench`")
-    lines += [f"Measured by {how} on {machine_line(docs)}. Full tables, method and caveats: "
-              "[docs/performance.md](docs/performance.md) (regenerate with `make bench`).", ""]
+    lines += [f"Measured by `make bench` (`benchmarks/run_all.py`, or one benchmark of it) on "
+              f"{machine_line(docs)}. Each section of [docs/performance.md](docs/performance.md) "
+              "names the exact command, date and commit, with the full tables, method and "
+              "caveats.", ""]
     if "training" in docs:
         lines += [readme_training_table(docs["training"]), ""]
     bullets = readme_bullets(docs)
@@ -636,6 +671,14 @@ def readme_bullets(docs: dict) -> list[str]:
                        "batches): " + "; ".join(parts) + f"; {finished} of {len(recs)} runs "
                        "finished, " + f"{sum(r['metrics']['restarts'] for r in recs)} "
                        "watchdog restarts.")
+    if "cheetah" in docs:
+        parts = [f"{r['params']['algo'].upper()} {r['params']['matmul_dtype']} "
+                 f"{num(r['metrics'].get('env_steps_per_s'))}"
+                 for r in docs["cheetah"]["records"] if r["metrics"].get("env_steps_per_s")]
+        if parts:
+            bullets.append(f"cheetah-rm1 whole loop, 4 seeds over one process per core "
+                           f"(goal {CHEETAH_GOAL:,} env steps/s in total): " + "; ".join(parts)
+                           + " env steps/s.")
     if "learner" in docs:
         parts = [f"{e['layout']}, batch {e['batch']} {e['dtype']}: {num(e['updates_per_s'])} "
                  f"updates/s = {100 * e['fraction']:.0f}% of {num(e['peak'] / 1e9)} GFLOP/s"

@@ -37,6 +37,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "learner": ("bench_learner.py", []),
     "training": ("bench_training.py", []),
     "seed_scaling": ("bench_seed_scaling.py", []),
+    "cheetah": ("bench_cheetah.py", []),
     "breakdown": ("bench_breakdown.py", []),
     "sample_efficiency": ("bench_sample_efficiency.py", []),
     "crm_scaling": ("bench_crm_scaling.py", []),
