@@ -38,9 +38,7 @@ def _error(tmp_path, text: str) -> str:
     return msg
 
 
-@pytest.mark.parametrize("name", ["swimmer_circle", "cheetah_rm", "office", "cpu", "smoke",
-                                  "craft", "hrm_office", "hrm_craft", "doom_basic",
-                                  "doom_exploration"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "experiments").glob("*.toml")))
 def test_shipped_experiments_load(name):
     exp = load_experiment(ROOT / "experiments" / f"{name}.toml")
     assert exp.name == name
