@@ -16,7 +16,9 @@ observation, start state, labels and reward machine).
   CLI's layout: one single-device process per core, 5 seeds on 2 cores as 3 + 3 with one
   padding seed). Aggregate env steps/s of the 5 real seeds between the first and the last
   chunk callback (the first chunk includes start-up and compilation), median of 3 runs
-  (quick: 1). rmjax's DDPG keeps Baselines' defaults (adaptive parameter noise 0.2,
+  (quick: 1). In full mode the same runs again with bfloat16 matmuls (``ddpg.matmul_dtype``;
+  the same work in reduced precision, so its ratio is reported beside the goal's float32 one,
+  not instead of it). rmjax's DDPG keeps Baselines' defaults (adaptive parameter noise 0.2,
   observation normalisation, actor lr 1e-4 / critic lr 1e-3); SB3 has Gaussian action noise
   and one learning rate (1e-3). Neither changes the amount of work.
 - Ratio rmjax / SB3: aggregate (5 seeds of rmjax against SB3's one, the project's goal is
@@ -214,9 +216,9 @@ def measure_peer(opts: common.Options, install: dict, threads: int) -> tuple[dic
 
 
 # -- rmjax ------------------------------------------------------------------------------------
-def rmjax_run(chunks: int, timeout_s: float) -> dict:
+def rmjax_run(chunks: int, timeout_s: float, matmul_dtype: str = "float32") -> dict:
     load = os.getloadavg()[0]
-    out = common.timed_process_run(rmjax_config(chunks), timeout_s)
+    out = common.timed_process_run(rmjax_config(chunks, matmul_dtype), timeout_s)
     stamps, t0 = out.pop("stamps"), out.pop("t0")
     out["load_avg_1m_before"] = load
     if out["outcome"] == "finished":
@@ -225,15 +227,16 @@ def rmjax_run(chunks: int, timeout_s: float) -> dict:
     return out
 
 
-def rmjax_config(chunks: int):
+def rmjax_config(chunks: int, matmul_dtype: str = "float32"):
     return common.train_config("swimmer-circle", "crm", RMJAX_SEEDS,
                                iterations=ITERATIONS_PER_CHUNK * chunks, eval_points=chunks,
-                               eval_episodes=0, scale_with_rm_states=False)
+                               eval_episodes=0, scale_with_rm_states=False,
+                               ddpg={"matmul_dtype": matmul_dtype})
 
 
-def measure_rmjax(opts: common.Options) -> tuple[dict, dict]:
+def measure_rmjax(opts: common.Options, matmul_dtype: str = "float32") -> tuple[dict, dict]:
     chunks, repeats = opts.pick(4, 6), opts.pick(1, 3)
-    config = rmjax_config(chunks)
+    config = rmjax_config(chunks, matmul_dtype)
     params = {"library": "rmjax", "algo": "crm", "env": "swimmer-circle", "physics": "mjx",
               "seeds": RMJAX_SEEDS, "batch_rows": BATCH_ROWS,
               "scale_with_rm_states": config.scale_with_rm_states,
@@ -242,12 +245,13 @@ def measure_rmjax(opts: common.Options) -> tuple[dict, dict]:
               "steps_per_iteration": STEPS_PER_ITERATION,
               "updates_per_iteration": UPDATES_PER_ITERATION,
               "iterations_per_chunk": ITERATIONS_PER_CHUNK, "chunks": chunks,
-              "repeats": repeats, "layout": "processes"}
+              "repeats": repeats, "layout": "processes", "matmul_dtype": matmul_dtype}
     runs = []
     for r in range(repeats):
-        m = rmjax_run(chunks, timeout_s=900.0)
+        m = rmjax_run(chunks, timeout_s=900.0, matmul_dtype=matmul_dtype)
         rate = m.get("env_steps_per_s")
-        common.log(f"peer: rmjax CRM 5 seeds (64-row batches) run {r + 1}/{repeats}: "
+        common.log(f"peer: rmjax CRM 5 seeds (64-row batches, {matmul_dtype} matmuls) run "
+                   f"{r + 1}/{repeats}: "
                    f"{m['outcome']}, " + (f"{rate:.0f} env steps/s in total" if rate
                                            else "no rate") + f" ({m['wall_s']:.0f} s)")
         runs.append(m)
@@ -298,16 +302,26 @@ def main() -> None:
             if m.get("skipped"):
                 skipped = skipped or m["reason"]
                 break
+    ours_bf16 = None
     if not opts.extra["skip_rmjax"]:
         params, ours_m = measure_rmjax(opts)
         records.append(common.record(opts, "rmjax/crm-64/swimmer-circle/seeds=5", params,
                                      ours_m))
+        if not opts.quick:  # reduced precision, the same work: reported beside, not the goal
+            params, ours_bf16 = measure_rmjax(opts, "bfloat16")
+            records.append(common.record(opts, "rmjax/crm-64/swimmer-circle/seeds=5/bfloat16",
+                                         params, ours_bf16))
     ratio = {name: r for name, m in peers.items() if (r := ratios(m, ours_m))}
+    ratio_bf16 = {name: r for name, m in peers.items() if (r := ratios(m, ours_bf16))}
     for name, r in ratio.items():
         common.log(f"peer: rmjax / SB3 (torch threads {name}) env steps/s: "
                    f"{r['aggregate']:.2f} x aggregate (5 seeds vs 1), {r['per_seed']:.2f} x per "
                    f"seed, {r['per_core']:.2f} x per core (goal >= {GOAL:g} x aggregate: {'met' if r['goal_met'] else 'not met'})")
-    notes = {"ratio_rmjax_over_sb3": ratio, "peer_skipped": skipped,
+    for name, r in ratio_bf16.items():
+        common.log(f"peer: rmjax with bfloat16 matmuls / SB3 (torch threads {name}): "
+                   f"{r['aggregate']:.2f} x aggregate")
+    notes = {"ratio_rmjax_over_sb3": ratio, "ratio_rmjax_bfloat16_over_sb3": ratio_bf16,
+             "peer_skipped": skipped,
              "load_avg_end": os.getloadavg()}
     common.finish(opts, records, started, notes=notes)
 

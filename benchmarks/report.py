@@ -388,7 +388,7 @@ def peer_section(doc: dict) -> str:
         install = install or p.get("install")
         if p["library"] == "rmjax":
             how = (f"{m.get('processes', '–')} processes (CLI layout), "
-                   f"{p['replay_mode']} replay")
+                   f"{p['replay_mode']} replay, {p.get('matmul_dtype', 'float32')} matmuls")
             vs = "–"
         else:
             how = f"torch threads {m.get('torch_num_threads', p.get('torch_threads'))}"
@@ -413,6 +413,12 @@ def peer_section(doc: dict) -> str:
             + (f", per core {v['per_core']:.2f} x ({v['cores']['rmjax']} against "
                f"{v['cores']['sb3']})" if "per_core" in v else "")
             for k, v in ratios.items()) + ".")
+    ratios_bf16 = doc.get("notes", {}).get("ratio_rmjax_bfloat16_over_sb3") or {}
+    if ratios_bf16:
+        out.append("With bfloat16 matmuls (the same work in reduced precision; the goal is "
+                   "judged on float32): " + "; ".join(
+                       f"against SB3 with torch threads {k}: {v['aggregate']:.2f} x"
+                       for k, v in ratios_bf16.items()) + ".")
     text = ("Swimmer circling task, DDPG 2 x 256, batches of 64 rows, 100 env steps + 50 "
             "gradient steps per iteration, no evaluation. SB3: native MuJoCo with the reward "
             "machine written as a Gymnasium env (`benchmarks/peer_swimmer_env.py`), one seed, "
