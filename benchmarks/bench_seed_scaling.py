@@ -16,7 +16,8 @@ run finished, how many restarts it needed, and its wall time. The 5- and 8-seed 
 (3 times each in full mode) so a hang would show up as a failed or restarted run.
 
 Cases (full): 1, 5, 8 seeds in float32, and 1 and 8 seeds with bfloat16 matmuls
-(``ddpg.matmul_dtype``); quick: 1 and 8 seeds, float32, once. The other layout, 8 seeds in
+(``ddpg.matmul_dtype``), 3 runs each (the ratios take the median of each case, the 1-seed
+baseline included); quick: 1 and 8 seeds, float32, once. The other layout, 8 seeds in
 one process with the seed axis ``shard_map``ped over two CPU devices (``RMJAX_CPU_DEVICES=2``,
 ``--processes inline``; no watchdog), runs in a sub-process (3 times in full mode, once in
 quick mode), timed the same way.
@@ -39,8 +40,9 @@ def plan(opts: common.Options) -> list[tuple[int, str, int]]:
     """``(seeds, matmul_dtype, repeats)``."""
     if opts.quick:
         return [(1, "float32", 1), (8, "float32", 1)]
-    return [(1, "float32", 1), (5, "float32", 3), (8, "float32", 3), (1, "bfloat16", 1),
-            (8, "bfloat16", 1)]
+    # The 1-seed baselines repeat too: every ratio divides by them.
+    return [(1, "float32", 3), (5, "float32", 3), (8, "float32", 3), (1, "bfloat16", 3),
+            (8, "bfloat16", 3)]
 
 
 def _config(seeds: int, matmul_dtype: str):

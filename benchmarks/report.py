@@ -194,6 +194,13 @@ def learner_section(doc: dict) -> str:
             "(the same matmuls).")
 
 
+def median_value(values):
+    """The median of ``values`` (None when empty), as statistics.median."""
+    import statistics
+
+    return statistics.median(values) if values else None
+
+
 def seed_scaling_section(doc: dict) -> str:
     rows, by_case = [], {}
     for r in doc["records"]:
@@ -205,9 +212,8 @@ def seed_scaling_section(doc: dict) -> str:
            if seeds == 1 and layout == "processes"}
     for (layout, seeds, dtype), ms in sorted(by_case.items(),
                                              key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
-        rates = [m["env_steps_per_s"] for m in ms if m.get("env_steps_per_s")]
-        med = sorted(rates)[len(rates) // 2] if rates else None
-        base = sorted(one.get(dtype) or [None])[0]
+        med = median_value([m["env_steps_per_s"] for m in ms if m.get("env_steps_per_s")])
+        base = median_value(one.get(dtype))
         finished = sum(m["outcome"] == "finished" for m in ms)
         rows.append([layout, seeds, dtype, ms[0].get("processes"), ms[0].get("padding_seeds"),
                      num(med), num(med / seeds) if med else "–",
@@ -223,7 +229,7 @@ def seed_scaling_section(doc: dict) -> str:
             "(`rmjax.train.processes`, what the CLI does); `inline`: one process, the seed "
             "axis shard_mapped over its CPU devices. Rates are between the first and the last "
             "chunk (the first includes compilation); several runs of a case: the median; "
-            "x 1 seed is against 1 seed in the process layout.")
+            "x 1 seed is against the median 1-seed run in the process layout.")
 
 
 def compile_section(doc: dict) -> str:
@@ -665,12 +671,11 @@ def readme_bullets(docs: dict) -> list[str]:
                 by.setdefault((r["params"]["matmul_dtype"], r["params"]["seeds"]), []).append(rate)
         parts = []
         for dtype in ("float32", "bfloat16"):
-            one = by.get((dtype, 1))
+            one = median_value(by.get((dtype, 1)))
             for seeds in sorted(s for d, s in by if d == dtype and s > 1):
-                rates = sorted(by[(dtype, seeds)])
-                med = rates[len(rates) // 2]
+                med = median_value(by[(dtype, seeds)])
                 parts.append(f"{seeds} seeds {dtype} {num(med)} env steps/s"
-                             + (f" = {med / one[0]:.2f} x 1 seed" if one else ""))
+                             + (f" = {med / one:.2f} x 1 seed" if one else ""))
         recs = docs["seed_scaling"]["records"]
         finished = sum(r["metrics"]["outcome"] == "finished" for r in recs)
         bullets.append("Swimmer CRM over one process per core (Baselines schedule, 256-row "
