@@ -124,3 +124,45 @@ def test_peer_swimmer_env_observation_and_kill_zone():
     obs, reward, terminated, truncated, _ = env.step(np.ones(2))
     assert terminated and not truncated and reward == -1000.0
     assert obs[10:].tolist() == [0, 0, 0, 0]
+
+
+def _report():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import report
+    finally:
+        sys.path.pop(0)
+    return report
+
+
+def _scaling_record(seeds, rate, dtype="float32"):
+    return {"params": {"seeds": seeds, "matmul_dtype": dtype, "layout": "processes"},
+            "metrics": {"env_steps_per_s": rate, "outcome": "finished", "restarts": 0,
+                        "wall_s": 10.0, "processes": 2, "padding_seeds": 0}}
+
+
+def test_seed_scaling_ratio_is_against_the_median_one_seed_run():
+    report = _report()
+    doc = {"records": [_scaling_record(1, r) for r in (100.0, 300.0, 200.0)]
+           + [_scaling_record(8, r) for r in (500.0, 700.0, 600.0)]}
+    text = report.seed_scaling_section(doc)
+    row = next(line for line in text.splitlines() if line.startswith("| processes | 8 |"))
+    assert "| 600 |" in row and "| 3 |" in row  # median 600 over the median 1-seed 200
+    bullet = next(b for b in report.readme_bullets({"seed_scaling": doc})
+                  if b.startswith("Swimmer CRM"))
+    assert "8 seeds float32 600 env steps/s = 3.00 x 1 seed" in bullet
+
+
+def test_cheetah_section_marks_the_goal():
+    report = _report()
+
+    def rec(algo, dtype, rate):
+        return {"params": {"algo": algo, "matmul_dtype": dtype, "seeds": 4},
+                "metrics": {"env_steps_per_s": rate, "chunk_s": [2.0, 2.5], "processes": 2,
+                            "batch_size": 100, "outcome": "finished"}}
+
+    doc = {"records": [rec("crm", "float32", 900.0), rec("cpb", "bfloat16", 1600.0)]}
+    rows = [line for line in report.cheetah_section(doc).splitlines()
+            if line.startswith("| C")]
+    assert rows[0].startswith("| CRM | float32 |") and rows[0].endswith("| no | finished |")
+    assert rows[1].startswith("| CPB | bfloat16 |") and "| yes |" in rows[1]
