@@ -690,6 +690,19 @@ def readme_bullets(docs: dict) -> list[str]:
             bullets.append(f"cheetah-rm1 whole loop, 4 seeds over one process per core "
                            f"(goal {CHEETAH_GOAL:,} env steps/s in total): " + "; ".join(parts)
                            + " env steps/s.")
+    if "peer" in docs:
+        notes = docs["peer"].get("notes", {})
+        parts = []
+        for label, key in (("float32", "ratio_rmjax_over_sb3"),
+                           ("bfloat16 matmuls", "ratio_rmjax_bfloat16_over_sb3")):
+            got = notes.get(key) or {}
+            if got:
+                parts.append(f"{label} " + " / ".join(
+                    f"{v['aggregate']:.2f} x (torch threads {k})" for k, v in got.items()))
+        if parts:
+            bullets.append("Against Stable-Baselines3 DDPG at equal work (swimmer, batch 64, "
+                           "rmjax 5 seeds against SB3's 1; goal >= 5 x, judged on float32): "
+                           + "; ".join(parts) + ".")
     if "learner" in docs:
         parts = [f"{e['layout']}, batch {e['batch']} {e['dtype']}: {num(e['updates_per_s'])} "
                  f"updates/s = {100 * e['fraction']:.0f}% of {num(e['peak'] / 1e9)} GFLOP/s"
