@@ -44,12 +44,19 @@ def test_run_all_quick_learner(tmp_path):
     assert (ROOT / "README.md").read_text() == readme_before
 
 
-def test_ddpg_flop_count():
+def _bench_module(name: str):
+    """A module of benchmarks/ (they import each other by bare name, as scripts)."""
+    import importlib
+
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
-        import bench_learner
+        return importlib.import_module(name)
     finally:
         sys.path.pop(0)
+
+
+def test_ddpg_flop_count():
+    bench_learner = _bench_module("bench_learner")
     # 2 x 256 actor (14 -> 2) and critic (16 -> 1) at 64 rows: 4 A - A1 + 6 C - C1.
     a = 2 * 64 * (14 * 256 + 256 * 256 + 256 * 2)
     c = 2 * 64 * (16 * 256 + 256 * 256 + 256 * 1)
@@ -58,12 +65,7 @@ def test_ddpg_flop_count():
 
 
 def _peer_env():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import peer_swimmer_env
-    finally:
-        sys.path.pop(0)
-    return peer_swimmer_env
+    return _bench_module("peer_swimmer_env")
 
 
 # Head positions: one deep in each quadrant, on the axes (x = 0 belongs to C/D, y = 0 to A/D),
@@ -127,12 +129,7 @@ def test_peer_swimmer_env_observation_and_kill_zone():
 
 
 def _report():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import report
-    finally:
-        sys.path.pop(0)
-    return report
+    return _bench_module("report")
 
 
 def _scaling_record(seeds, rate, dtype="float32"):
