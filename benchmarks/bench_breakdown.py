@@ -1,5 +1,6 @@
 """Where one DDPG iteration's time goes: physics, RM and CRM rows, replay, updates, noise
-adaptation, evaluation and host work, measured by ablation on one single-device process.
+adaptation, evaluation and host work, measured by ablation on one single-device process pinned
+to one core (as ``rmjax train`` runs each worker).
 
 An iteration is the Baselines schedule: 100 environment steps, then 50 updates of ``U x 64``
 rows. Each part is the difference between two compiled variants of the same chunk (the
@@ -25,6 +26,7 @@ swimmer-circle CRM (1 seed; 1 and 4 in full mode) and, in full mode, cheetah-rm1
 
 from __future__ import annotations
 
+import os
 import pathlib
 import sys
 import tempfile
@@ -79,6 +81,8 @@ def main() -> None:
         p.add_argument("--algo", default="crm", help="with --env (default crm)")
 
     opts = common.parse_args("breakdown", __doc__, extend=extend)
+    if hasattr(os, "sched_setaffinity"):  # one core, as a training worker process runs
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
     common.configure(devices=1, cache_dir=opts.cache_dir)
     import env_throughput as et
 
