@@ -35,21 +35,11 @@ def plan(opts: common.Options) -> list[tuple[str, str]]:
 
 
 def run_case(algo: str, dtype: str, chunks: int, timeout_s: float) -> dict:
-    from rmjax.train.processes import default_processes
-
     config = common.train_config(ENV, algo, SEEDS, iterations=ITERATIONS_PER_CHUNK * chunks,
                                  eval_points=chunks, eval_episodes=0,
                                  ddpg={"matmul_dtype": dtype})
-    run = common.timed_process_run(config, timeout_s)
-    stamps, t0 = run.pop("stamps"), run.pop("t0")
-    metrics = {**run, "devices": 1, "cores": default_processes(),
-               "batch_size": int(config.ddpg["batch_size"])}
-    if run["outcome"] == "finished":
-        out = common.chunk_rate(stamps, ITERATIONS_PER_CHUNK * 100 * SEEDS, t0)
-        if out:
-            out["env_steps_per_s_per_seed"] = out["env_steps_per_s"] / SEEDS
-        metrics.update(out)
-    return metrics
+    metrics = common.process_run_rates(config, ITERATIONS_PER_CHUNK * 100 * SEEDS, timeout_s)
+    return {**metrics, "batch_size": int(config.ddpg["batch_size"])}
 
 
 def main() -> None:

@@ -75,14 +75,8 @@ def inline_run(seeds: int, matmul_dtype: str) -> dict:
 
 
 def scaling_run(seeds: int, matmul_dtype: str, timeout_s: float) -> dict:
-    from rmjax.train.processes import default_processes
-
-    run = common.timed_process_run(_config(seeds, matmul_dtype), timeout_s)
-    stamps, t0 = run.pop("stamps"), run.pop("t0")
-    metrics = {**run, "devices": 1, "cores": default_processes()}
-    if run["outcome"] == "finished":
-        metrics.update(_rates(stamps, seeds, t0))
-    return metrics
+    return common.process_run_rates(_config(seeds, matmul_dtype),
+                                    ITERATIONS_PER_CHUNK * 100 * seeds, timeout_s)
 
 
 def _params(seeds, dtype, run, repeats, layout):

@@ -248,6 +248,23 @@ def timed_process_run(config, timeout_s: float) -> dict:
             "padding_seeds": summary.get("padding_seeds"), "stamps": stamps, "t0": t0}
 
 
+def process_run_rates(config, env_steps_per_chunk: int, timeout_s: float) -> dict:
+    """:func:`timed_process_run` of ``config`` (one single-device process per core), with the
+    layout (``devices``, ``cores``) and, when it finished, :func:`chunk_rate` over all seeds
+    plus ``env_steps_per_s_per_seed``."""
+    from rmjax.train.processes import default_processes
+
+    run = timed_process_run(config, timeout_s)
+    stamps, t0 = run.pop("stamps"), run.pop("t0")
+    metrics = {**run, "devices": 1, "cores": default_processes()}
+    if run["outcome"] == "finished":
+        out = chunk_rate(stamps, env_steps_per_chunk, t0)
+        if out:
+            out["env_steps_per_s_per_seed"] = out["env_steps_per_s"] / config.seeds
+        metrics.update(out)
+    return metrics
+
+
 def chunk_rate(stamps: list[tuple[int, float]], env_steps_per_chunk: int, t0: float) -> dict:
     """Env steps/s between the first and the last chunk callback of ``stamps`` (the first
     chunk includes start-up and compilation, so it is not timed); {} with fewer than two."""
