@@ -20,6 +20,7 @@ from rmjax.agents.conv import ConvConfig, ConvQNetwork, conv_output_shape, make_
 from rmjax.cli import main
 from rmjax.hostenv import doom
 from rmjax.hostenv.tasks import DOOM_TASKS
+from rmjax.train.defaults import task_defaults
 
 DOOM_RMS = ("doom_basic", "doom_defend_the_center", "doom_health_gathering",
             "doom_health_subgoals", "doom_deathmatch")
@@ -49,6 +50,9 @@ def test_doom_tasks_compile_without_the_engine(task):
     assert t.rm.feature_names[0] == "game_reward" and t.rm.num_states >= 2
     assert t.num_actions == len(doom.SCENARIOS[DOOM_TASKS[task]]["actions"])
     assert t.episode_length * 4 > doom.SCENARIO_TIMEOUTS[DOOM_TASKS[task]]
+    # scenarios paying in the hundreds scale the TD target's reward (docs/host_envs.md)
+    scale = task_defaults(task)["dqn"]["reward_scale"]
+    assert scale == (0.01 if task in ("doom-basic", "doom-health") else 1.0)
 
 
 def _vars(**kw):

@@ -42,9 +42,9 @@ REWARD = np.array([0.5, -1.0, 2.0, 0.0])
 TERMINAL = np.array([False, False, True, False])
 
 
-@pytest.mark.parametrize("double", [False, True])
-def test_td_target_by_hand(double):
-    cfg = dqn.DQNConfig(hidden=(), gamma=0.9, double=double)
+@pytest.mark.parametrize("double,reward_scale", [(False, 1.0), (True, 1.0), (True, 0.01)])
+def test_td_target_by_hand(double, reward_scale):
+    cfg = dqn.DQNConfig(hidden=(), gamma=0.9, double=double, reward_scale=reward_scale)
     net = dqn.make_network(cfg, 3)
     y = dqn.td_target(cfg, net, linear_params(W_ONLINE, np.zeros(3)),
                       linear_params(W_TARGET, np.zeros(3)), jnp.asarray(REWARD),
@@ -54,10 +54,10 @@ def test_td_target_by_hand(double):
         q_next = q_target[np.arange(4), np.argmax(q_online, axis=1)]
     else:
         q_next = q_target.max(axis=1)
-    want = REWARD + 0.9 * (1 - TERMINAL) * q_next
+    want = reward_scale * REWARD + 0.9 * (1 - TERMINAL) * q_next
     np.testing.assert_allclose(np.asarray(y), want, rtol=1e-6)
     # the two rules disagree on these rows (row 0: online picks 1, target's max is 2)
-    plain = REWARD + 0.9 * (1 - TERMINAL) * q_target.max(axis=1)
+    plain = reward_scale * REWARD + 0.9 * (1 - TERMINAL) * q_target.max(axis=1)
     assert double == (not np.allclose(want, plain))
 
 
@@ -224,6 +224,7 @@ def test_other_exploration_policies_and_shifted_multinomial_acting_state():
     ({"exploration_final_eps": 2.0}, "exploration_final_eps must be in [0, 1]"),
     ({"exploration": {"name": "greedy"}}, "unknown exploration policy"),
     ({"target_update_every": 0}, "target_update_every must be an integer >= 1"),
+    ({"reward_scale": 0.0}, "reward_scale must be a number > 0"),
 ])
 def test_invalid_config_values_are_one_line_user_errors(options, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):

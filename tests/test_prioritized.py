@@ -13,6 +13,7 @@ import pytest
 
 from rmjax.experience import prioritized as per
 from rmjax.experience import replay
+import test_replay
 from test_replay import U, _add_steps, _make, _truth_table, _valid_table, synthetic_steps, \
     tiny_rm
 
@@ -136,8 +137,9 @@ def _pair_of_leaf(buf, pri):
     if pri.leaves_per_slot == U:
         ids = np.asarray(buf.data["obs_env"][:, 0]).astype(int)
         return {(s * U + u): (ids[s], u) for s in range(buf.slots) for u in range(U)}
-    ids = np.asarray(buf.data.obs_env[:, 0]).astype(int)
-    us = np.asarray(buf.data.rm_state)
+    data = buf.data if buf.mode == "ground" else buf.data._asdict()  # ground CPB: one leaf
+    ids = np.asarray(data["obs_env"][:, 0]).astype(int)
+    us = np.asarray(data["rm_state"])
     return {i: (ids[i], us[i]) for i in range(buf.slots)}
 
 
@@ -207,3 +209,38 @@ def test_ground_crm_without_the_filter_and_cpb_keep_one_leaf_per_pair_or_step():
         ids = np.asarray(batch.obs_env[:, 0]).astype(int)
         np.testing.assert_array_equal(np.asarray(batch.rm_state), np.asarray(real.rm_state)[ids])
         np.testing.assert_allclose(np.asarray(w), 1.0)
+
+
+# -- a host environment's dropped steps (a failed worker: no real transition) ------------------
+def _with_dropped(chunk, dropped):
+    """``chunk`` with the steps at flat positions ``dropped`` marked as the host task marks a
+    dropped step: no valid counterfactual row."""
+    t, c, a, r = chunk
+    valid = np.asarray(t["crm_valid"]).copy()
+    shape = valid.shape
+    valid = valid.reshape(-1, U)
+    valid[list(dropped)] = False
+    return dict(t, crm_valid=jnp.asarray(valid.reshape(shape))), c, a, r
+
+
+@pytest.mark.parametrize("algo,reachable_only", [("cpb", True), ("crm", True), ("crm", False)])
+@pytest.mark.parametrize("mode", ["ground", "rows"])
+def test_dropped_steps_are_neither_stored_nor_given_priority(mode, algo, reachable_only):
+    rm = tiny_rm()
+    chunks = [_with_dropped(synthetic_steps(rm, 0), [1]),
+              _with_dropped(synthetic_steps(rm, 4), [0, 3])]  # ids 1, 4 and 7 dropped
+    buf, pri = _fill(mode, 16, chunks, rm, algo=algo, reachable_only=reachable_only)
+    real_ids = [i for i in range(8) if i not in (1, 4, 7)]
+    data = buf.data["obs_env"] if mode == "ground" else buf.data.obs_env
+    stored = np.asarray(data[: int(buf.size), 0]).astype(int)
+    assert sorted(set(stored.tolist())) == real_ids
+    leaves = np.asarray(per.tree_leaves(pri.tree))
+    owner = _pair_of_leaf(buf, pri)
+    live_ids = {owner[i][0] for i in np.flatnonzero(leaves > 0)}
+    assert live_ids == set(real_ids)  # priority exactly where a real step's rows are
+    if not (algo == "crm" and mode == "rows"):  # one slot per real step
+        assert int(buf.size) == len(real_ids)
+    batch, _, _ = _sample(pri, buf, jax.random.PRNGKey(7), rm, n=256, algo=algo)
+    assert set(np.asarray(batch.obs_env[:, 0]).astype(int).tolist()) <= set(real_ids)
+    plain = test_replay._sample(buf, jax.random.PRNGKey(8), rm, n=256, algo=algo)
+    assert set(np.asarray(plain.obs_env[:, 0]).astype(int).tolist()) <= set(real_ids)

@@ -18,9 +18,13 @@ RM code's ``rl_agents/deepq``):
   output per action, Glorot-uniform init (tf ``fully_connected``'s default), zero biases. With
   ``dueling``, a second head of the same shape with one output ``V(s)``, combined as
   ``Q(s, a) = V(s) + A(s, a) - mean_b A(s, b)``;
-- the target ``y = r + gamma * (1 - terminal) * Q'(s', a*)`` with ``a* = argmax_a Q'(s', a)``
+- the target ``y = reward_scale * r + gamma * (1 - terminal) * Q'(s', a*)`` with ``a* = argmax_a Q'(s', a)``
   (DQN) or ``a* = argmax_a Q(s', a)`` (``double``: the online network picks, the target network
-  evaluates; ties to the first maximal action, as ``tf.argmax``);
+  evaluates; ties to the first maximal action, as ``tf.argmax``); ``reward_scale`` (1, as
+  Baselines) is ours: games with rewards in the hundreds (ViZDoom's basic pays +100 a kill,
+  -1 a tic) otherwise start Q at 0 against targets of -100 and, at Adam's step of about ``lr``
+  per weight, take far longer to fit them than to learn the policy (Nature DQN clips Atari
+  rewards to [-1, 1] for the same reason); the Doom tasks default to 0.01;
 - the loss ``mean_i w_i * l(Q(s_i, a_i) - y_i)`` with ``l`` the Huber loss of threshold
   ``huber_delta`` (Baselines' ``huber_loss``: ``0.5 x^2`` below it, ``delta (|x| - delta/2)``
   above) or ``loss="mse"``: ``x^2``; ``w_i`` the importance-sampling weights of prioritized
@@ -138,6 +142,7 @@ class DQNConfig:
     huber_delta: float = 1.0
     lr: float = 1e-5
     gamma: float = 0.9
+    reward_scale: float = 1.0  # multiplies the reward in the TD target (module doc)
     batch_size: int = 32  # per real transition (the replay scales it by U under CRM)
     target_update_every: int = 100  # updates
     learning_starts: int = 1000  # environment steps
@@ -174,7 +179,8 @@ class DQNConfig:
         if not (_is_int(self.learning_starts) and self.learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got "
                              f"{self.learning_starts!r}")
-        positive = {"lr": self.lr, "huber_delta": self.huber_delta, "eps": self.eps}
+        positive = {"lr": self.lr, "huber_delta": self.huber_delta, "eps": self.eps,
+                    "reward_scale": self.reward_scale}
         for k, v in positive.items():
             if not (_is_number(v) and v > 0):
                 raise ValueError(f"{k} must be a number > 0, got {v!r}")
@@ -319,15 +325,15 @@ def row_loss(td: jax.Array, cfg: DQNConfig) -> jax.Array:
 
 def td_target(cfg: DQNConfig, net: QNetwork, params, target_params, reward, next_obs,
               terminal) -> jax.Array:
-    """``r + gamma * (1 - terminal) * Q'(s', a*)``: ``a*`` the target network's greedy action
-    (DQN) or the online network's (``double``); no gradient."""
+    """``reward_scale * r + gamma * (1 - terminal) * Q'(s', a*)``: ``a*`` the target network's
+    greedy action (DQN) or the online network's (``double``); no gradient."""
     q_next_target = net.apply(target_params, next_obs)
     if cfg.double:
         best = jnp.argmax(net.apply(params, next_obs), axis=-1)
         q_next = jnp.take_along_axis(q_next_target, best[..., None], axis=-1)[..., 0]
     else:
         q_next = jnp.max(q_next_target, axis=-1)
-    y = reward + cfg.gamma * (1.0 - terminal.astype(jnp.float32)) * q_next
+    y = cfg.reward_scale * reward + cfg.gamma * (1.0 - terminal.astype(jnp.float32)) * q_next
     return jax.lax.stop_gradient(y)
 
 

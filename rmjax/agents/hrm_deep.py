@@ -187,11 +187,12 @@ class DeepActingState(NamedTuple):
 
 def controller_update(state: dqn.DQNState, batch: dict, valid_next: jax.Array,
                       cfg: dqn.DQNConfig, net) -> tuple[dqn.DQNState, dict]:
-    """One semi-MDP DQN step: target ``R + gamma^k (1 - terminal) max_{valid o'} Q'(s', o')``."""
+    """One semi-MDP DQN step: target ``reward_scale R + gamma^k (1 - terminal) max_{valid o'}
+    Q'(s', o')``."""
     q_next = net.apply(state.target_params, batch["next_obs"])
     q_next = jnp.max(jnp.where(valid_next, q_next, -jnp.inf), axis=-1)
     disc = cfg.gamma ** batch["k"].astype(jnp.float32)
-    y = batch["ret"] + jnp.where(batch["terminal"], 0.0, disc * q_next)
+    y = cfg.reward_scale * batch["ret"] + jnp.where(batch["terminal"], 0.0, disc * q_next)
     y = jax.lax.stop_gradient(y)
     option = batch["option"]
 

@@ -187,14 +187,17 @@ class Experience:
         (``None``: all); what an input normaliser is fed (Baselines: every stored row)."""
         U = self.num_rm_states
         tr = transition
+        real = replay.real_steps(tr)  # a host env's dropped steps are not stored
         if self.base == "cpb":
-            return self.learner_obs(tr["obs_env"], tr["rm_state"]), None
+            return self.learner_obs(tr["obs_env"], tr["rm_state"]), real
         lead = tr["obs_env"].shape[:-1]
         obs_env = jnp.broadcast_to(tr["obs_env"][..., None, :],
                                    lead + (U, tr["obs_env"].shape[-1]))
         states = jnp.broadcast_to(jnp.arange(U, dtype=jnp.int32), lead + (U,))
         inputs = self.learner_obs(obs_env, states)  # [..., U, D]: every row u of every step
-        return inputs, (tr["crm_valid"] if self.reachable_only else None)
+        if self.reachable_only:
+            return inputs, tr["crm_valid"]
+        return inputs, (None if real is None else jnp.broadcast_to(real[..., None], lead + (U,)))
 
     def add(self, buf: replay.ReplayBuffer, steps: dict, tags=None) -> replay.ReplayBuffer:
         """Store one iteration's steps (the loop's record: leading axes ``[K, N]``), with

@@ -202,22 +202,27 @@ def add_steps(pri: Priorities, buffer: replay.ReplayBuffer, transitions: dict,
     n = math.prod(batch_shape)
     value = jnp.power(pri.max_priority, alpha)
     slots = buffer.slots
+    flat = {k: jnp.reshape(v, (n,) + jnp.shape(v)[len(batch_shape):])
+            for k, v in transitions.items() if k == replay.VALID}
     reachable = buffer.crm_reachable_only and replay.VALID in transitions
+    real = replay.real_steps(flat)  # replay.add_steps stores only these (None: all)
     if buffer.mode == "ground":
-        slot = (buffer.index + jnp.arange(n, dtype=jnp.int32)) % slots
+        offsets = (jnp.arange(n, dtype=jnp.int32) if real is None
+                   else jnp.cumsum(real.astype(jnp.int32)) - 1)
+        slot = (buffer.index + offsets) % slots
         U = pri.leaves_per_slot
         if U == 1:
-            tree = tree_set(pri.tree, slot, jnp.full((n,), value))
+            tree = tree_set(pri.tree, slot, jnp.full((n,), value), write=real)
         else:
-            valid = (jnp.reshape(transitions[replay.VALID], (n, U)) if reachable
-                     else jnp.ones((n, U), bool))
+            valid = (flat[replay.VALID] if reachable else jnp.ones((n, U), bool))
             leaves = slot[:, None] * U + jnp.arange(U, dtype=jnp.int32)
-            tree = tree_set(pri.tree, leaves, jnp.where(valid, value, 0.0))
+            write = None if real is None else jnp.broadcast_to(real[:, None], (n, U))
+            tree = tree_set(pri.tree, leaves, jnp.where(valid, value, 0.0), write=write)
         return pri.replace(tree=tree)
     # rows mode: the rows are written contiguously from the write position (replay.add)
     m = n * buffer.rows_per_step
-    keep = (jnp.reshape(transitions[replay.VALID], (m,))
-            if buffer.algo == "crm" and reachable else None)
+    keep = (replay.crm_rows_kept(flat, real, reachable) if buffer.algo == "crm"
+            else real)
     offsets = (jnp.arange(m, dtype=jnp.int32) if keep is None
                else jnp.cumsum(keep.astype(jnp.int32)) - 1)
     leaves = (buffer.index + offsets) % slots

@@ -243,18 +243,41 @@ def add_steps(buffer: ReplayBuffer, transitions: dict, crm: dict, actions: jax.A
     c = _flatten_steps(crm, batch_shape)
     a = _flatten_steps(actions, batch_shape)
     g = None if tags is None else _flatten_steps(tags, batch_shape)
+    real = real_steps(t)
     if buffer.mode == "ground":
         rows = {k: (a if k == "action" else t[k]) for k in buffer.data if k != TAGS}
         if g is not None:
             rows[TAGS] = g
-        return add(buffer, rows)
+        return add(buffer, rows, real)
     if buffer.algo == "crm":
         rows = jax.vmap(counterfactual_rows)(t, c, a)._replace(tags=g)  # [n, U, ...]
         rows = jax.tree.map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), rows)
-        keep = jnp.reshape(t[VALID], (-1,)) if buffer.crm_reachable_only else None
-        return add(buffer, rows, keep)
+        return add(buffer, rows, crm_rows_kept(t, real, buffer.crm_reachable_only))
     reward = rm.step(t["rm_state"], t["label"], t["features"]).reward
-    return add(buffer, real_row(t, a, reward)._replace(tags=g))
+    return add(buffer, real_row(t, a, reward)._replace(tags=g), real)
+
+
+def real_steps(transitions: dict) -> jax.Array | None:
+    """bool[n]: the flattened steps that are real transitions, ``None`` when all are (no
+    ``crm_valid`` recorded). A real step always has a valid counterfactual row (its own RM
+    state is reached by the previous one's); a host environment's dropped step (its worker
+    failed, ``rmjax.hostenv.task``) has none, and no algorithm stores it."""
+    if VALID not in transitions:
+        return None
+    return jnp.any(transitions[VALID], axis=-1)
+
+
+def crm_rows_kept(transitions: dict, real: jax.Array | None,
+                  reachable_only: bool) -> jax.Array | None:
+    """bool[n * U]: which of the flattened steps' U counterfactual rows the rows mode stores
+    (``None``: all): the reachable ones (``crm_valid``) with the filter, else every row of a
+    real step."""
+    if reachable_only:
+        return jnp.reshape(transitions[VALID], (-1,))
+    if real is None:
+        return None
+    U = transitions[VALID].shape[-1]
+    return jnp.repeat(real, U)
 
 
 def uses_row_index(buffer: ReplayBuffer, algo: str) -> bool:

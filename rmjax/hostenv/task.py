@@ -12,9 +12,9 @@ the caller then resets those environments in the pool.
 
 A dropped step (the pool's worker failed: no real transition exists) is recorded as a
 truncated self-transition ``obs -> obs`` with label 0, zero features and reward, and no valid
-counterfactual row (``crm_valid`` all false: CRM never samples it); it ends the episode, which
-is not counted among the finished episodes. (The drivers store every recorded step; a
-``valid`` mask there would drop it from CPB replay as well: see docs/host_envs.md.)
+counterfactual row (``crm_valid`` all false), which is how the replay knows not to store it
+under any algorithm (:func:`rmjax.experience.replay.real_steps`); it ends the episode, which is
+not counted among the finished episodes (docs/host_envs.md).
 
 :class:`HostProduct` also has the attributes the learner drivers read from an environment
 (``rm``, ``observation_size``, ``env_observation_size``, ``num_rm_states``, ``action_size``,

@@ -133,6 +133,12 @@ DOOM_DQN = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]
             "lr": 1e-4, "gamma": 0.99, "batch_size": 32,
             "learning_starts": 5_000, "target_update_every": 1_000,
             "exploration_fraction": 0.1, "exploration_final_eps": 0.05}
+# The TD target's reward scale (``dqn.reward_scale``) where a scenario pays in the hundreds:
+# basic (+101 a kill, -1 a tic, -5 a missed shot) and health gathering (+1 a tic, -100 for
+# dying). Unscaled, basic was not learnt in 60k steps (returns near -180, Q still drifting
+# towards its -100s); at 0.01 the same run passed +50 by 40k steps (docs/results/doom).
+# Defend the center and deathmatch pay about 1 a kill and keep 1.
+DOOM_REWARD_SCALE = {"doom-basic": 0.01, "doom-health": 0.01}
 
 # PPO on the Doom tasks (the ppo table, over its own defaults): CleanRL's Atari PPO
 # (``ppo_atari.py``): the Nature torso shared by the policy and value heads, lr 2.5e-4 annealed,
@@ -145,10 +151,16 @@ DOOM_PPO = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]
             "clip_eps": 0.1, "ent_coef": 0.01}
 
 
+def doom_dqn_defaults(name: str) -> dict:
+    """The ``dqn`` table a Doom task starts from (:data:`DOOM_DQN` and its reward scale)."""
+    return dict(DOOM_DQN, reward_scale=DOOM_REWARD_SCALE.get(name, 1.0))
+
+
 def register_builtin() -> None:
     for name in DOOM_TASKS:
         register_host_task(name, functools.partial(make_doom_task, name),
                            default_learner="ddqn", run_defaults=run_defaults(name),
-                           learner_defaults={"dqn": dict(DOOM_DQN), "ppo": dict(DOOM_PPO)})
+                           learner_defaults={"dqn": doom_dqn_defaults(name),
+                                             "ppo": dict(DOOM_PPO)})
     register_host_task("host-corridor", make_corridor_task, default_learner="qlearning",
                        run_defaults=run_defaults("host-corridor"))
