@@ -76,7 +76,7 @@ def test_labels_from_game_variables():
     props, feats, events = _props(base, _vars(HEALTH=70, DAMAGE_TAKEN=30), reward=-1.0)
     assert props == {"hurt"} and feats == {"game_reward": -1.0, "kills": 0.0,
                                            "health_gain": 0.0, "damage": 30.0}
-    assert events["damage_taken"] == 30
+    assert events["damage_taken"] == 30 and events["game_reward"] == -1.0
     props, feats, events = _props(base, _vars(KILLCOUNT=2, AMMO2=49, SELECTED_WEAPON_AMMO=49))
     assert props == {"kill", "shoot"} and feats["kills"] == 2 and events["frags"] == 2
     assert events["shots"] == 1

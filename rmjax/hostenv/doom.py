@@ -42,7 +42,8 @@ what the RMs pay), ``kills`` (kill count gained), ``health_gain`` and ``damage``
 gained or lost, >= 0). Events (summed into the run's metrics): ``kills``, ``deaths``,
 ``suicides`` (``FRAGCOUNT`` going down: the engine counts a death by the level itself,
 health_gathering's acid floor, as one), ``frags`` (kills minus suicides, seed 000 eq. 9),
-``items``, ``damage_taken``, ``shots``.
+``items``, ``damage_taken``, ``shots``, ``game_reward`` (the scenario's own reward, which an RM
+paying a subgoal bonus adds to: the return to compare across RMs).
 """
 
 from __future__ import annotations
@@ -239,7 +240,8 @@ class DoomLabeller:
     prop_names = ("hurt", "kill", "picked_health", "picked_ammo", "picked_item", "low_health",
                   "low_ammo", "shoot", "dead", "moved")
     feature_names = ("game_reward", "kills", "health_gain", "damage")
-    event_names = ("kills", "deaths", "suicides", "frags", "items", "damage_taken", "shots")
+    event_names = ("kills", "deaths", "suicides", "frags", "items", "damage_taken", "shots",
+                   "game_reward")
 
     def __init__(self, low_health: float = 40.0, low_ammo: float = 5.0, move_eps: float = 1.0):
         self.low_health, self.low_ammo, self.move_eps = low_health, low_ammo, move_eps
@@ -262,5 +264,5 @@ class DoomLabeller:
         suicides = max(-d[_V["FRAGCOUNT"]], 0.0)
         events = np.array([kills, deaths, suicides, kills - suicides,
                            max(d[_V["ITEMCOUNT"]], 0.0), max(d[_V["DAMAGE_TAKEN"]], 0.0),
-                           float(d_ammo < 0)], np.float32)
+                           float(d_ammo < 0), reward], np.float32)
         return props, features, events
