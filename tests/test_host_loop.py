@@ -16,6 +16,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import optax
 import pytest
 
@@ -123,6 +124,34 @@ def test_qlearning_crm_on_host_corridor_checkpoint_and_resume(tmp_path):
     q = np.asarray(done.carry.learner.q if hasattr(done.carry.learner, "q")
                    else jax.tree.leaves(done.carry.learner)[0])
     assert np.abs(q).sum() > 0  # learned something from the rows
+
+
+@pytest.mark.parametrize("kind", ["tabular", "deep"])
+def test_hrm_runs_on_a_host_task_and_resumes(tmp_path, kind):
+    """The hierarchical driver through the host loop: the options and the controller learn,
+    the running options are carried in the acting state and checkpointed."""
+    hrm = ({"kind": "tabular"} if kind == "tabular" else {
+        "kind": "deep", "buffer_size": 256,
+        "options": {"hidden": [8], "learning_starts": 20, "batch_size": 4},
+        "controller": {"hidden": [8], "learning_starts": 10, "batch_size": 2,
+                       "buffer_size": 32}})
+    cfg = resolve_config(merge(task_defaults("host-corridor", "hrm"), {
+        "env": "host-corridor", "learner": "hrm", "algo": "cpb", "hrm": hrm, "steps": 1200,
+        "eval_points": 3, "num_envs": 4,
+        "env_options": {"workers": 2, "length": 6, "max_steps": 20}}))
+    trainer = make_host_train(cfg)
+    assert trainer.learner.name == "hrm" and trainer.learner.learn_acting is not None
+    first = train_host(cfg, out_dir=str(tmp_path), trainer=trainer, stop_after_chunks=1)
+    done = train_host(cfg, out_dir=str(tmp_path), trainer=trainer)
+    assert done.resumed_from_chunk == 1 and done.summary["complete"]
+    assert [r["step"] for r in done.rows] == [400, 800, 1200]
+    assert done.rows[-1]["episodes"] > 5 and done.rows[-1]["coins"] > 0
+    assert done.learner_rows[0] == first.learner_rows[0]
+    assert all(np.isfinite(v) for v in done.learner_rows[-1].values())
+    if kind == "deep":
+        st = done.carry.learner
+        assert int(st.controller.updates) > 0 and int(st.options.updates) > 0
+        assert int(st.controller_replay.size) > 0  # options ran to their end
 
 
 def test_off_policy_learner_learns_and_survives_a_killed_worker(monkeypatch, tmp_path):

@@ -112,13 +112,42 @@ def test_controller_valid_options_and_smdp_rows(rm):
     assert int(ring.size) == 1 and int(actor2.option[0]) == -1
     assert float(ring.data["ret"][0]) == pytest.approx(0.5 + 0.9 * 1.0)
     assert int(ring.data["k"][0]) == 2 and int(ring.data["next_u"][0]) == 1
-    assert np.allclose(np.asarray(ring.data["next_obs"][0]), [0.4, 0.5, 0.6, 0, 1, 0, 0])
+    # stored as the environment observation and the RM state (frames stay uint8)
+    assert np.allclose(np.asarray(ring.data["next_obs_env"][0]), [0.4, 0.5, 0.6])
+    assert np.allclose(np.asarray(ring.data["obs_env"][0]), np.asarray(obs[0, :D]))
+    assert int(ring.data["u"][0]) == int(u[0])
     assert int(state2.controller.updates) == 0  # a batch of 2 is not there yet
     # The RM state unchanged, no episode end: the option runs on, nothing stored.
     state3, actor3, _ = learner.learn_record(state, actor, _record(0, 0, 0, 0.0),
                                              jax.random.key(5))
     assert int(state3.controller_replay.size) == 0 and int(actor3.option[0]) == 0
     assert int(actor3.steps[0]) == 2
+
+
+def test_frames_are_stored_as_uint8_and_learnt_from_as_float(rm):
+    """Byte observations (Doom frames) stay uint8 in both replays; the rows a step stores are
+    the observation's values."""
+    U = rm.num_states
+    learner = hrm_deep.build(TINY, Sizes(obs_size=D + U, action_size=1, num_actions=4,
+                                         total_steps=1000, obs_dtype="uint8"), rm=rm)
+    state = learner.init(jax.random.key(0))
+    assert state.option_replay.data["obs"].dtype == jnp.uint8
+    assert state.controller_replay.data["obs_env"].dtype == jnp.uint8
+    rec = _record(0, 1, E, 1.0)
+    frame = jnp.asarray([[[7, 200, 255]]], jnp.uint8)
+    rec["transition"] = dict(rec["transition"], obs_env=frame, next_obs_env=frame + 1)
+    start = jnp.concatenate([jnp.asarray([[9.0, 8.0, 7.0]]), jax.nn.one_hot(jnp.asarray([0]), U)],
+                            -1)
+    actor = learner.init_actor_state(state, None, 1)._replace(
+        option=jnp.asarray([0], jnp.int32), steps=jnp.asarray([1], jnp.int32), start=start)
+    state2, _, _ = jax.jit(learner.learn_record)(state, actor, rec, jax.random.key(1))
+    ring = state2.option_replay
+    assert int(ring.size) >= 1
+    np.testing.assert_array_equal(np.asarray(ring.data["obs"][0]), [7, 200, 255])
+    np.testing.assert_array_equal(np.asarray(ring.data["next_obs"][0]), [8, 201, 0])  # uint8
+    c = state2.controller_replay
+    assert int(c.size) == 1 and c.data["obs_env"].dtype == jnp.uint8
+    np.testing.assert_array_equal(np.asarray(c.data["obs_env"][0]), [9, 8, 7])
 
 
 def test_kind_by_task_and_setting():

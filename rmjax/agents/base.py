@@ -69,6 +69,7 @@ class Sizes:
     num_actions: int | None = None  # discrete action spaces only
     total_steps: int | None = None  # environment steps the run trains for (schedules)
     num_envs: int | None = None  # parallel environments per seed (on-policy rollouts' width)
+    obs_dtype: str = "float32"  # the environment observation's dtype (uint8: Doom frames)
 
 
 def _no_actor_state(state, key, num_envs):

@@ -67,6 +67,13 @@ CONTROLLER = {"hidden": [256, 256], "lr": 1e-3, "epsilon": 0.05, "buffer_size": 
 CONTINUOUS_CONTROLLER = {**CONTROLLER, "hidden": [64, 64], "epsilon": 0.1}
 KEYS = ("kind", "gamma", "r_min", "r_max", "use_self_loops", "buffer_size", "options",
         "controller")
+# The controller table: its acting and replay keys and a DQN's network and update keys (a
+# conv ``torso`` over frames, ``reward_scale``, ...; not the DQN's own exploration and replay).
+CONTROLLER_KEYS = tuple(CONTROLLER) + tuple(
+    f.name for f in dataclasses.fields(dqn.DQNConfig)
+    if f.name not in CONTROLLER and f.name not in (
+        "gamma", "double", "prioritized", "alpha", "beta0", "eps", "exploration",
+        "exploration_fraction", "exploration_initial_eps", "exploration_final_eps"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,10 +122,10 @@ class DeepHRMConfig:
         base = CONTINUOUS_OPTIONS if continuous else DISCRETE_OPTIONS
         opts = {**base, **tables["options"], "gamma": float(gamma)}
         ctrl = {**(CONTINUOUS_CONTROLLER if continuous else CONTROLLER), **tables["controller"]}
-        bad = sorted(set(ctrl) - set(CONTROLLER))
+        bad = sorted(set(ctrl) - set(CONTROLLER_KEYS))
         if bad:
             raise ValueError(f"unknown controller key(s) {', '.join(bad)} (valid: "
-                             f"{', '.join(CONTROLLER)})")
+                             f"{', '.join(CONTROLLER_KEYS)})")
         eps = ctrl["epsilon"]
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0 <= eps <= 1:
             raise ValueError(f"controller.epsilon must be in [0, 1], got {eps!r}")
@@ -254,15 +261,16 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
     c_batch, c_starts = int(ccfg.batch_size), int(ccfg.learning_starts)
     a_shape = (int(sizes.action_size),) if continuous else ()
     a_dtype = jnp.float32 if continuous else jnp.int32
+    obs_dtype = jnp.dtype(sizes.obs_dtype)
 
     def init(key):
         k_opt, k_ctrl = jax.random.split(key)
-        orow = {"obs": jnp.zeros((D,), jnp.float32), "option": jnp.int32(0),
+        orow = {"obs": jnp.zeros((D,), obs_dtype), "option": jnp.int32(0),
                 "action": jnp.zeros(a_shape, a_dtype), "reward": jnp.float32(0),
-                "next_obs": jnp.zeros((D,), jnp.float32), "done": jnp.bool_(False)}
-        crow = {"obs": jnp.zeros((D + U,), jnp.float32), "option": jnp.int32(0),
-                "ret": jnp.float32(0), "k": jnp.int32(0),
-                "next_obs": jnp.zeros((D + U,), jnp.float32), "next_u": jnp.int32(0),
+                "next_obs": jnp.zeros((D,), obs_dtype), "done": jnp.bool_(False)}
+        crow = {"obs_env": jnp.zeros((D,), obs_dtype), "u": jnp.int32(0),
+                "option": jnp.int32(0), "ret": jnp.float32(0), "k": jnp.int32(0),
+                "next_obs_env": jnp.zeros((D,), obs_dtype), "next_u": jnp.int32(0),
                 "terminal": jnp.bool_(False)}
         return DeepHRMState(inner.init(k_opt), dqn.init(k_ctrl, ccfg, D + U, O),
                             ring_init(orow, cfg.buffer_size),
@@ -275,7 +283,12 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
                                inner.init_actor_state(state.options, key, num_envs))
 
     def option_input(obs_env, option):
-        return jnp.concatenate([obs_env, jax.nn.one_hot(option, O, dtype=jnp.float32)], -1)
+        return jnp.concatenate([jnp.asarray(obs_env, jnp.float32),
+                                jax.nn.one_hot(option, O, dtype=jnp.float32)], -1)
+
+    def controller_input(obs_env, u):
+        return jnp.concatenate([jnp.asarray(obs_env, jnp.float32),
+                                jax.nn.one_hot(u, U, dtype=jnp.float32)], -1)
 
     def act(state, obs, actor_state, key, explore):
         # obs: the controller input obs_env ++ one_hot(u) (the experience layer's vector view).
@@ -310,8 +323,9 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         action, reward = steps["action"][0], steps["reward"][0]
         n = reward.shape[0]
         f32 = jnp.float32
-        obs_env = jnp.asarray(tr["obs_env"], f32).reshape(n, D)
-        next_env = jnp.asarray(tr["next_obs_env"], f32).reshape(n, D)
+        # stored in the environment's dtype (uint8 frames: 1/4 of float32), fed as float32
+        obs_env = jnp.asarray(tr["obs_env"]).reshape(n, D).astype(obs_dtype)
+        next_env = jnp.asarray(tr["next_obs_env"]).reshape(n, D).astype(obs_dtype)
         env_steps = state.env_steps + n
         opt_state = state.options
         if inner.count_steps is not None:
@@ -348,12 +362,17 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         k = actor_state.steps + 1
         ends = (un != u) | terminated | tr["truncated"]
         u_next = jnp.minimum(un, U - 1)
-        s_next = jnp.concatenate([next_env, jax.nn.one_hot(u_next, U, dtype=f32)], -1)
-        crow = {"obs": actor_state.start, "option": jnp.maximum(actor_state.option, 0),
-                "ret": ret, "k": k, "next_obs": s_next, "next_u": u_next,
-                "terminal": terminated}
+        start = actor_state.start  # the controller input obs_env ++ one_hot(u) at the start
+        crow = {"obs_env": start[:, :D].astype(obs_dtype),
+                "u": jnp.argmax(start[:, D:], axis=-1).astype(jnp.int32),
+                "option": jnp.maximum(actor_state.option, 0), "ret": ret, "k": k,
+                "next_obs_env": next_env, "next_u": u_next, "terminal": terminated}
         creplay = ring_add(state.controller_replay, crow, ends & (actor_state.option >= 0))
         cb = ring_sample(creplay, k_csample, c_batch)
+        cb = {"obs": controller_input(cb["obs_env"], cb["u"]), "option": cb["option"],
+              "ret": cb["ret"], "k": cb["k"],
+              "next_obs": controller_input(cb["next_obs_env"], cb["next_u"]),
+              "next_u": cb["next_u"], "terminal": cb["terminal"]}
         new_ctrl, cm = controller_update(state.controller, cb, valid_j[cb["next_u"]], ccfg, cnet)
         c_ready = (creplay.size >= c_batch) & (env_steps >= c_starts)
         ctrl = _keep_if(c_ready, new_ctrl, state.controller)

@@ -122,6 +122,7 @@ class HostProduct:
         self._feature_index = np.array(
             [list(lab.feature_names).index(f) for f in self.rm.feature_names], np.int32)
         self.num_actions = int(task.num_actions)
+        self.obs_dtype = np.dtype(task.obs_dtype)  # what learners store (uint8: frames)
 
     # -- what the drivers read from an environment -----------------------------------------
     @property

@@ -156,11 +156,28 @@ def doom_dqn_defaults(name: str) -> dict:
     return dict(DOOM_DQN, reward_scale=DOOM_REWARD_SCALE.get(name, 1.0))
 
 
+def doom_hrm_defaults(name: str) -> dict:
+    """The ``hrm`` table a Doom task starts from (deep HRM, the hierarchical DQN of seed 001
+    section 3.4 over the task's RM): options and controller are both the Doom DQN (the Nature
+    torso over the frames; the option's or RM state's one-hot joins after the convolutions),
+    gamma 0.99 as the DQN's; the controller's replay holds 10k option transitions. ``r_max``
+    is 100, in the game's units as the original's cheetah runs set it to theirs (1000): the
+    options' rewards are scaled by ``reward_scale`` with the game's, so 1 would vanish."""
+    dqn_table = doom_dqn_defaults(name)
+    controller = {k: dqn_table[k] for k in ("hidden", "torso", "lr", "batch_size",
+                                            "learning_starts", "target_update_every",
+                                            "reward_scale")}
+    return {"gamma": dqn_table["gamma"], "r_max": 100.0,
+            "options": {k: v for k, v in dqn_table.items() if k != "gamma"},
+            "controller": dict(controller, epsilon=0.05, buffer_size=10_000)}
+
+
 def register_builtin() -> None:
     for name in DOOM_TASKS:
         register_host_task(name, functools.partial(make_doom_task, name),
                            default_learner="ddqn", run_defaults=run_defaults(name),
                            learner_defaults={"dqn": doom_dqn_defaults(name),
-                                             "ppo": dict(DOOM_PPO)})
+                                             "ppo": dict(DOOM_PPO),
+                                             "hrm": doom_hrm_defaults(name)})
     register_host_task("host-corridor", make_corridor_task, default_learner="qlearning",
                        run_defaults=run_defaults("host-corridor"))

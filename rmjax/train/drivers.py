@@ -75,6 +75,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rmjax import experience
 from rmjax.agents import registry
@@ -213,7 +214,8 @@ def _build(spec: LearnerSpec, config: TrainConfig, env, **build_kwargs) -> Learn
     else:
         sizes = Sizes(obs_size=int(env.observation_size), action_size=int(env.action_size),
                       num_actions=getattr(env.unwrapped, "num_actions", None),
-                      total_steps=config.steps, num_envs=config.num_envs)
+                      total_steps=config.steps, num_envs=config.num_envs,
+                      obs_dtype=str(np.dtype(getattr(env, "obs_dtype", np.float32))))
     try:
         return spec.build(options, sizes, **build_kwargs)
     except (ValueError, TypeError) as exc:

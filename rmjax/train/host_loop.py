@@ -16,7 +16,8 @@ through :class:`rmjax.experience.Experience`). What differs is where a step runs
    the pool; their RM states were reset in ``post``.
 
 After ``steps_per_iteration`` steps, ``learn`` (jitted, the learner state donated) stores the
-iteration's steps and runs the driver's updates. A chunk is ``iterations_per_chunk``
+iteration's steps and runs the driver's updates (the hierarchical driver, HRM, also updates
+the acting state: the running options). A chunk is ``iterations_per_chunk``
 iterations (:func:`rmjax.train.loop.make_schedule`); after each one the metric row and the
 learner's diagnostics (:func:`rmjax.train.drivers.chunk_diagnostics`, from the iterations'
 ``learn`` metrics) are recorded, the checkpoint written and ``progress_fn`` called, as
@@ -102,9 +103,6 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         raise UserError(f"environment '{config.env}' is not a host task")
     product = HostProduct(task)
     adapter = make_learner(config, product)
-    if adapter.learn_acting is not None:
-        raise UserError(f"learner '{adapter.name}' (a hierarchical learner) runs on the JAX "
-                        f"tasks only, not on the host task {config.env}")
     K = config.steps_per_iteration or adapter.steps_per_iteration
     schedule = make_schedule(config, K)
     N = config.num_envs
@@ -136,12 +134,15 @@ def make_host_train(config: TrainConfig) -> HostTrainer:
         actor_state = adapter.end_episodes(lstate, actor_state, ended)
         return hs, stats, actor_state, tr, crm, reward, ended
 
-    def _learn(lstate, records, key, updates=None):
+    def _learn(lstate, actor_state, records, key, updates=None):
         key, k = jax.random.split(key)
         steps = jax.tree.map(lambda *xs: jnp.stack(xs), *records)  # [K, N, ...]
+        if adapter.learn_acting is not None:  # hierarchical (HRM): it updates the actor state
+            lstate, actor_state, metrics = adapter.learn_step(lstate, actor_state, steps, k)
+            return lstate, actor_state, metrics, key
         gate = {} if updates is None else {"updates": updates}
         lstate, metrics = adapter.learn(lstate, steps, k, **gate)
-        return lstate, metrics, key
+        return lstate, actor_state, metrics, key
 
     # ``updates`` (static): whether the replay holds ``learning_starts`` steps, counted here on
     # the host, so that the program has no cond around the update (see drivers.make_off_policy)
@@ -238,7 +239,8 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
                 if trainer.learner.learning_starts:
                     stored += K * N
                     gate["updates"] = stored >= trainer.learner.learning_starts
-                lstate, metrics, key = trainer.learn(lstate, tuple(records), key, **gate)
+                lstate, actor_state, metrics, key = trainer.learn(lstate, actor_state,
+                                                                  tuple(records), key, **gate)
                 learn_metrics.append(metrics)
             carry = HostCarry(lstate, key, stats, actor_state)
             summary = jax.device_get(trainer.summary(carry))
