@@ -22,7 +22,7 @@ from rmjax.hostenv import doom
 from rmjax.hostenv.tasks import DOOM_TASKS
 from rmjax.train.defaults import task_defaults
 
-DOOM_RMS = ("doom_basic", "doom_defend_the_center", "doom_health_gathering",
+DOOM_RMS = ("doom_basic", "doom_defend_the_center", "doom_health_gathering", "doom_plain",
             "doom_health_subgoals", "doom_deathmatch")
 
 
