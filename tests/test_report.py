@@ -237,3 +237,22 @@ def test_first_lap_per_seed_table():
     rows = first_event_rows(run, "laps")
     assert rows[0][1:4] == ["0", "20", "5"] and rows[1][1:4] == ["1", "never", "0"]
     assert first_event_rows(run, "no_such_event") == []
+
+
+def test_events_per_episode_over_the_last_interval_and_the_run():
+    import pathlib
+
+    import pandas as pd
+
+    from rmjax.sweep.report import RunData, event_rate_row
+
+    # cumulative counts, as host tasks record them; two seeds pooled
+    df = pd.DataFrame({"seed": [0, 0, 1, 1], "step": [100, 200, 100, 200],
+                       "episodes": [4.0, 10.0, 2.0, 4.0], "frags": [1.0, 7.0, 0.0, 2.0],
+                       "deaths": [4.0, 6.0, 2.0, 3.0]})
+    run = RunData("doom-deathmatch__crm__rm", pathlib.Path("."),
+                  {"config": {"env": "doom-deathmatch", "algo": "crm"}}, {}, df)
+    row = event_rate_row(run, ["frags", "deaths", "kills"])
+    # last interval: 8 episodes, 200 steps, frags 6 + 2, deaths 2 + 1; run: 14 episodes
+    assert row[2:] == ["100-200", "8", "25", "1", "0.375", "–", "14", "0.643", "0.643", "–"]
+    assert event_rate_row(run, ["kills"]) is None

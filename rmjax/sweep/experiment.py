@@ -56,6 +56,9 @@ class ReportSpec(pydantic.BaseModel):
         None, description="'steps to reach threshold' (a number or a table env -> number)")
     bootstrap_reps: int = pydantic.Field(2000, ge=10, description="bootstrap resamples (IQM CIs)")
     swimmer_path: bool = pydantic.Field(True, description="roll out a trained swimmer policy")
+    events: list[str] = pydantic.Field(
+        default_factory=list, description="event columns (cumulative counts, e.g. Doom's frags "
+        "and deaths) to report per episode, over the last interval and the whole run")
 
     def metric_for(self, env: str) -> str:
         m = self.metric.get(env, "auto") if isinstance(self.metric, dict) else self.metric

@@ -231,6 +231,40 @@ def first_event_rows(run: RunData, event: str) -> list[list[str]]:
     return out
 
 
+def event_rate_row(run: RunData, events: list[str]) -> list[str] | None:
+    """Per episode, pooled over ``run``'s seeds: each cumulative ``events`` column over the
+    last interval between metric points and over the whole run, with the episodes and their
+    mean length in the last interval (steps / episodes); ``–`` for an event the run did not
+    record. ``None`` without any of them."""
+    df = run.metrics
+    if df is None or df.empty or "episodes" not in df.columns:
+        return None
+    cols = [e for e in events if e in df.columns]
+    if not cols:
+        return None
+    last, before, total = {}, {}, {}
+    for _, g in df.sort_values("step").groupby("seed"):
+        end = g.iloc[-1]
+        prev = g.iloc[-2] if len(g) > 1 else None
+        for k in ["episodes", "step", *cols]:
+            start = 0.0 if prev is None else float(prev[k])
+            last[k] = last.get(k, 0.0) + float(end[k]) - start
+            total[k] = total.get(k, 0.0) + float(end[k])
+        before["from"] = min(before.get("from", math.inf), 0 if prev is None else prev["step"])
+    n_last, n_all = last["episodes"], total["episodes"]
+
+    def per(d, k, n):
+        return d[k] / n if n > 0 else math.nan
+
+    cells = [run.algo, f"`{run.name}`",
+             f"{int(before['from']):,}-{int(df['step'].max()):,}", f"{n_last:,.0f}",
+             _fmt(per(last, "step", n_last), 3)]
+    cells += [_fmt(per(last, k, n_last), 3) if k in cols else "–" for k in events]
+    cells += [f"{n_all:,.0f}"] + [_fmt(per(total, k, n_all), 3) if k in cols else "–"
+                                  for k in events]
+    return cells
+
+
 def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                  swimmer_path: bool | None = None) -> pathlib.Path:
     """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
@@ -309,6 +343,19 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                               curve_path, title=f"{env}: {metric.replace('_', ' ')}",
                               threshold=threshold)
         out += [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})", ""]
+
+        cols = [e for e in spec.events
+                if any(r.metrics is not None and e in r.metrics.columns for r in env_runs)]
+        ev_rows = [row for r in env_runs if (row := event_rate_row(r, cols)) is not None]
+        if ev_rows:
+            out += ["Per episode: each event counted over an interval's steps, divided by "
+                    "the episodes that ended in it (all seeds pooled), over the last interval "
+                    "between metric points and over the whole run. Length: environment steps "
+                    "per episode.", "",
+                    _markdown_table(["algo", "run", "last interval (steps)", "episodes",
+                                     "length", *[f"{e} / ep." for e in cols],
+                                     "episodes (run)", *[f"{e} / ep. (run)" for e in cols]],
+                                    ev_rows), ""]
 
         lap_rows = [row for r in env_runs for row in first_event_rows(r, "laps")]
         if lap_rows:
