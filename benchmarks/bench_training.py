@@ -5,7 +5,9 @@ Cases: swimmer-circle (MJX + DDPG) and office-t3 (grid + tabular Q-learning), CP
 (``RMJAX_CPU_DEVICES``; the count is fixed when JAX starts). Other learners on swimmer-circle,
 CRM (``LEARNER_CASES``: TD3 and SAC with their own defaults; the same schedule of 100 steps
 and 50 updates per iteration as DDPG, so the same chunk), at 1 seed, in full mode
-(``--learners`` picks them, also in quick mode; ``--learners none`` drops them). The seed axis
+(``--learners`` picks them, also in quick mode; ``--learners none`` drops them), and the water
+round robin with its Double DQN, CPB and CRM at 1 seed (``WATER_CASES``, full mode or
+``--water``: what experiments/water.toml costs on this machine). The seed axis
 is sharded over the largest device count that divides the seeds (``Trainer.seed_sharding``),
 so 1 or 5 seeds on a two-device process run on one device; every record reports
 ``devices_used``. ``--quick`` measures one seed on the default two-device process only.
@@ -24,6 +26,7 @@ measuring functions are ``benchmarks/env_throughput.py``'s (``mujoco_c_loop``,
 
 from __future__ import annotations
 
+import argparse
 import pathlib
 import sys
 import time
@@ -33,10 +36,17 @@ import common  # noqa: E402
 
 ENVS = ("swimmer-circle", "office-t3")
 ALGOS = ("cpb", "crm")
-ITERATIONS = {"swimmer-circle": 2, "office-t3": 10_000}  # learner iterations per timed call
+ITERATIONS = {"swimmer-circle": 2, "office-t3": 10_000,  # learner iterations per timed call
+              "water-m1": 40}
 # (env, algo, learner) cases beyond the tasks' own learners; each compiles its own swimmer
 # chunk (about a minute on 2 cores), so quick mode leaves them out unless --learners asks.
 LEARNER_CASES = (("swimmer-circle", "crm", "td3"), ("swimmer-circle", "crm", "sac"))
+# The water round robin with experiments/water.toml's Double DQN (3 x 1024, dueling heads of
+# 256; one update per step, batch 32, x U = 77 under CRM), full mode only: what a water run
+# costs here. ``learning_starts = 0`` so the timed calls update (the loop gates updates on it).
+WATER_CASES = (("water-m1", "cpb"), ("water-m1", "crm"))
+WATER_OPTIONS = {"learner": "ddqn",
+                 "dqn": {"dueling": True, "head_hidden": [256], "learning_starts": 0}}
 
 
 def plan(opts: common.Options) -> dict:
@@ -46,15 +56,21 @@ def plan(opts: common.Options) -> dict:
             "devices": opts.extra.get("device_counts") or (1,),
             "repeats": opts.pick(3, 5),
             "learners": opts.pick((), tuple(lr for _, _, lr in LEARNER_CASES))
-            if opts.extra.get("learners") is None else opts.extra["learners"]}
+            if opts.extra.get("learners") is None else opts.extra["learners"],
+            "water": opts.pick(False, True) if opts.extra.get("water") is None
+            else opts.extra["water"]}
 
 
 def training_case(opts: common.Options, env: str, algo: str, seeds: int, repeats: int,
-                  learner: str | None = None) -> dict:
-    """One case; ``learner`` None is the task's own (the case name then leaves it out)."""
+                  learner: str | None = None, options: dict | None = None) -> dict:
+    """One case; ``learner`` None is the task's own (the case name then leaves it out);
+    ``options``: further config overrides (``learner`` among them names the case)."""
     from rmjax.train.loop import make_train
 
-    extra = {} if learner is None else {"learner": learner}
+    extra = dict(options or {})
+    if learner is not None:
+        extra["learner"] = learner
+    learner = extra.get("learner")
     config = common.train_config(env, algo, seeds, iterations=ITERATIONS[env], **extra)
     trainer = make_train(config)
     m = common.measure_chunk(trainer, repeats)
@@ -71,11 +87,15 @@ def training_case(opts: common.Options, env: str, algo: str, seeds: int, repeats
 
 def training_worker(opts: common.Options) -> list[dict]:
     p = plan(opts)
+    envs = [e for e in opts.extra["envs"] if e != "none"]  # --envs none: other cases only
     records = [training_case(opts, env, algo, seeds, p["repeats"])
-               for env in opts.extra["envs"] for algo in ALGOS for seeds in p["seeds"]]
+               for env in envs for algo in ALGOS for seeds in p["seeds"]]
     records += [training_case(opts, env, algo, 1, p["repeats"], learner)
                 for env, algo, learner in LEARNER_CASES
                 if learner in p["learners"] and env in opts.extra["envs"]]
+    if p["water"]:
+        records += [training_case(opts, env, algo, 1, p["repeats"], options=WATER_OPTIONS)
+                    for env, algo in WATER_CASES]
     return records
 
 
@@ -127,8 +147,6 @@ def csv(cast):
 
 
 def learner_list(text: str) -> tuple[str, ...]:
-    import argparse
-
     names = () if text.strip() == "none" else csv(str)(text)
     known = {lr for _, _, lr in LEARNER_CASES}
     unknown = [n for n in names if n not in known]
@@ -146,13 +164,17 @@ def main(argv=None) -> None:
         parser.add_argument("--physics", action="store_true",
                             help="run the physics benchmark (MJX vs MuJoCo C) instead")
         parser.add_argument("--envs", type=csv(str), default=ENVS,
-                            help="comma-separated tasks (default: %(default)s)")
+                            help="comma-separated tasks (default: %(default)s; 'none': only "
+                                 "the --learners and --water cases)")
         parser.add_argument("--seeds", type=csv(int), default=None,
                             help="comma-separated seed counts (default 1,5; quick 1), e.g. "
                                  "2,6 to see two devices used")
         parser.add_argument("--device-counts", type=csv(int), default=None,
                             help="JAX CPU device counts, one process each (default 1; two "
                                  "devices in one process can hang under jaxlib 0.10.2)")
+        parser.add_argument("--water", action=argparse.BooleanOptionalAction, default=None,
+                            help="the water round robin's DDQN cases (WATER_CASES; default: "
+                                 "in full mode)")
         parser.add_argument("--learners", type=learner_list, default=None,
                             help="learners of LEARNER_CASES to run (default: all in full "
                                  "mode, none in quick mode; 'none' for none), e.g. td3,sac")
@@ -174,6 +196,8 @@ def main(argv=None) -> None:
             args += ["--seeds", ",".join(map(str, opts.extra["seeds"]))]
         if opts.extra["learners"] is not None:
             args += ["--learners", ",".join(opts.extra["learners"]) or "none"]
+        if opts.extra["water"] is not None:
+            args += ["--water" if opts.extra["water"] else "--no-water"]
         records += common.run_worker("bench_training.py", args, devices=devices,
                                      cache_dir=opts.cache_dir)
     common.finish(opts, records, started, notes={
