@@ -172,6 +172,21 @@ class LearnerSpec:
                       | set(self.extra_keys))
 
 
+def config_from_table(config_cls, options: dict):
+    """``config_cls(**options)`` with a list-valued ``hidden`` (TOML and JSON have no tuples)
+    as the tuple the frozen config holds; a learner's ``config_from_options`` for a table that
+    is just its config's fields."""
+    opts = dict(options)
+    if isinstance(opts.get("hidden"), (list, tuple)):
+        opts["hidden"] = tuple(opts["hidden"])
+    return config_cls(**opts)
+
+
+def config_table(cfg) -> dict:
+    """A config dataclass as its table (the run record's ``info``)."""
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+
+
 def all_finite(tree) -> jax.Array:
     """True when every floating leaf of ``tree`` is finite."""
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)

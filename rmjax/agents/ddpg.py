@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
+from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite, config_table
 from rmjax.agents.networks import Actor, Critic, path_names
 
 NOISE_TYPES = ("normal", "adaptive-param", "none")
@@ -416,8 +416,6 @@ def config_from_options(options: dict) -> DDPGConfig:
 
 def build(options: dict, sizes: Sizes) -> Learner:
     """DDPG for network inputs of ``sizes.obs_size`` and ``sizes.action_size`` actions."""
-    import dataclasses
-
     cfg = config_from_options(options)
     param_noise = cfg.noise_type == "adaptive-param"
 
@@ -447,24 +445,26 @@ def build(options: dict, sizes: Sizes) -> Learner:
         init_actor_state=init_actor_state, end_episodes=end_episodes,
         observe=update_obs_normaliser if cfg.normalize_obs else None,
         adapt=adapt if param_noise else None, diagnostics=diagnostics,
-        info={"ddpg": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
+        info={"ddpg": config_table(cfg)})
 
 
-# SPEC 2.1: 2 x 256, gamma 0.99, batch 64; Baselines' schedule of 50 updates per 100 steps.
+# The continuous tasks' run settings (SPEC 2.1: 3M steps; Baselines' schedule of 50 updates
+# per 100 steps), shared by the learners that run them as DDPG does (TD3, SAC). Evaluation is
+# fine enough to show a success around 100k steps, with a greedy evaluation of several
+# episodes at every point (batched, so not several times slower).
+CONTINUOUS_RUN_DEFAULTS = {
+    "steps": 3_000_000,
+    "steps_per_iteration": 100,
+    "updates_per_iteration": 50,
+    "eval_every": 10_000,
+    "eval_episodes": 5,
+    "stats_window": 10,
+}
+
+# SPEC 2.1: 2 x 256, gamma 0.99, batch 64. The reward_machines code runs Baselines' DDPG with
+# its defaults: adaptive parameter noise 0.2 and observation normalisation.
 LEARNER = LearnerSpec(
     name="ddpg", table="ddpg", config_cls=DDPGConfig, build=build,
     action_spaces=("continuous",), driver="off-policy", extra_keys=("noise",),
     schedule=(100, 50),
-    task_defaults={
-        "steps": 3_000_000,
-        "steps_per_iteration": 100,
-        "updates_per_iteration": 50,
-        # Fine enough to show a success around 100k steps (SPEC 2.1), with a greedy
-        # evaluation of several episodes at every point (batched, so not several times slower).
-        "eval_every": 10_000,
-        "eval_episodes": 5,
-        "stats_window": 10,
-        # The reward_machines code runs Baselines' DDPG with its defaults: adaptive parameter
-        # noise 0.2 and observation normalisation.
-        "ddpg": {"noise": "adaptive-param_0.2"},
-    })
+    task_defaults={**CONTINUOUS_RUN_DEFAULTS, "ddpg": {"noise": "adaptive-param_0.2"}})

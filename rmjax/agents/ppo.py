@@ -90,8 +90,10 @@ import optax
 from flax import struct
 from jax.scipy.special import log_ndtr
 
-from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
-from rmjax.agents.ddpg import RunningMeanStd, normalize_obs, update_obs_normaliser
+from rmjax.agents.base import (LearnerSpec, Learner, Sizes, Transition, all_finite,
+                               config_from_table)
+from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, normalize_obs,
+                               update_obs_normaliser)
 from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, MLP
 from rmjax.agents.td3 import as_leaves, check_int, check_number, init_rms
 
@@ -491,10 +493,7 @@ def diagnostics(state: PPOState, actor_state) -> dict:
 # -- the learner as the registry knows it -------------------------------------------------------
 def config_from_options(options: dict) -> PPOConfig:
     """The ``ppo`` config table (the ``PPOConfig`` fields; ``hidden`` as a list)."""
-    opts = dict(options)
-    if "hidden" in opts and isinstance(opts["hidden"], (list, tuple)):
-        opts["hidden"] = tuple(opts["hidden"])
-    return PPOConfig(**opts)
+    return config_from_table(PPOConfig, options)
 
 
 def build(options: dict, sizes: Sizes) -> Learner:
@@ -522,11 +521,5 @@ LEARNER = LearnerSpec(
     name="ppo", table="ppo", config_cls=PPOConfig, build=build,
     action_spaces=("continuous", "discrete"), driver="on-policy",
     schedule=(2048, 1),
-    task_defaults={
-        "steps": 3_000_000,
-        "steps_per_iteration": 2048,
-        "updates_per_iteration": 1,
-        "eval_every": 10_000,
-        "eval_episodes": 5,
-        "stats_window": 10,
-    })
+    task_defaults={**CONTINUOUS_RUN_DEFAULTS, "steps_per_iteration": 2048,
+                   "updates_per_iteration": 1})

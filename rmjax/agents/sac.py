@@ -45,7 +45,6 @@ Schedule: 100 environment steps and 50 updates per iteration, as DDPG and TD3 he
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -54,8 +53,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
-from rmjax.agents.ddpg import RunningMeanStd, normalize_obs, soft_update, update_obs_normaliser
+from rmjax.agents.base import (LearnerSpec, Learner, Sizes, Transition, all_finite,
+                               config_from_table, config_table)
+from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, normalize_obs,
+                               soft_update, update_obs_normaliser)
 from rmjax.agents.networks import MLP
 from rmjax.agents.td3 import (adam, adam_step, apply_twin_critics, as_leaves, check_int,
                               check_networks, check_number, critic_net, init_rms,
@@ -305,10 +306,7 @@ def update(state: SACState, batch: Transition,
 # -- the learner as the registry knows it -------------------------------------------------------
 def config_from_options(options: dict) -> SACConfig:
     """The ``sac`` config table (the ``SACConfig`` fields; ``hidden`` as a list)."""
-    opts = dict(options)
-    if "hidden" in opts and isinstance(opts["hidden"], (list, tuple)):
-        opts["hidden"] = tuple(opts["hidden"])
-    return SACConfig(**opts)
+    return config_from_table(SACConfig, options)
 
 
 def build(options: dict, sizes: Sizes) -> Learner:
@@ -326,7 +324,7 @@ def build(options: dict, sizes: Sizes) -> Learner:
         learning_starts=cfg.learning_starts,
         is_finite=lambda s: all_finite((s.actor_params, s.critic_params, s.log_alpha)),
         observe=update_obs_normaliser if cfg.normalize_obs else None,
-        info={"sac": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
+        info={"sac": config_table(cfg)})
 
 
 # Off-policy, the same schedule and run settings as DDPG and TD3 (see rmjax.agents.td3).
@@ -334,11 +332,4 @@ LEARNER = LearnerSpec(
     name="sac", table="sac", config_cls=SACConfig, build=build,
     action_spaces=("continuous",), driver="off-policy",
     schedule=(100, 50),
-    task_defaults={
-        "steps": 3_000_000,
-        "steps_per_iteration": 100,
-        "updates_per_iteration": 50,
-        "eval_every": 10_000,
-        "eval_episodes": 5,
-        "stats_window": 10,
-    })
+    task_defaults=dict(CONTINUOUS_RUN_DEFAULTS))

@@ -52,7 +52,6 @@ already trains on U times the batch). The paper's ratio is ``updates_per_iterati
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -61,8 +60,9 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite
-from rmjax.agents.ddpg import (RunningMeanStd, critic_l2_penalty, normalize_obs, soft_update,
+from rmjax.agents.base import (LearnerSpec, Learner, Sizes, Transition, all_finite,
+                               config_from_table, config_table)
+from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, critic_l2_penalty, normalize_obs, soft_update,
                                update_obs_normaliser)
 from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, Actor, Critic
 
@@ -347,10 +347,7 @@ def update(state: TD3State, batch: Transition,
 # -- the learner as the registry knows it -------------------------------------------------------
 def config_from_options(options: dict) -> TD3Config:
     """The ``td3`` config table (the ``TD3Config`` fields; ``hidden`` as a list)."""
-    opts = dict(options)
-    if "hidden" in opts and isinstance(opts["hidden"], (list, tuple)):
-        opts["hidden"] = tuple(opts["hidden"])
-    return TD3Config(**opts)
+    return config_from_table(TD3Config, options)
 
 
 def build(options: dict, sizes: Sizes) -> Learner:
@@ -368,7 +365,7 @@ def build(options: dict, sizes: Sizes) -> Learner:
         learning_starts=cfg.learning_starts,
         is_finite=lambda s: all_finite((s.actor_params, s.critic_params)),
         observe=update_obs_normaliser if cfg.normalize_obs else None,
-        info={"td3": {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}})
+        info={"td3": config_table(cfg)})
 
 
 # Off-policy with Baselines' DDPG schedule (100 steps, 50 updates; see the module docstring)
@@ -377,11 +374,4 @@ LEARNER = LearnerSpec(
     name="td3", table="td3", config_cls=TD3Config, build=build,
     action_spaces=("continuous",), driver="off-policy",
     schedule=(100, 50),
-    task_defaults={
-        "steps": 3_000_000,
-        "steps_per_iteration": 100,
-        "updates_per_iteration": 50,
-        "eval_every": 10_000,
-        "eval_episodes": 5,
-        "stats_window": 10,
-    })
+    task_defaults=dict(CONTINUOUS_RUN_DEFAULTS))
