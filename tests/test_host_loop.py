@@ -126,7 +126,7 @@ def test_qlearning_crm_on_host_corridor_checkpoint_and_resume(tmp_path):
     assert np.abs(q).sum() > 0  # learned something from the rows
 
 
-@pytest.mark.parametrize("kind", ["tabular", "deep"])
+@pytest.mark.parametrize("kind", [pytest.param("tabular", marks=pytest.mark.slow), "deep"])
 def test_hrm_runs_on_a_host_task_and_resumes(tmp_path, kind):
     """The hierarchical driver through the host loop: the options and the controller learn,
     the running options are carried in the acting state and checkpointed."""
