@@ -14,7 +14,13 @@ skip 4, 4 stacked frames) and the game-variable labeller:
   this process (what a pool worker does per environment);
 - ``pool-w{W}-e{E}``: a :class:`~rmjax.hostenv.pool.HostEnvPool` of ``W`` workers with ``E``
   environments each, stepped by the parent (actions in, observations/labels out through the
-  shared memory), episodes reset as they end.
+  shared memory), episodes reset as they end;
+- ``train-ddqn-{cpb,crm}``: the whole host training loop (``rmjax.train.host_loop.train_host``,
+  what ``rmjax train doom-basic --learner ddqn --algo cpb|crm`` runs): the task's pool (4 games
+  in one worker per core), acting, the jitted RM/CRM side, replay and one Double DQN update of batch 32
+  (x U rows under CRM) per iteration of 4 env steps, with ``learning_starts`` lowered so that
+  every timed chunk updates. Its rate is the median of the chunks' env steps/s after the
+  first (which compiles).
 
 Each case runs ``repeats`` windows of ``seconds`` after a warm-up window and reports the
 median env steps/s (min/max over the windows), and for the pool ``per_core_efficiency`` =
@@ -40,6 +46,8 @@ def _extend(parser):
     parser.add_argument("--envs-per-worker", default="1,2")
     parser.add_argument("--seconds", type=float, default=None)
     parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--train-steps", type=int, default=None,
+                        help="env steps of each training case (0: no training cases)")
 
 
 def _windows(step_fn, seconds: float, repeats: int) -> dict:
@@ -147,9 +155,49 @@ def main() -> None:
                                           "num_envs": n},
                 {"env_steps_per_s": r, "per_core_efficiency": eff,
                  "single_env_steps_per_s": single["median"]}))
+    train_steps = ex["train_steps"] if ex["train_steps"] is not None else opts.pick(800, 4000)
+    if train_steps:
+        records += _training_cases(opts, scenario, train_steps)
     common.finish(opts, records, started, {
         "load_average": os.getloadavg(),
         "note": "per_core_efficiency = pool rate / (single rate x min(workers, cores))"})
+
+
+def _training_cases(opts, scenario: str, steps: int) -> list[dict]:
+    """The whole host training loop, DDQN CPB and CRM (see the module doc)."""
+    from rmjax.train.config import merge, resolve_config
+    from rmjax.train.defaults import task_defaults
+    from rmjax.train.host_loop import train_host
+
+    env = f"doom-{scenario}"
+    chunk = max(steps // 8, 100)
+    records = []
+    for algo in ("cpb", "crm"):
+        values = merge(task_defaults(env, "ddqn"), {
+            "env": env, "algo": algo, "learner": "ddqn", "steps": steps,
+            "eval_every": chunk, "replay_capacity": 10_000,
+            "dqn": {"learning_starts": chunk // 2}})
+        cfg = resolve_config(values)
+        t0 = time.perf_counter()
+        result = train_host(cfg)
+        wall = time.perf_counter() - t0
+        rates = sorted(float(r["env_steps_per_s"]) for r in result.rows[1:])
+        if not rates:
+            continue
+        rate = {"median": rates[len(rates) // 2], "min": rates[0], "max": rates[-1],
+                "windows": rates}
+        common.log(f"train ddqn {algo}: {rate['median']:.0f} env steps/s "
+                   f"({len(rates)} chunks of {chunk} steps after the first)")
+        records.append(common.record(
+            opts, f"train-ddqn-{algo}",
+            {"scenario": scenario, "env": env, "algo": algo, "learner": "ddqn",
+             "num_envs": cfg.num_envs, "workers": min(cfg.num_envs, os.cpu_count() or 1),
+             "steps": steps,
+             "chunk_steps": chunk, "batch_size": cfg.dqn["batch_size"],
+             "updates_per_env_step": 1 / cfg.num_envs},
+            {"env_steps_per_s": rate, "wall_s": wall,
+             "first_chunk_s": float(chunk / max(result.rows[0]["env_steps_per_s"], 1e-9))}))
+    return records
 
 
 if __name__ == "__main__":

@@ -270,7 +270,11 @@ def doom_pool_section(doc: dict) -> str:
     return table(["case", "workers", "envs", "env steps/s", "of single rate per core used"],
                  rows) + ("\n\nViZDoom basic, random actions, grey 80 x 60, frame skip 4, 4 "
                           "stacked frames, game-variable labels. Goal: a pool reaches at least "
-                          "80% of the single-game rate per core it uses.")
+                          "80% of the single-game rate per core it uses. `train-ddqn-*`: the "
+                          "whole host training loop (`rmjax train doom-basic --learner ddqn`, "
+                          "its 4 games, the epsilon-greedy DDQN acting, RM/CRM side, replay and "
+                          "one update of 32 rows (x U under CRM) per 4 env steps), the median "
+                          "chunk after the first.")
 
 
 def physics_section(doc: dict) -> str:
