@@ -14,6 +14,9 @@ Supported learners and what is exported:
 - ``sac``: the Gaussian actor's MLP; the greedy action ``tanh(mean)``;
 - ``dqn``, ``ddqn``: the Q-network (trunk, Q head, the dueling value head), greedy argmax;
   without a conv torso (frame observations are not exported);
+- ``ppo``: the policy tower (the value tower is not needed to act): continuous, the
+  Gaussian's mean clipped to ``[-1, 1]``; discrete, the argmax of the logits; without a conv
+  torso;
 - ``qlearning``: the Q-table over product states ``cell * U + u``, greedy argmax.
 
 ``hrm`` (options and a controller over RM edges, acting with a per-episode option) is not: a
@@ -33,7 +36,7 @@ import numpy as np
 from rmjax import export_loader
 from rmjax.errors import UserError
 
-SUPPORTED = ("ddpg", "td3", "sac", "dqn", "ddqn", "qlearning")
+SUPPORTED = ("ddpg", "td3", "sac", "ppo", "dqn", "ddqn", "qlearning")
 ACTOR_JSON = "actor.json"
 LOADER_NAME = "load_actor.py"
 LAYER_NORM_EPSILON = 1e-6  # flax.linen.LayerNorm's default, which the networks use
@@ -118,6 +121,26 @@ def actor_spec(name: str, lstate, info: dict, num_actions: int | None,
                            "hidden": list(cfg.hidden), "activation": cfg.activation,
                            "layer_norm": bool(cfg.layer_norm)}
         spec["action"] = {"size": int(action_size), "low": -1.0, "high": 1.0}
+        spec["normaliser"] = _normaliser(state, arrays)
+        spec["matmul_dtype"] = cfg.matmul_dtype
+    elif name == "ppo":
+        cfg = state.config
+        if cfg.torso is not None:
+            raise UserError("rmjax export: a ppo with a conv torso (frame observations) is "
+                            "not supported; the MLP policy is")
+        params = state.params["net"]["params"]["actor"]
+        ops = _trunk(params, arrays, len(cfg.hidden), bool(cfg.layer_norm), cfg.activation,
+                     "output")
+        spec["network"] = {"trunk": ops, "hidden": list(cfg.hidden),
+                           "activation": cfg.activation, "layer_norm": bool(cfg.layer_norm)}
+        if state.discrete:
+            spec["kind"] = "discrete"
+            spec["network"]["output"] = "logits"
+            spec["action"] = {"num_actions": int(state.num_actions)}
+        else:
+            spec["kind"] = "continuous"
+            spec["network"]["output"] = "clip"
+            spec["action"] = {"size": int(action_size), "low": -1.0, "high": 1.0}
         spec["normaliser"] = _normaliser(state, arrays)
         spec["matmul_dtype"] = cfg.matmul_dtype
     elif name in ("dqn", "ddqn"):

@@ -20,12 +20,13 @@ integer, else the argmax of its one-hot).
 
 What comes out (``policy.spec["kind"]``):
 
-- ``"continuous"`` (DDPG, TD3, SAC): the greedy action in ``[-1, 1]^A``, float32 ``[..., A]``:
-  ``tanh`` of the network's output (SAC: ``tanh`` of the Gaussian's mean, its first ``A``
-  outputs). The MuJoCo tasks apply it as it is (the actuators' range is ``[-1, 1]``).
-- ``"discrete"`` (DQN, Q-learning): the greedy action, int64 ``[...]``: the first maximal
-  ``Q(s, .)``. rmjax's own greedy acting breaks ties uniformly at random; pass ``rng`` (a
-  ``numpy.random.Generator``) to do the same. ``policy.q_values(obs_env, u)`` gives ``Q``.
+- ``"continuous"`` (DDPG, TD3, SAC, PPO): the greedy action in ``[-1, 1]^A``, float32
+  ``[..., A]``: ``tanh`` of the network's output (SAC: ``tanh`` of the Gaussian's mean, its
+  first ``A`` outputs; PPO: the Gaussian's mean clipped to ``[-1, 1]``). The MuJoCo tasks apply it as it is (the actuators' range is ``[-1, 1]``).
+- ``"discrete"`` (DQN, Q-learning, PPO): the greedy action, int64 ``[...]``: the first maximal
+  ``Q(s, .)`` (PPO: of the policy's logits). rmjax's own greedy acting breaks Q ties
+  uniformly at random; pass ``rng`` (a ``numpy.random.Generator``) to do the same.
+  ``policy.q_values(obs_env, u)`` gives ``Q`` (PPO: the logits).
 
 The export itself (``rmjax export RUN_DIR -o DIR``) is one ``actor.npz``: the arrays, and
 under ``"spec.json"`` the JSON description (architecture, layer names, observation layout, RM
@@ -159,6 +160,10 @@ class Policy:
             return np.tanh(h).astype(np.float32)
         if out == "tanh-mean":  # SAC: [mean, log_std]
             return np.tanh(h[..., :self.spec["action"]["size"]]).astype(np.float32)
+        if out == "clip":  # PPO, continuous: the Gaussian's mean, clipped to the bounds
+            return np.clip(h, -1.0, 1.0).astype(np.float32)
+        if out == "logits":  # PPO, discrete: the greedy action is their argmax
+            return h
         if out == "q":
             return self._run(net["heads"]["action_value"], h)
         if out == "dueling-q":

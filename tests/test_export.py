@@ -39,6 +39,12 @@ RUNS = {
                            "layer_norm": True, "batch_size": 8, "learning_starts": 50,
                            "lr": 1e-3}}),
     "qlearning": (LINE, {"steps": 2000, "algo": "crm"}),
+    # PPO with its observation normaliser, continuous (the slider) and discrete (the line).
+    "ppo": (SLIDER, {"steps": 400, "algo": "cpb", "num_envs": 2, "steps_per_iteration": 20,
+                     "ppo": {"hidden": [16, 8], "minibatches": 2, "epochs": 2}}),
+    "ppo-discrete": (LINE, {"steps": 400, "algo": "cpb", "num_envs": 2, "steps_per_iteration": 20,
+                            "ppo": {"hidden": [16], "minibatches": 2, "epochs": 2,
+                                    "activation": "relu", "layer_norm": True}}),
 }
 
 
@@ -96,7 +102,7 @@ def _export(learner: str, tmp_path_factory):
         env, values = RUNS[learner]
         base = tmp_path_factory.mktemp(learner)
         run_dir = base / "run"
-        run_to_dir(_config(env, learner, **values), run_dir)
+        run_to_dir(_config(env, learner.split("-")[0], **values), run_dir)
         out = base / "actor"
         buf_out, buf_err = io.StringIO(), io.StringIO()
         with contextlib.redirect_stdout(buf_out), contextlib.redirect_stderr(buf_err):
@@ -125,7 +131,7 @@ def test_export_writes_the_files_and_checks_itself(exported):
     learner, policy, _, out, stdout = exported
     assert sorted(p.name for p in out.iterdir()) == ["actor.json", "actor.npz", "load_actor.py"]
     spec = json.loads((out / "actor.json").read_text())
-    assert spec["format"] == "rmjax-actor" and spec["learner"] == learner
+    assert spec["format"] == "rmjax-actor" and spec["learner"] == learner.split("-")[0]
     assert spec["observation"]["rm_states"] == policy.env.num_rm_states
     assert spec["rm"]["state_names"][:2] == ["go_right", "go_left"]
     assert "check:" in stdout
@@ -136,6 +142,10 @@ def test_export_writes_the_files_and_checks_itself(exported):
     if learner in ("ddpg", "td3", "sac"):
         assert spec["normaliser"] is not None  # every run here normalises its inputs
         assert spec["network"]["output"] == ("tanh-mean" if learner == "sac" else "tanh")
+    if learner.startswith("ppo"):
+        assert spec["normaliser"] is not None  # PPO's default
+        assert spec["network"]["output"] == ("clip" if learner == "ppo" else "logits")
+        assert spec["kind"] == ("continuous" if learner == "ppo" else "discrete")
     if learner == "dqn":
         assert spec["network"]["output"] == "dueling-q"
         assert any("layer_norm" in op for op in spec["network"]["heads"]["state_value"])
@@ -236,3 +246,5 @@ def test_unsupported_learner_is_one_line():
         actor_spec("hrm", None, {}, 4, 1)
     with pytest.raises(UserError, match="conv torso"):
         actor_spec("dqn", None, {"dqn": {"torso": {"frame_shape": [8, 8, 1]}}}, 4, 1)
+    with pytest.raises(UserError, match="not 'ppo2'"):
+        actor_spec("ppo2", None, {}, 4, 1)
