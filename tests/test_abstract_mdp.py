@@ -84,6 +84,23 @@ def test_counts_and_estimated_mdp_by_hand():
     assert float(state2.counts.sum()) == float(state.counts.sum()) + 1
 
 
+
+def test_a_dropped_step_is_not_counted():
+    """A host env's dropped step (no valid counterfactual row: rmjax.hostenv.task) is no
+    transition of the abstract MDP, whatever the RM states it records."""
+    sh = shaping(abstraction="rm_state", categories=[0, 0, 1, 1])
+    steps, _ = record([(0, 1, 0, 2, 0.0, False, False), (1, 2, 0, 0, 3.0, False, True),
+                       (0, 1, 0, 0, 1.0, False, False)])
+    valid = jnp.asarray([[[True, False, False]], [[False, False, False]],
+                         [[True, True, True]]])  # [K, N=1, U]; step 1 dropped
+    steps["transition"]["crm_valid"] = valid
+    state, _ = sh.observe(sh.init(1), steps)
+    want = np.zeros((3, 2, 4))
+    want[0, 1, 1] = 1
+    want[0, 0, 1] = 1
+    np.testing.assert_array_equal(state.counts, want)
+    assert float(state.reward_sum.sum()) == 1.0
+
 def test_label_abstraction_uses_the_label_that_entered_the_state():
     sh = shaping(abstraction="labels")  # props a, b: 4 abstract states, end state 4
     steps, rows = record([

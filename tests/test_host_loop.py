@@ -172,6 +172,35 @@ def test_off_policy_learner_learns_and_survives_a_killed_worker(monkeypatch, tmp
     assert last["env_terminations"] > 20 and np.isfinite(last["episode_return"])
 
 
+
+@pytest.mark.parametrize("learner", ["qlearning", "ppo"])
+def test_online_and_on_policy_learners_survive_a_killed_worker(tmp_path, learner):
+    """The online (tabular) and on-policy (PPO) drivers through the host loop, a worker
+    killed before the first step: the run completes, the dropped episodes are counted, and
+    the dropped steps' rows reach the learner with weight 0 (drivers._row_weights)."""
+    over = {"learner": learner, "algo": "cpb", "steps": 800, "eval_points": 2}
+    if learner == "ppo":
+        over.update(steps_per_iteration=20, ppo={"hidden": [8], "minibatches": 2,
+                                                 "epochs": 1})
+    cfg = corridor_config(**over)
+    trainer = make_host_train(cfg)
+    steps = {"transition": {"crm_valid": jnp.array([[[True, True]], [[False, False]]])}}
+    from rmjax.train import drivers
+
+    weights = drivers._row_weights(types.SimpleNamespace(
+        row_weights=lambda tr: jnp.any(tr["crm_valid"], -1).astype(jnp.float32)),
+        trainer.product)
+    np.testing.assert_array_equal(weights(steps["transition"]), [[1.0], [0.0]])
+
+    def kill_one(pool):
+        os.kill(pool.pids[0], signal.SIGKILL)
+
+    res = train_host(cfg, out_dir=str(tmp_path), trainer=trainer, on_pool=kill_one)
+    last = res.rows[-1]
+    assert res.summary["complete"] and last["worker_restarts"] == 1
+    assert last["dropped_episodes"] == 2 and np.isfinite(last["episode_return"])
+    assert all(np.isfinite(v) for v in res.learner_rows[-1].values())
+
 def test_cli_trains_and_resumes_a_host_task(tmp_path):
     from click.testing import CliRunner
 

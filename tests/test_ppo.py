@@ -69,6 +69,30 @@ def test_clipped_surrogate_and_value_losses_by_hand():
                                atol=1e-6)
 
 
+
+def test_dropped_steps_take_no_part_in_gae_or_the_losses():
+    """A host env's dropped step (weight 0; it also ends its episode): zero TD error, so the
+    step before keeps its one-step estimate; the losses are the means over the other rows."""
+    gamma, lam = 0.9, 0.8
+    r, v, v_next = [1.0, 0.5, 7.0, 0.2], [0.3, 0.1, 0.4, 0.2], [0.1, 0.4, 0.4, 0.6]
+    ended = [False, False, True, False]  # step 2 is the dropped one (truncated)
+    valid = [True, True, False, True]
+    c = lambda a: jnp.asarray(a)[:, None]  # noqa: E731  [K, N = 1]
+    adv, _ = ppo.gae(c(r), c(v), c(v_next), c([False] * 4), c(ended), gamma, lam, c(valid))
+    d = [r[t] + gamma * v_next[t] - v[t] for t in range(4)]
+    want = [d[0] + gamma * lam * d[1], d[1], 0.0, d[3]]
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], want, rtol=1e-6, atol=1e-6)
+    ratio = jnp.array([0.5, 1.0, 9.0, 1.5])
+    a = jnp.array([1.0, 2.0, 50.0, -1.0])
+    mask = jnp.array(valid)
+    keep = jnp.array([0, 1, 3])
+    np.testing.assert_allclose(ppo.clipped_surrogate_loss(ratio, a, 0.2, mask),
+                               ppo.clipped_surrogate_loss(ratio[keep], a[keep], 0.2), atol=1e-6)
+    value, old, target = jnp.array([1.0, 0.0, 9.0, 2.0]), jnp.zeros(4), jnp.ones(4)
+    np.testing.assert_allclose(ppo.value_loss_fn(value, old, target, 0.2, True, mask),
+                               ppo.value_loss_fn(value[keep], old[keep], target[keep], 0.2),
+                               atol=1e-6)
+
 def test_clipped_gaussian_likelihood():
     mean, log_std = jnp.array([0.3, -0.5, 0.9]), jnp.log(jnp.array([0.5, 0.2, 2.0]))
     a = jnp.array([0.1, -1.0, 1.0])  # inside, at the lower bound, at the upper bound

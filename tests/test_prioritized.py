@@ -244,3 +244,25 @@ def test_dropped_steps_are_neither_stored_nor_given_priority(mode, algo, reachab
     assert set(np.asarray(batch.obs_env[:, 0]).astype(int).tolist()) <= set(real_ids)
     plain = test_replay._sample(buf, jax.random.PRNGKey(8), rm, n=256, algo=algo)
     assert set(np.asarray(plain.obs_env[:, 0]).astype(int).tolist()) <= set(real_ids)
+
+
+@pytest.mark.parametrize("algo", ["cpb", "crm", "rs"])
+def test_online_rows_of_dropped_steps_have_weight_zero(algo):
+    """What the online and on-policy drivers give the learner with each step's rows
+    (rmjax.experience.Experience.row_weights): 0 on a dropped step's rows, 1 elsewhere."""
+    from rmjax import experience
+
+    rm = tiny_rm()
+    t, c, a, r = _with_dropped(synthetic_steps(rm, 0), [1, 2])
+    exp = experience.make(algo, rm, obs_kind="index", gamma=0.9, gamma_rs=0.9)
+    w = np.asarray(exp.row_weights(t))
+    lead = np.asarray(t["crm_valid"]).shape[:-1]
+    real = np.ones(int(np.prod(lead)))
+    real[[1, 2]] = 0
+    real = real.reshape(lead)
+    want = np.broadcast_to(real[..., None], lead + (U,)) if algo == "crm" else real
+    np.testing.assert_array_equal(w, want)
+    rows = jax.vmap(jax.vmap(exp.step_rows))(t, c, a, r) if len(lead) == 2 else \
+        jax.vmap(exp.step_rows)(t, c, a, r)
+    assert np.shape(rows.reward) == w.shape
+    assert exp.row_weights({k: v for k, v in t.items() if k != "crm_valid"}) is None

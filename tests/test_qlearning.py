@@ -58,6 +58,19 @@ def test_update_matches_hand_computation():
     assert float(_q(st3)[0, 0, 2]) == pytest.approx(2 + 0.5 * (0.9 - 2))
 
 
+
+def test_rows_of_weight_zero_are_not_applied():
+    """A host env's dropped step comes with weight 0 (rmjax.experience.Experience.row_weights):
+    the table and the count of applied rows are as if its row were absent."""
+    st = ql.init(jax.random.key(0), SPEC)
+    rows = _rows([0, 1, 0], [0, 1, 0], [1, 3, 2], [0.0, 1.0, 5.0], [1, 2, 0], [1, 2, 0],
+                 [False, True, False])
+    weighted, m = ql.update(st, rows._replace(weight=jnp.array([1.0, 0.0, 1.0])))
+    kept, m_kept = ql.update(st, jax.tree.map(lambda x: x[jnp.array([0, 2])], rows))
+    np.testing.assert_array_equal(weighted.q, kept.q)
+    assert int(weighted.updates) == 2 and float(_q(weighted)[1, 1, 3]) == 2.0
+    assert float(m.td_abs_mean) == pytest.approx(float(m_kept.td_abs_mean))
+
 def test_one_hot_obs_and_parallel_mode_agree_on_distinct_rows():
     rows = _rows([0, 1, 2], [0, 1, 0], [0, 1, 2], [0.0, 1.0, 0.5], [1, 2, 0], [1, 0, 1],
                  [False, True, False])

@@ -32,7 +32,8 @@ class Transition(NamedTuple):
     reward: jax.Array  # f32[...]
     next_obs: jax.Array
     terminal: jax.Array  # bool[...]: the target must not bootstrap
-    # f32[...] importance-sampling weights of the rows (prioritized replay); None: all 1
+    # f32[...] importance-sampling weights of the rows (prioritized replay); from the online
+    # and on-policy drivers, 0 on a host env's dropped steps (not to be applied); None: all 1
     weight: jax.Array | None = None
     # bool[...]: on-policy rollouts ([K, N] in time order): the episode ended after this row
     # (terminal, or truncated by the time limit); None elsewhere

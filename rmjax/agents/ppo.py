@@ -321,14 +321,18 @@ def act(state: PPOState, obs: jax.Array, key: jax.Array, explore: bool | jax.Arr
 
 
 # -- the update ---------------------------------------------------------------------------------
-def gae(reward, value, next_value, terminal, ended, gamma, lam):
+def gae(reward, value, next_value, terminal, ended, gamma, lam, valid=None):
     """GAE(lambda) over a rollout with leading axes ``[K, N]`` in time order (module doc):
     ``(advantages, value targets)``. ``next_value`` is ``V`` of each step's own next state;
-    ``terminal`` stops the bootstrap, ``ended`` (terminal or truncated) the sum."""
+    ``terminal`` stops the bootstrap, ``ended`` (terminal or truncated) the sum. ``valid``
+    (bool, ``None``: all): a step that is not (a host env's dropped step, which also ends its
+    episode) has a zero TD error, so the step before it keeps its one-step estimate."""
     f32 = jnp.float32
     not_term = 1.0 - jnp.asarray(terminal, f32)
     not_end = 1.0 - jnp.asarray(ended, f32)
     delta = reward + gamma * not_term * next_value - value
+    if valid is not None:
+        delta = jnp.where(valid, delta, 0.0)
 
     def back(adv_next, x):
         d, cont = x
@@ -371,23 +375,35 @@ def scale_rewards(state: PPOState, reward: jax.Array, ended: jax.Array):
     return scaled, ret_rms, returns
 
 
-def clipped_surrogate_loss(ratio, advantage, clip_eps) -> jax.Array:
-    """``-mean(min(rho A, clip(rho, 1 - eps, 1 + eps) A))``."""
+def _mean(x, mask=None) -> jax.Array:
+    """The mean of ``x``, over the rows where ``mask`` (``None``: all) is true."""
+    if mask is None:
+        return jnp.mean(x)
+    m = mask.astype(x.dtype)
+    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
+def clipped_surrogate_loss(ratio, advantage, clip_eps, mask=None) -> jax.Array:
+    """``-mean(min(rho A, clip(rho, 1 - eps, 1 + eps) A))`` (over ``mask``'s rows)."""
     clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
-    return -jnp.mean(jnp.minimum(ratio * advantage, clipped * advantage))
+    return -_mean(jnp.minimum(ratio * advantage, clipped * advantage), mask)
 
 
-def value_loss_fn(value, value_old, target, clip_eps, clip: bool = True) -> jax.Array:
+def value_loss_fn(value, value_old, target, clip_eps, clip: bool = True,
+                  mask=None) -> jax.Array:
     """``0.5 mean(max((V - R)^2, (V_clip - R)^2))`` with ``V_clip = V_old + clip(V - V_old,
-    -eps, eps)``; ``0.5 mean((V - R)^2)`` when not ``clip``."""
+    -eps, eps)``; ``0.5 mean((V - R)^2)`` when not ``clip`` (over ``mask``'s rows)."""
     if not clip:
-        return 0.5 * jnp.mean(jnp.square(value - target))
+        return 0.5 * _mean(jnp.square(value - target), mask)
     v_clip = value_old + jnp.clip(value - value_old, -clip_eps, clip_eps)
-    return 0.5 * jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(v_clip - target)))
+    return 0.5 * _mean(jnp.maximum(jnp.square(value - target), jnp.square(v_clip - target)),
+                       mask)
 
 
-def loss(state: PPOState, params, obs, action, logp_old, value_old, advantage, target):
-    """The PPO loss of one minibatch and its parts (module doc, step 4)."""
+def loss(state: PPOState, params, obs, action, logp_old, value_old, advantage, target,
+         mask=None):
+    """The PPO loss of one minibatch and its parts (module doc, step 4); ``mask`` (bool
+    rows, ``None``: all) leaves out a host env's dropped steps."""
     cfg = state.config
     out, value = forward(state, params, obs)
     logp = log_prob(state, params, out, action)
@@ -395,15 +411,18 @@ def loss(state: PPOState, params, obs, action, logp_old, value_old, advantage, t
     ratio = jnp.exp(log_ratio)
     adv = advantage
     if cfg.normalize_advantages:
-        adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
-    policy_loss = clipped_surrogate_loss(ratio, adv, cfg.clip_eps)
-    value_loss = value_loss_fn(value, value_old, target, cfg.clip_eps, cfg.clip_value_loss)
-    ent = jnp.mean(entropy(state, params, out))
+        mean = _mean(adv, mask)
+        std = jnp.sqrt(_mean(jnp.square(adv - mean), mask))
+        adv = (adv - mean) / (std + 1e-8)
+    policy_loss = clipped_surrogate_loss(ratio, adv, cfg.clip_eps, mask)
+    value_loss = value_loss_fn(value, value_old, target, cfg.clip_eps, cfg.clip_value_loss,
+                               mask)
+    ent = _mean(entropy(state, params, out), mask)
     total = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * ent
     parts = {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent,
-             "approx_kl": jnp.mean((ratio - 1.0) - log_ratio),
-             "clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > cfg.clip_eps)
-                                       .astype(jnp.float32))}
+             "approx_kl": _mean((ratio - 1.0) - log_ratio, mask),
+             "clip_fraction": _mean((jnp.abs(ratio - 1.0) > cfg.clip_eps)
+                                    .astype(jnp.float32), mask)}
     return total, parts
 
 
@@ -451,14 +470,19 @@ def update(state: PPOState, rollout: Transition,
     ret_rms, returns = state.ret_rms, state.returns
     if cfg.normalize_reward:
         reward, ret_rms, returns = scale_rewards(state, reward, ended)
+    # rows of a host env's dropped steps (weight 0) take no part (gae, the losses, the
+    # normaliser)
+    valid = None if rollout.weight is None else jnp.reshape(rollout.weight, (K, N)) > 0
     advantage, target = gae(reward, value_old, next_value, terminal, ended, cfg.gamma,
-                            cfg.gae_lambda)
+                            cfg.gae_lambda, valid)
     # 4. epochs of shuffled minibatches
     B = K * N
     size = max(1, B // cfg.minibatches)
     count = B // size
-    flat = jax.tree.map(lambda x: jnp.reshape(x, (B,) + x.shape[2:]),
-                        (obs, action, logp_old, value_old, advantage, target))
+    columns = (obs, action, logp_old, value_old, advantage, target)
+    if valid is not None:
+        columns += (valid,)
+    flat = jax.tree.map(lambda x: jnp.reshape(x, (B,) + x.shape[2:]), columns)
     flat = jax.lax.stop_gradient(flat)
     lr = current_lr(state)
 
@@ -479,7 +503,7 @@ def update(state: PPOState, rollout: Transition,
     new = state.replace(params=params, opt_state=opt_state, ret_rms=ret_rms, returns=returns,
                         steps=state.steps + f32(B))
     # 5. the normaliser learns the rollout's inputs for the next one
-    new = update_obs_normaliser(new, obs)
+    new = update_obs_normaliser(new, obs, valid)
     return new, metrics
 
 

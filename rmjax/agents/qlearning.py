@@ -119,18 +119,23 @@ def update(state: QState, batch: Transition,
     del key
     cfg = state.config
     s, a, r, s2, term = _flatten(batch)
+    # batch.weight: 0 for rows not to apply (a host env's dropped step); None: all 1
+    w = (jnp.ones_like(r) if batch.weight is None
+         else jnp.asarray(batch.weight, jnp.float32).reshape(r.shape))
     if state.spec.sequential:
         def body(q, row):
-            s_, a_, r_, s2_, t_ = row
+            s_, a_, r_, s2_, t_, w_ = row
             td = _target(q, cfg, r_, s2_, t_) - q[s_, a_]
-            return q.at[s_, a_].add(cfg.lr * td), td
+            return q.at[s_, a_].add(cfg.lr * w_ * td), td
 
-        q, td = jax.lax.scan(body, state.q, (s, a, r, s2, term))
+        q, td = jax.lax.scan(body, state.q, (s, a, r, s2, term, w))
     else:
         td = _target(state.q, cfg, r, s2, term) - state.q[s, a]
-        q = state.q.at[s, a].add(cfg.lr * td)
-    new = state.replace(q=q, updates=state.updates + s.shape[0])
-    return new, Metrics(td_abs_mean=jnp.mean(jnp.abs(td)), q_mean=jnp.mean(q))
+        q = state.q.at[s, a].add(cfg.lr * w * td)
+    applied = jnp.sum(w > 0)
+    new = state.replace(q=q, updates=state.updates + applied)
+    td_abs = jnp.sum(jnp.where(w > 0, jnp.abs(td), 0.0)) / jnp.maximum(applied, 1)
+    return new, Metrics(td_abs_mean=td_abs, q_mean=jnp.mean(q))
 
 
 def greedy_policy(state: QState) -> jax.Array:

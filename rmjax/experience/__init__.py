@@ -164,6 +164,19 @@ class Experience:
     def step_rows(self, transition: dict, crm: dict, action, reward) -> Batch:
         return step_rows(self.algo, transition, crm, action, reward, self.rm, self.gamma)
 
+    def row_weights(self, transition: dict) -> jax.Array | None:
+        """f32 weights of the rows :meth:`step_rows` builds from ``transition`` (leading axes
+        as its, ``[..., U]`` under CRM): 1 for a real step's rows, 0 for a host environment's
+        dropped step (its worker failed: no transition exists), which an online or on-policy
+        learner must not apply; ``None`` when every step is real (no ``crm_valid`` recorded)."""
+        real = replay.real_steps(transition)
+        if real is None:
+            return None
+        w = real.astype(jnp.float32)
+        if self.base == "crm":
+            w = jnp.broadcast_to(w[..., None], w.shape + (self.num_rm_states,))
+        return w
+
     # -- off-policy learners: the replay ----------------------------------------------------
     def sizes(self) -> dict[str, int]:
         """Effective replay sizes (``capacity_steps``, ``slots``, ``batch_size``, ...)."""

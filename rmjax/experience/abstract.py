@@ -70,6 +70,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from rmjax.experience import replay
 from rmjax.experience.rows import Batch
 
 
@@ -369,6 +370,8 @@ class AbstractShaping:
             z2 = jnp.where(term, Z, self._abstract(tr_k["next_obs_env"], tr_k["next_rm_state"],
                                                    tr_k["label"]))
             counted = jnp.ones_like(term) if self.config.self_loops else (z != z2)
+            if replay.VALID in tr_k:  # a host env's dropped step is no transition: not counted
+                counted = counted & jnp.any(tr_k[replay.VALID], axis=-1)
             w = counted.astype(jnp.float32)
             counts = counts.at[z, c, z2].add(w)
             reward_sum = reward_sum.at[z, c].add(w * jnp.asarray(reward, jnp.float32))

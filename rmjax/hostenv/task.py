@@ -103,6 +103,10 @@ class HostRMState(NamedTuple):
 class HostProduct:
     """The JAX side of a host task; see the module doc."""
 
+    # Its steps can be dropped (a failed worker): the online and on-policy drivers then give
+    # those rows weight 0 (rmjax.experience.Experience.row_weights). JAX envs never drop.
+    drops_steps = True
+
     def __init__(self, task: HostTask):
         self.task, self.rm = task, task.rm
         lab = task.labeller

@@ -247,6 +247,7 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                         f"(expected 1, got {M})")
 
     shaper = _abstract_shaping(config, env, learner, spec)
+    row_weights = _row_weights(exp, env)
 
     def learn(state, steps, key):
         lstate = state.learner if shaper is not None else state
@@ -255,11 +256,13 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         # [K, N] steps -> rows in time order (env-major within a step), applied sequentially.
         rows = jax.vmap(jax.vmap(exp.step_rows))(steps["transition"], steps["crm"],
                                                 steps["action"], steps["reward"])
+        weight = row_weights(steps["transition"])
         if shaper is None:
-            return learner.update(lstate, exp.transition(rows), key)
+            return learner.update(lstate, exp.transition(rows)._replace(weight=weight), key)
         # Abstract-MDP shaping: count the steps, re-solve the abstract MDP when due, add F.
         astate, rows = shaper.shape(state.shaping, steps, rows, crm=exp.base == "crm")
-        lstate, metrics = learner.update(lstate, exp.transition(rows), key)
+        lstate, metrics = learner.update(lstate, exp.transition(rows)._replace(weight=weight),
+                                         key)
         return ShapedState(lstate, astate), metrics
 
     if shaper is None:
@@ -277,6 +280,15 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                           K, M, init_actor_state, end_episodes,
                           info=dict(learner.info, abstract_mdp=shaper.info()),
                           state_diagnostics=_learner_diagnostics(learner, lambda s: s.learner))
+
+
+def _row_weights(exp: experience.Experience, env) -> Callable[[dict], jax.Array | None]:
+    """The weights of the rows an online or on-policy learner is given: 0 on a host env's
+    dropped steps (no real transition; ``env.drops_steps``), so that they are not applied;
+    ``None`` (every row counts, the learner's own arithmetic unchanged) for JAX envs."""
+    if getattr(env.unwrapped, "drops_steps", False):
+        return exp.row_weights
+    return lambda transition: None
 
 
 class ShapedState(NamedTuple):
@@ -526,6 +538,7 @@ def make_on_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                         f"table sets the epochs and minibatches; expected 1, got {M})")
     shaper = _abstract_shaping(config, env, learner, spec)
     learner_of = (lambda s: s) if shaper is None else (lambda s: s.learner)
+    row_weights = _row_weights(exp, env)
 
     def learn(state, steps, key):
         lstate = learner_of(state)
@@ -536,7 +549,8 @@ def make_on_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         if shaper is not None:
             astate, rows = shaper.shape(state.shaping, steps, rows)
         tr = steps["transition"]
-        rollout = exp.transition(rows)._replace(ended=tr["terminated"] | tr["truncated"])
+        rollout = exp.transition(rows)._replace(ended=tr["terminated"] | tr["truncated"],
+                                                weight=row_weights(tr))
         lstate, metrics = learner.update(lstate, rollout, key)
         return (lstate if shaper is None else ShapedState(lstate, astate)), metrics
 
