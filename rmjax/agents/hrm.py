@@ -282,7 +282,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
                                  tuple(map(flat, (s, a, r, s2, done, valid))))
 
         # -- controller: the step's reward goes to each env's option; SMDP update at its end --
-        from rmjax.experience import cell_index
+        from rmjax.experience import cell_index, replay
 
         u, un = tr["rm_state"], tr["next_rm_state"]
         terminated = tr["terminated"]
@@ -295,6 +295,9 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         ends = (un != u) | terminated | tr["truncated"]
         u_next = jnp.minimum(un, U - 1)
         s_next = cell_index(tr["next_obs_env"]) * U + u_next
+        # a host env's dropped step ends the option, but its SMDP row is no experience
+        real = replay.real_steps(tr)
+        learn_end = ends if real is None else ends & real
 
         def controller_update(qc, row):
             start, o, ret_, k_, s2_, u2_, term_, end_ = row
@@ -306,14 +309,15 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
 
         q_ctrl, td_c = jax.lax.scan(controller_update, state.q_controller,
                                     (actor_state.start, actor_state.option, ret, k, s_next,
-                                     u_next, terminated, ends))
+                                     u_next, terminated, learn_end))
         new_actor = ActingState(jnp.where(ends, -1, actor_state.option), actor_state.start,
                                 jnp.where(ends, 0.0, ret), jnp.where(ends, 0, k))
         n_rows = jnp.maximum(jnp.sum(valid), 1)
         metrics = {"option_td_abs_mean": jnp.sum(jnp.abs(td)) / n_rows,
                    "option_rows": jnp.sum(valid).astype(jnp.float32),
-                   "controller_updates": jnp.sum(ends).astype(jnp.float32),
-                   "controller_td_abs_mean": jnp.sum(td_c) / jnp.maximum(jnp.sum(ends), 1)}
+                   "controller_updates": jnp.sum(learn_end).astype(jnp.float32),
+                   "controller_td_abs_mean": jnp.sum(td_c) / jnp.maximum(jnp.sum(learn_end),
+                                                                         1)}
         new = state.replace(q_options=q_opt, q_controller=q_ctrl,
                             updates=state.updates + jnp.sum(valid).astype(jnp.int32))
         return new, new_actor, metrics

@@ -367,7 +367,11 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
                 "u": jnp.argmax(start[:, D:], axis=-1).astype(jnp.int32),
                 "option": jnp.maximum(actor_state.option, 0), "ret": ret, "k": k,
                 "next_obs_env": next_env, "next_u": u_next, "terminal": terminated}
-        creplay = ring_add(state.controller_replay, crow, ends & (actor_state.option >= 0))
+        stored = ends & (actor_state.option >= 0)
+        from rmjax.experience import replay
+
+        real = replay.real_steps(tr)  # a host env's dropped step: its SMDP row is not stored
+        creplay = ring_add(state.controller_replay, crow, stored if real is None else stored & real)
         cb = ring_sample(creplay, k_csample, c_batch)
         cb = {"obs": controller_input(cb["obs_env"], cb["u"]), "option": cb["option"],
               "ret": cb["ret"], "k": cb["k"],
