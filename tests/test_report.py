@@ -256,3 +256,18 @@ def test_events_per_episode_over_the_last_interval_and_the_run():
     # last interval: 8 episodes, 200 steps, frags 6 + 2, deaths 2 + 1; run: 14 episodes
     assert row[2:] == ["100-200", "8", "25", "1", "0.375", "–", "14", "0.643", "0.643", "–"]
     assert event_rate_row(run, ["kills"]) is None
+
+
+def test_run_labels_match_across_tasks():
+    """Runs sharing an algo are told apart by their tag, without the task's name, so the
+    cross-task aggregates pair the same variant on every task."""
+    import types
+
+    from rmjax.sweep.report import run_labels
+
+    runs = lambda env: [types.SimpleNamespace(algo=a, name=f"{env}__{n}")  # noqa: E731
+                        for a, n in [("cpb", "cpb"), ("rs", "rs"),
+                                     ("cpb", "cpb__abstract-mdp")]]
+    assert run_labels("office", runs("office")) == ["cpb", "rs", "cpb__abstract-mdp"]
+    assert run_labels("office-t3", runs("office-t3")) == run_labels("office", runs("office"))
+    assert run_labels("x", [types.SimpleNamespace(algo="crm", name="x__crm")]) == ["crm"]

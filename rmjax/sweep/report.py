@@ -193,6 +193,16 @@ def run_row(run: RunData, metric: str, threshold: float | None) -> dict[str, Any
 
 # -- the report --------------------------------------------------------------------------------
 
+def run_labels(env: str, env_runs: list[RunData]) -> list[str]:
+    """Each run's label in the plots and comparisons of task ``env``: its algo where that is
+    unique among the task's runs, else its name without the task (``cpb__abstract-mdp``), so
+    that the same variant has the same label on every task (the cross-task aggregates)."""
+    prefix = f"{env}__"
+    return [r.algo if sum(x.algo == r.algo for x in env_runs) == 1
+            else (r.name[len(prefix):] if r.name.startswith(prefix) else r.name)
+            for r in env_runs]
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -337,8 +347,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         out += [_markdown_table(header, rows), ""]
 
         curve_path = plot_dir / f"curves_{_file_slug(env)}.png"
-        labels = [r.algo if sum(x.algo == r.algo for x in env_runs) == 1 else r.name
-                  for r in env_runs]
+        labels = run_labels(env, env_runs)
         plots.learning_curves([(lab, r.metrics) for lab, r in zip(labels, env_runs)], metric,
                               curve_path, title=f"{env}: {metric.replace('_', ' ')}",
                               threshold=threshold)
@@ -418,8 +427,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
     stat_tasks = []
     for env in envs:
         env_runs = [r for r in runs if r.env == env]
-        labels = [r.algo if sum(x.algo == r.algo for x in env_runs) == 1 else r.name
-                  for r in env_runs]
+        labels = run_labels(env, env_runs)
         stat_tasks.append((env, spec.metric_for(env),
                            [(lab, r.algo, r.metrics) for lab, r in zip(labels, env_runs)]))
     out += aggregates.report_sections(stat_tasks, reps=spec.bootstrap_reps, plot_dir=plot_dir,
