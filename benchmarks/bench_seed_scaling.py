@@ -19,8 +19,9 @@ Cases (full): 1, 5, 8 seeds in float32, and 1 and 8 seeds with bfloat16 matmuls
 (``ddpg.matmul_dtype``), 3 runs each (the ratios take the median of each case, the 1-seed
 baseline included); quick: 1 and 8 seeds, float32, once. The other layout, 8 seeds in
 one process with the seed axis ``shard_map``ped over two CPU devices (``RMJAX_CPU_DEVICES=2``,
-``--processes inline``; no watchdog), runs in a sub-process (3 times in full mode, once in
-quick mode), timed the same way.
+``--processes inline``; no watchdog), runs in a sub-process (float32 and bfloat16, 3 times
+each in full mode; float32 once in quick mode), timed the same way. ``--layouts
+processes|inline`` runs one layout only (its JSON then holds only that layout's records).
 """
 
 from __future__ import annotations
@@ -96,41 +97,54 @@ def _log(seeds, dtype, layout, run, repeats, m):
 INLINE_SEEDS = 8
 
 
+def _inline_layout(opts) -> list[dict]:
+    """The two-device, one-process layout, run in a sub-process (see the module doc)."""
+    try:
+        return common.run_worker("bench_seed_scaling.py", common.forwarded_args(opts),
+                                 devices=2, cache_dir=opts.cache_dir, timeout=1800)
+    except Exception as exc:  # a hang or crash of that layout is a result, not a crash here
+        common.log(f"seed_scaling inline two-device layout failed: {exc}")
+        return [common.record(
+            opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/failed",
+            _params(INLINE_SEEDS, "float32", 1, 1, "inline, 2 devices"),
+            {"outcome": f"failed: {type(exc).__name__}", "restarts": 0, "wall_s": float("nan"),
+             "processes": 1, "devices": 2, "padding_seeds": 0})]
+
+
+def _extend(parser):
+    parser.add_argument("--layouts", default="processes,inline",
+                        help="comma-separated: processes, inline")
+
+
 def main() -> None:
-    opts = common.parse_args("seed_scaling", __doc__)
+    opts = common.parse_args("seed_scaling", __doc__, _extend)
+    layouts = opts.extra["layouts"].split(",")
     started = time.perf_counter()
     if opts.worker_out is not None:  # the in-process, two-device layout
         common.configure(devices=opts.devices, cache_dir=opts.cache_dir)
         repeats = opts.pick(1, 3)
         records = []
-        for r in range(repeats):
-            m = inline_run(INLINE_SEEDS, "float32")
-            layout = f"inline, {m['devices']} devices"
-            _log(INLINE_SEEDS, "float32", layout, r + 1, repeats, m)
-            records.append(common.record(
-                opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/run={r + 1}",
-                _params(INLINE_SEEDS, "float32", r + 1, repeats, layout), m))
+        for dtype in opts.pick(("float32",), ("float32", "bfloat16")):
+            for r in range(repeats):
+                m = inline_run(INLINE_SEEDS, dtype)
+                layout = f"inline, {m['devices']} devices"
+                _log(INLINE_SEEDS, dtype, layout, r + 1, repeats, m)
+                records.append(common.record(
+                    opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/{dtype}/inline/run={r + 1}",
+                    _params(INLINE_SEEDS, dtype, r + 1, repeats, layout), m))
         common.finish(opts, records, started)
         return
     common.configure(devices=1, cache_dir=opts.cache_dir)
     records = []
-    for seeds, dtype, repeats in plan(opts):
+    for seeds, dtype, repeats in (plan(opts) if "processes" in layouts else []):
         for r in range(repeats):
             m = scaling_run(seeds, dtype, timeout_s=900.0)
             _log(seeds, dtype, "processes", r + 1, repeats, m)
             records.append(common.record(
                 opts, f"swimmer-circle/crm/seeds={seeds}/{dtype}/run={r + 1}",
                 _params(seeds, dtype, r + 1, repeats, "processes"), m))
-    try:
-        records += common.run_worker("bench_seed_scaling.py", common.forwarded_args(opts),
-                                     devices=2, cache_dir=opts.cache_dir, timeout=1800)
-    except Exception as exc:  # a hang or crash of that layout is a result, not a crash here
-        common.log(f"seed_scaling inline two-device layout failed: {exc}")
-        records.append(common.record(
-            opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/failed",
-            _params(INLINE_SEEDS, "float32", 1, 1, "inline, 2 devices"),
-            {"outcome": f"failed: {type(exc).__name__}", "restarts": 0, "wall_s": float("nan"),
-             "processes": 1, "devices": 2, "padding_seeds": 0}))
+    if "inline" in layouts:
+        records += _inline_layout(opts)
     common.finish(opts, records, started)
 
 
