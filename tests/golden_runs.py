@@ -23,7 +23,10 @@ HERE = pathlib.Path(__file__).resolve().parent
 GOLDEN = HERE / "data" / ("golden_runs_xla_opt.json" if os.environ.get("RMJAX_TEST_XLA_OPT") == "1"
                           else "golden_runs.json")
 
-OFFICE = {"env": "office-t3", "seeds": 2, "steps": 3000, "eval_points": 3}
+# Recorded when tabular CRM applied all U rows: the option pins that (the filter's own test
+# is tests/test_qlearning.py).
+OFFICE = {"env": "office-t3", "seeds": 2, "steps": 3000, "eval_points": 3,
+          "crm_reachable_only": False}
 SWIMMER = {"env": "swimmer-circle", "seeds": 2, "steps": 120, "steps_per_iteration": 20,
            "updates_per_iteration": 4, "eval_points": 3, "eval_episodes": 0,
            "replay_capacity": 1000, "ddpg": {"hidden": [16, 16], "batch_size": 8}}

@@ -226,3 +226,32 @@ def test_unknown_exploration_policy_is_a_one_line_error():
                           "qlearning": {"exploration": {"name": "boltzman"}}})
     with pytest.raises(UserError, match="qlearning: .*boltzman.*softmax"):
         make_train(cfg)
+
+
+@pytest.mark.parametrize("reachable_only", [True, False])
+def test_tabular_crm_applies_only_the_reachable_rows_by_default(reachable_only):
+    """The online driver under CRM: with crm_reachable_only (the default, as the original
+    wrapper's valid_states) the row of RM state u is applied only where crm_valid holds;
+    without it, all U rows."""
+    from rmjax.train.config import resolve_config
+    from rmjax.train.drivers import make_learner
+
+    cfg = resolve_config({"env": "office-t3", "algo": "crm", "seeds": 1, "steps": 100,
+                          "crm_reachable_only": reachable_only})
+    env = RMProductEnv(make_office_task("office-t3"))
+    adapter = make_learner(cfg, env)
+    U_env = env.num_rm_states
+    state = adapter.init(jax.random.key(0))
+    es = env.reset(jax.random.key(1))
+    nxt = env.step(es, jnp.int32(1))
+    mask = jnp.arange(U_env) % 2 == 0  # rows 0, 2, ... valid
+    tr = dict(nxt.info["transition"], crm_valid=mask)
+    lead = lambda x: jnp.asarray(x)[None, None]  # noqa: E731  [K=1, N=1, ...]
+    steps = {"transition": jax.tree.map(lead, tr), "crm": jax.tree.map(lead, nxt.info["crm"]),
+             "action": lead(jnp.int32(1)), "reward": lead(nxt.reward)}
+    new, _ = adapter.learn(state, steps, jax.random.key(2))
+    q0, q1 = np.asarray(state.q), np.asarray(new.q)
+    cell = int(np.argmax(np.asarray(tr["obs_env"])))
+    changed = [bool((q0[cell * U_env + u] != q1[cell * U_env + u]).any()) for u in range(U_env)]
+    want = [bool(m) for m in mask] if reachable_only else [True] * U_env
+    assert changed == want

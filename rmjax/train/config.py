@@ -49,11 +49,10 @@ class TrainConfig(pydantic.BaseModel):
     scale_with_rm_states: bool = pydantic.Field(
         True, description="CRM: multiply capacity and batch by U, as the original code")
     crm_reachable_only: bool = pydantic.Field(
-        True, description="replay learners, CRM: keep the counterfactual row of RM state u only "
-        "if some RM "
-        "state reaches u under the previous step's label (every state on an episode's first "
-        "step), as the original code; false keeps all U rows. Tabular Q-learning always uses "
-        "all U rows")
+        True, description="CRM: keep (replay learners) or apply (tabular Q-learning) the "
+        "counterfactual row of RM state u only if some RM state reaches u under the previous "
+        "step's label (every state on an episode's first step), as the original code; false "
+        "uses all U rows")
     gamma_rs: float = pydantic.Field(0.9, ge=0, lt=1, description="RS value-iteration discount")
     shaping: Literal["none", "abstract-mdp"] = pydantic.Field(
         "none", description="extra potential-based shaping: 'abstract-mdp' learns the potential "

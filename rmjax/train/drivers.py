@@ -248,6 +248,14 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
 
     shaper = _abstract_shaping(config, env, learner, spec)
     row_weights = _row_weights(exp, env)
+    if exp.base == "crm" and config.crm_reachable_only:
+        # The original's reachable-state filter: the row of RM state u is applied only if
+        # some RM state reaches u under the previous step's label (crm_valid; every state on
+        # an episode's first step; none on a host env's dropped step).
+        def row_weights(transition):  # noqa: F811
+            if replay.VALID not in transition:
+                return None
+            return transition[replay.VALID].astype(jnp.float32)
 
     def learn(state, steps, key):
         lstate = state.learner if shaper is not None else state
