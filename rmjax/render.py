@@ -242,15 +242,37 @@ class _MujocoDrawer:
             self.renderer = None
 
 
+class _HostFrameDrawer:
+    """A host task's observation frames (ViZDoom: the latest of the stacked grey frames, the
+    last channel), scaled up ``scale`` times."""
+
+    backend = "observation frames"
+
+    def __init__(self, frame_shape, scale: int = 4):
+        self.shape, self.scale = tuple(frame_shape), int(scale)
+
+    def frame(self, obs) -> Any:
+        from PIL import Image
+
+        H, W, C = self.shape
+        latest = np.asarray(obs)[:H * W * C].reshape(H, W, C)[..., -1].astype(np.uint8)
+        return Image.fromarray(latest, "L").resize((W * self.scale, H * self.scale),
+                                                   Image.NEAREST)
+
+
 def drawer_for(env):
     """A frame drawer for the product env ``env``'s inner environment; UserError if none."""
     inner = env.unwrapped
+    frame_shape = getattr(getattr(env, "task", None), "frame_shape", None)
+    if frame_shape is not None:  # a host task that sees frames (ViZDoom)
+        return _HostFrameDrawer(frame_shape)
     if hasattr(inner, "mj_model"):
         return _MujocoDrawer(inner.mj_model, side_view="cheetah" in type(inner).__name__.lower())
     if hasattr(inner, "grid") or type(inner).__name__ == "OfficeEnv":
         return _GridDrawer(inner)
     raise UserError(f"no renderer for task '{env.task.name}' ({type(inner).__name__}); "
-                    "--video supports grid worlds (office, craft) and MuJoCo tasks")
+                    "--video supports grid worlds (office, craft), MuJoCo tasks and host "
+                    "tasks with frame observations (ViZDoom)")
 
 
 def episode_frames(env, episode: dict, max_frames: int = DEFAULT_MAX_FRAMES,

@@ -191,3 +191,16 @@ def test_short_doom_training_run_checkpoint_and_resume(monkeypatch, tmp_path):
     assert done.summary["complete"] and [r["step"] for r in done.rows] == [24, 48]
     assert done.rows[-1]["shots"] >= 0 and "kills" in done.rows[-1]
     assert json.dumps(done.rows[0]) == json.dumps(first.rows[0])
+    # greedy episodes of the stored policy, with the frames rmjax eval --video draws
+    from rmjax import render
+    from rmjax.train.host_greedy import host_greedy_episodes, load_host_policy
+
+    policy = load_host_policy(tmp_path, cfg)
+    eps = host_greedy_episodes(policy, 2, key=3, frames_of_first=True)
+    assert len(eps) == 2 and "frame" in eps[0] and "frame" not in eps[1]
+    T = len(eps[0]["reward"])
+    assert eps[0]["frame"].shape == (T, task.obs_shape[0]) and len(eps[0]["rm_state"]) == T + 1
+    assert eps[0]["end"] in ("goal", "failure", "env", "time limit")
+    frames, backend = render.episode_frames(policy.env, eps[0], max_frames=5)
+    assert backend == "observation frames" and 1 <= len(frames) <= 6
+    assert frames[0].size[0] == 4 * task.frame_shape[1]  # 80 x 60 frames scaled 4 times

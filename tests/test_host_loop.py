@@ -201,7 +201,7 @@ def test_online_and_on_policy_learners_survive_a_killed_worker(tmp_path, learner
     assert last["dropped_episodes"] == 2 and np.isfinite(last["episode_return"])
     assert all(np.isfinite(v) for v in res.learner_rows[-1].values())
 
-def test_cli_trains_and_resumes_a_host_task(tmp_path):
+def test_cli_trains_and_resumes_a_host_task(tmp_path, capsys):
     from click.testing import CliRunner
 
     from rmjax.cli import cli
@@ -218,6 +218,23 @@ def test_cli_trains_and_resumes_a_host_task(tmp_path):
     assert config["record"]["host"]["num_envs"] == 4 if "record" in config else True
     r = CliRunner().invoke(cli, args)  # complete: resumes and does nothing more
     assert r.exit_code == 0, r.output
+    # rmjax eval: greedy episodes in a pool of one environment (rmjax.train.host_greedy)
+    r = CliRunner().invoke(cli, ["eval", str(out), "--episodes", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output)
+    assert [e["episode"] for e in res["episodes"]] == [0, 1]
+    for e in res["episodes"]:
+        assert 1 <= e["steps"] <= 200 and e["end"] in ("goal", "env", "time limit")
+        assert e["return"] == pytest.approx(e["reward_per_step"] * e["steps"], rel=1e-5)
+        assert set(e["events"]) >= {"coins"}
+    from rmjax.cli import main
+
+    for bad, message in ([["--video", str(tmp_path / "x.gif")], "no renderer"],
+                         [["--seed", "1"], "out of range"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["eval", str(out), *bad])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
 
 
 def test_host_task_errors_are_one_line():
@@ -227,3 +244,14 @@ def test_host_task_errors_are_one_line():
         make_host_train(corridor_config(seeds=2))
     with pytest.raises(UserError, match="unknown option 'wrokers'"):
         make_host_train(corridor_config(env_options={"wrokers": 2}))
+
+
+def test_env_show_describes_a_host_task():
+    from click.testing import CliRunner
+
+    from rmjax.cli import cli
+
+    r = CliRunner().invoke(cli, ["env", "show", "host-corridor"])
+    assert r.exit_code == 0, r.output
+    assert "labeller events" in r.output and "coins" in r.output
+    assert "no_coin, has_coin" in r.output and "qlearning" in r.output

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import click
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -75,7 +76,11 @@ def show_command(name: str) -> None:
     """Observation / action sizes, episode length, labels and the reward machine of NAME
     (a registered task or an import path 'package.module:function' / 'file.py:function')."""
     import rmjax.envs
+    from rmjax.hostenv import is_host_task
 
+    if is_host_task(name):
+        _show_host_task(name)
+        return
     env = rmjax.envs.make(name)
     task = env.task
     console = Console(soft_wrap=False)
@@ -101,5 +106,39 @@ def show_command(name: str) -> None:
     if oracle is not None:
         info.add_row("oracle: optimal steps", str(oracle.optimal_steps))
         info.add_row("oracle: optimal reward / step", f"{oracle.optimal_reward_per_step:.6g}")
+    console.print(info)
+    _show_rm(console, name, task)
+
+
+def _show_host_task(name: str) -> None:
+    """``rmjax env show`` for a host-environment task (ViZDoom: docs/host_envs.md)."""
+    import rmjax.envs
+    from rmjax.train.defaults import task_defaults
+
+    task = rmjax.envs.make_task(name)
+    lab = task.labeller
+    console = Console(soft_wrap=False)
+    console.print(f"[bold]{task.name}[/bold]" + (f": {task.description}" if task.description
+                                                    else ""))
+    info = Table(show_header=False, box=None)
+    obs = f"{task.obs_shape[0]} values, {np.dtype(task.obs_dtype).name}"
+    if task.frame_shape is not None:
+        H, W, C = task.frame_shape
+        obs += f" ({C} stacked {W} x {H} grey frames)"
+    info.add_row("observation (env)", obs)
+    info.add_row("actions", f"{task.num_actions} (discrete)")
+    info.add_row("episode length", str(task.episode_length))
+    info.add_row("base env", "host environment in worker processes (the host loop)")
+    info.add_row("labeller propositions", " ".join(lab.prop_names) or "(none)")
+    info.add_row("labeller reward terms", " ".join(lab.feature_names) or "(none)")
+    info.add_row("labeller events", " ".join(lab.event_names) or "(none)")
+    info.add_row("RM states", f"{task.rm.num_states} ({', '.join(task.rm.state_names)}) "
+                 "+ 1 absorbing terminal")
+    info.add_row("RM props", " ".join(task.rm.props) or "(none)")
+    info.add_row("reward features", " ".join(task.rm.feature_names) or "(none)")
+    defaults = task_defaults(name)
+    learner = rmjax.envs.registry.entry(name).default_learner or "qlearning"
+    info.add_row("default learner", f"{learner} ({defaults.get('num_envs', 1)} environments "
+                 "per seed)")
     console.print(info)
     _show_rm(console, name, task)

@@ -39,13 +39,22 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
     if video is not None:
         render.check_video_path(video)  # a bad suffix fails before any work
     enable_compilation_cache()
-    policy = load_policy(run_dir, seed_index)
-    rows, first = [], None
-    for i in range(episodes):
-        ep = greedy_episode(policy, key=key + i, episode=i, frames=video is not None and i == 0)
-        if i == 0:
-            first = ep
-        rows.append({"episode": i, **episode_summary(ep)})
+    from rmjax.hostenv import is_host_task
+    from rmjax.train import host_greedy
+
+    config = host_greedy.read_config(run_dir)
+    if is_host_task(config.env):  # ViZDoom & co.: episodes in a pool of one environment
+        policy = host_greedy.load_host_policy(run_dir, config, seed_index)
+        if video is not None:
+            render.drawer_for(policy.env)  # no renderer: one line before any episode runs
+        eps = host_greedy.host_greedy_episodes(policy, episodes, key=key,
+                                               frames_of_first=video is not None)
+    else:
+        policy = load_policy(run_dir, seed_index, config=config)
+        eps = [greedy_episode(policy, key=key + i, episode=i,
+                              frames=video is not None and i == 0) for i in range(episodes)]
+    first = eps[0]
+    rows = [{"episode": i, **episode_summary(ep)} for i, ep in enumerate(eps)]
     event_names = sorted({k for r in rows for k in r["events"]})
     mean = {"return": _mean(r["return"] for r in rows),
             "reward_per_step": _mean(r["reward_per_step"] for r in rows),
