@@ -173,7 +173,7 @@ def test_off_policy_learner_learns_and_survives_a_killed_worker(monkeypatch, tmp
 
 
 
-@pytest.mark.parametrize("learner", ["qlearning", "ppo"])
+@pytest.mark.parametrize("learner", [pytest.param("qlearning", marks=pytest.mark.slow), "ppo"])
 def test_online_and_on_policy_learners_survive_a_killed_worker(tmp_path, learner):
     """The online (tabular) and on-policy (PPO) drivers through the host loop, a worker
     killed before the first step: the run completes, the dropped episodes are counted, and
