@@ -247,15 +247,7 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                         f"(expected 1, got {M})")
 
     shaper = _abstract_shaping(config, env, learner, spec)
-    row_weights = _row_weights(exp, env)
-    if exp.base == "crm" and config.crm_reachable_only:
-        # The original's reachable-state filter: the row of RM state u is applied only if
-        # some RM state reaches u under the previous step's label (crm_valid; every state on
-        # an episode's first step; none on a host env's dropped step).
-        def row_weights(transition):  # noqa: F811
-            if replay.VALID not in transition:
-                return None
-            return transition[replay.VALID].astype(jnp.float32)
+    row_weights = _row_weights(exp, env, reachable_only=config.crm_reachable_only)
 
     def learn(state, steps, key):
         lstate = state.learner if shaper is not None else state
@@ -290,10 +282,23 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                           state_diagnostics=_learner_diagnostics(learner, lambda s: s.learner))
 
 
-def _row_weights(exp: experience.Experience, env) -> Callable[[dict], jax.Array | None]:
-    """The weights of the rows an online or on-policy learner is given: 0 on a host env's
-    dropped steps (no real transition; ``env.drops_steps``), so that they are not applied;
-    ``None`` (every row counts, the learner's own arithmetic unchanged) for JAX envs."""
+def _row_weights(exp: experience.Experience, env,
+                 reachable_only: bool = False) -> Callable[[dict], jax.Array | None]:
+    """``transition -> weights`` of the rows an online or on-policy learner is given (weight
+    0: not applied), or ``None`` (every row counts, the learner's arithmetic unchanged):
+
+    - CRM with ``reachable_only`` (online driver): the original's reachable-state filter, the
+      row of RM state u only if some RM state reaches u under the previous step's label
+      (``crm_valid``: every state on an episode's first step, none on a dropped step);
+    - a host env (``env.drops_steps``): 0 on its dropped steps (no real transition);
+    - otherwise (JAX envs, CPB/RS) ``None``."""
+    if reachable_only and exp.base == "crm":
+        def reachable(transition):
+            if replay.VALID not in transition:
+                return None
+            return transition[replay.VALID].astype(jnp.float32)
+
+        return reachable
     if getattr(env.unwrapped, "drops_steps", False):
         return exp.row_weights
     return lambda transition: None
