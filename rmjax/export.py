@@ -13,10 +13,10 @@ Supported learners and what is exported:
 - ``ddpg``, ``td3``: the actor ``tanh(MLP(x))``;
 - ``sac``: the Gaussian actor's MLP; the greedy action ``tanh(mean)``;
 - ``dqn``, ``ddqn``: the Q-network (trunk, Q head, the dueling value head), greedy argmax;
-  without a conv torso (frame observations are not exported);
+  with a conv torso (ViZDoom's frames) its Nature convolutions and dense layer come first;
 - ``ppo``: the policy tower (the value tower is not needed to act): continuous, the
-  Gaussian's mean clipped to ``[-1, 1]``; discrete, the argmax of the logits; without a conv
-  torso;
+  Gaussian's mean clipped to ``[-1, 1]``; discrete, the argmax of the logits; a conv torso
+  as DQN's;
 - ``qlearning``: the Q-table over product states ``cell * U + u``, greedy argmax.
 
 ``hrm`` (options and a controller over RM edges, acting with a per-episode option) is not: a
@@ -87,6 +87,25 @@ def _trunk(params: dict, arrays: dict, hidden: int, layer_norm: bool, activation
     return _mlp_ops(params, arrays, names + [(output, None)], None, activation)
 
 
+def _torso_ops(params: dict, arrays: dict, torso_cfg) -> list[dict]:
+    """The conv torso (:class:`rmjax.agents.conv.NatureTorso`, parameters ``params["torso"]``)
+    as one op, its arrays under ``torso/...``; ``[]`` without a torso."""
+    if torso_cfg is None:
+        return []
+    from rmjax.agents import conv
+
+    cfg = conv.parse_torso(torso_cfg)
+    tp = params["torso"]
+    for i in range(len(cfg.convs)):
+        arrays[f"torso/conv_{i}/kernel"] = _np(tp[f"conv_{i}"]["kernel"]).astype(np.float32)
+        arrays[f"torso/conv_{i}/bias"] = _np(tp[f"conv_{i}"]["bias"]).astype(np.float32)
+    arrays["torso/dense/kernel"] = _np(tp["dense"]["kernel"]).astype(np.float32)
+    arrays["torso/dense/bias"] = _np(tp["dense"]["bias"]).astype(np.float32)
+    return [{"torso": "nature", "prefix": "torso", "frame_shape": list(cfg.frame_shape),
+             "byte_inputs": int(cfg.byte_inputs), "convs": [list(c) for c in cfg.convs],
+             "dense": int(cfg.dense)}]
+
+
 def _normaliser(state, arrays: dict) -> dict | None:
     cfg = state.config
     if not cfg.normalize_obs:
@@ -125,12 +144,10 @@ def actor_spec(name: str, lstate, info: dict, num_actions: int | None,
         spec["matmul_dtype"] = cfg.matmul_dtype
     elif name == "ppo":
         cfg = state.config
-        if cfg.torso is not None:
-            raise UserError("rmjax export: a ppo with a conv torso (frame observations) is "
-                            "not supported; the MLP policy is")
-        params = state.params["net"]["params"]["actor"]
-        ops = _trunk(params, arrays, len(cfg.hidden), bool(cfg.layer_norm), cfg.activation,
-                     "output")
+        net = state.params["net"]["params"]
+        ops = _torso_ops(net, arrays, cfg.torso) + _trunk(
+            net["actor"], arrays, len(cfg.hidden), bool(cfg.layer_norm), cfg.activation,
+            "output")
         spec["network"] = {"trunk": ops, "hidden": list(cfg.hidden),
                            "activation": cfg.activation, "layer_norm": bool(cfg.layer_norm)}
         if state.discrete:
@@ -145,12 +162,10 @@ def actor_spec(name: str, lstate, info: dict, num_actions: int | None,
         spec["matmul_dtype"] = cfg.matmul_dtype
     elif name in ("dqn", "ddqn"):
         cfg = info["dqn"]
-        if cfg.get("torso") is not None:
-            raise UserError(f"rmjax export: a {name} with a conv torso (frame observations) "
-                            "is not supported; the MLP Q-network is")
         params = state.params["params"]
-        ops = _trunk(params, arrays, len(cfg["hidden"]), bool(cfg["layer_norm"]),
-                     cfg["activation"], None)
+        ops = _torso_ops(params, arrays, cfg.get("torso")) + _trunk(
+            params, arrays, len(cfg["hidden"]), bool(cfg["layer_norm"]), cfg["activation"],
+            None)
         heads = {}
         for prefix in ("action_value", "state_value") if cfg["dueling"] else ("action_value",):
             names = [(f"{prefix}_hidden_{j}",
@@ -245,8 +260,13 @@ def sample_inputs(spec: dict, arrays: dict, n: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     D, U = spec["observation"]["env_size"], spec["observation"]["rm_states"]
     u = rng.integers(0, U + 1, size=n)
+    torso = next((op for op in spec.get("network", {}).get("trunk", []) if "torso" in op), None)
     if "table" in spec:
         obs = np.eye(D, dtype=np.float32)[rng.integers(0, D, size=n)]
+    elif torso is not None:  # frames and other byte inputs, then the rest
+        obs = rng.standard_normal((n, D)).astype(np.float32)
+        B = min(torso["byte_inputs"], D)
+        obs[:, :B] = rng.integers(0, 256, size=(n, B))
     elif spec.get("normaliser"):
         obs = (arrays["obs_mean"][:D] + arrays["obs_std"][:D]
                * rng.standard_normal((n, D))).astype(np.float32)

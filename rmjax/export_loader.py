@@ -28,6 +28,9 @@ What comes out (``policy.spec["kind"]``):
   uniformly at random; pass ``rng`` (a ``numpy.random.Generator``) to do the same.
   ``policy.q_values(obs_env, u)`` gives ``Q`` (PPO: the logits).
 
+Networks over frames (ViZDoom) start with a ``{"torso": "nature", ...}`` op: the Nature DQN
+convolutions over the observation's first ``H*W*C`` bytes, in numpy.
+
 The export itself (``rmjax export RUN_DIR -o DIR``) is one ``actor.npz``: the arrays, and
 under ``"spec.json"`` the JSON description (architecture, layer names, observation layout, RM
 states) that ``actor.json`` holds in readable form. The layout is described in docs/eval.md.
@@ -134,10 +137,33 @@ class Policy:
         return cell * self.num_rm_states + np.minimum(u, self.num_rm_states - 1)
 
     # -- the network ------------------------------------------------------------------------
+    def _torso(self, op: dict, x: np.ndarray) -> np.ndarray:
+        """The Nature conv torso: frames ``x[..., :H*W*C]`` (bytes, scaled by 1/255) through
+        ReLU VALID convolutions, flattened, with the other byte inputs (scaled) and the rest
+        appended, then one ReLU dense layer."""
+        a, pre = self.arrays, op["prefix"]
+        H, W, C = op["frame_shape"]
+        n, B = H * W * C, op["byte_inputs"]
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1]).astype(np.float32)
+        h = x[:, :n].reshape(-1, H, W, C) * np.float32(1.0 / 255.0)
+        for i, (_, k, s) in enumerate(op["convs"]):
+            win = np.lib.stride_tricks.sliding_window_view(h, (k, k), axis=(1, 2))
+            win = win[:, ::s, ::s]  # [N, H', W', C, k, k]
+            kernel = a[f"{pre}/conv_{i}/kernel"]  # [k, k, C, F]
+            h = np.einsum("nhwcij,ijcf->nhwf", win, kernel, optimize=True)
+            h = np.maximum(h + a[f"{pre}/conv_{i}/bias"], 0.0).astype(np.float32)
+        h = h.reshape(h.shape[0], -1)
+        h = np.concatenate([h, x[:, n:B] * np.float32(1.0 / 255.0), x[:, B:]], axis=-1)
+        h = np.maximum(h @ a[f"{pre}/dense/kernel"] + a[f"{pre}/dense/bias"], 0.0)
+        return h.astype(np.float32).reshape(lead + (h.shape[-1],))
+
     def _run(self, ops: list, x: np.ndarray) -> np.ndarray:
         a = self.arrays
         for op in ops:
-            if "dense" in op:
+            if "torso" in op:
+                x = self._torso(op, x)
+            elif "dense" in op:
                 x = x @ a[op["dense"] + "/kernel"] + a[op["dense"] + "/bias"]
             elif "layer_norm" in op:
                 name = op["layer_norm"]

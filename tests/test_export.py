@@ -244,7 +244,49 @@ def test_unsupported_learner_is_one_line():
 
     with pytest.raises(UserError, match="not 'hrm'"):
         actor_spec("hrm", None, {}, 4, 1)
-    with pytest.raises(UserError, match="conv torso"):
-        actor_spec("dqn", None, {"dqn": {"torso": {"frame_shape": [8, 8, 1]}}}, 4, 1)
     with pytest.raises(UserError, match="not 'ppo2'"):
         actor_spec("ppo2", None, {}, 4, 1)
+
+
+def test_conv_torso_export_of_a_host_run(tmp_path, capsys):
+    """A DQN with the Nature-style conv torso (as on ViZDoom) on the host corridor, its 16
+    observation values read as a 2 x 2 x 4 frame stack: exported through the host trainer's
+    checkpoint, the numpy convolutions give the JAX network's Q-values."""
+    from rmjax.export_loader import load_actor
+    from rmjax.train.host_greedy import load_host_policy
+    from rmjax.train.host_loop import run_to_dir as host_run_to_dir
+
+    torso = {"kind": "nature", "frame_shape": [2, 2, 4], "convs": [[3, 2, 1]], "dense": 8}
+    cfg = resolve_config(merge(task_defaults("host-corridor", "dqn"), {
+        "env": "host-corridor", "learner": "dqn", "algo": "crm", "steps": 400,
+        "eval_points": 1, "num_envs": 2, "replay_capacity": 200,
+        "env_options": {"workers": 1},
+        "dqn": {"hidden": [8], "dueling": True, "torso": torso, "batch_size": 8,
+                "learning_starts": 50, "lr": 1e-2}}))
+    run_dir = tmp_path / "run"
+    host_run_to_dir(cfg, run_dir, tensorboard=False)
+    code, out, err = _cli(capsys, str(run_dir), "-o", str(tmp_path / "actor"), "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["check"]["greedy_agreement"] == 1.0
+    trunk = res["spec"]["network"]["trunk"]
+    assert trunk[0]["torso"] == "nature" and trunk[0]["convs"] == [[3, 2, 1]]
+    policy = load_host_policy(run_dir, cfg)
+    numpy_policy = load_actor(tmp_path / "actor")
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, size=(64, 16)).astype(np.float32)
+    u = rng.integers(0, 2, size=64).astype(np.int32)
+    import jax
+    import jax.numpy as jnp
+
+    from rmjax.train.drivers import OffPolicyState
+
+    lstate = policy.lstate
+    inner = lstate.learner if isinstance(lstate, OffPolicyState) else lstate
+    from rmjax.agents import dqn
+
+    net = dqn.make_network(dqn.DQNConfig.from_options(dict(cfg.dqn)), 3)
+    x = jnp.concatenate([jnp.asarray(obs), jax.nn.one_hot(u, 2)], axis=-1)
+    q_jax = np.asarray(net.apply(inner.params, x))
+    np.testing.assert_allclose(numpy_policy.q_values(obs, u), q_jax, rtol=1e-4, atol=1e-5)
+    assert np.ptp(q_jax) > 0

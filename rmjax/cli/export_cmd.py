@@ -23,15 +23,22 @@ from rmjax.cli import cli
 def export_command(run_dir, seed_index, out, no_check, as_json):
     """Export the actor of seed SEED of the run in RUN_DIR: its parameters, observation
     normaliser and architecture, loadable with numpy alone (load_actor.py). Supported: ddpg,
-    td3, sac (greedy actions), dqn, ddqn, qlearning (greedy argmax)."""
+    td3, sac, ppo (greedy actions), dqn, ddqn, qlearning (greedy argmax); a conv torso
+    (ViZDoom's frames) too."""
     import pathlib
 
     from rmjax import export, export_loader
     from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.hostenv import is_host_task
+    from rmjax.train import host_greedy
     from rmjax.train.greedy import load_policy
 
     enable_compilation_cache()
-    policy = load_policy(run_dir, seed_index)
+    config = host_greedy.read_config(run_dir)
+    if is_host_task(config.env):  # ViZDoom & co.: one seed, the host trainer's checkpoint
+        policy = host_greedy.load_host_policy(run_dir, config, seed_index)
+    else:
+        policy = load_policy(run_dir, seed_index, config=config)
     spec = export.export_policy(policy, out)
     target = pathlib.Path(out)
     npz = target if target.suffix.lower() == ".npz" else target / export_loader.NPZ_NAME
@@ -40,8 +47,9 @@ def export_command(run_dir, seed_index, out, no_check, as_json):
         click.echo(json.dumps({"out": str(out), "spec": spec, "check": check}, indent=2))
         return
     net = spec.get("network")
+    torso = "conv torso + " if net and any("torso" in op for op in net["trunk"]) else ""
     what = (f"Q-table {spec['table']['states']} x {spec['table']['actions']}" if net is None
-            else f"{' x '.join(map(str, net['hidden'])) or 'no hidden layers'} "
+            else f"{torso}{' x '.join(map(str, net['hidden'])) or 'no hidden layers'} "
                  f"{net['activation']}, output {net['output']}")
     files = ("" if target.suffix.lower() == ".npz"
              else f" ({export_loader.NPZ_NAME}, {export.ACTOR_JSON}, {export.LOADER_NAME})")
