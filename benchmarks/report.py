@@ -731,6 +731,21 @@ def readme_bullets(docs: dict) -> list[str]:
         if parts:
             bullets.append("MJX swimmer against a single-thread MuJoCo C loop: "
                            + "; ".join(parts) + ".")
+    if docs.get("doom_pool", {}).get("records"):
+        pool, train = [], []
+        for r in docs["doom_pool"]["records"]:
+            m, case = r["metrics"], r["case"]
+            if m.get("per_core_efficiency") is not None:
+                w, e = r["params"]["workers"], r["params"]["envs_per_worker"]
+                pool.append(f"{w} worker{'s' * (w > 1)} x {e} env{'s' * (e > 1)} "
+                            f"{100 * m['per_core_efficiency']:.0f}%")
+            elif case.startswith("train-"):
+                train.append(f"{r['params']['algo'].upper()} "
+                             f"{num(median_of(r, 'env_steps_per_s'))}")
+        if pool:
+            bullets.append("ViZDoom pool (basic, random actions; goal >= 80% of one game's rate "
+                           "per core used): " + ", ".join(pool) + "; whole doom-basic DDQN "
+                           "training loop, env steps/s: " + ", ".join(train) + ".")
     return bullets
 
 
