@@ -34,23 +34,20 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
     if video is not None:
         render.mujoco_backend()  # MUJOCO_GL before anything imports mujoco or PyOpenGL
     from rmjax.cli.cache import enable_compilation_cache
-    from rmjax.train.greedy import episode_summary, greedy_episode, load_policy
+    from rmjax.train import host_greedy
+    from rmjax.train.greedy import episode_summary, greedy_episode, load_stored_policy
 
     if video is not None:
         render.check_video_path(video)  # a bad suffix fails before any work
     enable_compilation_cache()
-    from rmjax.hostenv import is_host_task
-    from rmjax.train import host_greedy
 
-    config = host_greedy.read_config(run_dir)
-    if is_host_task(config.env):  # ViZDoom & co.: episodes in a pool of one environment
-        policy = host_greedy.load_host_policy(run_dir, config, seed_index)
+    policy = load_stored_policy(run_dir, seed_index)
+    if isinstance(policy, host_greedy.HostPolicy):  # episodes in a pool of one environment
         if video is not None:
             render.drawer_for(policy.env)  # no renderer: one line before any episode runs
         eps = host_greedy.host_greedy_episodes(policy, episodes, key=key,
                                                frames_of_first=video is not None)
     else:
-        policy = load_policy(run_dir, seed_index, config=config)
         eps = [greedy_episode(policy, key=key + i, episode=i,
                               frames=video is not None and i == 0) for i in range(episodes)]
     first = eps[0]

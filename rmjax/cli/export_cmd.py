@@ -29,16 +29,10 @@ def export_command(run_dir, seed_index, out, no_check, as_json):
 
     from rmjax import export, export_loader
     from rmjax.cli.cache import enable_compilation_cache
-    from rmjax.hostenv import is_host_task
-    from rmjax.train import host_greedy
-    from rmjax.train.greedy import load_policy
+    from rmjax.train.greedy import load_stored_policy
 
     enable_compilation_cache()
-    config = host_greedy.read_config(run_dir)
-    if is_host_task(config.env):  # ViZDoom & co.: one seed, the host trainer's checkpoint
-        policy = host_greedy.load_host_policy(run_dir, config, seed_index)
-    else:
-        policy = load_policy(run_dir, seed_index, config=config)
+    policy = load_stored_policy(run_dir, seed_index)  # a host task's too (ViZDoom)
     spec = export.export_policy(policy, out)
     target = pathlib.Path(out)
     npz = target if target.suffix.lower() == ".npz" else target / export_loader.NPZ_NAME

@@ -45,6 +45,36 @@ class Policy:
         return int(self.env.rm.initial_states.shape[0])
 
 
+def read_config(run_dir: str | pathlib.Path):
+    """The resolved config of the run in ``run_dir`` (one-line errors for a bad directory)."""
+    from rmjax.train.config import resolve_config
+
+    run_dir = pathlib.Path(run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: no such run directory")
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise UserError(f"{run_dir}: not a run directory (no config.json)")
+    try:
+        record = json.loads(path.read_text())["config"]
+    except (ValueError, KeyError) as exc:
+        raise UserError(f"{path}: not a run's config.json ({exc})") from None
+    return resolve_config(record, source=str(path))
+
+
+def load_stored_policy(run_dir: str | pathlib.Path, seed_index: int = 0):
+    """Seed ``seed_index`` of any stored run: a :class:`Policy` for a JAX task, a
+    :class:`rmjax.train.host_greedy.HostPolicy` for a host task (ViZDoom)."""
+    from rmjax.hostenv import is_host_task
+
+    config = read_config(run_dir)
+    if is_host_task(config.env):
+        from rmjax.train import host_greedy
+
+        return host_greedy.load_host_policy(run_dir, config, seed_index)
+    return load_policy(run_dir, seed_index, config=config)
+
+
 def load_policy(run_dir: str | pathlib.Path, seed_index: int = 0, config=None) -> Policy:
     """Restore seed ``seed_index`` of the run in ``run_dir`` (see the module doc)."""
     import jax
@@ -52,22 +82,12 @@ def load_policy(run_dir: str | pathlib.Path, seed_index: int = 0, config=None) -
 
     from rmjax.train import checkpoint
     from rmjax.train import processes as seed_processes
-    from rmjax.train.config import resolve_config
     from rmjax.train.loop import make_train
     from rmjax.train.run import seed_keys
 
     run_dir = pathlib.Path(run_dir)
-    if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: no such run directory")
     if config is None:
-        path = run_dir / "config.json"
-        if not path.is_file():
-            raise UserError(f"{run_dir}: not a run directory (no config.json)")
-        try:
-            record = json.loads(path.read_text())["config"]
-        except (ValueError, KeyError) as exc:
-            raise UserError(f"{path}: not a run's config.json ({exc})") from None
-        config = resolve_config(record, source=str(path))
+        config = read_config(run_dir)
     from rmjax.hostenv import is_host_task
 
     if is_host_task(config.env):

@@ -16,7 +16,6 @@ eval`` runs for host tasks (:mod:`rmjax.train.host_loop` trained them).
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 from typing import Any
 
@@ -62,23 +61,6 @@ def load_host_policy(run_dir: str | pathlib.Path, config, seed_index: int = 0) -
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed))
     carry, _ = checkpoint.restore(run_dir, template)
     return HostPolicy(run_dir, config, trainer, jax.tree.map(jnp.asarray, carry.learner))
-
-
-def read_config(run_dir: str | pathlib.Path):
-    """The resolved config of the run in ``run_dir`` (one-line errors for a bad directory)."""
-    from rmjax.train.config import resolve_config
-
-    run_dir = pathlib.Path(run_dir)
-    if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: no such run directory")
-    path = run_dir / "config.json"
-    if not path.is_file():
-        raise UserError(f"{run_dir}: not a run directory (no config.json)")
-    try:
-        record = json.loads(path.read_text())["config"]
-    except (ValueError, KeyError) as exc:
-        raise UserError(f"{path}: not a run's config.json ({exc})") from None
-    return resolve_config(record, source=str(path))
 
 
 def _end(step: dict, reward: float, dropped: bool) -> str:
