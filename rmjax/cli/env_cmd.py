@@ -83,10 +83,7 @@ def show_command(name: str) -> None:
         return
     env = rmjax.envs.make(name)
     task = env.task
-    console = Console(soft_wrap=False)
-    console.print(f"[bold]{task.name}[/bold]" + (f": {task.description}" if task.description
-                                                    else ""))
-    info = Table(show_header=False, box=None)
+    console, info = _title_and_table(task)
     info.add_row("observation (env)", str(env.env_observation_size))
     info.add_row("observation (env + RM one-hot)",
                  f"{env.observation_size} (= {env.env_observation_size} + "
@@ -95,10 +92,7 @@ def show_command(name: str) -> None:
     info.add_row("episode length", str(task.episode_length))
     info.add_row("base env", f"{type(env.unwrapped).__name__} (backend {env.backend})")
     info.add_row("propositions (labels)", " ".join(task.prop_names) or "(none)")
-    info.add_row("RM states", f"{env.num_rm_states} ({', '.join(task.rm.state_names)}) "
-                 "+ 1 absorbing terminal")
-    info.add_row("RM props", " ".join(task.rm.props) or "(none)")
-    info.add_row("reward features", " ".join(task.rm.feature_names) or "(none)")
+    _rm_rows(info, task.rm)
     info.add_row("tasks (round robin)", str(int(task.rm.initial_states.shape[0])))
     from rmjax.train.run import grid_oracle_of
 
@@ -110,6 +104,21 @@ def show_command(name: str) -> None:
     _show_rm(console, name, task)
 
 
+def _title_and_table(task) -> tuple[Console, Table]:
+    """The task's title line, printed, and the empty facts table that follows it."""
+    console = Console(soft_wrap=False)
+    console.print(f"[bold]{task.name}[/bold]" + (f": {task.description}" if task.description
+                                                    else ""))
+    return console, Table(show_header=False, box=None)
+
+
+def _rm_rows(info: Table, rm) -> None:
+    info.add_row("RM states", f"{rm.num_states} ({', '.join(rm.state_names)}) "
+                 "+ 1 absorbing terminal")
+    info.add_row("RM props", " ".join(rm.props) or "(none)")
+    info.add_row("reward features", " ".join(rm.feature_names) or "(none)")
+
+
 def _show_host_task(name: str) -> None:
     """``rmjax env show`` for a host-environment task (ViZDoom: docs/host_envs.md)."""
     import rmjax.envs
@@ -117,10 +126,7 @@ def _show_host_task(name: str) -> None:
 
     task = rmjax.envs.make_task(name)
     lab = task.labeller
-    console = Console(soft_wrap=False)
-    console.print(f"[bold]{task.name}[/bold]" + (f": {task.description}" if task.description
-                                                    else ""))
-    info = Table(show_header=False, box=None)
+    console, info = _title_and_table(task)
     obs = f"{task.obs_shape[0]} values, {np.dtype(task.obs_dtype).name}"
     if task.frame_shape is not None:
         H, W, C = task.frame_shape
@@ -132,10 +138,7 @@ def _show_host_task(name: str) -> None:
     info.add_row("labeller propositions", " ".join(lab.prop_names) or "(none)")
     info.add_row("labeller reward terms", " ".join(lab.feature_names) or "(none)")
     info.add_row("labeller events", " ".join(lab.event_names) or "(none)")
-    info.add_row("RM states", f"{task.rm.num_states} ({', '.join(task.rm.state_names)}) "
-                 "+ 1 absorbing terminal")
-    info.add_row("RM props", " ".join(task.rm.props) or "(none)")
-    info.add_row("reward features", " ".join(task.rm.feature_names) or "(none)")
+    _rm_rows(info, task.rm)
     defaults = task_defaults(name)
     learner = rmjax.envs.registry.entry(name).default_learner or "qlearning"
     info.add_row("default learner", f"{learner} ({defaults.get('num_envs', 1)} environments "
