@@ -201,6 +201,26 @@ def error_curve(x, ref):
     return np.maximum.accumulate(np.abs(np.asarray(x) - np.asarray(ref)).max(axis=1))
 
 
+def test_loading_the_model_drops_only_braxs_settotalmass_warning(capfd):
+    """brax's XML's deprecated settotalmass no longer prints a WARNING in every worker (the
+    model compiles as before: test_model_is_braxs_halfcheetah), and the handler MuJoCo had
+    before is put back."""
+    before = mujoco.get_mju_user_warning()
+    cheetah.load_mj_model(None, None)
+    assert "settotalmass" not in capfd.readouterr().err
+    assert mujoco.get_mju_user_warning() is before
+    seen = []  # any other warning goes on to the handler that was there
+    mujoco.set_mju_user_warning(seen.append)
+    try:
+        with cheetah._without_warning("ignored: "):
+            handler = mujoco.get_mju_user_warning()
+            handler("ignored: this one")
+            handler("kept: that one")
+    finally:
+        mujoco.set_mju_user_warning(before)
+    assert seen == ["kept: that one"]
+
+
 def test_model_is_braxs_halfcheetah():
     import brax.envs
 

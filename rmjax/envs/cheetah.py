@@ -45,6 +45,7 @@ Event ``bonus`` counts the steps whose RM edge pays a positive constant (the +10
 from __future__ import annotations
 
 import contextlib
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -133,6 +134,31 @@ class NanGuard(Wrapper):
         )
 
 
+# brax's XML sets <compiler settotalmass=...>, which MuJoCo 3.17 compiles as before but warns
+# about on stderr in every worker; the model is brax's, so we keep it and drop that one line.
+BRAX_XML_DEPRECATION = "compiler attribute 'settotalmass' is deprecated"
+
+
+@contextlib.contextmanager
+def _without_warning(prefix: str):
+    """Silence MuJoCo warnings starting with ``prefix``; others print as MuJoCo prints them."""
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message: str) -> None:
+        if message.startswith(prefix):
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            print(f"WARNING: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def load_mj_model(iterations: int | None = None,
                   ls_iterations: int | None = SOLVER_LS_ITERATIONS) -> mujoco.MjModel:
     """brax's half-cheetah as a MuJoCo C model, loaded as brax loads it.
@@ -143,7 +169,8 @@ def load_mj_model(iterations: int | None = None,
     from brax.io import mjcf
     from etils import epath
 
-    m = mjcf.load_mjmodel(epath.resource_path("brax") / BRAX_ASSET)
+    with _without_warning(BRAX_XML_DEPRECATION):
+        m = mjcf.load_mjmodel(epath.resource_path("brax") / BRAX_ASSET)
     if iterations is not None:
         m.opt.iterations = int(iterations)
     if ls_iterations is not None:
