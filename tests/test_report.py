@@ -271,3 +271,22 @@ def test_run_labels_match_across_tasks():
     assert run_labels("office", runs("office")) == ["cpb", "rs", "cpb__abstract-mdp"]
     assert run_labels("office-t3", runs("office-t3")) == run_labels("office", runs("office"))
     assert run_labels("x", [types.SimpleNamespace(algo="crm", name="x__crm")]) == ["crm"]
+
+
+def test_baseline_is_the_plain_cpb_run_when_several_runs_use_cpb():
+    """HRM and shaping run as ``--algo cpb`` beside plain CPB: the probability of improvement
+    still compares every run against the plain one (it had no section at all before)."""
+    from rmjax.sweep.aggregates import _pairs, baseline_label
+
+    assert baseline_label([("cpb", "cpb"), ("crm", "crm"), ("cpb__hrm", "cpb")]) == "cpb"
+    assert baseline_label([("x__cpb__hrm", "cpb"), ("x__cpb", "cpb")]) == "x__cpb"
+    assert baseline_label([("cpb__a", "cpb"), ("cpb__b", "cpb")]) is None  # no plain one
+    assert baseline_label([("crm", "crm")]) is None
+    curves = [(lab, algo, None) for lab, algo in
+              [("cpb__hrm", "cpb"), ("rs", "rs"), ("cpb", "cpb"), ("crm", "crm")]]
+    assert _pairs(curves) == [("crm", "cpb"), ("rs", "cpb"), ("cpb__hrm", "cpb")]
+    # [report] baseline names it where no run is plainest (deathmatch: cpb__plain, cpb__rm)
+    tied = [("cpb__plain", "cpb"), ("cpb__rm", "cpb"), ("crm", "crm")]
+    assert baseline_label(tied) is None
+    assert baseline_label(tied, "cpb__plain") == "cpb__plain"
+    assert baseline_label(tied, "not-a-run") is None

@@ -233,24 +233,42 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
             + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-def _pairs(curves: list[tuple[str, str, Any]]) -> list[tuple[str, str]]:
-    """(X label, baseline label): every other run against the task's one CPB run."""
-    base = [lab for lab, algo, _ in curves if algo == BASELINE_ALGO]
-    if len(base) != 1:
+def baseline_label(labelled: list[tuple[str, str]], chosen: str | None = None) -> str | None:
+    """The label of a task's baseline run among ``(label, algo)`` pairs: its one CPB run, or,
+    when several runs use CPB (plain DDQN beside HRM or shaping, which run as ``--algo cpb``
+    too), the one plain run among them: the label with the fewest ``__`` variant parts
+    (``cpb`` beside ``cpb__hrm``). None when there is no CPB run or no single plainest one.
+    ``chosen`` (the ``[report] baseline`` key) wins where the task has a run of that label."""
+    if chosen is not None and any(lab == chosen for lab, _ in labelled):
+        return chosen
+    base = [lab for lab, algo in labelled if algo == BASELINE_ALGO]
+    if len(base) <= 1:
+        return base[0] if base else None
+    parts = [lab.count("__") for lab in base]
+    plainest = [lab for lab, n in zip(base, parts) if n == min(parts)]
+    return plainest[0] if len(plainest) == 1 else None
+
+
+def _pairs(curves: list[tuple[str, str, Any]], chosen: str | None = None
+           ) -> list[tuple[str, str]]:
+    """(X label, baseline label): every other run against the task's baseline run."""
+    baseline = baseline_label([(lab, algo) for lab, algo, _ in curves], chosen)
+    if baseline is None:
         return []
     order = {"crm": 0, "crm-rs": 1, "rs": 2}
-    others = [(lab, algo) for lab, algo, _ in curves if algo != BASELINE_ALGO]
+    others = [(lab, algo) for lab, algo, _ in curves if lab != baseline]
     others.sort(key=lambda la: order.get(la[1], len(order)))
-    return [(lab, base[0]) for lab, _ in others]
+    return [(lab, baseline) for lab, _ in others]
 
 
 def report_sections(tasks: list[tuple[str, str, list[tuple[str, str, Any]]]], *, reps: int,
                     plot_dir: pathlib.Path, plots_prefix: str = "plots",
-                    seed: int = 0) -> list[str]:
+                    seed: int = 0, baseline: str | None = None) -> list[str]:
     """Markdown for the probability of improvement, performance profiles and IQM curves.
 
     ``tasks``: ``(env, metric, [(label, algo, metrics DataFrame), ...])`` per task, as the
     report's tables show them. Tasks that share a normalised metric are also aggregated.
+    ``baseline``: the label every run is compared with (:func:`baseline_label`).
     """
     from rmjax.sweep.report import final_values
 
@@ -268,7 +286,7 @@ def report_sections(tasks: list[tuple[str, str, list[tuple[str, str, Any]]]], *,
     poi_rows = []
     for env, metric, curves in tasks:
         scores = next((s for e, _, s, _ in finals if e == env), {})
-        for x, y in _pairs(curves):
+        for x, y in _pairs(curves, baseline):
             if x in scores and y in scores:
                 p, lo, hi = probability_of_improvement(scores[x][:, None], scores[y][:, None],
                                                        reps=reps, seed=seed)
@@ -278,9 +296,10 @@ def report_sections(tasks: list[tuple[str, str, list[tuple[str, str, Any]]]], *,
     for metric, items in groups.items():
         common = set.intersection(*[set(s) for _, _, s, _ in items])
         labels = [lab for lab in items[0][2] if lab in common]
-        ys = [lab for lab in labels if items[0][3].get(lab) == BASELINE_ALGO]
-        if len(ys) != 1:
+        base = baseline_label([(lab, items[0][3].get(lab)) for lab in labels], baseline)
+        if base is None:
             continue
+        ys = [base]
         for x in [lab for lab in labels if lab != ys[0]]:
             X = _stack_tasks([s[x] for _, _, s, _ in items])
             Y = _stack_tasks([s[ys[0]] for _, _, s, _ in items])

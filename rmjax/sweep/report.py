@@ -431,7 +431,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         stat_tasks.append((env, spec.metric_for(env),
                            [(lab, r.algo, r.metrics) for lab, r in zip(labels, env_runs)]))
     out += aggregates.report_sections(stat_tasks, reps=spec.bootstrap_reps, plot_dir=plot_dir,
-                                      plots_prefix=PLOTS_DIR)
+                                      plots_prefix=PLOTS_DIR, baseline=spec.baseline)
     if notes:
         out += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     path = exp_dir / "report.md"
