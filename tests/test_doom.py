@@ -81,8 +81,11 @@ def test_labels_from_game_variables():
     assert props == {"kill", "shoot"} and feats["kills"] == 2 and events["frags"] == 2
     assert events["shots"] == 1
     low = _vars(HEALTH=30)
-    props, feats, _ = _props(low, _vars(HEALTH=55, ITEMCOUNT=1))
+    props, feats, events = _props(low, _vars(HEALTH=55, ITEMCOUNT=1))
     assert props == {"picked_health", "picked_item"} and feats["health_gain"] == 25
+    assert events["health_pickups"] == 1 and events["items"] == 1
+    assert _props(low, _vars(HEALTH=55))[2]["health_pickups"] == 1  # a medikit: no ITEMCOUNT
+    assert _props(_vars(HEALTH=0, DEAD=1), _vars())[2]["health_pickups"] == 0  # a respawn
     assert _props(low, low)[0] == {"low_health"}
     assert _props(base, _vars(AMMO2=60, SELECTED_WEAPON_AMMO=60))[0] == {"picked_ammo"}
     assert _props(base, _vars(AMMO2=3, SELECTED_WEAPON_AMMO=3))[0] == {"low_ammo", "shoot"}
@@ -90,6 +93,7 @@ def test_labels_from_game_variables():
     props, _, events = _props(base, _vars(HEALTH=-5, DEAD=1, FRAGCOUNT=-1))
     assert props == {"hurt", "dead"}  # dead: neither low_health nor picked_health
     assert events["deaths"] == 1 and events["suicides"] == 1 and events["frags"] == -1
+    assert events["health_pickups"] == 0
     assert _props(low, low, low_health=20)[0] == set()  # the thresholds are options
 
 

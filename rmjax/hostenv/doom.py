@@ -42,8 +42,11 @@ what the RMs pay), ``kills`` (kill count gained), ``health_gain`` and ``damage``
 gained or lost, >= 0). Events (summed into the run's metrics): ``kills``, ``deaths``,
 ``suicides`` (``FRAGCOUNT`` going down: the engine counts a death by the level itself,
 health_gathering's acid floor, as one), ``frags`` (kills minus suicides, seed 000 eq. 9),
-``items``, ``damage_taken``, ``shots``, ``game_reward`` (the scenario's own reward, which an RM
-paying a subgoal bonus adds to: the return to compare across RMs).
+``items`` (``ITEMCOUNT`` gained: 0 on health_gathering, whose medikits the engine does not
+count as items), ``health_pickups`` (steps whose health went up while alive, not counting a
+respawn: health_gathering's medikits), ``damage_taken``, ``shots``, ``game_reward`` (the
+scenario's own reward, which an RM paying a subgoal bonus adds to: the return to compare
+across RMs).
 """
 
 from __future__ import annotations
@@ -241,7 +244,7 @@ class DoomLabeller:
                   "low_ammo", "shoot", "dead", "moved")
     feature_names = ("game_reward", "kills", "health_gain", "damage")
     event_names = ("kills", "deaths", "suicides", "frags", "items", "damage_taken", "shots",
-                   "game_reward")
+                   "game_reward", "health_pickups")
 
     def __init__(self, low_health: float = 40.0, low_ammo: float = 5.0, move_eps: float = 1.0):
         self.low_health, self.low_ammo, self.move_eps = low_health, low_ammo, move_eps
@@ -262,7 +265,9 @@ class DoomLabeller:
                              max(-d[_V["HEALTH"]], 0.0)], np.float32)
         deaths = float(dead and b[_V["DEAD"]] <= 0)
         suicides = max(-d[_V["FRAGCOUNT"]], 0.0)
+        picked_health = d[_V["HEALTH"]] > 0 and not dead
         events = np.array([kills, deaths, suicides, kills - suicides,
                            max(d[_V["ITEMCOUNT"]], 0.0), max(d[_V["DAMAGE_TAKEN"]], 0.0),
-                           float(d_ammo < 0), reward], np.float32)
+                           float(d_ammo < 0), reward,
+                           float(picked_health and b[_V["DEAD"]] <= 0)], np.float32)
         return props, features, events
