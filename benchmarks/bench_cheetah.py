@@ -11,6 +11,11 @@ capacity 100k and no evaluation. Rates are timed between the first and the last 
 
 Cases (full): CPB and CRM, float32 and bfloat16 matmuls (``ddpg.matmul_dtype``); quick: CPB,
 float32. ``bench_breakdown`` splits one worker's iteration (2 seeds) into its parts.
+
+The other layout, ``--processes inline``: the 4 seeds in one process with the seed axis
+``shard_map``ped over two CPU devices (``RMJAX_CPU_DEVICES=2``; no watchdog), run in a
+sub-process and timed the same way (the same cases; for 8 swimmer seeds it is the faster
+layout: ``bench_seed_scaling``). ``--layouts processes|inline`` runs one layout only.
 """
 
 from __future__ import annotations
@@ -34,31 +39,66 @@ def plan(opts: common.Options) -> list[tuple[str, str]]:
     return [(a, d) for d in ("float32", "bfloat16") for a in ("cpb", "crm")]
 
 
-def run_case(algo: str, dtype: str, chunks: int, timeout_s: float) -> dict:
+def run_case(algo: str, dtype: str, chunks: int, timeout_s: float, inline: bool) -> dict:
     config = common.train_config(ENV, algo, SEEDS, iterations=ITERATIONS_PER_CHUNK * chunks,
                                  eval_points=chunks, eval_episodes=0,
                                  ddpg={"matmul_dtype": dtype})
-    metrics = common.process_run_rates(config, ITERATIONS_PER_CHUNK * 100 * SEEDS, timeout_s)
+    steps_per_chunk = ITERATIONS_PER_CHUNK * 100 * SEEDS
+    metrics = (common.inline_run_rates(config, steps_per_chunk) if inline
+               else common.process_run_rates(config, steps_per_chunk, timeout_s))
     return {**metrics, "batch_size": int(config.ddpg["batch_size"])}
 
 
-def main() -> None:
-    opts = common.parse_args("cheetah", __doc__)
-    common.configure(devices=1, cache_dir=opts.cache_dir)
-    started = time.perf_counter()
+def run_cases(opts: common.Options, inline: bool) -> list[dict]:
     chunks = opts.pick(3, 10)
     records = []
     for algo, dtype in plan(opts):
-        m = run_case(algo, dtype, chunks, timeout_s=900.0)
+        m = run_case(algo, dtype, chunks, timeout_s=900.0, inline=inline)
+        layout = f"inline, {m['devices']} devices" if inline else "processes"
         rate = m.get("env_steps_per_s")
-        common.log(f"cheetah {ENV} {algo} {dtype} seeds={SEEDS}: {m['outcome']}, "
+        common.log(f"cheetah {ENV} {algo} {dtype} seeds={SEEDS} {layout}: {m['outcome']}, "
                    + (f"{rate:.0f} env steps/s in total" if rate else "no rate")
                    + f" ({m['wall_s']:.0f} s)")
         records.append(common.record(
-            opts, f"{ENV}/{algo}/seeds={SEEDS}/{dtype}",
+            opts, f"{ENV}/{algo}/seeds={SEEDS}/{dtype}" + ("/inline" if inline else ""),
             {"env": ENV, "algo": algo, "seeds": SEEDS, "matmul_dtype": dtype,
              "iterations_per_chunk": ITERATIONS_PER_CHUNK, "chunks": chunks,
-             "layout": "processes"}, m))
+             "layout": layout}, m))
+    return records
+
+
+def _inline_layout(opts: common.Options) -> list[dict]:
+    """The two-device, one-process layout, in a sub-process (its own device count)."""
+    try:
+        return common.run_worker("bench_cheetah.py", common.forwarded_args(opts), devices=2,
+                                 cache_dir=opts.cache_dir, timeout=1800)
+    except Exception as exc:  # a hang or crash of that layout is a result, not a crash here
+        common.log(f"cheetah inline two-device layout failed: {exc}")
+        return [common.record(
+            opts, f"{ENV}/crm/seeds={SEEDS}/float32/inline/failed",
+            {"env": ENV, "algo": "crm", "seeds": SEEDS, "matmul_dtype": "float32",
+             "layout": "inline, 2 devices"},
+            {"outcome": f"failed: {type(exc).__name__}", "restarts": 0, "processes": 1,
+             "devices": 2, "wall_s": float("nan")})]
+
+
+def _extend(parser):
+    parser.add_argument("--layouts", default="processes,inline",
+                        help="comma-separated: processes, inline")
+
+
+def main() -> None:
+    opts = common.parse_args("cheetah", __doc__, _extend)
+    started = time.perf_counter()
+    if opts.worker_out is not None:  # the in-process, two-device layout
+        common.configure(devices=opts.devices, cache_dir=opts.cache_dir)
+        common.finish(opts, run_cases(opts, inline=True), started)
+        return
+    layouts = opts.extra["layouts"].split(",")
+    common.configure(devices=1, cache_dir=opts.cache_dir)
+    records = run_cases(opts, inline=False) if "processes" in layouts else []
+    if "inline" in layouts:
+        records += _inline_layout(opts)
     common.finish(opts, records, started)
 
 

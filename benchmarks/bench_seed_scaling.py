@@ -53,26 +53,10 @@ def _config(seeds: int, matmul_dtype: str):
                                ddpg={"matmul_dtype": matmul_dtype})
 
 
-def _rates(stamps, seeds: int, t0: float) -> dict:
-    out = common.chunk_rate(stamps, ITERATIONS_PER_CHUNK * 100 * seeds, t0)
-    if out:
-        out["env_steps_per_s_per_seed"] = out["env_steps_per_s"] / seeds
-    return out
-
-
 def inline_run(seeds: int, matmul_dtype: str) -> dict:
     """This process, all its devices: the seed axis shard_mapped over them, no watchdog."""
-    import jax
-
-    from rmjax.train.run import train
-
-    stamps: list[tuple[int, float]] = []
-    t0 = time.perf_counter()
-    train(_config(seeds, matmul_dtype),
-          progress_fn=lambda info: stamps.append((info["chunk"], time.perf_counter())))
-    return {"outcome": "finished", "restarts": 0, "wall_s": time.perf_counter() - t0,
-            "processes": 1, "devices": len(jax.devices()), "padding_seeds": 0,
-            **_rates(stamps, seeds, t0)}
+    return common.inline_run_rates(_config(seeds, matmul_dtype),
+                                   ITERATIONS_PER_CHUNK * 100 * seeds)
 
 
 def scaling_run(seeds: int, matmul_dtype: str, timeout_s: float) -> dict:

@@ -265,6 +265,25 @@ def process_run_rates(config, env_steps_per_chunk: int, timeout_s: float) -> dic
     return metrics
 
 
+def inline_run_rates(config, env_steps_per_chunk: int) -> dict:
+    """``train(config)`` in this process on all its JAX devices (the seed axis shard_mapped
+    over them, ``--processes inline``; no watchdog), with :func:`chunk_rate` over all seeds
+    plus ``env_steps_per_s_per_seed``, in the shape of :func:`process_run_rates`."""
+    import jax
+
+    from rmjax.train.run import train
+
+    stamps: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    train(config, progress_fn=lambda info: stamps.append((info["chunk"], time.perf_counter())))
+    metrics = {"outcome": "finished", "restarts": 0, "wall_s": time.perf_counter() - t0,
+               "processes": 1, "devices": len(jax.devices()), "padding_seeds": 0}
+    out = chunk_rate(stamps, env_steps_per_chunk, t0)
+    if out:
+        out["env_steps_per_s_per_seed"] = out["env_steps_per_s"] / config.seeds
+    return {**metrics, **out}
+
+
 def chunk_rate(stamps: list[tuple[int, float]], env_steps_per_chunk: int, t0: float) -> dict:
     """Env steps/s between the first and the last chunk callback of ``stamps`` (the first
     chunk includes start-up and compilation, so it is not timed); {} with fewer than two."""

@@ -333,21 +333,24 @@ CHEETAH_GOAL = 1500  # issue 9: cheetah-rm1, 4 seeds, env steps/s in total on th
 
 def cheetah_section(doc: dict) -> str:
     rows = []
-    for r in sorted(doc["records"], key=lambda r: (r["params"]["matmul_dtype"] != "float32",
+    for r in sorted(doc["records"], key=lambda r: (r["params"].get("layout", "processes"),
+                                                   r["params"]["matmul_dtype"] != "float32",
                                                    r["params"]["algo"])):
         p, m = r["params"], r["metrics"]
         rate = m.get("env_steps_per_s")
         chunks = m.get("chunk_s") or []
-        rows.append([p["algo"].upper(), p["matmul_dtype"], p["seeds"], m.get("processes"),
-                     m.get("batch_size"), num(rate),
+        rows.append([p.get("layout", "processes"), p["algo"].upper(), p["matmul_dtype"],
+                     p["seeds"], m.get("processes"), m.get("batch_size"), num(rate),
                      f"{num(min(chunks))}–{num(max(chunks))}" if chunks else "–",
                      ("yes" if rate >= CHEETAH_GOAL else "no") if rate else "–",
                      m["outcome"]])
-    return (table(["algo", "matmuls", "seeds", "processes", "batch (rows per RM state)",
-                   "env steps/s (total)", "chunk s (min–max)", f">= {CHEETAH_GOAL}",
-                   "outcome"], rows)
+    return (table(["layout", "algo", "matmuls", "seeds", "processes",
+                   "batch (rows per RM state)", "env steps/s (total)", "chunk s (min–max)",
+                   f">= {CHEETAH_GOAL}", "outcome"], rows)
             + "\n\ncheetah-rm1, the whole training loop as `rmjax train cheetah-rm1 --seeds 4` "
-            "runs it (one single-device process per core, 2 seeds each), the task's defaults "
+            "runs it (`processes`: one single-device process per core, 2 seeds each; `inline`: "
+            "`--processes inline` with two CPU devices, the seed axis shard_mapped over them), "
+            "the task's defaults "
             "(DDPG 2 x 256, batch 100, Baselines schedule: 100 env steps + 50 updates per "
             "iteration; CRM batches 2 x 100 rows), no evaluation. The rate is between the first "
             "and the last chunk of 1,000 steps per seed; this machine's speed varies by up to "
@@ -688,11 +691,13 @@ def readme_bullets(docs: dict) -> list[str]:
                        "finished, " + f"{sum(r['metrics']['restarts'] for r in recs)} "
                        "watchdog restarts.")
     if "cheetah" in docs:
-        parts = [f"{r['params']['algo'].upper()} {r['params']['matmul_dtype']} "
-                 f"{num(r['metrics'].get('env_steps_per_s'))}"
+        parts = [f"{r['params']['algo'].upper()} {r['params']['matmul_dtype']}"
+                 + (" inline" if r["params"].get("layout", "processes") != "processes" else "")
+                 + f" {num(r['metrics'].get('env_steps_per_s'))}"
                  for r in docs["cheetah"]["records"] if r["metrics"].get("env_steps_per_s")]
         if parts:
             bullets.append(f"cheetah-rm1 whole loop, 4 seeds over one process per core "
+                           f"(inline: one process, two CPU devices) "
                            f"(goal {CHEETAH_GOAL:,} env steps/s in total): " + "; ".join(parts)
                            + " env steps/s.")
     if "peer" in docs:
