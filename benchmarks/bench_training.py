@@ -6,7 +6,8 @@ Cases: swimmer-circle (MJX + DDPG) and office-t3 (grid + tabular Q-learning), CP
 CRM (``LEARNER_CASES``: TD3 and SAC with their own defaults; the same schedule of 100 steps
 and 50 updates per iteration as DDPG, so the same chunk), at 1 seed, in full mode
 (``--learners`` picks them, also in quick mode; ``--learners none`` drops them), and the water
-round robin with its Double DQN, CPB and CRM at 1 seed (``WATER_CASES``, full mode or
+round robin with its Double DQN, CPB and CRM (CRM also with bfloat16 matmuls) at 1 seed
+(``WATER_CASES``, full mode or
 ``--water``: what experiments/water.toml costs on this machine). The seed axis
 is sharded over the largest device count that divides the seeds (``Trainer.seed_sharding``),
 so 1 or 5 seeds on a two-device process run on one device; every record reports
@@ -44,9 +45,14 @@ LEARNER_CASES = (("swimmer-circle", "crm", "td3"), ("swimmer-circle", "crm", "sa
 # The water round robin with experiments/water.toml's Double DQN (3 x 1024, dueling heads of
 # 256; one update per step, batch 32, x U = 77 under CRM), full mode only: what a water run
 # costs here. ``learning_starts = 0`` so the timed calls update (the loop gates updates on it).
-WATER_CASES = (("water-m1", "cpb"), ("water-m1", "crm"))
-WATER_OPTIONS = {"learner": "ddqn",
-                 "dqn": {"dueling": True, "head_hidden": [256], "learning_starts": 0}}
+# CRM also with bfloat16 matmuls (dqn.matmul_dtype): the cheapest this CPU can run it.
+WATER_CASES = (("water-m1", "cpb", "float32"), ("water-m1", "crm", "float32"),
+               ("water-m1", "crm", "bfloat16"))
+
+
+def water_options(matmul_dtype: str) -> dict:
+    return {"learner": "ddqn", "dqn": {"dueling": True, "head_hidden": [256],
+                                       "learning_starts": 0, "matmul_dtype": matmul_dtype}}
 
 
 def plan(opts: common.Options) -> dict:
@@ -80,7 +86,10 @@ def training_case(opts: common.Options, env: str, algo: str, seeds: int, repeats
                f"devices={m['devices_used']}/"
                f"{params['devices_available']}: {m['env_steps_per_s']['median']:.0f} steps/s, "
                f"{m['updates_per_s']['median']:.0f} updates/s (compile {m['compile_s']:.1f} s)")
-    name = f"{env}/{algo}" + ("" if learner is None else f"/{learner}")
+    dtype = (extra.get("dqn") or extra.get("ddpg") or {}).get("matmul_dtype", "float32")
+    params["matmul_dtype"] = dtype
+    name = (f"{env}/{algo}" + ("" if learner is None else f"/{learner}")
+            + ("" if dtype == "float32" else f"/{dtype}"))
     return common.record(opts, f"{name}/seeds={seeds}/devices={params['devices_available']}",
                          params, m)
 
@@ -94,8 +103,9 @@ def training_worker(opts: common.Options) -> list[dict]:
                 for env, algo, learner in LEARNER_CASES
                 if learner in p["learners"] and env in opts.extra["envs"]]
     if p["water"]:
-        records += [training_case(opts, env, algo, 1, p["repeats"], options=WATER_OPTIONS)
-                    for env, algo in WATER_CASES]
+        records += [training_case(opts, env, algo, 1, p["repeats"],
+                                  options=water_options(dtype))
+                    for env, algo, dtype in WATER_CASES]
     return records
 
 

@@ -48,6 +48,7 @@ class Options:
     worker_out: pathlib.Path | None  # set in a worker sub-process: write records here
     devices: int | None  # the worker's RMJAX_CPU_DEVICES
     extra: dict
+    merge: bool = False  # keep the other cases' records of an existing <name>.json
 
     @property
     def mode(self) -> str:
@@ -65,6 +66,9 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache-dir", default=None,
                         help="persistent JAX compilation cache (default: rmjax's, "
                              "$JAX_COMPILATION_CACHE_DIR or ~/.cache/rmjax/jax)")
+    parser.add_argument("--merge", action="store_true",
+                        help="rerun some cases only: keep the records of the other cases "
+                             "already in <name>.json (each record has its own date)")
     parser.add_argument(WORKER_FLAG, type=pathlib.Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--devices", type=int, default=None, help=argparse.SUPPRESS)
 
@@ -78,7 +82,8 @@ def parse_args(name: str, description: str | None = None,
     if extend is not None:
         extend(parser)
     ns = vars(parser.parse_args(argv))
-    common = {k: ns.pop(k) for k in ("quick", "results", "cache_dir", "worker_out", "devices")}
+    common = {k: ns.pop(k) for k in ("quick", "results", "cache_dir", "worker_out", "devices",
+                                     "merge")}
     return Options(name=name, **common, extra=ns)
 
 
@@ -372,12 +377,25 @@ def finish(opts: Options, records: list[dict], started: float, notes: dict | Non
     if opts.worker_out is not None:
         write_json(opts.worker_out, records)
         return
+    path = opts.results / f"{opts.name}.json"
     doc = {"benchmark": opts.name, "mode": opts.mode, "command": command_line(),
            "date": now(), "wall_time_s": time.perf_counter() - started,
            "notes": notes or {}, "records": records}
-    write_json(opts.results / f"{opts.name}.json", doc)
+    if opts.merge and path.exists():
+        doc = merged(json.loads(path.read_text()), doc)
+    write_json(path, doc)
     log(f"{opts.name}: {len(records)} records -> {opts.results / (opts.name + '.json')} "
         f"({doc['wall_time_s']:.0f} s)")
+
+
+def merged(old: dict, new: dict) -> dict:
+    """``new`` with the records of ``old`` whose case ``new`` did not rerun, old ones first;
+    ``merged_from`` keeps the earlier runs' command and date."""
+    rerun = {r["case"] for r in new["records"]}
+    kept = [r for r in old.get("records", []) if r["case"] not in rerun]
+    earlier = old.get("merged_from", []) + [{k: old.get(k) for k in ("command", "date", "mode")}]
+    return {**new, "notes": {**old.get("notes", {}), **new["notes"]},
+            "records": kept + new["records"], "merged_from": earlier}
 
 
 def command_line() -> str:

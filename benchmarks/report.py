@@ -80,9 +80,11 @@ def median_of(rec: dict, key: str):
 def provenance(doc: dict) -> str:
     recs = doc.get("records") or [{}]
     mach = recs[0].get("machine", {})
+    earlier = "".join(f"; the other cases from `{m.get('command', '?')}` ({m.get('mode')}), "
+                      f"{m.get('date', '?')}" for m in doc.get("merged_from", []))
     return (f"_{doc['benchmark']}: `{doc.get('command', '?')}` ({doc.get('mode')}), "
             f"{doc.get('date', '?')}, {num(doc.get('wall_time_s'))} s; "
-            f"commit {str(mach.get('git_commit'))[:10]}_")
+            f"commit {str(mach.get('git_commit'))[:10]}{earlier}_")
 
 
 # -- sections -------------------------------------------------------------------------------------
@@ -90,7 +92,9 @@ def training_section(doc: dict) -> str:
     rows = []
     for r in doc["records"]:
         p, m = r["params"], r["metrics"]
-        rows.append([p["env"], p["algo"].upper(), p.get("learner", "–"), p["seeds"],
+        learner = p.get("learner", "–") + (
+            f" ({p['matmul_dtype']})" if p.get("matmul_dtype", "float32") != "float32" else "")
+        rows.append([p["env"], p["algo"].upper(), learner, p["seeds"],
                      f"{p['devices_used']} of {p['devices_available']}",
                      spread(m["env_steps_per_s"]), num(m["env_steps_per_s_per_seed"]["median"]),
                      spread(m["updates_per_s"]), p.get("batch_rows") or "–",
@@ -108,7 +112,8 @@ def crm_cpb_ratios(doc: dict) -> dict[str, float]:
     by = {}
     for r in doc["records"]:
         p = r["params"]
-        if not p.get("task_learner", True):  # extra learners have CRM cases only
+        if (not p.get("task_learner", True)  # extra learners have CRM cases only
+                or p.get("matmul_dtype", "float32") != "float32"):
             continue
         by[(p["env"], p["seeds"], p["devices_available"], p["algo"])] = median_of(
             r, "env_steps_per_s")

@@ -153,13 +153,33 @@ def test_seed_scaling_ratio_is_against_the_median_one_seed_run():
 def test_cheetah_section_marks_the_goal():
     report = _report()
 
-    def rec(algo, dtype, rate):
-        return {"params": {"algo": algo, "matmul_dtype": dtype, "seeds": 4},
-                "metrics": {"env_steps_per_s": rate, "chunk_s": [2.0, 2.5], "processes": 2,
+    def rec(algo, dtype, rate, layout="processes"):
+        return {"params": {"algo": algo, "matmul_dtype": dtype, "seeds": 4, "layout": layout},
+                "metrics": {"env_steps_per_s": rate, "chunk_s": [2.0, 2.5],
+                            "processes": 2 if layout == "processes" else 1,
                             "batch_size": 100, "outcome": "finished"}}
 
-    doc = {"records": [rec("crm", "float32", 900.0), rec("cpb", "bfloat16", 1600.0)]}
+    doc = {"records": [rec("crm", "float32", 900.0, "inline, 2 devices"),
+                       rec("crm", "float32", 900.0), rec("cpb", "bfloat16", 1600.0)]}
     rows = [line for line in report.cheetah_section(doc).splitlines()
-            if line.startswith("| C")]
-    assert rows[0].startswith("| CRM | float32 |") and rows[0].endswith("| no | finished |")
-    assert rows[1].startswith("| CPB | bfloat16 |") and "| yes |" in rows[1]
+            if line.startswith("| inline") or line.startswith("| processes")]
+    assert rows[0].startswith("| inline, 2 devices | CRM | float32 | 4 | 1 |")
+    assert rows[1].startswith("| processes | CRM | float32 |")
+    assert rows[1].endswith("| no | finished |")
+    assert rows[2].startswith("| processes | CPB | bfloat16 |") and "| yes |" in rows[2]
+    bullet = next(b for b in report.readme_bullets({"cheetah": doc}) if "cheetah" in b)
+    assert "CRM float32 inline 900" in bullet and "CPB bfloat16 1,600" in bullet
+
+
+def test_merge_keeps_the_cases_not_rerun():
+    common = _bench_module("common")
+    old = {"command": "run_all", "date": "d1", "mode": "full", "notes": {"a": 1},
+           "records": [{"case": "x", "v": 1}, {"case": "y", "v": 1}]}
+    new = {"command": "bench --water", "date": "d2", "mode": "full", "notes": {"b": 2},
+           "records": [{"case": "y", "v": 2}, {"case": "z", "v": 2}]}
+    doc = common.merged(old, new)
+    assert [(r["case"], r["v"]) for r in doc["records"]] == [("x", 1), ("y", 2), ("z", 2)]
+    assert doc["command"] == "bench --water" and doc["notes"] == {"a": 1, "b": 2}
+    assert doc["merged_from"] == [{"command": "run_all", "date": "d1", "mode": "full"}]
+    assert "the other cases from `run_all` (full), d1" in _report().provenance(
+        {**doc, "benchmark": "training"})
