@@ -393,7 +393,15 @@ def merged(old: dict, new: dict) -> dict:
     ``merged_from`` keeps the earlier runs' command and date."""
     rerun = {r["case"] for r in new["records"]}
     kept = [r for r in old.get("records", []) if r["case"] not in rerun]
-    earlier = old.get("merged_from", []) + [{k: old.get(k) for k in ("command", "date", "mode")}]
+    runs = old.get("merged_from", []) + [{k: old.get(k) for k in ("command", "date", "mode")}]
+    # An earlier run is named while a kept record was measured by it: after the run before
+    # it finished (records carry their own date), by the time it finished.
+    earlier, since = [], ""
+    for run in runs:
+        until = run.get("date") or ""
+        if any(since < (r.get("date") or "") <= until for r in kept):
+            earlier.append(run)
+        since = until
     return {**new, "notes": {**old.get("notes", {}), **new["notes"]},
             "records": kept + new["records"], "merged_from": earlier}
 

@@ -79,7 +79,7 @@ def median_of(rec: dict, key: str):
 
 def provenance(doc: dict) -> str:
     recs = doc.get("records") or [{}]
-    mach = recs[0].get("machine", {})
+    mach = recs[-1].get("machine", {})  # a --merge run's own records come last
     earlier = "".join(f"; the other cases from `{m.get('command', '?')}` ({m.get('mode')}), "
                       f"{m.get('date', '?')}" for m in doc.get("merged_from", []))
     return (f"_{doc['benchmark']}: `{doc.get('command', '?')}` ({doc.get('mode')}), "
@@ -597,6 +597,20 @@ What limits the learner on this CPU (jaxlib 0.10.2; microbenchmarks on one pinne
   GFLOP/s), so bfloat16 speeds a whole update by 1.3-1.5x on one core, not the 3-7x of large
   matmuls. Materialising the transposes (an optimization barrier, a runtime multiply) and
   XLA's XNNPACK / oneDNN / YNNPACK dot flags did not change that.
+  - Rechecked 2026-12-18 (probes on one pinned core, another job on the machine): in the
+    optimised HLO the input-gradient form `g W^T` (contracting both operands' last axis) is
+    a bfloat16 YNNPACK fusion (about 180 GFLOP/s there, like `x @ W`); the weight gradient
+    `x^T g`, which contracts the batch axis of both operands, is the product upcast to a
+    float32 dot (about 95, the float32 rate). XLA folds a transpose of any operand computed
+    in the same program into the dot's dimension numbers (optimization barriers are expanded
+    before that pass), so no rewrite of `x^T` inside the update escapes it. jax/jaxlib
+    0.12.0.1 (Python 3.12, installed beside the lock) upcasts the same product.
+  - What would escape it, not built: feature-major activations (`[features, batch]`), so the
+    weight gradient is the fast `g^T x` form, with each kernel carried in both layouts
+    through the update loop (a loop-carried array is no transpose XLA can fold), so the input
+    gradient is a plain product too, and the optimiser updating both copies identically. By
+    the rates above that speeds an update's bfloat16 matmuls by about 1.3x; it touches every
+    network, the parameter noise, the soft target updates, checkpoints and export.
 - Convolutions inside a `cond` or a loop body run about 15x slower than at the top level of a
   program (the Doom DQN update: 68 ms alone, 1,060 ms inside a cond or a one-trip scan), so
   the host loop gates `learning_starts` on the host and one-trip scans are plain calls.
@@ -696,15 +710,20 @@ def readme_bullets(docs: dict) -> list[str]:
                        "finished, " + f"{sum(r['metrics']['restarts'] for r in recs)} "
                        "watchdog restarts.")
     if "cheetah" in docs:
-        parts = [f"{r['params']['algo'].upper()} {r['params']['matmul_dtype']}"
-                 + (" inline" if r["params"].get("layout", "processes") != "processes" else "")
-                 + f" {num(r['metrics'].get('env_steps_per_s'))}"
-                 for r in docs["cheetah"]["records"] if r["metrics"].get("env_steps_per_s")]
-        if parts:
-            bullets.append(f"cheetah-rm1 whole loop, 4 seeds over one process per core "
-                           f"(inline: one process, two CPU devices) "
-                           f"(goal {CHEETAH_GOAL:,} env steps/s in total): " + "; ".join(parts)
-                           + " env steps/s.")
+        by_layout: dict[str, list[str]] = {}
+        for r in docs["cheetah"]["records"]:
+            if r["metrics"].get("env_steps_per_s"):
+                inline = r["params"].get("layout", "processes") != "processes"
+                by_layout.setdefault("inline" if inline else "processes", []).append(
+                    f"{r['params']['algo'].upper()} {r['params']['matmul_dtype']} "
+                    f"{num(r['metrics']['env_steps_per_s'])}")
+        names = {"processes": "one process per core",
+                 "inline": "one process, two CPU devices (inline)"}
+        if by_layout:
+            bullets.append(f"cheetah-rm1 whole loop, 4 seeds (goal {CHEETAH_GOAL:,} env steps/s "
+                           "in total), env steps/s: " + "; ".join(
+                               f"{names[k]}: " + ", ".join(by_layout[k])
+                               for k in ("processes", "inline") if k in by_layout) + ".")
     if "peer" in docs:
         notes = docs["peer"].get("notes", {})
         parts = []

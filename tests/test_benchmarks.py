@@ -168,18 +168,23 @@ def test_cheetah_section_marks_the_goal():
     assert rows[1].endswith("| no | finished |")
     assert rows[2].startswith("| processes | CPB | bfloat16 |") and "| yes |" in rows[2]
     bullet = next(b for b in report.readme_bullets({"cheetah": doc}) if "cheetah" in b)
-    assert "CRM float32 inline 900" in bullet and "CPB bfloat16 1,600" in bullet
+    assert ("one process per core: CRM float32 900, CPB bfloat16 1,600; one process, two CPU "
+            "devices (inline): CRM float32 900.") in bullet
 
 
 def test_merge_keeps_the_cases_not_rerun():
     common = _bench_module("common")
     old = {"command": "run_all", "date": "d1", "mode": "full", "notes": {"a": 1},
-           "records": [{"case": "x", "v": 1}, {"case": "y", "v": 1}]}
+           "records": [{"case": "x", "v": 1, "date": "d0"}, {"case": "y", "v": 1, "date": "d0"}]}
     new = {"command": "bench --water", "date": "d2", "mode": "full", "notes": {"b": 2},
-           "records": [{"case": "y", "v": 2}, {"case": "z", "v": 2}]}
+           "records": [{"case": "y", "v": 2, "date": "d2"}, {"case": "z", "v": 2, "date": "d2"}]}
     doc = common.merged(old, new)
     assert [(r["case"], r["v"]) for r in doc["records"]] == [("x", 1), ("y", 2), ("z", 2)]
     assert doc["command"] == "bench --water" and doc["notes"] == {"a": 1, "b": 2}
     assert doc["merged_from"] == [{"command": "run_all", "date": "d1", "mode": "full"}]
     assert "the other cases from `run_all` (full), d1" in _report().provenance(
         {**doc, "benchmark": "training"})
+    again = common.merged(doc, {**new, "date": "d3", "records": [
+        {"case": "x", "v": 3, "date": "d3"}]})  # x rerun: nothing of run_all is left
+    assert [r["v"] for r in again["records"]] == [2, 2, 3]
+    assert again["merged_from"] == [{"command": "bench --water", "date": "d2", "mode": "full"}]
