@@ -69,17 +69,9 @@ def run_cases(opts: common.Options, inline: bool) -> list[dict]:
 
 def _inline_layout(opts: common.Options) -> list[dict]:
     """The two-device, one-process layout, in a sub-process (its own device count)."""
-    try:
-        return common.run_worker("bench_cheetah.py", common.forwarded_args(opts), devices=2,
-                                 cache_dir=opts.cache_dir, timeout=1800)
-    except Exception as exc:  # a hang or crash of that layout is a result, not a crash here
-        common.log(f"cheetah inline two-device layout failed: {exc}")
-        return [common.record(
-            opts, f"{ENV}/crm/seeds={SEEDS}/float32/inline/failed",
-            {"env": ENV, "algo": "crm", "seeds": SEEDS, "matmul_dtype": "float32",
-             "layout": "inline, 2 devices"},
-            {"outcome": f"failed: {type(exc).__name__}", "restarts": 0, "processes": 1,
-             "devices": 2, "wall_s": float("nan")})]
+    return common.inline_layout_records(
+        opts, "bench_cheetah.py", f"{ENV}/crm/seeds={SEEDS}/float32/inline/failed",
+        {"env": ENV, "algo": "crm", "seeds": SEEDS, "matmul_dtype": "float32"})
 
 
 def _extend(parser):

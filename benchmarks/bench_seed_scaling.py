@@ -83,16 +83,10 @@ INLINE_SEEDS = 8
 
 def _inline_layout(opts) -> list[dict]:
     """The two-device, one-process layout, run in a sub-process (see the module doc)."""
-    try:
-        return common.run_worker("bench_seed_scaling.py", common.forwarded_args(opts),
-                                 devices=2, cache_dir=opts.cache_dir, timeout=1800)
-    except Exception as exc:  # a hang or crash of that layout is a result, not a crash here
-        common.log(f"seed_scaling inline two-device layout failed: {exc}")
-        return [common.record(
-            opts, f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/failed",
-            _params(INLINE_SEEDS, "float32", 1, 1, "inline, 2 devices"),
-            {"outcome": f"failed: {type(exc).__name__}", "restarts": 0, "wall_s": float("nan"),
-             "processes": 1, "devices": 2, "padding_seeds": 0})]
+    return common.inline_layout_records(
+        opts, "bench_seed_scaling.py",
+        f"swimmer-circle/crm/seeds={INLINE_SEEDS}/float32/inline/failed",
+        _params(INLINE_SEEDS, "float32", 1, 1, "inline, 2 devices"))
 
 
 def _extend(parser):

@@ -289,6 +289,22 @@ def inline_run_rates(config, env_steps_per_chunk: int) -> dict:
     return {**metrics, **out}
 
 
+def inline_layout_records(opts: Options, script: str, failed_case: str,
+                          failed_params: dict) -> list[dict]:
+    """Run ``script``'s in-process layout in a worker with two CPU devices and return its
+    records; if the worker crashes or hangs (the timeout), one ``failed_case`` record saying
+    so instead: a failure of that layout is a result, not a crash of the benchmark."""
+    try:
+        return run_worker(script, forwarded_args(opts), devices=2, cache_dir=opts.cache_dir,
+                          timeout=1800)
+    except Exception as exc:
+        log(f"{opts.name} inline two-device layout failed: {exc}")
+        return [record(opts, failed_case, {**failed_params, "layout": "inline, 2 devices"},
+                       {"outcome": f"failed: {type(exc).__name__}", "restarts": 0,
+                        "wall_s": float("nan"), "processes": 1, "devices": 2,
+                        "padding_seeds": 0})]
+
+
 def chunk_rate(stamps: list[tuple[int, float]], env_steps_per_chunk: int, t0: float) -> dict:
     """Env steps/s between the first and the last chunk callback of ``stamps`` (the first
     chunk includes start-up and compilation, so it is not timed); {} with fewer than two."""

@@ -188,3 +188,16 @@ def test_merge_keeps_the_cases_not_rerun():
         {"case": "x", "v": 3, "date": "d3"}]})  # x rerun: nothing of run_all is left
     assert [r["v"] for r in again["records"]] == [2, 2, 3]
     assert again["merged_from"] == [{"command": "bench --water", "date": "d2", "mode": "full"}]
+
+
+def test_a_failed_inline_layout_is_a_record(monkeypatch, tmp_path):
+    common = _bench_module("common")
+
+    def hang(*args, **kwargs):
+        raise subprocess.TimeoutExpired("worker", 1800)
+
+    monkeypatch.setattr(common, "run_worker", hang)
+    opts = common.parse_args("cheetah", argv=["--results", str(tmp_path)])
+    (rec,) = common.inline_layout_records(opts, "bench_cheetah.py", "x/failed", {"algo": "crm"})
+    assert rec["case"] == "x/failed" and rec["metrics"]["outcome"] == "failed: TimeoutExpired"
+    assert rec["params"] == {"algo": "crm", "layout": "inline, 2 devices"}

@@ -257,15 +257,15 @@ class DoomLabeller:
         kills = max(d[_V["KILLCOUNT"]], 0.0)
         moved = math.hypot(d[_V["POSITION_X"]], d[_V["POSITION_Y"]]) > self.move_eps
         hurt = d[_V["HEALTH"]] < 0 or d[_V["DAMAGE_TAKEN"]] > 0
+        picked_health = d[_V["HEALTH"]] > 0 and not dead
         props = np.array([
-            hurt, kills > 0, d[_V["HEALTH"]] > 0 and not dead, d_ammo > 0,
+            hurt, kills > 0, picked_health, d_ammo > 0,
             d[_V["ITEMCOUNT"]] > 0, health < self.low_health and not dead,
             a[_V["SELECTED_WEAPON_AMMO"]] < self.low_ammo, d_ammo < 0, dead, moved], bool)
         features = np.array([reward, kills, max(d[_V["HEALTH"]], 0.0),
                              max(-d[_V["HEALTH"]], 0.0)], np.float32)
         deaths = float(dead and b[_V["DEAD"]] <= 0)
         suicides = max(-d[_V["FRAGCOUNT"]], 0.0)
-        picked_health = d[_V["HEALTH"]] > 0 and not dead
         events = np.array([kills, deaths, suicides, kills - suicides,
                            max(d[_V["ITEMCOUNT"]], 0.0), max(d[_V["DAMAGE_TAKEN"]], 0.0),
                            float(d_ammo < 0), reward,
