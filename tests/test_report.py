@@ -290,3 +290,20 @@ def test_baseline_is_the_plain_cpb_run_when_several_runs_use_cpb():
     assert baseline_label(tied) is None
     assert baseline_label(tied, "cpb__plain") == "cpb__plain"
     assert baseline_label(tied, "not-a-run") is None
+
+
+def test_a_baseline_naming_no_run_is_said_in_the_report(tmp_path):
+    from rmjax.sweep.experiment import ReportSpec
+    from rmjax.sweep.report import write_report
+
+    exp_dir = tmp_path / "fake"
+    rng = np.random.default_rng(0)
+    _fake_run(exp_dir, "office-t1", "cpb", rng.uniform(0.1, 0.4, 3))
+    _fake_run(exp_dir, "office-t1", "crm", rng.uniform(0.8, 1.0, 3))
+    report = write_report(exp_dir, ReportSpec(metric="normalized_reward_per_step",
+                                              bootstrap_reps=20, swimmer_path=False,
+                                              baseline="cpb__plian")).read_text()
+    notes = report.split("## Notes")[1]
+    assert '`[report] baseline = "cpb__plian"` names no run (labels: cpb, crm)' in notes
+    poi = report.split("## Probability of improvement")[1].split("\n## ")[0]
+    assert "| office-t1 | crm | cpb |" in poi  # the task's CPB run, as without the key

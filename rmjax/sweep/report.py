@@ -432,6 +432,11 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                            [(lab, r.algo, r.metrics) for lab, r in zip(labels, env_runs)]))
     out += aggregates.report_sections(stat_tasks, reps=spec.bootstrap_reps, plot_dir=plot_dir,
                                       plots_prefix=PLOTS_DIR, baseline=spec.baseline)
+    all_labels = sorted({lab for _, _, curves in stat_tasks for lab, _, _ in curves})
+    if spec.baseline is not None and spec.baseline not in all_labels:
+        notes.append(f"`[report] baseline = \"{spec.baseline}\"` names no run (labels: "
+                     f"{', '.join(all_labels)}); the probability of improvement used each "
+                     "task's CPB run instead")
     if notes:
         out += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     path = exp_dir / "report.md"
