@@ -5,7 +5,8 @@ one core (run it as ``taskset -c 1 python benchmarks/probe_xla_cpu.py``):
 
 - ``matmul_forms``: GFLOP/s of a 256 x 256 x 256 product in the forms a dense layer's
   forward and backward passes use (``x @ W``, ``x^T g``, ``g W^T``), in float32 and with
-  bfloat16 operands and float32 accumulation.
+  bfloat16 operands and float32 accumulation; and ``x^T g`` with the transpose materialised
+  (``rmjax.agents.networks.materialised_transpose``, what the bfloat16 weight gradient uses).
 - ``ddpg_seeds``: milliseconds per seed-update of the swimmer-shaped DDPG update (2 x 256,
   256 rows) for 1 seed, 4 vmapped seeds and 4 seeds under ``lax.map``, float32 and bfloat16.
 - ``conv_nesting``: milliseconds of the Doom DQN update (Nature torso, 64 rows) at the top
@@ -46,6 +47,7 @@ def median_time(fn, *args, repeats: int = 5, inner: int = 1) -> float:
 
 
 def matmul_forms(n: int = 256) -> dict:
+    from rmjax.agents.networks import materialised_transpose
     bf = jnp.bfloat16
     k = jax.random.split(jax.random.PRNGKey(0), 3)
     x, g, w = (jax.random.normal(kk, (n, n)) for kk in k)
@@ -57,8 +59,9 @@ def matmul_forms(n: int = 256) -> dict:
     forms = {"float32 x@W": lambda x, w: x @ w, "float32 x^T g": lambda x, g: x.T @ g,
              "float32 g W^T": lambda g, w: g @ w.T, "bfloat16 x@W": bdot,
              "bfloat16 x^T g": lambda x, g: bdot(x.T, g),
+             "bfloat16 x^T g (materialised)": lambda x, g: bdot(materialised_transpose(x), g),
              "bfloat16 g W^T": lambda g, w: bdot(g, w.T)}
-    args = {"x@W": (x, w), "x^T g": (x, g), "g W^T": (g, w)}
+    args = {"x@W": (x, w), "x^T g": (x, g), "x^T g (materialised)": (x, g), "g W^T": (g, w)}
     out = {}
     for name, f in forms.items():
         t = median_time(jax.jit(f), *args[name.split(" ", 1)[1]], repeats=7, inner=20)

@@ -590,27 +590,29 @@ What limits the learner on this CPU (jaxlib 0.10.2; microbenchmarks on one pinne
   faster (the "one process" rows). Vmapping 4 seeds costs about 4 times one seed (3.8-6.6 ms
   per seed-update; `lax.map` 3.3-5.7): the work is linear in the seeds, so seeds scale with
   cores, not with batching.
-- bfloat16: only the forward form `x @ W` reaches XLA's YNNPACK bfloat16 kernel (210-320
-  GFLOP/s at 256³ on one core). XLA CPU upcasts the backward products, which contract a
-  transposed operand (`x^T g` for the weight gradient, `g W^T` for the input gradient), to
-  float32 dots (the optimised HLO shows convert-to-float32 before a plain dot; 86-123
-  GFLOP/s), so bfloat16 speeds a whole update by 1.3-1.5x on one core, not the 3-7x of large
-  matmuls. Materialising the transposes (an optimization barrier, a runtime multiply) and
-  XLA's XNNPACK / oneDNN / YNNPACK dot flags did not change that.
-  - Rechecked 2026-12-18 (probes on one pinned core, another job on the machine): in the
-    optimised HLO the input-gradient form `g W^T` (contracting both operands' last axis) is
-    a bfloat16 YNNPACK fusion (about 180 GFLOP/s there, like `x @ W`); the weight gradient
-    `x^T g`, which contracts the batch axis of both operands, is the product upcast to a
-    float32 dot (about 95, the float32 rate). XLA folds a transpose of any operand computed
-    in the same program into the dot's dimension numbers (optimization barriers are expanded
-    before that pass), so no rewrite of `x^T` inside the update escapes it. jax/jaxlib
-    0.12.0.1 (Python 3.12, installed beside the lock) upcasts the same product.
-  - What would escape it, not built: feature-major activations (`[features, batch]`), so the
-    weight gradient is the fast `g^T x` form, with each kernel carried in both layouts
-    through the update loop (a loop-carried array is no transpose XLA can fold), so the input
-    gradient is a plain product too, and the optimiser updating both copies identically. By
-    the rates above that speeds an update's bfloat16 matmuls by about 1.3x; it touches every
-    network, the parameter noise, the soft target updates, checkpoints and export.
+- bfloat16: XLA CPU's bfloat16 kernel (YNNPACK) takes plain row-major products
+  (`[M, K] @ [K, N]`; 180-320 GFLOP/s at 256³ on one core). XLA folds a transpose that
+  feeds a dot into the dot's dimension numbers, so both backward products arrive with a
+  transposed operand: the weight gradient `x^T g` contracts the batch axis of both operands,
+  the input gradient `g W^T` the last axis of both. Inside the update YNNPACK took neither in
+  bfloat16, and XLA upcast them to float32 dots (the optimised HLO: convert to float32
+  before a float32 dot), so until 2026-12-18 bfloat16 sped an update by only 1.1-1.3x.
+  Optimization barriers (expanded before the folding pass), a runtime multiply and XLA's
+  XNNPACK / oneDNN / YNNPACK dot flags did not stop it; jax/jaxlib 0.12.0.1 does the same.
+  - What does: padding the transposed operand by one row and slicing the row off again
+    (`rmjax.agents.networks.materialised_transpose`). The dot then gets a plain row-major
+    operand and every 256-wide product of the DDPG update is a bfloat16 YNNPACK fusion
+    (only the output layers' 2- and 1-wide products stay float32). The numbers do not change:
+    the custom VJP already rounded the cotangent and the operands to bfloat16, and the upcast
+    dots multiplied those same values exactly in float32; only the summation order differs.
+  - The copies cost: a bfloat16 transpose of 256 x 256 takes about 75 us on one core (a
+    float32 one about 20 us), a quarter of a bfloat16 256³ product. Transposing in float32
+    and converting afterwards lets XLA move the convert and leaves a bfloat16 dot that
+    neither YNNPACK nor XLA's fallback runs ("Unsupported element type for DotThunk"), so the
+    transpose stays in bfloat16.
+  - Net, on one pinned core (`probe_xla_cpu.py`'s `ddpg_seeds`, and the learner table
+    above): a bfloat16 update at 256 rows is 1.4-1.5x a float32 one, above the float32
+    256³ matmul rate of the same core.
 - Convolutions inside a `cond` or a loop body run about 15x slower than at the top level of a
   program (the Doom DQN update: 68 ms alone, 1,060 ms inside a cond or a one-trip scan), so
   the host loop gates `learning_starts` on the host and one-trip scans are plain calls.

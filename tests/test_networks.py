@@ -10,7 +10,9 @@ import pytest
 from rmjax.agents import ddpg
 from rmjax.experience import network_transition
 from rmjax.experience.rows import Batch
-from rmjax.agents.networks import MLP, bf16_matmul, matmul_in
+import re
+
+from rmjax.agents.networks import MLP, bf16_matmul, materialised_transpose, matmul_in
 
 
 def _bf16_round(x):
@@ -39,6 +41,31 @@ def test_bf16_matmul_is_the_product_of_rounded_operands_and_keeps_float32_gradie
     np.testing.assert_allclose(dw, ref_dw, rtol=0.02, atol=0.05)
     # Not rounded to bfloat16 on the way out: a float32 gradient has more distinct values.
     assert not np.array_equal(np.asarray(dw), np.asarray(_bf16_round(dw)))
+
+
+def _dot_operand_dtypes(hlo: str) -> list[tuple[str, ...]]:
+    """The element types of every ``dot``'s operands in an optimised HLO module's text."""
+    dtype_of = dict(re.findall(r"^\s*(?:ROOT )?%(\S+) = (\w+)\[", hlo, re.M))
+    return [tuple(dtype_of[name] for name in re.findall(r"%([\w.\-]+)", operands))
+            for operands in re.findall(r" dot\(([^)]*)\)", hlo)]
+
+
+def test_materialised_transpose_is_the_transpose():
+    a = jax.random.normal(jax.random.PRNGKey(0), (5, 3)).astype(jnp.bfloat16)
+    t = jax.jit(materialised_transpose)(a)
+    assert t.shape == (3, 5) and t.dtype == jnp.bfloat16
+    np.testing.assert_array_equal(np.asarray(t, np.float32), np.asarray(a.T, np.float32))
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA CPU's lowering")
+def test_bf16_backward_products_reach_a_bfloat16_dot_on_cpu():
+    """Both backward products (``x^T g`` and ``g W^T``) stay bfloat16 dots after XLA's passes:
+    with a transpose XLA folds into the dot, XLA CPU upcasts them to float32 dots."""
+    x, w = jnp.ones((64, 16)), jnp.ones((16, 32))
+    grad = jax.jit(jax.grad(lambda x, w: jnp.sum(bf16_matmul(x, w) ** 2), argnums=(0, 1)))
+    dots = _dot_operand_dtypes(grad.lower(x, w).compile().as_text())
+    assert len(dots) == 3  # forward, input gradient, weight gradient
+    assert all(types == ("bf16", "bf16") for types in dots), dots
 
 
 def test_mlp_parameters_do_not_depend_on_the_matmul_dtype():

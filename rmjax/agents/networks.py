@@ -13,7 +13,8 @@ Reduced precision (``matmul_dtype="bfloat16"``): every dense layer multiplies bf
 of its input and kernel and accumulates in float32 (``preferred_element_type``); parameters,
 biases, activations, gradients and the optimiser state stay float32. XLA maps such matmuls to
 AMX on CPUs that have it and to tensor cores on GPUs. The backward pass differentiates the
-same bfloat16 products, so gradient matmuls are bfloat16 too.
+same bfloat16 products, so gradient matmuls are bfloat16 too (their transposed operands are
+materialised, so XLA CPU does not upcast them: :func:`materialised_transpose`).
 """
 
 from __future__ import annotations
@@ -60,9 +61,26 @@ def _bf16_matmul_fwd(x, w):
 def _bf16_matmul_bwd(res, g):
     xb, wb = res
     gb = g.astype(jnp.bfloat16)
-    dx = _bf16_dot(gb, wb.T)
-    dw = _bf16_dot(xb.reshape(-1, xb.shape[-1]).T, gb.reshape(-1, gb.shape[-1]))
+    dx = _bf16_dot(gb, materialised_transpose(wb))
+    dw = _bf16_dot(materialised_transpose(xb.reshape(-1, xb.shape[-1])),
+                   gb.reshape(-1, gb.shape[-1]))
     return dx, dw
+
+
+def materialised_transpose(a: jax.Array) -> jax.Array:
+    """``a.T`` for a 2-D ``a``, as an array XLA computes rather than folds into a dot.
+
+    XLA folds a transpose feeding a dot into the dot's dimension numbers. The backward
+    products then contract a transposed operand: the weight gradient ``x^T g`` the leading
+    (batch) axis of both operands, the input gradient ``g W^T`` the last axis of both. XLA
+    CPU's fast bfloat16 kernels (YNNPACK) take neither form in bfloat16, so both fall back to
+    float32 dots (the operands upcast; about half the bfloat16 rate on this CPU). Padding the transpose by one row and slicing it
+    off again gives the dot a plain row-major ``[K, B]`` operand: the algebraic simplifier
+    neither folds a transpose through the pad nor removes the pair (checked on jaxlib 0.10.2
+    in the optimised HLO; ``benchmarks/probe_xla_cpu.py`` measures both forms). The copy is
+    ``K * B`` elements against the dot's ``K * B * N`` multiply-adds.
+    """
+    return jnp.pad(a.T, ((0, 1), (0, 0)))[:-1]
 
 
 bf16_matmul.defvjp(_bf16_matmul_fwd, _bf16_matmul_bwd)
