@@ -292,6 +292,20 @@ def test_baseline_is_the_plain_cpb_run_when_several_runs_use_cpb():
     assert baseline_label(tied, "not-a-run") is None
 
 
+def test_a_baseline_may_be_given_as_the_full_run_name():
+    from rmjax.sweep.report import baseline_as_label
+
+    tasks = [("swimmer-circle", "reward_per_step",
+              [("crm__ddpg.matmul_dtype=float32", "crm", None),
+               ("crm__ddpg.matmul_dtype=bfloat16", "crm", None)])]
+    full = "swimmer-circle__crm__ddpg.matmul_dtype=float32"
+    assert baseline_as_label(full, tasks) == "crm__ddpg.matmul_dtype=float32"
+    assert baseline_as_label("crm__ddpg.matmul_dtype=float32", tasks) == \
+        "crm__ddpg.matmul_dtype=float32"
+    assert baseline_as_label("office__crm", tasks) == "office__crm"  # names no run: as given
+    assert baseline_as_label(None, tasks) is None
+
+
 def test_a_baseline_naming_no_run_is_said_in_the_report(tmp_path):
     from rmjax.sweep.experiment import ReportSpec
     from rmjax.sweep.report import write_report

@@ -203,6 +203,18 @@ def run_labels(env: str, env_runs: list[RunData]) -> list[str]:
             for r in env_runs]
 
 
+def baseline_as_label(baseline: str | None, stat_tasks: list[tuple]) -> str | None:
+    """The ``[report] baseline`` key as a run label: a label as it is, a full run name
+    (``<env>__<label>``, as ``rmjax sweep --list`` prints it) as its label."""
+    if baseline is None:
+        return None
+    for env, _, curves in stat_tasks:
+        for lab, _, _ in curves:
+            if baseline in (lab, f"{env}__{lab}"):
+                return lab
+    return baseline
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -225,10 +237,11 @@ def _swimmer_rollout_plot(run: RunData, metric: str, path: pathlib.Path) -> str 
     return None
 
 
-def first_event_rows(run: RunData, event: str) -> list[list[str]]:
+def first_event_rows(run: RunData, event: str, label: str | None = None) -> list[list[str]]:
     """Per seed of ``run``: the first step at which the cumulative count ``event`` (e.g. the
     swimmer's ``laps``) is at least 1, the count at the last point, and the last greedy
-    evaluation's reward per step. Empty when the metrics have no such column."""
+    evaluation's reward per step, each row led by ``label`` (default: the run's algo). Empty
+    when the metrics have no such column."""
     df = run.metrics
     if df is None or event not in df.columns or df.empty:
         return []
@@ -237,7 +250,8 @@ def first_event_rows(run: RunData, event: str) -> list[list[str]]:
         hit = g[g[event] >= 1]
         first = f"{int(hit['step'].iloc[0]):,}" if len(hit) else "never"
         ev = g["eval_reward_per_step"].iloc[-1] if "eval_reward_per_step" in g else math.nan
-        out.append([run.algo, str(seed), first, f"{g[event].iloc[-1]:,.0f}", _fmt(ev)])
+        out.append([label or run.algo, str(seed), first, f"{g[event].iloc[-1]:,.0f}",
+                    _fmt(ev)])
     return out
 
 
@@ -366,7 +380,8 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                                      "episodes (run)", *[f"{e} / ep. (run)" for e in cols]],
                                     ev_rows), ""]
 
-        lap_rows = [row for r in env_runs for row in first_event_rows(r, "laps")]
+        lap_rows = [row for r, lab in zip(env_runs, run_labels(env, env_runs))
+                    for row in first_event_rows(r, "laps", lab)]
         if lap_rows:
             out += ["Laps per seed (the RM's completed cycles; *first* is the first evaluation "
                     "point at which the seed had completed one):", "",
@@ -430,10 +445,11 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         labels = run_labels(env, env_runs)
         stat_tasks.append((env, spec.metric_for(env),
                            [(lab, r.algo, r.metrics) for lab, r in zip(labels, env_runs)]))
+    baseline = baseline_as_label(spec.baseline, stat_tasks)
     out += aggregates.report_sections(stat_tasks, reps=spec.bootstrap_reps, plot_dir=plot_dir,
-                                      plots_prefix=PLOTS_DIR, baseline=spec.baseline)
+                                      plots_prefix=PLOTS_DIR, baseline=baseline)
     all_labels = sorted({lab for _, _, curves in stat_tasks for lab, _, _ in curves})
-    if spec.baseline is not None and spec.baseline not in all_labels:
+    if baseline is not None and baseline not in all_labels:
         notes.append(f"`[report] baseline = \"{spec.baseline}\"` names no run (labels: "
                      f"{', '.join(all_labels)}); the probability of improvement used each "
                      "task's CPB run instead")
