@@ -59,7 +59,9 @@ def matmul_forms(n: int = 256) -> dict:
     forms = {"float32 x@W": lambda x, w: x @ w, "float32 x^T g": lambda x, g: x.T @ g,
              "float32 g W^T": lambda g, w: g @ w.T, "bfloat16 x@W": bdot,
              "bfloat16 x^T g": lambda x, g: bdot(x.T, g),
-             "bfloat16 x^T g (materialised)": lambda x, g: bdot(materialised_transpose(x), g),
+             # transposed after the convert, as the VJP does (before it, XLA CPU fails)
+             "bfloat16 x^T g (materialised)": lambda x, g: bdot(
+                 materialised_transpose(x.astype(bf)), g),
              "bfloat16 g W^T": lambda g, w: bdot(g, w.T)}
     args = {"x@W": (x, w), "x^T g": (x, g), "x^T g (materialised)": (x, g), "g W^T": (g, w)}
     out = {}

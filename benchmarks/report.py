@@ -610,9 +610,12 @@ What limits the learner on this CPU (jaxlib 0.10.2; microbenchmarks on one pinne
     and converting afterwards lets XLA move the convert and leaves a bfloat16 dot that
     neither YNNPACK nor XLA's fallback runs ("Unsupported element type for DotThunk"), so the
     transpose stays in bfloat16.
-  - Net, on one pinned core (`probe_xla_cpu.py`'s `ddpg_seeds`, and the learner table
-    above): a bfloat16 update at 256 rows is 1.4-1.5x a float32 one, above the float32
-    256³ matmul rate of the same core.
+  - Net, on one pinned core (`probe_xla_cpu.py`, 2026-12-18 20:35 UTC): the materialised
+    weight-gradient form runs at 123 GFLOP/s against 91 for the upcast one (the copy
+    included), and the swimmer-shaped DDPG update at 256 rows takes 2.40 ms in bfloat16
+    against 3.75 ms in float32 (1.56x; 4 vmapped seeds 2.69 against 3.66 ms per
+    seed-update). In the learner table above bfloat16 at 256 rows exceeds the float32
+    matmul peak of the same cores.
 - Convolutions inside a `cond` or a loop body run about 15x slower than at the top level of a
   program (the Doom DQN update: 68 ms alone, 1,060 ms inside a cond or a one-trip scan), so
   the host loop gates `learning_starts` on the host and one-trip scans are plain calls.
