@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,8 +12,6 @@ import pytest
 from rmjax.agents import ddpg
 from rmjax.experience import network_transition
 from rmjax.experience.rows import Batch
-import re
-
 from rmjax.agents.networks import MLP, bf16_matmul, materialised_transpose, matmul_in
 
 

@@ -74,11 +74,15 @@ def materialised_transpose(a: jax.Array) -> jax.Array:
     products then contract a transposed operand: the weight gradient ``x^T g`` the leading
     (batch) axis of both operands, the input gradient ``g W^T`` the last axis of both. XLA
     CPU's fast bfloat16 kernels (YNNPACK) take neither form in bfloat16, so both fall back to
-    float32 dots (the operands upcast; about half the bfloat16 rate on this CPU). Padding the transpose by one row and slicing it
-    off again gives the dot a plain row-major ``[K, B]`` operand: the algebraic simplifier
-    neither folds a transpose through the pad nor removes the pair (checked on jaxlib 0.10.2
-    in the optimised HLO; ``benchmarks/probe_xla_cpu.py`` measures both forms). The copy is
-    ``K * B`` elements against the dot's ``K * B * N`` multiply-adds.
+    float32 dots (the operands upcast; about half the bfloat16 rate on this CPU).
+
+    Padding the transpose by one row and slicing the row off again gives the dot a plain
+    row-major ``[K, B]`` operand: the algebraic simplifier neither folds the transpose through
+    the pad nor removes the pair (jaxlib 0.10.2, checked in the optimised HLO by
+    ``tests/test_networks.py``; ``benchmarks/probe_xla_cpu.py`` measures both forms). The
+    copy is ``K * B`` elements against the dot's ``K * B * N`` multiply-adds. Transpose the
+    bfloat16 operand, not a float32 array converted afterwards: XLA then moves the convert and
+    leaves a bfloat16 dot that XLA CPU cannot run ("Unsupported element type for DotThunk").
     """
     return jnp.pad(a.T, ((0, 1), (0, 0)))[:-1]
 

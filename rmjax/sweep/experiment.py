@@ -61,8 +61,9 @@ class ReportSpec(pydantic.BaseModel):
         "and deaths) to report per episode, over the last interval and the whole run")
     baseline: str | None = pydantic.Field(
         None, description="label of the run (as the report's tables name it, e.g. "
-        "'cpb__plain', or the full run name) that the probability of improvement compares every "
-        "other run of a task with; default: the task's CPB run, or its plainest one when several runs use CPB")
+        "'cpb__plain', or the full run name) that the probability of improvement compares "
+        "every other run of a task with; default: the task's CPB run, or its plainest one "
+        "when several runs use CPB")
 
     def metric_for(self, env: str) -> str:
         m = self.metric.get(env, "auto") if isinstance(self.metric, dict) else self.metric
