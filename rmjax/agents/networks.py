@@ -68,7 +68,8 @@ def _bf16_matmul_bwd(res, g):
 
 
 def materialised_transpose(a: jax.Array) -> jax.Array:
-    """``a.T`` for a 2-D ``a``, as an array XLA computes rather than folds into a dot.
+    """``a.T`` for a 2-D ``a``, as an array XLA computes rather than folds into a dot (on
+    CPU; elsewhere the plain transpose).
 
     XLA folds a transpose feeding a dot into the dot's dimension numbers. The backward
     products then contract a transposed operand: the weight gradient ``x^T g`` the leading
@@ -84,7 +85,9 @@ def materialised_transpose(a: jax.Array) -> jax.Array:
     bfloat16 operand, not a float32 array converted afterwards: XLA then moves the convert and
     leaves a bfloat16 dot that XLA CPU cannot run ("Unsupported element type for DotThunk").
     """
-    return jnp.pad(a.T, ((0, 1), (0, 0)))[:-1]
+    # Only on CPU: GPU and TPU compilers take transposed dot operands as they are.
+    return jax.lax.platform_dependent(
+        a, cpu=lambda a: jnp.pad(a.T, ((0, 1), (0, 0)))[:-1], default=lambda a: a.T)
 
 
 bf16_matmul.defvjp(_bf16_matmul_fwd, _bf16_matmul_bwd)
