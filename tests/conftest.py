@@ -7,8 +7,9 @@
 - XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``):
   the tests run tiny shapes, so compilation is most of the suite's time, and an unoptimised
   build compiles about twice as fast. It computes the same functions up to float rounding
-  (FMA contraction, reassociation), so bit-exact recordings (``golden_runs.py``) are taken
-  under the same flag. Worker processes the tests start inherit it through ``XLA_FLAGS``.
+  (FMA contraction, reassociation; ``golden_runs.py`` compares within a tolerance that covers
+  both settings and both CPUs seen). Worker processes the tests start inherit it through
+  ``XLA_FLAGS``.
   ``RMJAX_TEST_XLA_OPT=1`` keeps XLA's default optimisation instead.
 """
 

@@ -1,16 +1,21 @@
 """Short fixed-seed runs whose metrics and final parameters were recorded before the learner
-seam refactor (issue 10): the learners must give bit-identical results after it.
+seam refactor (issue 10): the learners must give the same results after it.
 
-``python tests/golden_runs.py`` rewrites ``tests/data/golden_runs.json`` (with
-``RMJAX_TEST_XLA_OPT=1``: ``golden_runs_xla_opt.json``); only do that when a
+"The same" is up to float rounding: XLA's code for one program differs between CPUs (the
+recording passed bit-identically on the Intel Xeon it was made on; an AMD EPYC with AVX2 rounds
+differently) and between LLVM optimisation levels (``RMJAX_TEST_XLA_OPT=1``), so the runs are
+compared with :data:`RTOL` / :data:`ATOL`: metric rows value by value (integers exactly), the
+parameters through per-array summaries (:func:`summarise`) relative to each array's scale. The largest gap seen between those
+settings was 6e-6 relative; anything that changes what the code computes moves these numbers
+by far more.
+
+``python tests/golden_runs.py`` rewrites ``tests/data/golden_runs.json``; only do that when a
 change is *meant* to change the numbers, and say so in the commit.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import pathlib
 import sys
 
@@ -18,10 +23,8 @@ import jax
 import numpy as np
 
 HERE = pathlib.Path(__file__).resolve().parent
-# Bit-exact results depend on XLA's LLVM optimisation level (conftest.py compiles the suite
-# unoptimised): one recording per setting, both from the same code.
-GOLDEN = HERE / "data" / ("golden_runs_xla_opt.json" if os.environ.get("RMJAX_TEST_XLA_OPT") == "1"
-                          else "golden_runs.json")
+GOLDEN = HERE / "data" / "golden_runs.json"
+RTOL, ATOL = 1e-4, 1e-7
 
 # Recorded when tabular CRM applied all U rows: the option pins that (the filter's own test
 # is tests/test_qlearning.py).
@@ -57,16 +60,40 @@ def learner_arrays(carry) -> list[np.ndarray]:
     return [np.asarray(x) for t in trees for x in jax.tree.leaves(t)]
 
 
-def digest(arrays) -> str:
-    h = hashlib.sha256()
+def summarise(arrays) -> list[list[float]]:
+    """Per array: its shape's size, sum, sum of ``|x|`` and its projection on a fixed random
+    sign vector (a change in any element moves the last)."""
+    out = []
     for a in arrays:
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
+        x = np.asarray(a, np.float64).ravel()
+        signs = np.random.default_rng(x.size).choice([-1.0, 1.0], x.size)
+        out.append([float(x.size), float(x.sum()), float(np.abs(x).sum()), float(signs @ x)])
+    return out
 
 
 def comparable(rows):
     return [{k: ("nan" if v != v else v) for k, v in r.items() if k != "wall_time_s"}
             for r in rows]
+
+
+def assert_matches(got: dict, want: dict) -> None:
+    """``got`` is ``want`` up to :data:`RTOL` / :data:`ATOL` (integers and strings exactly)."""
+    assert len(got["rows"]) == len(want["rows"])
+    for g, w in zip(got["rows"], want["rows"]):
+        assert sorted(g) == sorted(w), (sorted(g), sorted(w))
+        exact = {k: v for k, v in w.items() if not isinstance(v, float)}
+        assert {k: g[k] for k in exact} == exact
+        close = sorted(k for k, v in w.items() if isinstance(v, float))
+        np.testing.assert_allclose([g[k] for k in close], [w[k] for k in close],
+                                   rtol=RTOL, atol=ATOL, err_msg=f"{close} at {exact}")
+    # Parameters: every summary within RTOL of the array's scale (its sum of |x|), since a sum
+    # or a projection can cancel to near zero.
+    g, w = np.array(got["params"]), np.array(want["params"])
+    assert g.shape == w.shape and (g[:, 0] == w[:, 0]).all(), "parameter shapes"
+    scale = RTOL * w[:, 2:3] + ATOL
+    assert (np.abs(g[:, 1:] - w[:, 1:]) <= scale).all(), (
+        f"parameter summaries (size, sum, sum |x|, projection) differ beyond {RTOL} of sum |x|:"
+        f" got {g.tolist()}, recorded {w.tolist()}")
 
 
 def run_case(name: str) -> dict:
@@ -86,7 +113,7 @@ def run_case(name: str) -> dict:
     else:
         cfg = resolve_config(merge(task_defaults(values["env"]), values))
     result = train(cfg, trainer=make_train(cfg, env))
-    return {"rows": comparable(result.rows), "params": digest(learner_arrays(result.carry))}
+    return {"rows": comparable(result.rows), "params": summarise(learner_arrays(result.carry))}
 
 
 if __name__ == "__main__":

@@ -298,9 +298,14 @@ def test_mjx_float32_matches_mujoco_c(product):
     for b in range(B):
         qc, vc, contact = c_rollout(q0[b], v0[b], acts[:, b])
         eq, ev = error_curve(qs[:, b], qc), error_curve(vs[:, b], vc)
-        if b < half:  # measured: up to 1.1e-3 / 1.2e-2
+        if b < half:
             assert contact > 0.8 * n * cheetah.FRAME_SKIP, contact  # on the ground
-            assert eq[-1] < 4e-3 and ev[-1] < 7e-2, (b, eq[-1], ev[-1])
+            # Measured over 50 env steps: up to 7.6e-6 / 8.7e-4 (Intel Xeon and AMD EPYC).
+            assert eq[49] < 1e-4 and ev[49] < 5e-3, (b, eq[49], ev[49])
+            # Over 200 the error can jump where a foot's contact starts one physics step
+            # apart: up to 1.1e-3 / 1.2e-2 on the Xeon, 8.7e-3 / 0.13 on the AMD EPYC (row 3,
+            # near env step 80; 1e-4 / 1.4e-3 on the other rows), whose float32 rounding differs.
+            assert eq[-1] < 2e-2 and ev[-1] < 0.3, (b, eq[-1], ev[-1])
         else:  # measured: up to 2.6e-5 / 4.6e-4
             assert contact > 0.2 * n * cheetah.FRAME_SKIP, contact
             h = n_chaotic - 1

@@ -1,6 +1,6 @@
-"""The learners give bit-identical metrics and parameters to the runs recorded in
-``tests/data/golden_runs.json`` before the learner seam (issue 10) moved them (see
-``tests/golden_runs.py``)."""
+"""The learners give the metrics and parameters of the runs recorded in
+``tests/data/golden_runs.json`` before the learner seam (issue 10) moved them, up to float
+rounding (see ``tests/golden_runs.py``)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from golden_runs import CASES, GOLDEN, run_case
+from golden_runs import CASES, GOLDEN, assert_matches, run_case
 
 RECORDED = json.loads(GOLDEN.read_text())
 # swimmer/rs: a second MJX program (swimmer/crm shares test_train_swimmer's); toy/crm-rs-rows:
@@ -19,7 +19,4 @@ SLOW = {"swimmer/rs", "toy/crm-rs-rows"}
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n
                                   for n in CASES])
 def test_run_matches_the_recording(name):
-    got = run_case(name)
-    want = RECORDED[name]
-    assert got["rows"] == want["rows"]
-    assert got["params"] == want["params"]
+    assert_matches(run_case(name), RECORDED[name])

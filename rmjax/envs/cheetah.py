@@ -76,6 +76,10 @@ MEASURED_AGREEMENT = {
     "float64, U(-0.5, 0.5), 200 env steps": (1e-8, 2e-6),
     "float32, U(-0.5, 0.5), 100 env steps": (4e-4, 1.2e-2),
     "float32, U(-0.5, 0.5), 200 env steps": (1.1e-3, 1.2e-2),
+    # The same on an AMD EPYC (AVX2, another float32 rounding): up to 7.6e-6 / 8.7e-4 over 50
+    # env steps; over 200, 8.7e-3 / 0.13 where one env's foot contact starts a physics step
+    # apart near env step 80 (the other envs: 1e-4 / 1.4e-3).
+    "float32, U(-0.5, 0.5), 200 env steps, AMD EPYC": (8.7e-3, 0.13),
     # Full actions U(-1, 1): the cheetah flips and tumbles (a contact on ~50 % of the steps)
     # and the motion is chaotic: MuJoCo C against itself, started 1e-12 away, is 7e-6 apart
     # after 25 env steps and 5e-4 after 50, so rounding differences grow the same way.
