@@ -619,6 +619,38 @@ What limits the learner on this CPU (jaxlib 0.10.2; microbenchmarks on one pinne
 - Convolutions inside a `cond` or a loop body run about 15x slower than at the top level of a
   program (the Doom DQN update: 68 ms alone, 1,060 ms inside a cond or a one-trip scan), so
   the host loop gates `learning_starts` on the host and one-trip scans are plain calls.
+
+Another CPU. On 2026-12-23 the development machine (and so CI's) was a 2-core AMD EPYC with
+AVX2 and no AVX-512 or AMX. The four goal benchmarks ran there too (`benchmarks/run_all.py --only
+learner,seed_scaling,peer,cheetah --results benchmarks/results/amd-epyc --docs no`, 15:25-16:07
+UTC, idle machine; tables in `benchmarks/results/amd-epyc/summary.md`; the tables below stay
+the Xeon's):
+- float32 matmul peak 176 GFLOP/s over both cores (Xeon 273); the DDPG update at 256 rows
+  reaches 79% of it per core (the learner goal holds), at 64 rows 55%.
+- bfloat16 has no hardware there: the update at 256 rows runs at 0.51x float32 (processes per
+  core), and every bfloat16 row of the other tables is slower than its float32 one. The CLI
+  warns when a run asks for bfloat16 on a CPU without `amx_bf16` / `avx512_bf16`
+  (`rmjax/cli/precision.py`).
+- swimmer CRM seeds, float32: 1 seed 275 env steps/s, 8 seeds 626 (processes, 2.28x) and 655
+  (inline, 2.38x); 21 of 21 runs finished, no watchdog restart, so no hang on this CPU either.
+- peer: SB3 377 (torch threads 2) / 349 (1 thread) env steps/s, rmjax float32 5 seeds 1,215:
+  3.22x / 3.48x.
+- cheetah-rm1, 4 seeds, float32: CPB 965 (processes) / 1,161 (inline), CRM 662 / 647.
+
+What bounds the three goals still open (seed scaling 3x, peer 5x in float32, cheetah CRM
+1,500 env steps/s), counted in the learner's matmul FLOPs alone (`bench_learner.py`'s count;
+the Baselines schedule makes 0.5 updates per env step) against the float32 peak of both cores:
+- Seed scaling: 3x the 1-seed rate is 1,497 env steps/s on the Xeon (825 on the EPYC), whose
+  256-row updates are 264 GFLOP/s (146): 97% (83%) of the peak, 135% (105%) of both cores at
+  the learner's measured efficiency, before any physics. In bfloat16 on the Xeon, at the
+  measured 310 GFLOP/s float32-equivalent, the updates take 85% of both cores and the physics
+  about 20% more (0.27 ms per seed-step in the breakdown table). Vmapping seeds cannot beat
+  this on a CPU: one seed's update already keeps a core's matmul units 72-79% busy.
+- cheetah-rm1 CRM (2 RM states, 200-row updates of 285 MFLOP): 1,500 env steps/s need
+  213 GFLOP/s, 78% of the Xeon's peak (109% at the measured efficiency) and 121% of the EPYC's.
+- Peer: 5x SB3 in float32 needs 2,065 env steps/s on the Xeon, 64-row updates of 91 GFLOP/s:
+  55% of both cores at the measured 64-row efficiency, plus about 28% for the physics. Not
+  ruled out there (rmjax reached 1,716); on the EPYC (1,885 needed) the updates alone take 86%.
 """
 
 

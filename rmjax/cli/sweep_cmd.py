@@ -65,6 +65,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
     from rich.console import Console
 
     from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.cli.precision import slow_bfloat16_warning
     from rmjax.sweep.experiment import load_experiment
     from rmjax.sweep.sweep import check_existing, experiment_dir, run_sweep
 
@@ -78,6 +79,9 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
             click.echo(f"{run.name}\t{state}\t{c.seeds} seeds x {c.steps:,} steps")
         return
     enable_compilation_cache()
+    warning = slow_bfloat16_warning([run.config for run in experiment.select(only)])
+    if warning:
+        console.print(warning, markup=False, highlight=False)
 
     def progress(run):
         if no_progress:

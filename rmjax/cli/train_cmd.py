@@ -15,6 +15,7 @@ import click
 from rmjax.cli import cli
 from rmjax.cli.cache import enable_compilation_cache
 from rmjax.cli.layout import layout_options, resolve_processes
+from rmjax.cli.precision import slow_bfloat16_warning
 from rmjax.agents.registry import names as learner_names
 from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
 
@@ -64,6 +65,9 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     values = merge(values, overrides)
     config = resolve_config(values, source="--set")
     rmjax.envs.make_task(env, **config.env_options)  # bad options / RM files: a clear error
+    warning = slow_bfloat16_warning([config])
+    if warning:
+        click.echo(warning, err=True)
     suffix = f"-{config.learner}" if config.learner else ""
     slug = re.sub(r"[^A-Za-z0-9._-]+", "-", env).strip("-")  # an import path: no '/', ':'
     out = pathlib.Path(out_dir or f"results/train/{slug}-{algo}{suffix}")
