@@ -636,6 +636,11 @@ the Xeon's):
 - peer: SB3 377 (torch threads 2) / 349 (1 thread) env steps/s, rmjax float32 5 seeds 1,215:
   3.22x / 3.48x.
 - cheetah-rm1, 4 seeds, float32: CPB 965 (processes) / 1,161 (inline), CRM 662 / 647.
+- breakdown (`bench_breakdown.py --results benchmarks/results/amd-epyc`, 16:23-16:34 UTC): the
+  50 updates are 82-89% of an iteration and linear in the seeds (swimmer CRM: 2.70 ms per env
+  step for one seed, 10.41 for four); the physics of four vmapped swimmer seeds costs 1.04 ms
+  per step against 0.56 for one. (The one-seed collect cell, 1.06 ms, is inconsistent with
+  the rest of its column, whose parts then add to 114%: read it as noise.)
 
 What bounds the three goals still open (seed scaling 3x, peer 5x in float32, cheetah CRM
 1,500 env steps/s), counted in the learner's matmul FLOPs alone (`bench_learner.py`'s count;
@@ -645,7 +650,10 @@ the Baselines schedule makes 0.5 updates per env step) against the float32 peak 
   the learner's measured efficiency, before any physics. In bfloat16 on the Xeon, at the
   measured 310 GFLOP/s float32-equivalent, the updates take 85% of both cores and the physics
   about 20% more (0.27 ms per seed-step in the breakdown table). Vmapping seeds cannot beat
-  this on a CPU: one seed's update already keeps a core's matmul units 72-79% busy.
+  this on a CPU: one seed's update already keeps a core's matmul units 72-79% busy. Nor does
+  the rest of the loop scale by 3x: in the breakdown table, collecting (physics, RM, CRM rows,
+  replay) costs 0.340 ms per step for one seed and 1.106 ms for four vmapped seeds on the
+  Xeon (0.277 per seed), so 8 seeds over 2 cores would collect only 2.5x as fast as one.
 - cheetah-rm1 CRM (2 RM states, 200-row updates of 285 MFLOP): 1,500 env steps/s need
   213 GFLOP/s, 78% of the Xeon's peak (109% at the measured efficiency) and 121% of the EPYC's.
 - Peer: 5x SB3 in float32 needs 2,065 env steps/s on the Xeon, 64-row updates of 91 GFLOP/s:
