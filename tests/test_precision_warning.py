@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from rmjax.cli.precision import cpu_flags, slow_bfloat16_warning
+from rmjax.cli.precision import slow_bfloat16_warning
+from rmjax.sweep.store import cpu_flags, cpu_model
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 
@@ -32,7 +33,8 @@ def test_cpu_flags_reads_the_flags_line(tmp_path):
     info = tmp_path / "cpuinfo"
     info.write_text("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2 fma\n\n"
                     "processor\t: 1\nflags\t\t: fpu avx2 fma\n")
-    assert cpu_flags(info) == {"fpu", "avx2", "fma"}
+    assert cpu_flags(info) == {"fpu", "avx2", "fma"}  # the first processor's line
     assert cpu_flags(tmp_path / "missing") is None
     (tmp_path / "arm").write_text("processor\t: 0\nFeatures\t: fp asimd\n")
     assert cpu_flags(tmp_path / "arm") is None
+    assert isinstance(cpu_model(), str) and cpu_model()

@@ -9,24 +9,8 @@ float32. Training still works either way; the CLI says so once before it starts.
 
 from __future__ import annotations
 
-import pathlib
-
 # /proc/cpuinfo flags of the x86 instruction sets with native bfloat16 products.
 BFLOAT16_MATMUL_FLAGS = ("amx_bf16", "avx512_bf16")
-
-
-def cpu_flags(cpuinfo: pathlib.Path = pathlib.Path("/proc/cpuinfo")) -> set[str] | None:
-    """The CPU's feature flags from ``/proc/cpuinfo`` (``None`` where there is none: not
-    Linux, or not x86)."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return None
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            return set(value.split())
-    return None
 
 
 def bfloat16_tables(config) -> list[str]:
@@ -50,7 +34,10 @@ def slow_bfloat16_warning(configs, flags: set[str] | None = None,
         platform = jax.default_backend()
     if platform != "cpu":
         return None
-    flags = cpu_flags() if flags is None else flags
+    if flags is None:
+        from rmjax.sweep.store import cpu_flags
+
+        flags = cpu_flags()
     if flags is None or flags & set(BFLOAT16_MATMUL_FLAGS):
         return None
     keys = ", ".join(f"{t}.matmul_dtype" for t in tables)

@@ -38,14 +38,27 @@ def git_commit() -> str | None:
         return None
 
 
-def cpu_model() -> str:
+def cpuinfo_value(key: str, cpuinfo: pathlib.Path = pathlib.Path("/proc/cpuinfo")) -> str | None:
+    """The first ``key : value`` line's value in ``/proc/cpuinfo`` (``None`` without one)."""
     try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        text = cpuinfo.read_text()
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        return None
+    for line in text.splitlines():
+        name, sep, value = line.partition(":")
+        if sep and name.strip() == key:
+            return value.strip()
+    return None
+
+
+def cpu_model() -> str:
+    return cpuinfo_value("model name") or platform.processor() or platform.machine()
+
+
+def cpu_flags(cpuinfo: pathlib.Path = pathlib.Path("/proc/cpuinfo")) -> set[str] | None:
+    """The CPU's feature flags (``None`` where ``/proc/cpuinfo`` has none: not Linux, not x86)."""
+    flags = cpuinfo_value("flags", cpuinfo)
+    return None if flags is None else set(flags.split())
 
 
 def environment_record() -> dict[str, Any]:
