@@ -5,9 +5,9 @@ seam refactor (issue 10): the learners must give the same results after it.
 recording passed bit-identically on the Intel Xeon it was made on; an AMD EPYC with AVX2 rounds
 differently) and between LLVM optimisation levels (``RMJAX_TEST_XLA_OPT=1``), so the runs are
 compared with :data:`RTOL` / :data:`ATOL`: metric rows value by value (integers exactly), the
-parameters through per-array summaries (:func:`summarise`) relative to each array's scale. The largest gap seen between those
-settings was 6e-6 relative; anything that changes what the code computes moves these numbers
-by far more.
+parameters through per-array summaries (:func:`summarise`) relative to each array's scale. The
+largest gaps seen between those settings: 6e-6 relative in a metric, 1.4e-6 of an array's
+scale in the parameters; anything that changes what the code computes moves them by far more.
 
 ``python tests/golden_runs.py`` rewrites ``tests/data/golden_runs.json``; only do that when a
 change is *meant* to change the numbers, and say so in the commit.

@@ -300,8 +300,9 @@ def test_mjx_float32_matches_mujoco_c(product):
         eq, ev = error_curve(qs[:, b], qc), error_curve(vs[:, b], vc)
         if b < half:
             assert contact > 0.8 * n * cheetah.FRAME_SKIP, contact  # on the ground
-            # Measured over 50 env steps: up to 7.6e-6 / 8.7e-4 (Intel Xeon and AMD EPYC).
-            assert eq[49] < 1e-4 and ev[49] < 5e-3, (b, eq[49], ev[49])
+            # Over 50 env steps: up to 7.6e-6 / 8.7e-4 on the AMD EPYC; the Xeon was measured
+            # only over 100 (4e-4 / 1.2e-2, an upper bound for its 50-step error).
+            assert eq[49] < 5e-4 and ev[49] < 2e-2, (b, eq[49], ev[49])
             # Over 200 the error can jump where a foot's contact starts one physics step
             # apart: up to 1.1e-3 / 1.2e-2 on the Xeon, 8.7e-3 / 0.13 on the AMD EPYC (row 3,
             # near env step 80; 1e-4 / 1.4e-3 on the other rows), whose float32 rounding differs.
