@@ -65,12 +65,12 @@ def ddpg_update_flops(rows: int, obs: int, actions: int, hidden=HIDDEN) -> int:
     return target + critic_loss + actor_loss
 
 
-def matmul_rate(shape_a, shape_b, repeats: int) -> dict:
+def matmul_rate(shape_a, shape_b, repeats: int, dtype: str = "float32") -> dict:
     import jax
     import jax.numpy as jnp
 
-    a = jax.random.normal(jax.random.PRNGKey(0), shape_a, jnp.float32)
-    b = jax.random.normal(jax.random.PRNGKey(1), shape_b, jnp.float32)
+    a = jax.random.normal(jax.random.PRNGKey(0), shape_a, dtype)
+    b = jax.random.normal(jax.random.PRNGKey(1), shape_b, dtype)
     fn = jax.jit(jnp.matmul).lower(a, b).compile()
     common.block(fn(a, b))
     t = common.time_calls(lambda: common.block(fn(a, b)), repeats)
