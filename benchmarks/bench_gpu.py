@@ -24,6 +24,11 @@ per loop case instead of 5):
 
 Every loop case: Baselines schedule, no evaluation, replay capacity 100k, float32; env steps/s
 in total between the first and the last chunk callback (the first chunk includes compiling).
+
+"float32" means float32 arrays at JAX's default matmul precision, which on an NVIDIA GPU since
+Ampere is TF32 on the tensor cores (JAX's "Matmul precision" page): the float32 peak measured
+there is TF32's, and the MJX tests in ``gpu_check.sh`` show whether the physics stays within
+its float32 bounds at that precision. ``notes`` records ``jax_default_matmul_precision``.
 """
 
 from __future__ import annotations
@@ -118,6 +123,7 @@ def main() -> None:
     started = time.perf_counter()
     budget = opts.extra["seconds"]
     notes = {"devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
+             "jax_default_matmul_precision": jax.config.jax_default_matmul_precision,
              "skipped_for_time": []}
     records: list[dict] = []
 
