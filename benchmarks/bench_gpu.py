@@ -86,7 +86,7 @@ def learner_records(opts, peak_f32: float) -> list[dict]:
             name = f"ddpg/batch={batch}/{dtype}"
             try:
                 m = bench_learner.update_rate(batch, opts.pick(3, 7), dtype)
-            except Exception as exc:  # e.g. jaxlib 0.11's CPU has no bf16 x bf16 -> f32 dot
+            except Exception as exc:  # e.g. bfloat16 under jaxlib 0.11 on a CPU (docs/gpu.md)
                 m = failed(name, exc)
             else:
                 m["fraction_of_peak"] = m["flops_per_s"]["median"] / peak_f32
@@ -147,7 +147,7 @@ def main() -> None:
     if one and eight:
         notes["seed_scaling_8_over_1"] = eight / one
         common.log(f"gpu: 8 seeds / 1 seed: {eight / one:.2f}x")
-        save()
+    save()  # the notes: the ratio, the cases skipped for time
 
 
 if __name__ == "__main__":

@@ -228,3 +228,15 @@ def test_gpu_check_runs_on_a_cpu(tmp_path):
     swim = by_case["swimmer-circle/crm/seeds=1"]
     assert swim["outcome"] == "finished" and swim["env_steps_per_s"] > 0
     assert swim["timed_env_steps"] == 2 * 4 * 100  # 2 timed chunks of 4 iterations
+
+
+@pytest.mark.slow
+def test_bench_gpu_starts_no_case_after_its_time(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_gpu.py"), "--quick",
+                           "--seconds", "0", "--results", str(tmp_path)], cwd=ROOT,
+                          env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((tmp_path / "gpu.json").read_text())
+    assert doc["notes"]["skipped_for_time"] == ["swimmer-circle/crm/seeds=1"]
+    assert not any(r["case"].startswith("swimmer") for r in doc["records"])
