@@ -4,9 +4,10 @@
   second run of the suite skips most XLA compilation (MJX functions take 10-40 s each).
 - One CPU device per process, as the library uses (several devices in one process hang
   under jaxlib 0.10.2; the seeds use every core through worker processes instead).
-- XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``):
-  the tests run tiny shapes, so compilation is most of the suite's time, and an unoptimised
-  build compiles about twice as fast. It computes the same functions up to float rounding
+- XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``,
+  ``--xla_llvm_disable_expensive_passes=true``): the tests run tiny shapes, so compilation is
+  most of the suite's time, and an unoptimised build compiles about twice as fast (the second
+  flag takes another 15-20% off the swimmer golden run's cold compile on the AMD EPYC). It computes the same functions up to float rounding
   (FMA contraction, reassociation; ``golden_runs.py`` compares within a tolerance that covers
   both settings and both CPUs seen). Worker processes the tests start inherit it through
   ``XLA_FLAGS``.
@@ -26,8 +27,11 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
 if os.environ.get("RMJAX_TEST_XLA_OPT", "0") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_optimization_level" not in _flags:
-        os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
+    for _flag in ("--xla_backend_optimization_level=0",
+                  "--xla_llvm_disable_expensive_passes=true"):
+        if _flag.split("=")[0] not in _flags:
+            _flags = f"{_flags} {_flag}".strip()
+    os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402
 
