@@ -40,15 +40,23 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-# (case, env, algo, seeds, iterations per chunk, extra config) of the whole-loop cases
+import bench_cheetah  # noqa: E402
+import bench_peer  # noqa: E402
+import bench_seed_scaling  # noqa: E402
+
+# (case, env, algo, seeds, iterations per chunk, extra config) of the whole-loop cases, each
+# chunked as the CPU benchmark of the same goal is
+_SWIMMER_IT = bench_seed_scaling.ITERATIONS_PER_CHUNK
+_CHEETAH_IT = bench_cheetah.ITERATIONS_PER_CHUNK
 LOOP_CASES = [
-    ("swimmer-circle/crm/seeds=1", "swimmer-circle", "crm", 1, 4, {}),
-    ("swimmer-circle/crm/seeds=8", "swimmer-circle", "crm", 8, 4, {}),
-    ("cheetah-rm1/crm/seeds=4", "cheetah-rm1", "crm", 4, 10, {}),
-    ("swimmer-circle/crm-64/seeds=5", "swimmer-circle", "crm", 5, 4,
-     {"scale_with_rm_states": False}),
-    ("swimmer-circle/crm/seeds=32", "swimmer-circle", "crm", 32, 4, {}),
-    ("cheetah-rm1/crm/seeds=20", "cheetah-rm1", "crm", 20, 10, {}),
+    ("swimmer-circle/crm/seeds=1", "swimmer-circle", "crm", 1, _SWIMMER_IT, {}),
+    ("swimmer-circle/crm/seeds=8", "swimmer-circle", "crm", 8, _SWIMMER_IT, {}),
+    (f"{bench_cheetah.ENV}/crm/seeds={bench_cheetah.SEEDS}", bench_cheetah.ENV, "crm",
+     bench_cheetah.SEEDS, _CHEETAH_IT, {}),
+    (f"swimmer-circle/crm-64/seeds={bench_peer.RMJAX_SEEDS}", "swimmer-circle", "crm",
+     bench_peer.RMJAX_SEEDS, bench_peer.ITERATIONS_PER_CHUNK, {"scale_with_rm_states": False}),
+    ("swimmer-circle/crm/seeds=32", "swimmer-circle", "crm", 32, _SWIMMER_IT, {}),
+    (f"{bench_cheetah.ENV}/crm/seeds=20", bench_cheetah.ENV, "crm", 20, _CHEETAH_IT, {}),
 ]
 QUICK_LOOP_CASES = 1  # the first loop case only
 

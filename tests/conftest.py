@@ -7,9 +7,10 @@
 - XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``,
   ``--xla_llvm_disable_expensive_passes=true``): the tests run tiny shapes, so compilation is
   most of the suite's time, and an unoptimised build compiles about twice as fast (the second
-  flag takes another 15-20% off the swimmer golden run's cold compile on the AMD EPYC). It computes the same functions up to float rounding
-  (FMA contraction, reassociation; ``golden_runs.py`` compares within a tolerance that covers
-  both settings and both CPUs seen). Worker processes the tests start inherit it through
+  flag takes another 15-20% off the swimmer golden run's cold compile on the AMD EPYC). It
+  computes the same functions up to float rounding (FMA contraction, reassociation;
+  ``golden_runs.py`` compares within a tolerance that covers both settings and both CPUs
+  seen). Worker processes the tests start inherit it through
   ``XLA_FLAGS``.
   ``RMJAX_TEST_XLA_OPT=1`` keeps XLA's default optimisation instead.
 """
