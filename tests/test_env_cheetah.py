@@ -1,5 +1,5 @@
-"""cheetah-rm1 / cheetah-rm2 on brax's MJX halfcheetah: labels, RM rewards, NaN handling, and
-the physics (brax's model and conventions) against MuJoCo C."""
+"""cheetah-rm1 / cheetah-rm2: labels, RM rewards, NaN handling, and the physics (gym's
+HalfCheetah v3 model, the original's; brax's as an option) against MuJoCo C."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def test_label_fn_thresholds():
 def test_features():
     task = rmjax.envs.make_task("cheetah-rm1")
     dt = float(task.env.dt)
-    assert dt == pytest.approx(0.05)  # brax defaults: timestep 0.01, n_frames 5
+    assert dt == pytest.approx(0.05)  # gym's: timestep 0.01, frame skip 5
     f = task.feature_fn(_fake(1.0), jnp.full(6, 0.5), _fake(1.2))
     assert float(f["control"]) == pytest.approx(-0.1 * 6 * 0.25)
     assert float(f["forward"]) == pytest.approx(0.2 / dt, rel=1e-5)
@@ -106,7 +106,7 @@ def test_scripted_positions_rm_and_nan(product):
     s = reset(jax.random.split(jax.random.PRNGKey(0), B))
     assert s.obs.shape == (B, 20)
     np.testing.assert_allclose(s.obs[:, 0], s.pipeline_state.qpos[:, 0])  # root x observed
-    assert np.abs(np.asarray(s.pipeline_state.qpos[:, 0])).max() <= 0.1  # brax's reset noise
+    assert np.abs(np.asarray(s.pipeline_state.qpos[:, 0])).max() <= 0.1  # gym's reset noise
     assert np.isfinite(np.asarray(s.obs)).all() and (np.asarray(s.info["steps"]) == 0).all()
     np.testing.assert_array_equal(s.obs[:, 18:], np.tile([1.0, 0.0], (B, 1)))
     act = jnp.full((B, 6), 0.5)
@@ -171,14 +171,16 @@ def test_another_brax_mjx_env_through_the_wrapper():
     assert s.obs.shape == (2, base.observation_size + 1) and total > 0
 
 
-# -- the physics: brax's model and conventions, checked against MuJoCo C -------------------------
+# -- the physics: gym's model (the original's) and conventions, checked against MuJoCo C ---------
 GENTLE, FULL = 0.5, 1.0  # action scales: on the ground (not chaotic) / flips and tumbles
+# On its back (the issue's test): rootx 0, rootz 0.3, rooty pi, at rest, zero action.
+FLIPPED_QPOS = np.array([0.0, 0.3, np.pi] + [0.0] * 6)
 
 
-def c_rollout(q0, v0, actions, frame_skip=cheetah.FRAME_SKIP):
-    """MuJoCo C on brax's model as it is (4 Newton, 50 line-search iterations): qpos and qvel
-    after each env step, and the number of physics steps with a contact."""
-    m = cheetah.load_mj_model(None, None)
+def c_rollout(q0, v0, actions, frame_skip=cheetah.FRAME_SKIP, model="gym"):
+    """MuJoCo C on the model's file as it is (its own solver settings): qpos and qvel after
+    each env step, and the number of physics steps with a contact."""
+    m = cheetah.load_mj_model(model, None, None)
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = q0, v0
     qs, vs, contact = [], [], 0
@@ -201,12 +203,12 @@ def error_curve(x, ref):
     return np.maximum.accumulate(np.abs(np.asarray(x) - np.asarray(ref)).max(axis=1))
 
 
-def test_loading_the_model_drops_only_braxs_settotalmass_warning(capfd):
-    """brax's XML's deprecated settotalmass no longer prints a WARNING in every worker (the
-    model compiles as before: test_model_is_braxs_halfcheetah), and the handler MuJoCo had
-    before is put back."""
+def test_loading_either_model_drops_only_the_settotalmass_warning(capfd):
+    """Both XML files' deprecated settotalmass no longer prints a WARNING in every worker,
+    and the handler MuJoCo had before is put back."""
     before = mujoco.get_mju_user_warning()
-    cheetah.load_mj_model(None, None)
+    for model in cheetah.MODELS:
+        cheetah.load_mj_model(model)
     assert "settotalmass" not in capfd.readouterr().err
     assert mujoco.get_mju_user_warning() is before
     seen = []  # any other warning goes on to the handler that was there
@@ -219,47 +221,88 @@ def test_loading_the_model_drops_only_braxs_settotalmass_warning(capfd):
     finally:
         mujoco.set_mju_user_warning(before)
     assert seen == ["kept: that one"]
+    with pytest.raises(ValueError, match="model must be one of gym, brax"):
+        cheetah.load_mj_model("dm_control")
 
 
-def test_model_is_braxs_halfcheetah():
-    import brax.envs
+def _floor_pairs(m):
+    names = [m.geom(i).name for i in range(m.ngeom)]
+    return {(names[i], names[j]) for i, j in itertools.combinations(range(m.ngeom), 2)
+            if m.geom_bodyid[i] != m.geom_bodyid[j]
+            and (m.geom_contype[i] & m.geom_conaffinity[j]
+                 or m.geom_contype[j] & m.geom_conaffinity[i])}
 
-    brax_env = brax.envs.get_environment("halfcheetah", backend="mjx")
-    theirs, ours = brax_env.sys.mj_model, cheetah.load_mj_model(None, None)
-    for field in ("body_mass", "body_inertia", "body_pos", "body_quat", "geom_type", "geom_size",
-                  "geom_pos", "geom_quat", "geom_contype", "geom_conaffinity", "geom_condim",
-                  "geom_friction", "geom_solref", "geom_solimp", "jnt_type", "jnt_limited",
-                  "jnt_stiffness", "jnt_solref", "jnt_solimp", "dof_damping", "dof_armature",
-                  "actuator_gear", "actuator_ctrlrange", "qpos0"):
+
+MODEL_FIELDS = ("body_mass", "body_inertia", "body_pos", "body_quat", "geom_type", "geom_size",
+                "geom_pos", "geom_quat", "geom_contype", "geom_conaffinity", "geom_condim",
+                "geom_friction", "geom_solref", "geom_solimp", "jnt_type", "jnt_limited",
+                "jnt_range", "jnt_stiffness", "jnt_solref", "jnt_solimp", "dof_damping",
+                "dof_armature", "actuator_gear", "actuator_ctrlrange", "qpos0")
+
+
+def test_default_model_is_gyms_halfcheetah():
+    """The shipped file is Gymnasium's half_cheetah.xml (gym v3's), at MuJoCo's solver defaults;
+    every body geom can touch the floor (8 pairs; brax's file has 5)."""
+    import pathlib
+
+    import gymnasium
+
+    gym_xml = pathlib.Path(gymnasium.__file__).parent / "envs/mujoco/assets/half_cheetah.xml"
+    shipped = pathlib.Path(cheetah.__file__).parent / cheetah.GYM_ASSET
+    assert shipped.read_bytes() == gym_xml.read_bytes()
+    ours = cheetah.load_mj_model()
+    with cheetah._without_warning(cheetah.SETTOTALMASS_DEPRECATION):
+        theirs = mujoco.MjModel.from_xml_path(str(gym_xml))
+    for field in MODEL_FIELDS:
         np.testing.assert_array_equal(getattr(ours, field), getattr(theirs, field), field)
-    limited = ours.jnt_limited.astype(bool)  # brax's copy holds +-inf for the unlimited ones
-    np.testing.assert_array_equal(ours.jnt_range[limited], theirs.jnt_range[limited])
-    assert limited.sum() == 6
+    default = mujoco.MjOption()
     opt = ours.opt
-    assert (opt.timestep, opt.iterations, opt.ls_iterations) == (0.01, 4, 50)
+    assert (opt.timestep, opt.iterations, opt.ls_iterations, opt.tolerance) == (
+        0.01, default.iterations, default.ls_iterations, default.tolerance) == (0.01, 100, 50, 1e-8)
     assert opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
     assert opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
     assert opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
-    # Which geoms can ever touch: only head, thighs and feet against the floor.
-    names = [ours.geom(i).name for i in range(ours.ngeom)]
-    pairs = {(names[i], names[j]) for i, j in itertools.combinations(range(ours.ngeom), 2)
-             if ours.geom_bodyid[i] != ours.geom_bodyid[j]
-             and (ours.geom_contype[i] & ours.geom_conaffinity[j]
-                  or ours.geom_contype[j] & ours.geom_conaffinity[i])}
-    assert pairs == {("floor", g) for g in ("head", "bthigh", "bfoot", "fthigh", "ffoot")}
+    body = ("torso", "head", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot")
+    assert _floor_pairs(ours) == {("floor", g) for g in body}
     assert ours.npair == 0 and ours.nexclude == 0
 
     env = cheetah.CheetahEnv()
+    assert env.model == "gym"
+    assert (env.mj_model.opt.iterations, env.mj_model.opt.ls_iterations) == (100, 50)
     d = mjx.make_data(env.sys)
-    assert d._impl.contact.dist.shape == (10,)  # 2 per capsule-plane pair
-    assert d._impl.efc_J.shape == (46, 9)  # 10 pyramidal contacts x 4 + 6 joint limits
-    assert env.mj_model.opt.iterations == 4
-    assert env.mj_model.opt.ls_iterations == cheetah.SOLVER_LS_ITERATIONS
-    assert env.dt == pytest.approx(float(brax_env.dt))
+    assert d._impl.contact.dist.shape == (16,)  # 2 per capsule-plane pair
+    assert d._impl.efc_J.shape == (70, 9)  # 16 pyramidal contacts x 4 + 6 joint limits
+    assert env.dt == pytest.approx(0.05)
     assert (env.observation_size, env.action_size) == (18, 6)
+    task = rmjax.envs.make_task("cheetah-rm2")
+    assert task.env.env.model == "gym"
+
+
+def test_brax_model_is_an_option_and_braxs_halfcheetah():
+    import brax.envs
+
+    brax_env = brax.envs.get_environment("halfcheetah", backend="mjx")
+    theirs, ours = brax_env.sys.mj_model, cheetah.load_mj_model("brax")
+    for field in MODEL_FIELDS:
+        if field == "jnt_range":  # brax's copy holds +-inf for the unlimited ones
+            limited = ours.jnt_limited.astype(bool)
+            np.testing.assert_array_equal(ours.jnt_range[limited], theirs.jnt_range[limited])
+            continue
+        np.testing.assert_array_equal(getattr(ours, field), getattr(theirs, field), field)
+    assert (ours.opt.iterations, ours.opt.ls_iterations) == (4, 50)
+    assert _floor_pairs(ours) == {("floor", g) for g in ("head", "bthigh", "bfoot", "fthigh",
+                                                         "ffoot")}
+    env = cheetah.CheetahEnv(model="brax")
+    assert env.mj_model.opt.iterations == 4
+    assert env.mj_model.opt.ls_iterations == cheetah.BRAX_LS_ITERATIONS
+    assert env.dt == pytest.approx(float(brax_env.dt))
+    task = rmjax.envs.make_task("cheetah-rm1", model="brax")
+    assert task.env.env.model == "brax"
 
 
 def test_reset_draws_braxs_start_states():
+    """gym v3 draws qpos0 + U(-0.1, 0.1) and 0.1 * N(0, 1) velocities; we draw them from a JAX
+    key exactly as brax does (the same distribution, reproducible per key)."""
     import brax.envs
 
     brax_env = brax.envs.get_environment("halfcheetah", backend="mjx",
@@ -277,7 +320,7 @@ def test_reset_draws_braxs_start_states():
 
 
 def test_mjx_float32_matches_mujoco_c(product):
-    """The shipped env (float32, lowered line search) through the product step vs MuJoCo C.
+    """The shipped env (float32) through the product step vs MuJoCo C on gym's file.
 
     Rows 0-3: gentle actions, compared over 200 env steps; rows 4-7: full random actions
     (chaotic: rounding differences grow ~10x per env step), compared over 10.
@@ -300,17 +343,37 @@ def test_mjx_float32_matches_mujoco_c(product):
         eq, ev = error_curve(qs[:, b], qc), error_curve(vs[:, b], vc)
         if b < half:
             assert contact > 0.8 * n * cheetah.FRAME_SKIP, contact  # on the ground
-            # Over 50 env steps: up to 7.6e-6 / 8.7e-4 on the AMD EPYC; the Xeon was measured
-            # only over 100 (4e-4 / 1.2e-2, an upper bound for its 50-step error).
+            # Measured on the AMD EPYC (2026-12-23): up to 7.1e-6 / 7.4e-4 over 50 env steps,
+            # 1.5e-3 / 1.7e-2 over 200 (row 3: a foot contact one physics step apart).
             assert eq[49] < 5e-4 and ev[49] < 2e-2, (b, eq[49], ev[49])
-            # Over 200 the error can jump where a foot's contact starts one physics step
-            # apart: up to 1.1e-3 / 1.2e-2 on the Xeon, 8.7e-3 / 0.13 on the AMD EPYC (row 3,
-            # near env step 80; 1e-4 / 1.4e-3 on the other rows), whose float32 rounding differs.
             assert eq[-1] < 2e-2 and ev[-1] < 0.3, (b, eq[-1], ev[-1])
-        else:  # measured: up to 2.6e-5 / 4.6e-4
+        else:  # measured: up to 1.7e-5 / 3.2e-4
             assert contact > 0.2 * n * cheetah.FRAME_SKIP, contact
             h = n_chaotic - 1
             assert eq[h] < 1e-4 and ev[h] < 5e-3, (b, eq[h], ev[h])
+
+
+def test_flipped_cheetah_matches_mujoco_c_on_gyms_file(product):
+    """On its back with zero action for 60 env steps (the fidelity issue's test): the shipped
+    env stays within float32 noise of MuJoCo C on gym's file, while MuJoCo C on brax's file
+    (torso and shins pass through the floor) ends far from both."""
+    env, reset, step = product
+    s = reset(jax.random.split(jax.random.PRNGKey(5), B))
+    ps = s.pipeline_state
+    qpos = jnp.tile(jnp.asarray(FLIPPED_QPOS, ps.qpos.dtype), (B, 1))
+    s = s.replace(pipeline_state=ps.replace(qpos=qpos, qvel=jnp.zeros_like(ps.qvel)))
+    n, zero = 60, jnp.zeros((B, 6))
+    qs = []
+    for _ in range(n):
+        s = step(s, zero)
+        qs.append(np.asarray(s.pipeline_state.qpos[0]))
+    qc, _, contact = c_rollout(FLIPPED_QPOS, np.zeros(9), np.zeros((n, 6)))
+    qb, _, _ = c_rollout(FLIPPED_QPOS, np.zeros(9), np.zeros((n, 6)), model="brax")
+    err = error_curve(np.array(qs), qc)
+    assert contact > 0.8 * n * cheetah.FRAME_SKIP, contact  # drops 0.3, then lies on the floor
+    assert err[-1] < 1e-4, err[-1]  # measured 3.2e-6 (AMD EPYC); the models: 5.8e-2 apart
+    assert np.abs(qb - qc).max() > 1e-2  # the test tells the two models apart
+    assert np.abs(qs[-1] - qb[-1]).max() > 1e-2
 
 
 X64_SCRIPT = r"""
@@ -323,8 +386,9 @@ assert jnp.zeros(1).dtype == jnp.float64
 n, scales = 200, [GENTLE, GENTLE, FULL, FULL]
 acts = np.stack([random_actions(10 + b, n, sc) for b, sc in enumerate(scales)], axis=1)
 settings = [("shipped", {})]
-if len(sys.argv) > 2:  # also MJX at brax's settings: 50 line-search iterations, MJX's own loop
-    settings.append(("brax", dict(ls_iterations=None, early_exit=False)))
+if len(sys.argv) > 2:  # the early-exit line search against MJX's own scan, for both models
+    settings += [("scan", dict(early_exit=False)), ("brax", dict(model="brax")),
+                 ("brax-scan", dict(model="brax", ls_iterations=None, early_exit=False))]
 out = {}
 for label, kw in settings:
     env = CheetahEnv(**kw)
@@ -340,6 +404,8 @@ for label, kw in settings:
     q, v = (np.asarray(x) for x in roll(d, jnp.asarray(acts)))
     rows = []
     for b, sc in enumerate(scales):
+        if label != "shipped":
+            continue
         qc, vc, contact = c_rollout(np.asarray(d.qpos[b]), np.asarray(d.qvel[b]), acts[:, b])
         rows.append({"scale": sc, "contact": contact, "q_err": error_curve(q[:, b], qc).tolist(),
                      "v_err": error_curve(v[:, b], vc).tolist()})
@@ -360,15 +426,15 @@ def run_x64_script(*extra):
 
 @pytest.mark.slow
 def test_mjx_float64_matches_mujoco_c():
-    """In a JAX_ENABLE_X64 subprocess: the shipped settings vs MuJoCo C on brax's model.
+    """In a JAX_ENABLE_X64 subprocess: the shipped env vs MuJoCo C on gym's file.
 
-    Gentle actions: 200 env steps (measured 6e-11 / 2e-9); full actions, chaotic: 25 env steps
-    (measured 2e-13 / 1e-11; MuJoCo C against itself started 1e-12 away: 7e-6 by then). See
-    ``cheetah.MEASURED_AGREEMENT``.
+    Gentle actions over 200 env steps; full actions (chaotic) over 25 (MuJoCo C against
+    itself started 1e-12 away is 7e-6 apart by then). Measured: docs/cheetah_physics.md.
     """
     for r in run_x64_script()["shipped"]["rows"]:
         h = 199 if r["scale"] == GENTLE else 24
         q_err, v_err = r["q_err"][h], r["v_err"][h]
+        print("X64", r["scale"], r["contact"], q_err, v_err)
         if r["scale"] == GENTLE:
             assert r["contact"] > 800 and q_err < 1e-6 and v_err < 1e-4, (r["contact"], q_err, v_err)
         else:
@@ -376,7 +442,10 @@ def test_mjx_float64_matches_mujoco_c():
 
 
 @pytest.mark.slow
-def test_lowered_line_search_is_bit_identical_to_braxs_settings():
-    """4 line-search iterations in a while_loop give exactly MJX's 50 in its scan (float64)."""
-    res = run_x64_script("brax")
-    assert res["shipped"]["q"] == res["brax"]["q"] and res["shipped"]["v"] == res["brax"]["v"]
+def test_early_exit_line_search_is_bit_identical_to_mjxs_scan():
+    """float64: the early-exit while_loop gives exactly MJX's own 50-step scan on gym's model,
+    and on brax's model its 4 line-search iterations give exactly brax's 50 in the scan."""
+    res = run_x64_script("compare")
+    assert res["shipped"]["q"] == res["scan"]["q"] and res["shipped"]["v"] == res["scan"]["v"]
+    assert res["brax"]["q"] == res["brax-scan"]["q"] and res["brax"]["v"] == res["brax-scan"]["v"]
+    assert res["shipped"]["q"] != res["brax"]["q"]

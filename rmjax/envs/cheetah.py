@@ -1,45 +1,20 @@
-"""Half-cheetah RM tasks (SPEC 2.2) on brax's MJX ``halfcheetah``, and the NaN guard.
+"""Half-cheetah RM tasks (SPEC 2.2) on MJX: the original's gym model, and the NaN guard.
 
-Base environment :class:`CheetahEnv`, wrapped in :class:`NanGuard`: brax's ``halfcheetah``
-(``brax.envs.get_environment("halfcheetah", backend="mjx",
-exclude_current_positions_from_observation=False)``) rebuilt as a plain brax ``Env`` that
-drives ``mujoco.mjx`` directly, like :class:`rmjax.envs.swimmer.SwimmerEnv`:
+:class:`CheetahEnv` is gym's ``HalfCheetahEnv`` v3, which the original code runs, as a plain
+brax ``Env`` over ``mujoco.mjx`` (like :class:`rmjax.envs.swimmer.SwimmerEnv`): Gymnasium's
+``half_cheetah.xml`` shipped unchanged in ``assets/`` (every body geom collides with the floor;
+MuJoCo's solver defaults), frame skip 5, actions clipped to the actuators' ``[-1, 1]``, reset
+``qpos0 + U(-0.1, 0.1)`` and ``0.1 * N(0, 1)`` velocities, observation ``concat(qpos, qvel)``
+(18, root x first), reward ``x velocity - 0.1 * sum(a^2)`` (ignored by the RM product).
+``model="brax"`` (``env_options.model``) selects brax's file instead (5 colliding geoms, 4 Newton
+iterations), for comparisons only. MJX's line search runs as an early-exit ``while_loop``
+(:func:`early_exit_linesearch`: the same iterations, stopping when converged). Agreement with
+MuJoCo C: ``tests/test_env_cheetah.py`` and docs/cheetah_physics.md.
 
-- Model: brax's own ``envs/assets/half_cheetah.xml``, loaded as brax loads it
-  (``brax.io.mjcf.load_mjmodel``): timestep 0.01, Euler, Newton solver with brax's 4
-  iterations, pyramidal cones. Only the head, both thighs and both feet (``contype=1``) can
-  touch the floor (the only ``conaffinity=1`` geom); body parts never collide with each
-  other: 5 capsule-plane pairs, 10 contacts, 46 constraint rows with the 6 joint limits.
-- brax's conventions: frame skip 5 (``dt = 0.05``), actions applied clipped to ``[-1, 1]``
-  (the actuators' ``ctrlrange``), reset ``qpos = qpos0 + U(-0.1, 0.1)``,
-  ``qvel = 0.1 * N(0, 1)`` drawn exactly as brax draws them (same key, same start state),
-  observation ``concat(qpos, qvel)`` (18, root x first). Its own reward, ignored by the RM
-  product, is brax's ``x velocity - 0.1 * sum(action^2)``, except that the x velocity is
-  taken from ``qpos[0]`` (brax uses the torso's ``xpos``, computed by the step's last
-  ``forward`` pass, i.e. one physics step behind ``qpos``). ``State.pipeline_state`` is the
-  ``mjx.Data``; ``reset`` skips ``mjx.forward`` like the swimmer (derived quantities are zeros
-  until the first step recomputes them; trajectories are unaffected).
-- ``make_task(..., engine="brax")`` (or :func:`make_base_env` ``("brax")``) gives brax's own
-  environment instead, for comparisons.
-
-Speed. brax's model keeps MuJoCo's default of 50 line-search iterations, and MJX runs its
-line search as a ``scan`` over all 50 with a ``cond`` inside (so that it can be
-differentiated), which under ``vmap`` computes every one of them for every Newton iteration:
-about 90 % of brax's step. This module (a) lowers ``opt.ls_iterations`` to
-:data:`SOLVER_LS_ITERATIONS` and (b) traces MJX's line search as a ``while_loop`` that stops
-as soon as it has converged (:func:`early_exit_linesearch`, same iterations and arithmetic);
-it also drops brax's per-physics-step conversion of the ``mjx.Data`` into brax's own state.
-Both are checked against MuJoCo C in ``tests/test_env_cheetah.py``: the trajectories are
-bit-identical to MJX at brax's settings (50 line-search iterations, MJX's own loop) and match
-MuJoCo C as in :data:`MEASURED_AGREEMENT`. Newton iterations stay at brax's 4 (MuJoCo C
-needs all 4 on some contact steps). Before/after speeds: ``docs/cheetah_physics.md``.
-
-Labels from the root x (``qpos[0]``) after the step: a x>10, b x<-10, c x>2, d x<-2, e x>4,
-f x>6, g x>8 (several can hold at once). Reward features: ``control = -0.1 * sum(a^2)`` (the
-action clipped to [-1, 1], i.e. the one the actuators apply) and ``forward`` = root x
-velocity over the step (0 on a NaN step). RMs: ``rmjax.rm.builtin("cheetah_t1")`` (task
-``cheetah-rm1``) and ``builtin("cheetah_t2")`` (``cheetah-rm2``); 1000-step episodes.
-Event ``bonus`` counts the steps whose RM edge pays a positive constant (the +1000 edges).
+Labels from the root x after the step: a x>10, b x<-10, c x>2, d x<-2, e x>4, f x>6, g x>8.
+Reward features ``control`` (``-0.1 * sum(a^2)``, clipped action) and ``forward`` (root x
+velocity). RMs ``cheetah_t1`` (task ``cheetah-rm1``) and ``cheetah_t2`` (``cheetah-rm2``);
+event ``bonus`` counts the steps whose RM edge pays a positive constant.
 """
 
 from __future__ import annotations
@@ -57,37 +32,12 @@ from rmjax.envs.mjx_env import MjxEnv
 
 CTRL_COST_WEIGHT = 0.1
 EPISODE_LENGTH = 1000
+GYM_ASSET = "assets/half_cheetah.xml"  # beside this module: Gymnasium's file, unchanged
 BRAX_ASSET = "envs/assets/half_cheetah.xml"  # inside the brax package
+MODELS = ("gym", "brax")
 FRAME_SKIP = 5
 RESET_NOISE_SCALE = 0.1
-SOLVER_LS_ITERATIONS = 4
-
-MEASURED_AGREEMENT = {
-    # Max |difference| of (qpos, qvel) vs MuJoCo C (float64, brax's model as it is: 4 Newton
-    # iterations, 50 line-search iterations) from the same start states (brax's reset), with
-    # random actions held for the frame skip (mujoco 3.17.0, CPU): the scenarios of
-    # tests/test_env_cheetah.py (float32: 4 + 4 envs through the product step; float64: 2 + 2
-    # envs) and one more set of 4 + 4 envs, max over all. MJX at brax's own settings (50
-    # line-search iterations in MJX's scan) gives the same numbers: its trajectories are
-    # bit-identical to the shipped env's, in float32 and in float64.
-    # Gentle actions U(-0.5, 0.5): the cheetah stays on the ground (a contact on ~90 % of the
-    # physics steps) and the dynamics are not chaotic.
-    "float64, U(-0.5, 0.5), 75 env steps": (1e-13, 2.3e-12),
-    "float64, U(-0.5, 0.5), 200 env steps": (1e-8, 2e-6),
-    "float32, U(-0.5, 0.5), 100 env steps": (4e-4, 1.2e-2),
-    "float32, U(-0.5, 0.5), 200 env steps": (1.1e-3, 1.2e-2),
-    # The same on an AMD EPYC (AVX2, another float32 rounding): up to 7.6e-6 / 8.7e-4 over 50
-    # env steps; over 200, 8.7e-3 / 0.13 where one env's foot contact starts a physics step
-    # apart near env step 80 (the other envs: 1e-4 / 1.4e-3).
-    "float32, U(-0.5, 0.5), 200 env steps, AMD EPYC": (8.7e-3, 0.13),
-    # Full actions U(-1, 1): the cheetah flips and tumbles (a contact on ~50 % of the steps)
-    # and the motion is chaotic: MuJoCo C against itself, started 1e-12 away, is 7e-6 apart
-    # after 25 env steps and 5e-4 after 50, so rounding differences grow the same way.
-    "float64, U(-1, 1), 25 env steps": (9e-11, 2e-9),
-    "float64, U(-1, 1), 50 env steps": (3.3e-8, 3.4e-6),
-    "float32, U(-1, 1), 10 env steps": (2.6e-5, 4.6e-4),
-    "float32, U(-1, 1), 20 env steps": (2.4e-3, 6.8e-2),  # apart (> 1) by ~50-75 steps
-}
+BRAX_LS_ITERATIONS = 4  # brax's model only: bit-identical to its 50 (tests/test_env_cheetah.py)
 
 PROP_NAMES = ("a", "b", "c", "d", "e", "f", "g")
 # proposition -> (sign, threshold): holds iff sign * x > threshold
@@ -138,9 +88,10 @@ class NanGuard(Wrapper):
         )
 
 
-# brax's XML sets <compiler settotalmass=...>, which MuJoCo 3.17 compiles as before but warns
-# about on stderr in every worker; the model is brax's, so we keep it and drop that one line.
-BRAX_XML_DEPRECATION = "compiler attribute 'settotalmass' is deprecated"
+# Both XML files set <compiler settotalmass=...>, which MuJoCo 3.17 compiles as before but
+# warns about on stderr in every worker; the files are gym's and brax's, so we keep them as they
+# are and drop that one line.
+SETTOTALMASS_DEPRECATION = "compiler attribute 'settotalmass' is deprecated"
 
 
 @contextlib.contextmanager
@@ -163,18 +114,27 @@ def _without_warning(prefix: str):
         mujoco.set_mju_user_warning(previous)
 
 
-def load_mj_model(iterations: int | None = None,
-                  ls_iterations: int | None = SOLVER_LS_ITERATIONS) -> mujoco.MjModel:
-    """brax's half-cheetah as a MuJoCo C model, loaded as brax loads it.
+def load_mj_model(model: str = "gym", iterations: int | None = None,
+                  ls_iterations: int | None = None) -> mujoco.MjModel:
+    """The half-cheetah as a MuJoCo C model: gym's (``"gym"``) or brax's (``"brax"``).
 
-    ``None`` keeps the model's own setting (``iterations = 4`` from brax's XML,
-    ``ls_iterations = 50``, MuJoCo's default).
+    gym's is the original's ``HalfCheetahEnv`` v3 file (MuJoCo's solver defaults: 100 Newton
+    and 50 line-search iterations); brax's is loaded as brax loads it (its XML sets 4 Newton
+    iterations). ``None`` keeps the model's own setting.
     """
-    from brax.io import mjcf
-    from etils import epath
+    if model == "gym":
+        import pathlib
 
-    with _without_warning(BRAX_XML_DEPRECATION):
-        m = mjcf.load_mjmodel(epath.resource_path("brax") / BRAX_ASSET)
+        with _without_warning(SETTOTALMASS_DEPRECATION):
+            m = mujoco.MjModel.from_xml_path(str(pathlib.Path(__file__).parent / GYM_ASSET))
+    elif model == "brax":
+        from brax.io import mjcf
+        from etils import epath
+
+        with _without_warning(SETTOTALMASS_DEPRECATION):
+            m = mjcf.load_mjmodel(epath.resource_path("brax") / BRAX_ASSET)
+    else:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
     if iterations is not None:
         m.opt.iterations = int(iterations)
     if ls_iterations is not None:
@@ -183,11 +143,11 @@ def load_mj_model(iterations: int | None = None,
 
 
 class CheetahEnv(MjxEnv):
-    """brax's ``halfcheetah`` (MJX backend) without brax's pipeline; see the module docstring.
+    """gym's ``HalfCheetahEnv`` v3 on MJX (``model="brax"``: brax's file); see the module docstring.
 
-    The first four keywords are brax's ``Halfcheetah`` ones (``n_frames`` its frame skip).
-    ``iterations`` / ``ls_iterations``: the solver's Newton / line-search iteration limits
-    (``None``: the model's own, 4 / 50). ``early_exit``: trace MJX's line search as a
+    The first four keywords are gym's (``n_frames`` its frame skip). ``iterations`` /
+    ``ls_iterations``: the solver's Newton / line-search iteration limits (``None``: the
+    model's own; ``"auto"``: the model's own for gym's, :data:`BRAX_LS_ITERATIONS` for brax's). ``early_exit``: trace MJX's line search as a
     ``while_loop`` (:func:`early_exit_linesearch`); ``False`` keeps MJX's ``scan``, which
     reverse-mode differentiation through the physics needs. ``reset_forward``: run
     ``mjx.forward`` in ``reset`` (fills in the derived quantities of the start state).
@@ -197,10 +157,13 @@ class CheetahEnv(MjxEnv):
                  ctrl_cost_weight: float = CTRL_COST_WEIGHT,
                  reset_noise_scale: float = RESET_NOISE_SCALE,
                  exclude_current_positions_from_observation: bool = False,
-                 n_frames: int = FRAME_SKIP, iterations: int | None = None,
-                 ls_iterations: int | None = SOLVER_LS_ITERATIONS,
+                 n_frames: int = FRAME_SKIP, model: str = "gym",
+                 iterations: int | None = None, ls_iterations: int | str | None = "auto",
                  early_exit: bool = True, reset_forward: bool = False):
-        self.mj_model = load_mj_model(iterations, ls_iterations)
+        if ls_iterations == "auto":  # brax's model: its bit-identical 4; gym's: MuJoCo's 50
+            ls_iterations = BRAX_LS_ITERATIONS if model == "brax" else None
+        self.model = model
+        self.mj_model = load_mj_model(model, iterations, ls_iterations)
         self.sys = _put_model(self.mj_model)
         self._forward_reward_weight = float(forward_reward_weight)
         self._ctrl_cost_weight = float(ctrl_cost_weight)
