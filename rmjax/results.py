@@ -2,8 +2,10 @@
 
 ``load(exp_dir)`` reads each run directory's ``config.json`` and ``metrics.csv`` (the layout of
 :mod:`rmjax.sweep.store`) and returns one row per run, seed and evaluation point, with the
-columns ``run, env, algo, learner, seed, step`` first and then every metric. A single run
-directory (``rmjax train --out DIR``) loads too.
+columns ``run, env, algo, learner, seed, step`` first, then what the run was trained on
+(``rm``: the RM files' names, or the built-ins' names; ``rm_hash``: their SHA-256;
+``env_options``: the task options as JSON), then every metric. A single run directory
+(``rmjax train --out DIR``) loads too.
 
     >>> import rmjax.results
     >>> df = rmjax.results.load("results/cpu")
@@ -12,18 +14,14 @@ directory (``rmjax train --out DIR``) loads too.
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 from rmjax.errors import UserError
+from rmjax.train import inputs
 
 ID_COLUMNS = ["run", "env", "algo", "learner", "seed", "step"]
-
-
-def _run_dirs(path: pathlib.Path) -> list[pathlib.Path]:
-    if (path / "config.json").is_file():
-        return [path]
-    return sorted(d for d in path.iterdir()
-                  if d.is_dir() and (d / "config.json").is_file() and (d / "metrics.csv").is_file())
+INPUT_COLUMNS = ["rm", "rm_hash", "env_options"]
 
 
 def load(exp_dir: str | pathlib.Path):
@@ -38,8 +36,6 @@ def load(exp_dir: str | pathlib.Path):
     if not path.is_dir():
         raise UserError(f"{path}: no such results directory")
     if (path / "config.json").is_file():  # one run directory
-        import json
-
         record = json.loads((path / "config.json").read_text())
         runs = [(path.name, record, store.read_metrics(path))]
     else:
@@ -57,6 +53,10 @@ def load(exp_dir: str | pathlib.Path):
             except UserError:
                 learner = None
         df = metrics.copy()
+        rm_name, rm_hash = inputs.rm_identity(record, record.get("inputs"))
+        df.insert(0, "env_options", json.dumps(cfg.get("env_options") or {}, sort_keys=True))
+        df.insert(0, "rm_hash", rm_hash)
+        df.insert(0, "rm", rm_name)
         df.insert(0, "learner", learner)
         df.insert(0, "algo", cfg.get("algo"))
         df.insert(0, "env", env)
@@ -66,5 +66,5 @@ def load(exp_dir: str | pathlib.Path):
         raise UserError(f"{path}: no runs with results (expected <run>/config.json and "
                         "<run>/metrics.csv)")
     out = pd.concat(frames, ignore_index=True)
-    rest = [c for c in out.columns if c not in ID_COLUMNS]
-    return out[ID_COLUMNS + rest]
+    rest = [c for c in out.columns if c not in ID_COLUMNS + INPUT_COLUMNS]
+    return out[ID_COLUMNS + INPUT_COLUMNS + rest]

@@ -8,7 +8,7 @@ import pathlib
 from typing import Callable
 
 from rmjax.sweep import store
-from rmjax.train import checkpoint, processes as seed_processes
+from rmjax.train import checkpoint, inputs, processes as seed_processes
 from rmjax.train.config import TrainConfig, config_differences
 from rmjax.train.loop import make_train
 from rmjax.train.run import TrainResult, summarize_rows, train
@@ -37,6 +37,11 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     run_dir = pathlib.Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     _refuse_other_config(run_dir, config)
+    # The run trains on its own copies of the RM / map / task files (config.json keeps the
+    # paths as given); a resume refuses if an original has changed since.
+    files = inputs.snapshot(run_dir, config)
+    stored_config, config = config, inputs.localize(config, run_dir, files)
+    extra_record = {**(extra_record or {}), "inputs": files}
     from rmjax.hostenv import is_host_task
 
     if is_host_task(config.env):  # ViZDoom: environments in a worker pool (docs/host_envs.md)
@@ -44,13 +49,13 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
 
         return host_loop.run_to_dir(config, run_dir, progress_fn, extra_record=extra_record,
                                     stop_after_chunks=stop_after_chunks,
-                                    tensorboard=tensorboard)
+                                    tensorboard=tensorboard, stored_config=stored_config)
     trainer = make_train(config)
     # What the run really used: effective replay sizes (CRM's x U scaling), learner settings
     # and the chunk schedule, next to the config that produced them.
     record = {"learner": {"name": trainer.learner.name, **trainer.learner.info},
-              "schedule": dataclasses.asdict(trainer.schedule), **(extra_record or {})}
-    store.write_config(run_dir, config, record)
+              "schedule": dataclasses.asdict(trainer.schedule), **extra_record}
+    store.write_config(run_dir, stored_config, record)
     on_chunk, close = chunk_writer(run_dir, config, progress_fn, tensorboard)
 
     in_workers = seed_processes.uses_processes(run_dir) or (

@@ -23,6 +23,7 @@ from typing import Any, Callable, ContextManager
 from rmjax.errors import UserError
 from rmjax.sweep import store
 from rmjax.sweep.experiment import Experiment, Run
+from rmjax.train import inputs
 from rmjax.train import processes as seed_processes
 from rmjax.train.config import config_differences
 from rmjax.train.checkpoint import atomic_write_text
@@ -81,6 +82,8 @@ def check_existing(run: Run, run_dir: pathlib.Path) -> str:
             raise UserError(
                 f"{run_dir}: stored run '{run.name}' was made with a different config "
                 f"({_describe(diffs)}); delete the directory or use another --results")
+    if not complete:
+        inputs.verify(run_dir)  # an RM / map / task file changed since it started: refuse
     return "complete" if complete else "partial"
 
 

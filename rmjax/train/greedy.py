@@ -59,7 +59,10 @@ def read_config(run_dir: str | pathlib.Path):
         record = json.loads(path.read_text())["config"]
     except (ValueError, KeyError) as exc:
         raise UserError(f"{path}: not a run's config.json ({exc})") from None
-    return resolve_config(record, source=str(path))
+    from rmjax.train import inputs
+
+    # The run's own copies of its RM / map files (rmjax.train.inputs), wherever we are now.
+    return resolve_config(inputs.localize(record, run_dir), source=str(path))
 
 
 def load_stored_policy(run_dir: str | pathlib.Path, seed_index: int = 0):

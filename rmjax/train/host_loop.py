@@ -293,7 +293,7 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
 
 
 def run_to_dir(config: TrainConfig, run_dir, progress_fn=None, *, extra_record=None,
-               stop_after_chunks=None, tensorboard=True) -> TrainResult:
+               stop_after_chunks=None, tensorboard=True, stored_config=None) -> TrainResult:
     """:func:`rmjax.sweep.runner.run_to_dir` for host tasks (config, metrics, learner
     diagnostics, TensorBoard events, summary and checkpoint under ``run_dir``; rerunning
     resumes)."""
@@ -307,7 +307,7 @@ def run_to_dir(config: TrainConfig, run_dir, progress_fn=None, *, extra_record=N
               "host": {"num_envs": config.num_envs, "pool": dict(trainer.task.pool),
                        "rm": list(trainer.task.rm_sources)},
               **(extra_record or {})}
-    store.write_config(run_dir, config, record)
+    store.write_config(run_dir, stored_config or config, record)
     on_chunk, close = chunk_writer(run_dir, config, progress_fn, tensorboard)
     try:
         result = train_host(config, out_dir=str(run_dir), progress_fn=on_chunk,
