@@ -276,9 +276,9 @@ def drawer_for(env):
 
 
 def episode_frames(env, episode: dict, max_frames: int = DEFAULT_MAX_FRAMES,
-                   drawer=None) -> tuple[list, str]:
-    """PIL images of ``episode`` (at most ``max_frames``, every k-th step) with the overlay,
-    and the backend that drew them."""
+                   drawer=None, rm_name: str | None = None) -> tuple[list, str]:
+    """PIL images of ``episode`` (at most ``max_frames``, every k-th step) with the overlay
+    (task, ``rm_name`` when given, step, RM state, reward), and the backend that drew them."""
     own = drawer is None
     drawer = drawer_for(env) if own else drawer
     names = list(env.rm.state_names) + ["(terminal)"]
@@ -291,7 +291,9 @@ def episode_frames(env, episode: dict, max_frames: int = DEFAULT_MAX_FRAMES,
         for t in list(range(0, T, every)) + ([T - 1] if (T - 1) % every else []):
             u = int(episode["rm_state"][t])
             img = drawer.frame(states[t]).convert("RGB")
-            lines = [f"{env.task.name}  step {t}/{T}  RM state: {names[min(u, len(names) - 1)]}",
+            rm = f"  RM {rm_name}" if rm_name else ""
+            lines = [f"{env.task.name}{rm}  step {t}/{T}  RM state: "
+                     f"{names[min(u, len(names) - 1)]}",
                      f"reward {float(episode['reward'][t]):+.3g}  return {ret[t + 1]:.4g}  "
                      + (drawer.caption(states[t]) if hasattr(drawer, "caption") else "")]
             frames.append(_overlay(img, lines))

@@ -37,6 +37,7 @@ def test_eval_json_episodes(office_run, capsys):
     assert code == 0, err
     res = json.loads(out)
     assert res["env"] == "office-t3" and res["seed"] == 0
+    assert res["rm"] == "office_t3"  # the task's built-in RM, named in the table and frames
     assert len(res["episodes"]) == 2
     for ep in res["episodes"]:
         assert math.isfinite(ep["return"]) and math.isfinite(ep["reward_per_step"])
@@ -49,6 +50,7 @@ def test_eval_table(office_run, capsys):
     code, out, err = _eval(capsys, str(office_run))
     assert code == 0, err
     assert "reward/step" in out and "mean" in out
+    assert "office-t3 (RM office_t3)" in out
 
 
 def test_eval_video_gif(office_run, tmp_path, capsys):

@@ -57,10 +57,14 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
             "reward_per_step": _mean(r["reward_per_step"] for r in rows),
             "steps": _mean(r["steps"] for r in rows),
             "events": {k: _mean(r["events"].get(k, 0.0) for r in rows) for k in event_names}}
-    out = {"run_dir": str(run_dir), "env": policy.config.env, "algo": policy.config.algo,
-           "seed": seed_index, "episodes": rows, "mean": mean}
+    from rmjax.train import inputs
+
+    rm_name = inputs.rm_identity({"config": policy.config.model_dump(mode="json")}, None)[0]
+    out = {"run_dir": str(run_dir), "env": policy.config.env, "rm": rm_name,
+           "algo": policy.config.algo, "seed": seed_index, "episodes": rows, "mean": mean}
     if video is not None:
-        frames, backend = render.episode_frames(policy.env, first, max_frames=max_frames)
+        frames, backend = render.episode_frames(policy.env, first, max_frames=max_frames,
+                                                rm_name=rm_name)
         render.write_video(frames, video, fps=fps)
         out["video"] = {"path": str(video), "frames": len(frames), "backend": backend}
     if as_json:
@@ -78,7 +82,8 @@ def _print_table(out: dict, event_names: list[str], round_robin: bool) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"{out['env']} {out['algo']}, seed {out['seed']} ({out['run_dir']})",
+    rm = f" (RM {out['rm']})" if out.get("rm") else ""
+    t = Table(title=f"{out['env']}{rm} {out['algo']}, seed {out['seed']} ({out['run_dir']})",
               title_justify="left")
     cols = ["episode"] + (["task"] if round_robin else []) + ["steps", "return",
                                                               "reward/step"] + event_names + ["end"]
