@@ -1,4 +1,5 @@
-"""rmjax: reward machines, counterfactual experiences and DDPG on MuJoCo MJX, in JAX.
+"""rmjax: reinforcement learning with reward machines in JAX: CPB, CRM, RS and HRM over MJX, grid,
+water and ViZDoom tasks, with tabular, DQN-family, DDPG-family and on-policy learners.
 
 Importing the package fixes the number of JAX CPU devices (``jax_num_cpu_devices``) to
 ``RMJAX_CPU_DEVICES``, default 1: the engine uses every core with one single-device

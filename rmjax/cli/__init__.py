@@ -19,7 +19,7 @@ from rmjax.errors import UserError
 @click.version_option(__version__, "--version", prog_name="rmjax",
                       message="%(prog)s %(version)s")
 def cli() -> None:
-    """Reward machines, CRM and DDPG on MuJoCo MJX, in JAX."""
+    """Reinforcement learning with reward machines in JAX: train, sweep, report, eval."""
 
 
 # Modules that add commands to `cli` (each defines its click group/commands on import).
