@@ -55,11 +55,14 @@ test-slow: $(STAMP)
 sweep: $(STAMP)
 	$(VENV)/bin/rmjax sweep experiments/$(EXPERIMENT).toml
 
+# Results go to benchmarks/local/ (git-ignored); PUBLISH=1 writes the tracked figures
+# (benchmarks/results/, docs/performance.md, the README's Performance section).
+BENCH_FLAGS := $(if $(filter 1,$(PUBLISH)),--publish,)
 bench: $(STAMP)
-	$(PY) benchmarks/run_all.py
+	$(PY) benchmarks/run_all.py $(BENCH_FLAGS)
 
 bench-quick: $(STAMP)
-	$(PY) benchmarks/run_all.py --quick
+	$(PY) benchmarks/run_all.py --quick $(BENCH_FLAGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .jax_cache

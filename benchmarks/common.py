@@ -34,7 +34,8 @@ from typing import Any, Callable, Iterable
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BENCH_DIR = ROOT / "benchmarks"
-RESULTS_DIR = BENCH_DIR / "results"
+RESULTS_DIR = BENCH_DIR / "results"  # the published figures (tracked; run_all.py --publish)
+LOCAL_DIR = BENCH_DIR / "local"  # a user's own runs (git-ignored): the default
 WORKER_FLAG = "--worker-out"
 
 
@@ -61,8 +62,9 @@ class Options:
 def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="tiny step counts and few repeats (a smoke run)")
-    parser.add_argument("--results", type=pathlib.Path, default=RESULTS_DIR,
-                        help="directory for <name>.json (default benchmarks/results)")
+    parser.add_argument("--results", type=pathlib.Path, default=LOCAL_DIR,
+                        help="directory for <name>.json (default benchmarks/local, git-ignored; "
+                             "the published figures are benchmarks/results)")
     parser.add_argument("--cache-dir", default=None,
                         help="persistent JAX compilation cache (default: rmjax's, "
                              "$JAX_COMPILATION_CACHE_DIR or ~/.cache/rmjax/jax)")

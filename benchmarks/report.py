@@ -847,7 +847,7 @@ def write_reports(results: pathlib.Path, docs: bool) -> list[pathlib.Path]:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--results", type=pathlib.Path, default=common.RESULTS_DIR)
+    parser.add_argument("--results", type=pathlib.Path, default=common.LOCAL_DIR)
     parser.add_argument("--docs", action="store_true",
                         help="also write docs/performance.md and the README section")
     args = parser.parse_args(argv)

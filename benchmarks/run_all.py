@@ -4,9 +4,9 @@
 
 Each benchmark runs as its own process (``benchmarks/bench_*.py``; some start further
 processes for other device counts or cache states) and writes ``<results>/<name>.json``.
-Afterwards ``report.py`` writes ``<results>/summary.md`` and, when the results go to the
-default ``benchmarks/results``, ``docs/performance.md`` and the "Performance" section of
-``README.md``. A failing benchmark is reported and the others still run; the exit status is
+Afterwards ``report.py`` writes ``<results>/summary.md``. ``<results>`` is ``benchmarks/local``
+(git-ignored) unless given; ``--publish`` writes to ``benchmarks/results`` (tracked) and also
+rewrites ``docs/performance.md`` and the "Performance" section of ``README.md``. A failing benchmark is reported and the others still run; the exit status is
 non-zero if any failed. Budgets on a 2-core CPU, cold compilation cache: full < 20 min,
 ``--quick`` under 5 (measured: full 18.5 min on a shared, loaded machine, quick 3.7 min;
 compilation dominates, a warm persistent cache makes reruns faster). ``peer`` (added later)
@@ -55,10 +55,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     common.add_common_args(parser)
     parser.add_argument("--only", type=lambda s: [x for x in s.split(",") if x], default=None,
                         metavar="NAME[,NAME]", help=f"run only these ({', '.join(BENCHMARKS)})")
+    parser.add_argument("--publish", action="store_true",
+                        help="write the figures to benchmarks/results (tracked) and update "
+                             "docs/performance.md and README.md; without it everything goes "
+                             "to --results (default benchmarks/local, git-ignored)")
     parser.add_argument("--docs", choices=("auto", "yes", "no"), default="auto",
-                        help="update docs/performance.md and README.md (auto: only when "
-                             "--results is the default directory)")
+                        help="update docs/performance.md and README.md (auto: with --publish)")
     args = parser.parse_args(argv)
+    if args.publish:
+        args.results = common.RESULTS_DIR
     unknown = [n for n in args.only or [] if n not in BENCHMARKS]
     if unknown:
         parser.error(f"unknown benchmark(s) {unknown}; expected some of {list(BENCHMARKS)}")
@@ -101,7 +106,7 @@ def main(argv=None) -> int:
         "command": command, "mode": "quick" if args.quick else "full", "date": common.now(),
         "wall_time_s": total, "cpu_time_s": children_cpu_s(), "benchmarks": runs,
         "failed": failed})
-    docs = args.docs == "yes" or (args.docs == "auto" and results == common.RESULTS_DIR.resolve())
+    docs = args.docs == "yes" or (args.docs == "auto" and args.publish)
     written = report.write_reports(results, docs=docs)
     common.log(f"run_all: done in {total:.0f} s; wrote {', '.join(str(p) for p in written)}"
                + (f"; FAILED: {', '.join(failed)}" if failed else ""))

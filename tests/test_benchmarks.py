@@ -240,3 +240,15 @@ def test_bench_gpu_starts_no_case_after_its_time(tmp_path):
     doc = json.loads((tmp_path / "gpu.json").read_text())
     assert doc["notes"]["skipped_for_time"] == ["swimmer-circle/crm/seeds=1"]
     assert not any(r["case"].startswith("swimmer") for r in doc["records"])
+
+
+def test_benchmarks_write_to_a_local_directory_unless_published():
+    """A user's `make bench` leaves the tracked figures alone; --publish writes them."""
+    common, run_all = _bench_module("common"), _bench_module("run_all")
+    assert common.parse_args("x", argv=[]).results == common.LOCAL_DIR
+    args = run_all.parse_args([])
+    assert args.results == common.LOCAL_DIR and not args.publish
+    published = run_all.parse_args(["--publish"])
+    assert published.results == common.RESULTS_DIR
+    assert subprocess.run(["git", "-C", str(ROOT), "check-ignore", "-q",
+                           str(common.LOCAL_DIR / "learner.json")]).returncode == 0
