@@ -228,6 +228,9 @@ def test_convert_to_native(capsys, tmp_path, icarte_dir):
 
     code, out, _ = run_main(capsys, "rm", "convert", _office_t3_path(icarte_dir), "--to", "native")
     assert code == 0 and out.startswith("rm office_t3\nprops e f g n\n")
+    # First-match guards made disjoint, then minimised (not `e & !n & !(!e & !f & !n)`).
+    assert "u0 -> u2 : e & !n reward 0" in out and "u0 -> u3 : f & !e & !n reward 0" in out
+    assert "!(" not in out
     target = tmp_path / "t3.rm"
     code, _, err = run_main(capsys, "rm", "convert", _office_t3_path(icarte_dir), "-o", str(target))
     assert code == 0 and f"wrote {target}" in err and target.read_text() == out
@@ -250,3 +253,29 @@ def rmjax_rm_path(name: str):
     from rmjax.rm import builtin_path
 
     return builtin_path(name)
+
+
+def test_simplify_keeps_a_formulas_meaning():
+    """rmjax.rm.formula.simplify on random formulas over 4 atoms: the same truth table."""
+    import itertools
+    import random
+
+    from rmjax.rm.formula import And, Const, Not, Or, Prop, evaluate, simplify
+
+    rng = random.Random(0)
+    names = ("a", "b", "c", "d")
+
+    def rand(depth):
+        if depth == 0 or rng.random() < 0.3:
+            return Prop(rng.choice(names)) if rng.random() < 0.9 else Const(rng.random() < 0.5)
+        kind = rng.choice(("not", "and", "or"))
+        if kind == "not":
+            return Not(rand(depth - 1))
+        args = tuple(rand(depth - 1) for _ in range(rng.randint(2, 3)))
+        return And(args) if kind == "and" else Or(args)
+
+    labels = [set(c) for k in range(5) for c in itertools.combinations(names, k)]
+    for _ in range(60):
+        f = rand(4)
+        g = simplify(f)
+        assert [evaluate(f, lab) for lab in labels] == [evaluate(g, lab) for lab in labels], (f, g)

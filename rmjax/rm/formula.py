@@ -122,3 +122,44 @@ def to_text(formula: Formula) -> str:
         raise TypeError(f"not a formula: {formula!r}")
 
     return go(formula, 0)
+
+
+def simplify(formula: Formula) -> Formula:
+    """An equivalent formula in minimal disjunctive normal form (sympy's ``simplify_logic``,
+    a Quine-McCluskey minimiser, over the formula's own atoms)."""
+    import sympy
+    from sympy.logic import boolalg
+
+    symbols = {name: sympy.Symbol(name) for name in sorted(atoms(formula))}
+
+    def to_sympy(f: Formula):
+        match f:
+            case Prop(name):
+                return symbols[name]
+            case Const(value):
+                return sympy.true if value else sympy.false
+            case Not(arg):
+                return sympy.Not(to_sympy(arg))
+            case And(args):
+                return sympy.And(*(to_sympy(a) for a in args))
+            case Or(args):
+                return sympy.Or(*(to_sympy(a) for a in args))
+        raise TypeError(f"not a formula: {f!r}")
+
+    def back(e) -> Formula:
+        if e is sympy.true or e is boolalg.true:
+            return Const(True)
+        if e is sympy.false or e is boolalg.false:
+            return Const(False)
+        if isinstance(e, sympy.Symbol):
+            return Prop(e.name)
+        if isinstance(e, sympy.Not):
+            return Not(back(e.args[0]))
+        ordered = sorted(e.args, key=sympy.default_sort_key)
+        if isinstance(e, sympy.And):
+            return And(tuple(back(a) for a in ordered))
+        if isinstance(e, sympy.Or):
+            return Or(tuple(back(a) for a in ordered))
+        raise TypeError(f"unexpected sympy expression {e!r}")
+
+    return back(boolalg.simplify_logic(to_sympy(formula), form="dnf", force=True))

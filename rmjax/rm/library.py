@@ -10,6 +10,7 @@ from rmjax.errors import UserError
 from rmjax.rm._syntax import read_text
 from rmjax.rm.compile import label_props
 from rmjax.rm.formula import And, Formula, Not, to_text
+from rmjax.rm.formula import simplify as simplify_formula
 from rmjax.rm.machine import RewardMachine, StateId
 from rmjax.rm.parse_native import RESERVED, parse_native
 from rmjax.rm.parse_original import parse_original
@@ -73,11 +74,12 @@ def _native_state_name(u: StateId) -> str:
     return f"u{u}" if isinstance(u, int) else str(u)
 
 
-def to_native_text(rm: RewardMachine) -> str:
+def to_native_text(rm: RewardMachine, simplify: bool = True) -> str:
     """The RM in the native format (parse it back with :func:`parse_native`).
 
     First-match edges (original format) are made disjoint by conjoining the negation of the
-    earlier guards out of the same state; int states become ``u<n>``.
+    earlier guards out of the same state, then (``simplify``) each guard is minimised to an
+    equivalent DNF (:func:`rmjax.rm.formula.simplify`); int states become ``u<n>``.
     """
     name = rm.name if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", rm.name) and \
         rm.name not in RESERVED else "rm"
@@ -94,6 +96,8 @@ def to_native_text(rm: RewardMachine) -> str:
             if rm.matching == "first" and earlier:
                 guard = And((guard, *(Not(f) for f in earlier)))
             earlier.append(e.formula)
+            if simplify:
+                guard = simplify_formula(guard)
             lines.append(f"{_native_state_name(e.source)} -> {_native_state_name(e.target)} : "
                          f"{to_text(guard)} reward {e.reward.to_text()}")
     return "\n".join(lines) + "\n"
