@@ -74,6 +74,23 @@ def test_office_run_writes_learner_csv_and_events(tmp_path):
     # metrics.csv keeps its columns (golden runs check the values)
     assert "q_mean" not in (run / "metrics.csv").read_text().splitlines()[0]
     check_events_match(run, rows, result.rows, seeds=(0, 1))
+    check_tensorboards_own_reader(run, seeds=(0, 1))
+
+
+def check_tensorboards_own_reader(run_dir, seeds):
+    """TensorBoard's own event reader (the `tb` extra) sees our tags, steps and values."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    for seed in seeds:
+        ours = read_scalars(seed_dir(run_dir, seed))
+        acc = EventAccumulator(str(seed_dir(run_dir, seed)), size_guidance={"scalars": 0})
+        acc.Reload()
+        assert sorted(acc.Tags()["scalars"]) == sorted(ours)
+        for tag, points in ours.items():
+            events = acc.Scalars(tag)
+            assert [e.step for e in events] == [s for s, _ in points], tag
+            np.testing.assert_allclose([e.value for e in events], [v for _, v in points],
+                                       rtol=1e-6)
 
 
 def test_resume_neither_duplicates_nor_loses_rows(tmp_path):
