@@ -50,3 +50,12 @@ if os.environ.get("RMJAX_HOST_WORKER") != "1":
 from rmjax import _quiet  # noqa: E402
 
 _quiet.install()
+
+
+def __getattr__(name: str):
+    # ``rmjax.run`` (rmjax.api.run) without importing the engine with the package.
+    if name == "run":
+        from rmjax.api import run
+
+        return run
+    raise AttributeError(f"module 'rmjax' has no attribute {name!r}")

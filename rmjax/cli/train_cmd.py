@@ -17,7 +17,7 @@ from rmjax.cli.cache import enable_compilation_cache
 from rmjax.cli.layout import layout_options, resolve_processes
 from rmjax.cli.precision import slow_bfloat16_warning
 from rmjax.agents.registry import names as learner_names
-from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
+from rmjax.train.config import ALGOS, parse_set_options
 
 
 @cli.command("train")
@@ -46,24 +46,16 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     package.module:function or path/to/file.py:function."""
     import rmjax.envs
     from rmjax.sweep.runner import run_to_dir
-    from rmjax.train.defaults import default_algo, task_defaults
+    from rmjax.train.defaults import resolve_like_cli
 
     from rmjax.envs import registry
 
     enable_compilation_cache()
     registry.check(env)  # an unknown name or a bad import path: a clear error
-    overrides = parse_set_options(overrides)
-    if learner is not None:
-        overrides["learner"] = learner
-    learner = overrides.get("learner")
-    learner = learner if isinstance(learner, str) else None
-    if algo is None:
-        algo = default_algo(env, learner)  # crm, or cpb for a learner CRM does not fit
-    values = merge(task_defaults(env, learner), {"env": env, "algo": algo, "seeds": seeds})
-    if steps is not None:
-        values["steps"] = steps
-    values = merge(values, overrides)
-    config = resolve_config(values, source="--set")
+    # The same resolution as rmjax.run: the task's defaults, then these, then --set.
+    config = resolve_like_cli(env, algo=algo, learner=learner, seeds=seeds, steps=steps,
+                              overrides=parse_set_options(overrides))
+    algo = config.algo  # crm, or cpb for a learner CRM does not fit
     rmjax.envs.make_task(env, **config.env_options)  # bad options / RM files: a clear error
     warning = slow_bfloat16_warning([config])
     if warning:

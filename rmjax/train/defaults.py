@@ -65,3 +65,23 @@ def default_algo(env_name: str, learner: str | None = None) -> str:
         return "crm"
     return "cpb" if driver in ("on-policy", "hierarchical") else "crm"
 
+
+
+def resolve_like_cli(env: str, *, algo: str | None = None, learner: str | None = None,
+                     seeds: int = 1, steps: int | None = None, overrides: dict | None = None,
+                     source: str = "--set"):
+    """The config ``rmjax train ENV --algo ALGO --learner L --seeds N --steps S --set ...``
+    resolves to: the task's defaults for its (or ``learner``'s) learner, then these values,
+    then ``overrides`` (nested dicts or dotted keys, as ``--set`` gives them)."""
+    from rmjax.train.config import merge, resolve_config
+
+    overrides = dict(overrides or {})
+    if learner is not None:
+        overrides["learner"] = learner
+    named = overrides.get("learner")
+    named = named if isinstance(named, str) else None
+    values = merge(task_defaults(env, named), {
+        "env": env, "algo": algo or default_algo(env, named), "seeds": seeds})
+    if steps is not None:
+        values["steps"] = steps
+    return resolve_config(merge(values, overrides), source=source)

@@ -1,0 +1,38 @@
+"""``rmjax.run``: the Python call resolves as ``rmjax train`` does and gives its metrics."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pandas as pd
+
+import rmjax
+from rmjax.sweep import store
+
+
+def test_run_gives_the_clis_config_and_metrics(tmp_path):
+    res = rmjax.run("office-t3", algo="crm", seeds=2, steps=2000, eval_points=2,
+                    qlearning={"epsilon": 0.2})
+    # The task's defaults (the README's old resolve_config call skipped them: stats window 10
+    # and 20 evaluation points against the CLI's 100 and 50 on office-t3).
+    assert res.config.stats_window == 100 and res.config.eval_points == 2
+    assert res.out is None and res.summary["complete"]
+    assert set(res.curve["seed"]) == {0, 1} and sorted(set(res.curve["step"])) == [1000, 2000]
+
+    cli = tmp_path / "cli"
+    proc = subprocess.run(
+        [sys.executable, "-m", "rmjax", "train", "office-t3", "--algo", "crm", "--seeds", "2",
+         "--steps", "2000", "--set", "eval_points=2", "--set", "qlearning.epsilon=0.2",
+         "--processes", "inline", "--no-progress", "--no-tensorboard", "--out", str(cli)],
+        env=dict(os.environ, RMJAX_CPU_DEVICES="1"), capture_output=True, text=True,
+        timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    stored = json.loads((cli / "config.json").read_text())["config"]
+    assert stored == res.config.model_dump(mode="json")
+    theirs = store.read_metrics(cli).drop(columns=["wall_time_s"], errors="ignore")
+    ours = res.curve[theirs.columns]
+    pd.testing.assert_frame_equal(ours.reset_index(drop=True), theirs.reset_index(drop=True),
+                                  check_dtype=False)
