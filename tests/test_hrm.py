@@ -156,17 +156,31 @@ def test_controller_smdp_update_by_hand(rm):
     # The option's last step (0 -> 1 on e): R = 0.5, k = 3, bootstrap from the options valid
     # in u' = 1 only (option 2: 0.3, not the 5.0 of the invalid ones).
     st2, a2, m = learner.learn_record(state, actor, _record(0, 1, E, 0.0), None)
+    q0 = float(hrm.HRMConfig().init_value)  # every untouched entry
     target = 0.5 + 0.9 ** 3 * 0.3
-    assert float(st2.q_controller[5 * U, 0]) == pytest.approx(1 + 0.5 * (target - 1))
+    assert float(st2.q_controller[5 * U, 0]) == pytest.approx(q0 + 0.5 * (target - q0))
     assert int(a2.option[0]) == -1 and float(a2.ret[0]) == 0 and int(a2.steps[0]) == 0
     assert float(m["controller_updates"]) == 1
     # Terminated: no bootstrap. Truncated (RM state unchanged): ends, bootstraps from u.
     st3, _, _ = learner.learn_record(state, actor, _record(0, 4, N, 0.0, terminated=True), None)
-    assert float(st3.q_controller[5 * U, 0]) == pytest.approx(1 + 0.5 * (0.5 - 1))
+    assert float(st3.q_controller[5 * U, 0]) == pytest.approx(q0 + 0.5 * (0.5 - q0))
     st4, a4, _ = learner.learn_record(state, actor, _record(0, 0, 0, 0.0, truncated=True), None)
-    boot = 0.5 + 0.9 ** 3 * 1.0  # options valid at (cell 6, u 0): both still 1.0
-    assert float(st4.q_controller[5 * U, 0]) == pytest.approx(1 + 0.5 * (boot - 1))
+    boot = 0.5 + 0.9 ** 3 * q0  # options valid at (cell 6, u 0): both still q0
+    assert float(st4.q_controller[5 * U, 0]) == pytest.approx(q0 + 0.5 * (boot - q0))
     assert int(a4.option[0]) == -1
+
+
+def test_default_initial_q_is_the_originals(rm):
+    """The original's tabular hrm/defaults.py: q_init 2.0 for both tables, through the same
+    resolution (task defaults, config) a run uses."""
+    from rmjax.train.config import merge, resolve_config
+    from rmjax.train.defaults import task_defaults
+
+    cfg = resolve_config(merge(task_defaults("office-t3", "hrm"), {
+        "env": "office-t3", "algo": "cpb", "learner": "hrm"}))
+    state = _learner(rm, **cfg.hrm).init(jax.random.key(0))
+    assert np.all(np.asarray(state.q_options) == 2.0)
+    assert np.all(np.asarray(state.q_controller) == 2.0)
 
 
 def test_hrm_learns_office_t3():

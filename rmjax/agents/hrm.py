@@ -50,7 +50,7 @@ by ``hrm.kind`` (``auto``: :func:`kind_for`); both share :func:`rm_options` and
 :func:`option_targets`.
 
 Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr`` 0.5,
-``epsilon`` 0.1, ``q_init`` 1.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
+``epsilon`` 0.1, ``q_init`` 2.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
 ``r_max`` 1 (its command-line defaults).
 """
 
@@ -77,7 +77,7 @@ class HRMConfig:
     controller_lr: Any = 0.5  # the original's hrl_lr
     epsilon: Any = 0.1  # both levels
     gamma: Any = 0.9
-    init_value: Any = 1.0  # the original's q_init, both tables
+    init_value: Any = 2.0  # the original's q_init (hrm/defaults.py), both tables
     r_min: Any = 0.0
     r_max: Any = 1.0
     use_self_loops: bool = struct.field(pytree_node=False, default=False)
