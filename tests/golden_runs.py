@@ -71,9 +71,13 @@ def summarise(arrays) -> list[list[float]]:
     return out
 
 
+# Columns added after the recording (the report's normalise = "best"; tests/test_stats_best.py)
+LATER_COLUMNS = ("best_reward_per_step", "reward_per_step_share_t")
+
+
 def comparable(rows):
-    return [{k: ("nan" if v != v else v) for k, v in r.items() if k != "wall_time_s"}
-            for r in rows]
+    return [{k: ("nan" if v != v else v) for k, v in r.items()
+             if k != "wall_time_s" and not k.startswith(LATER_COLUMNS)} for r in rows]
 
 
 def assert_matches(got: dict, want: dict) -> None:

@@ -547,8 +547,11 @@ def test_water_experiment_file_lists():
     names = sorted(r.name for r in exp.runs)
     assert names == ["water-single-m1__cpb", "water-single-m1__cpb__abstract-mdp",
                      "water-single-m1__rs"]
+    from rmjax.train.defaults import learner_name
+
     for run in exp.runs:
-        c = run.config
-        assert c.learner == "dqn" and c.seeds == 2 and c.steps == 2_000_000
+        c = run.config  # the water task's default learner, the original's deepq
+        assert learner_name(c) == "ddqn" and c.dqn["dueling"] is True
+        assert c.seeds == 2 and c.steps == 2_000_000
     shaped = [r.config for r in exp.runs if r.config.shaping == "abstract-mdp"]
     assert len(shaped) == 1 and shaped[0].abstract_mdp["update_every"] == 1000

@@ -247,12 +247,44 @@ def test_registry_ddqn_and_water_defaults():
     assert water["dqn"]["learning_starts"] == 1000 and water["dqn"]["batch_size"] == 32
     assert water["dqn"]["target_update_every"] == 100 and water["dqn"]["gamma"] == 0.9
     assert task_defaults("water-m1", "ddqn")["dqn"]["double"] is True
+    # --learner dqn on water: the original's network (the task's dqn table), single Q
+    plain = task_defaults("water-m1", "dqn")["dqn"]
+    assert "double" not in plain and plain["dueling"] is True and plain["head_hidden"] == [256]
     cfg = resolve_config(merge(task_defaults("water-single-m1"), {
         "env": "water-single-m1", "steps": 1000, "dqn": {"hidden": [4]}}))
     t = make_train(cfg)  # builds (nothing runs): the default learner of the water tasks
-    assert t.learner.name == "dqn" and t.learner.info["replay"]["learning_starts"] == 1000
+    assert t.learner.name == "ddqn" and t.learner.info["replay"]["learning_starts"] == 1000
     assert t.learner.info["replay"]["batch_size"] == 3 * 32  # CRM: U x 32
     assert t.learner.info["dqn"]["exploration_policy"] == "epsilon-greedy"
+
+
+@pytest.mark.parametrize("env", ["water-m1", "water-single-m1"])
+def test_water_default_learner_is_the_originals_deepq(env):
+    """The water tasks' default learner, resolved as `rmjax train ENV` resolves it: the
+    original's deepq (Baselines' build_q_func and build_train at their defaults under
+    water_environment()): double Q, 3 x 1024 ReLU, dueling heads of one 256-unit layer."""
+    from rmjax.train.defaults import default_algo, learner_name
+
+    values = merge(task_defaults(env, None), {"env": env, "algo": default_algo(env, None),
+                                              "seeds": 1})
+    cfg = resolve_config(values, source="--set")
+    assert learner_name(cfg) == "ddqn" and cfg.algo == "crm"
+    d = dqn.DQNConfig.from_options(cfg.dqn)
+    assert d.double and d.dueling and d.head_hidden == (256,)
+    assert d.hidden == (1024, 1024, 1024) and d.activation == "relu" and not d.layer_norm
+    assert (d.lr, d.batch_size, d.learning_starts, d.target_update_every, d.gamma) == \
+        (1e-5, 32, 1000, 100, 0.9)
+    assert (d.exploration_fraction, d.exploration_initial_eps, d.exploration_final_eps) == \
+        (0.1, 1.0, 0.01)
+    assert d.loss == "huber" and d.grad_norm_clip == 10.0 and not d.prioritized
+    assert cfg.replay_capacity == 50_000 and cfg.steps == 2_000_000
+    assert cfg.steps_per_iteration == cfg.updates_per_iteration == 1
+    # the network it builds: both heads have the 256-unit layer
+    net = dqn.make_network(d, 5)
+    params = jax.eval_shape(net.init, jax.random.key(0), jnp.zeros((1, 7)))["params"]
+    assert params["action_value_hidden_0"]["kernel"].shape == (1024, 256)
+    assert params["state_value_hidden_0"]["kernel"].shape == (1024, 256)
+    assert params["state_value_out"]["kernel"].shape == (256, 1)
 
 
 # -- through the loop -----------------------------------------------------------------------------
@@ -346,17 +378,27 @@ def test_water_experiment_protocol():
     import pathlib
 
     from rmjax.sweep.experiment import load_experiment
+    from rmjax.train.defaults import learner_name
 
     exp = load_experiment(pathlib.Path(__file__).resolve().parents[1] / "experiments"
                           / "water.toml")
     assert [r.name for r in exp.runs] == [f"water-m1__{a}" for a in ("cpb", "crm", "rs", "crm-rs")]
     for run in exp.runs:
         c = run.config
-        assert c.seeds == 2 and c.steps == 2_000_000 and c.learner == "ddqn"
+        assert c.seeds == 2 and c.steps == 2_000_000 and learner_name(c) == "ddqn"
         assert c.dqn["double"] is True and c.dqn["dueling"] is True
         assert c.dqn["head_hidden"] == [256] and c.dqn["hidden"] == [1024, 1024, 1024]
         assert c.steps_per_iteration == c.updates_per_iteration == 1
         assert c.replay_capacity == 50_000
+    # every DQN run of the water experiment files is the water tasks' default learner
+    for name in ("hrm_water", "abstract_mdp_water"):
+        exp = load_experiment(pathlib.Path(__file__).resolve().parents[1] / "experiments"
+                              / f"{name}.toml")
+        dqn_runs = [r.config for r in exp.runs if learner_name(r.config) != "hrm"]
+        assert dqn_runs, name
+        for c in dqn_runs:
+            assert learner_name(c) == "ddqn", name
+            assert c.dqn == task_defaults(c.env)["dqn"], name
 
 
 @pytest.mark.slow  # heavy compile; `make test-slow`

@@ -57,6 +57,13 @@ def test_shipped_protocols():
     cheetah = load_experiment(ROOT / "experiments" / "cheetah_rm.toml")
     assert {r.config.algo for r in cheetah.runs} == {"cpb", "crm", "rs"}
     assert all(r.config.seeds == 20 for r in cheetah.runs)
+    # the original's export: the cheetah's curves average the last 100 episodes, whatever
+    # the learner (the continuous learners' own default, the swimmer's, is 10)
+    assert {r.config.stats_window for r in cheetah.runs} == {100}
+    from rmjax.train.defaults import task_defaults
+    for learner in ("ddpg", "td3", "sac", "hrm", None):
+        assert task_defaults("cheetah-rm2", learner)["stats_window"] == 100, learner
+    assert {r.config.stats_window for r in swim.runs} == {10}
     cpu = load_experiment(ROOT / "experiments" / "cpu.toml")
     assert {r.name for r in office.runs} <= {r.name for r in cpu.runs}
     assert cpu.report.metric_for("office") == "normalized_reward_per_step"
@@ -140,7 +147,7 @@ def test_wrong_type(tmp_path):
 
 def test_bad_report_and_env(tmp_path):
     msg = _error(tmp_path, BASE + "[report]\nmetrc = 'x'\n")
-    assert "[report]: unknown key 'metrc'" in msg and "metric, swimmer_path, threshold" in msg
+    assert "[report]: unknown key 'metrc'" in msg and "metric, normalise, swimmer_path, threshold, window" in msg
     msg = _error(tmp_path, BASE + "[report]\nthreshold = 'high'\n")
     assert "[report]: key 'threshold'" in msg
     msg = _error(tmp_path, BASE.replace('env = "office-t3"', 'env = "office-t9"'))

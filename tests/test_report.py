@@ -321,3 +321,132 @@ def test_a_baseline_naming_no_run_is_said_in_the_report(tmp_path):
     assert '`[report] baseline = "cpb__plian"` names no run (labels: cpb, crm)' in notes
     poi = report.split("## Probability of improvement")[1].split("\n## ")[0]
     assert "| office-t1 | crm | cpb |" in poi  # the task's CPB run, as without the key
+
+
+# -- [report] window and normalise = "best" ------------------------------------------------------
+def _stored_run(exp_dir: pathlib.Path, env: str, algo: str, rows: list[dict],
+                stats_window: int) -> pathlib.Path:
+    """A run directory written by the real store (its config resolved as a run's is)."""
+    from rmjax.sweep import store
+    from rmjax.train.config import merge, resolve_config
+    from rmjax.train.defaults import task_defaults
+
+    cfg = resolve_config(merge(task_defaults(env), {
+        "env": env, "algo": algo, "seeds": 2, "steps": 200, "stats_window": stats_window}))
+    run_dir = exp_dir / f"{env}__{algo}"
+    run_dir.mkdir(parents=True)
+    store.write_config(run_dir, cfg)
+    store.write_results(run_dir, rows, {"complete": True, "wall_time_s": 1.0})
+    return run_dir
+
+
+def _rr_row(seed, step, shares, best):
+    return {"seed": seed, "step": step, "reward_per_step": sum(shares),
+            **{f"reward_per_step_share_t{k}": v for k, v in enumerate(shares)},
+            **{f"best_reward_per_step_t{k}": v for k, v in enumerate(best)},
+            "best_reward_per_step": max((b for b in best if b == b), default=math.nan),
+            "wall_time_s": 1.0}
+
+
+def test_normalise_by_the_best_episode_of_any_run(tmp_path):
+    """Two runs of a 2-task round robin and two of a single task: each task's best is the
+    best of any run (round robin: t0 0.2 from crm, t1 0.25 from cpb; single: 0.05), and each
+    point is the window's per-task shares over their task's best."""
+    from rmjax.sweep.experiment import ReportSpec
+    from rmjax.sweep.report import add_best_normalized, collect_runs, write_report
+
+    nan = math.nan
+    exp_dir = tmp_path / "water"
+    _stored_run(exp_dir, "water-m1", "cpb", [
+        _rr_row(0, 100, [0.01, 0.02], [0.1, nan]), _rr_row(1, 100, [0.0, 0.0], [nan, nan]),
+        _rr_row(0, 200, [0.02, 0.05], [0.1, 0.25]), _rr_row(1, 200, [0.04, 0.0], [0.15, 0.0])],
+        1000)
+    _stored_run(exp_dir, "water-m1", "crm", [
+        _rr_row(0, 100, [0.05, 0.05], [0.2, 0.1]), _rr_row(1, 100, [0.1, 0.0], [0.2, nan]),
+        _rr_row(0, 200, [0.1, 0.1], [0.2, 0.2]), _rr_row(1, 200, [0.1, 0.05], [0.2, 0.2])],
+        1000)
+    single = [{"seed": s, "step": st, "reward_per_step": v, "best_reward_per_step": b,
+               "wall_time_s": 1.0}
+              for s, st, v, b in [(0, 100, 0.01, 0.02), (1, 100, 0.0, nan),
+                                  (0, 200, 0.02, 0.05), (1, 200, 0.03, 0.04)]]
+    _stored_run(exp_dir, "water-single-m1", "cpb", single, 100)
+    _stored_run(exp_dir, "water-single-m1", "crm", [dict(r, reward_per_step=r["reward_per_step"]
+                                                         / 2) for r in single], 100)
+    spec = ReportSpec(metric="reward_per_step", normalise="best", window={"water-m1": 1000},
+                      bootstrap_reps=20, swimmer_path=False)
+    report = write_report(exp_dir, spec).read_text()
+    runs = {r.name: r for r in collect_runs(exp_dir)}
+    for env in ("water-m1", "water-single-m1"):  # as the report computes them
+        add_best_normalized([r for r in runs.values() if r.env == env])
+    got = lambda name: runs[name].metrics["normalized_by_best_reward_per_step"].tolist()  # noqa
+    np.testing.assert_allclose(got("water-m1__cpb"), [
+        0.01 / 0.2 + 0.02 / 0.25, 0.0, 0.02 / 0.2 + 0.05 / 0.25, 0.04 / 0.2])
+    np.testing.assert_allclose(got("water-m1__crm"), [
+        0.05 / 0.2 + 0.05 / 0.25, 0.1 / 0.2, 0.1 / 0.2 + 0.1 / 0.25, 0.1 / 0.2 + 0.05 / 0.25])
+    np.testing.assert_allclose(got("water-single-m1__cpb"), [0.2, 0.0, 0.4, 0.6])
+    np.testing.assert_allclose(got("water-single-m1__crm"), [0.1, 0.0, 0.2, 0.3])
+    # the report: the metric, each task's best, the windows, and the final medians
+    section = report.split("## water-m1")[1].split("\n## ")[0]
+    assert "Metric: `normalized_by_best_reward_per_step`" in section
+    assert "last 1,000 training episodes" in section and "0.2, 0.25." in section
+    assert f"| `water-m1__crm` | 2 | 200 | {np.median([0.9, 0.7]):.4g} |" in section
+    single_section = report.split("## water-single-m1")[1].split("\n## ")[0]
+    assert "last 100 training episodes" in single_section and ": 0.05." in single_section
+    assert "## Notes" not in report  # every run's stats_window is the [report] window
+
+
+def test_normalise_best_needs_the_best_columns_and_a_reward_metric(tmp_path):
+    from rmjax.sweep.experiment import ReportSpec
+    from rmjax.sweep.report import write_report
+
+    exp_dir = tmp_path / "old"
+    _stored_run(exp_dir, "water-single-m1", "cpb",
+                [{"seed": 0, "step": 100, "reward_per_step": 0.1, "wall_time_s": 1.0}], 100)
+    with pytest.raises(UserError, match="no best_reward_per_step columns"):
+        write_report(exp_dir, ReportSpec(normalise="best", swimmer_path=False))
+    office = tmp_path / "office"
+    _stored_run(office, "office-t3", "cpb",
+                [{"seed": 0, "step": 100, "reward_per_step": 0.1, "wall_time_s": 1.0}], 100)
+    with pytest.raises(UserError, match="metric of office-t3 is 'normalized_reward_per_step'"):
+        write_report(office, ReportSpec(normalise="best", swimmer_path=False))
+    # a window the runs were not trained with is said in the notes
+    report = write_report(exp_dir, ReportSpec(window=1000, swimmer_path=False,
+                                              bootstrap_reps=20)).read_text()
+    assert "`[report] window = 1000` but some runs were trained with another" in report
+
+
+@pytest.mark.parametrize("report, message", [
+    ({"window": 0}, "key 'window': Value error, must be a whole number of episodes >= 1"),
+    ({"window": "100"}, "key 'window': Value error, must be a whole number"),
+    ({"window": {"water-m1": 2.5}}, "key 'window': Value error, water-m1: must be a whole"),
+    ({"normalise": "max"}, "key 'normalise': Value error, must be one of 'none', 'best'"),
+    ({"normalise": "best", "metric": "eval_return"},
+     "key 'normalise': Value error, 'best' divides reward_per_step"),
+])
+def test_bad_report_window_or_normalise_is_a_one_line_error(report, message):
+    from rmjax.sweep.experiment import parse_experiment
+
+    with pytest.raises(UserError) as err:
+        parse_experiment({"grid": [{"env": "water-single-m1", "algo": "cpb"}],
+                          "report": report}, "x.toml")
+    assert str(err.value).startswith("x.toml: [report]: ") and message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_report_window_is_every_runs_stats_window():
+    from rmjax.sweep.experiment import parse_experiment
+
+    grid = [{"env": ["water-m1", "water-single-m1"], "algo": "cpb"}]
+    exp = parse_experiment({"grid": grid, "report": {"window": {"water-m1": 1000}}}, "x.toml")
+    assert [r.config.stats_window for r in exp.runs] == [1000, 100]  # the task default
+    with pytest.raises(UserError, match=r"\[\[grid\]\] #1: key 'stats_window' = 50 conflicts "
+                                        r"with \[report\] window = 1000 \(water-m1\)"):
+        parse_experiment({"grid": grid, "defaults": {"stats_window": 50},
+                          "report": {"window": {"water-m1": 1000}}}, "x.toml")
+    for name, windows in (("water", {1000}), ("hrm_water", {1000}),
+                          ("abstract_mdp_water", {100})):
+        exp = load_experiment(ROOT / "experiments" / f"{name}.toml")
+        assert {r.config.stats_window for r in exp.runs} == windows, name
+        assert exp.report.normalise == "best", name
+        assert {exp.report.metric_for(e) for e in exp.envs} == \
+            {"normalized_by_best_reward_per_step"}, name

@@ -105,9 +105,28 @@ def test_per_task_normalisation_of_a_hand_made_window():
     norm = normalized_metrics(row, {"reward_per_step_parts": out["reward_per_step_parts"]},
                               reference)
     assert norm["normalized_reward_per_step"] == pytest.approx(13 / 12, rel=1e-6)
+    # The best episode per task (t0: 1/10 beats 0/990; t1: 1/40) and overall.
+    np.testing.assert_allclose(out["best_reward_per_step_parts"], [0.1, 0.025], rtol=1e-6)
+    assert float(out["best_reward_per_step"]) == pytest.approx(0.1)
     # A single task (no parts) divides the mean, as before.
     assert normalized_metrics(row, {}, reference)["normalized_reward_per_step"] == (
         row["reward_per_step"] / 0.035)
+
+
+def test_single_task_best_episode_survives_the_ring():
+    """A window of 2: the best episode (reward 1 in 4 steps) leaves the ring, its rate stays
+    the best; NaN before any episode ends."""
+    stats = init_stats(1, 2, ())
+    assert np.isnan(float(summarize(stats)["best_reward_per_step"]))
+    assert "best_reward_per_step_parts" not in summarize(stats)
+    tr = {"env_terminated": jnp.zeros(1, bool), "terminated": jnp.zeros(1, bool),
+          "fell_off": jnp.zeros(1, bool), "events": {}}
+    ends = {4: 1.0, 14: 1.0, 34: 0.0, 44: 0.5}  # lengths 4, 10, 20, 10
+    for t in range(1, 45):
+        stats = update_stats(stats, jnp.array([ends.get(t, 0.0)]), jnp.array([t in ends]), tr)
+    out = jax.device_get(summarize(stats))
+    assert float(out["reward_per_step"]) == pytest.approx((0.0 + 0.05) / 2)
+    assert float(out["best_reward_per_step"]) == pytest.approx(0.25)
 
 
 def test_training_normalises_each_recent_episode_by_its_task(rr_trainer):
@@ -126,3 +145,25 @@ def test_training_normalises_each_recent_episode_by_its_task(rr_trainer):
     assert row["normalized_reward_per_step"] == pytest.approx(
         np.mean(per_step / eps[stats.recent_tasks[:n]]), rel=1e-5)
     assert not any(k.endswith("_parts") for k in row)
+
+
+def test_rows_record_each_tasks_share_and_best_episode(rr_trainer):
+    """The columns the report's normalise = "best" reads: each task's share of the window's
+    mean reward per step (they add up to it) and the best reward per step of any of the
+    task's episodes so far; here every episode is still in the ring (the window is not
+    full), so the best is the ring's maximum per task."""
+    cfg, trainer = rr_trainer
+    result = train(cfg, trainer=trainer)
+    stats = jax.tree.map(lambda x: np.asarray(x[0]), result.carry.stats)
+    n = int(stats.recent_count)
+    assert int(stats.episodes) == n
+    per_step = stats.recent_returns[:n] / stats.recent_lengths[:n]
+    tasks = stats.recent_tasks[:n]
+    row = result.rows[-1]
+    shares = [row[f"reward_per_step_share_t{t}"] for t in range(4)]
+    assert sum(shares) == pytest.approx(row["reward_per_step"], rel=1e-5)
+    for t in range(4):
+        assert shares[t] == pytest.approx(per_step[tasks == t].sum() / n, rel=1e-5, abs=1e-9)
+        assert row[f"best_reward_per_step_t{t}"] == pytest.approx(per_step[tasks == t].max())
+    assert row["best_reward_per_step"] == pytest.approx(per_step.max())
+    assert "reward_per_step_share_t4" not in row

@@ -74,8 +74,8 @@ Deviations and readings, documented:
   ``water_environment()`` does not override: the paper's "DQN" on the water world was a
   dueling Double DQN. Here ``dqn`` is plain DQN (``double=False, dueling=False,
   head_hidden=()``) so that the names mean what they say; ``ddqn`` turns on double Q; the
-  original's network is ``ddqn`` with ``dueling=true, head_hidden=[256]``
-  (experiments/water.toml runs that).
+  original's network is ``ddqn`` with ``dueling=true, head_hidden=[256]``, the water tasks'
+  default learner (their registry entry adds the heads; docs/learners.md).
 - ``loss="mse"`` is ``x^2`` (not ``x^2 / 2``): the mean squared TD error.
 - Parameter-space noise (Baselines' ``param_noise``) is not implemented (off in the RM code).
 - Baselines' checkpoint-the-best-model-and-restore-it at the end is not done: the learner's

@@ -99,6 +99,7 @@ class TaskEntry:
 # The reward_machines code's ``half_cheetah_environment()`` overrides two Baselines defaults
 # for the cheetah tasks (SPEC 2.2): batch 100 and no observation normalisation.
 _CHEETAH_DDPG = {"ddpg": {"batch_size": 100, "normalize_obs": False}}
+_WATER_DQN = {"dqn": {"dueling": True, "head_hidden": [256]}}
 _OFFICE = dict(factory="rmjax.envs.office:make_office_task", default_learner="qlearning",
                report_metric=NORMALIZED_METRIC)
 
@@ -106,8 +107,11 @@ _OFFICE = dict(factory="rmjax.envs.office:make_office_task", default_learner="ql
 _LAZY: dict[str, TaskEntry] = {
     "swimmer-circle": TaskEntry("rmjax.envs.swimmer:make_task", report_plots=("swimmer_path",),
                                 builtin_rms=("swimmer_circle",)),
+    # The original's export averages the cheetah's training curve over the last 100
+    # episodes (export_results.py; the continuous learners' default is 10).
     **{f"cheetah-rm{i}": TaskEntry("rmjax.envs.cheetah:make_task", (i,),
                                    learner_defaults=_CHEETAH_DDPG,
+                                   run_defaults={"stats_window": 100},
                                    builtin_rms=(f"cheetah_t{i}",)) for i in (1, 2)},
     **{f"office-t{i}": TaskEntry(**_OFFICE, args=(f"office-t{i}",),
                                  builtin_rms=(f"office_t{i}",)) for i in range(1, 5)},
@@ -117,8 +121,11 @@ _LAZY: dict[str, TaskEntry] = {
     # SPEC 2.4; options map (0..10 or a map file) and rm (an RM file or a list of files).
     **{name: TaskEntry("rmjax.envs.craft:make_craft_task", (name,), default_learner="qlearning")
        for name in ("craft-m1", "craft-single-m1")},
-    # SPEC 2.4: the RM code's deepq.
-    **{name: TaskEntry("rmjax.envs.water:make_water_task", (name,), default_learner="dqn")
+    # SPEC 2.4: the RM code's deepq, i.e. Baselines' deepq at its defaults under
+    # water_environment(): double Q (build_train), dueling heads of one 256-unit layer
+    # (build_q_func); the rest of water_environment() is the dqn learner's own task defaults.
+    **{name: TaskEntry("rmjax.envs.water:make_water_task", (name,), default_learner="ddqn",
+                       learner_defaults=_WATER_DQN)
        for name in ("water-m1", "water-single-m1")},
 }
 # Tasks added with register().

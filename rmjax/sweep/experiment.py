@@ -17,9 +17,12 @@ Format (see ``docs/experiments.md``)::
     [report]
     metric = "auto"                       # or a metric column, or a table env -> column
     threshold = 0.9                       # or a table env -> value; "steps to reach threshold"
+    window = 100                          # or a table env -> episodes: every run's stats_window
+    normalise = "best"                    # or "none": reward per step over the best reached
 
-Every run's settings are ``task_defaults(env)`` <- ``[defaults]`` <- the grid point, validated
-through :func:`rmjax.train.config.resolve_config`. Run names are derived deterministically:
+Every run's settings are ``task_defaults(env)`` <- ``[report] window`` (as ``stats_window``)
+<- ``[defaults]`` <- the grid point, validated through
+:func:`rmjax.train.config.resolve_config`. Run names are derived deterministically:
 ``<env>__<algo>`` plus ``__<key>=<value>`` for every other key that takes several values in its
 ``[[grid]]`` table, plus ``__<tag>``.
 """
@@ -31,7 +34,7 @@ import itertools
 import pathlib
 import re
 import tomllib
-from typing import Any
+from typing import Annotated, Any
 
 import pydantic
 
@@ -41,6 +44,10 @@ from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_keys,
 from rmjax.train.defaults import default_algo, default_learner, task_defaults
 
 GRID_META_KEYS = ("tag",)
+# The report's metric under normalise = "best" (rmjax.sweep.report.add_best_normalized).
+BEST_NORMALIZED_METRIC = "normalized_by_best_reward_per_step"
+NORMALISE = ("none", "best")
+Episodes = Annotated[int, pydantic.Field(ge=1)]
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -59,19 +66,73 @@ class ReportSpec(pydantic.BaseModel):
     events: list[str] = pydantic.Field(
         default_factory=list, description="event columns (cumulative counts, e.g. Doom's frags "
         "and deaths) to report per episode, over the last interval and the whole run")
+    window: Episodes | dict[str, Episodes] | None = pydantic.Field(
+        None, description="episodes each point of the training curves averages (a number or a "
+        "table env -> number): every run's stats_window; default: the runs' own (task "
+        "defaults)")
+    normalise: str = pydantic.Field(
+        "none", description="'best': each task's reward per step divided by the best reward "
+        "per step of any episode of any run of the experiment on that task (the original's "
+        "water export); 'none': as the metric says")
     baseline: str | None = pydantic.Field(
         None, description="label of the run (as the report's tables name it, e.g. "
         "'cpb__plain', or the full run name) that the probability of improvement compares "
         "every other run of a task with; default: the task's CPB run, or its plainest one "
         "when several runs use CPB")
 
-    def metric_for(self, env: str) -> str:
+    @pydantic.field_validator("window", mode="before")
+    @classmethod
+    def _window_episodes(cls, v):
+        def ok(x):
+            return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+        if isinstance(v, dict):
+            for env, x in v.items():
+                if not ok(x):
+                    raise ValueError(f"{env}: must be a whole number of episodes >= 1, got {x!r}")
+        elif v is not None and not ok(v):
+            raise ValueError("must be a whole number of episodes >= 1 or a table env -> "
+                             "number")
+        return v
+
+    @pydantic.field_validator("normalise")
+    @classmethod
+    def _normalise_choice(cls, v, info: pydantic.ValidationInfo):
+        if v not in NORMALISE:
+            raise ValueError(f"must be one of {', '.join(repr(c) for c in NORMALISE)}")
+        metric = info.data.get("metric", "auto")
+        metrics = metric.values() if isinstance(metric, dict) else [metric]
+        bad = [m for m in metrics if m not in ("auto", "reward_per_step")]
+        if v == "best" and bad:
+            raise ValueError(f"'best' divides reward_per_step, so metric must be "
+                             f"'reward_per_step' or 'auto', not {bad[0]!r}")
+        return v
+
+    def base_metric_for(self, env: str) -> str:
+        """The metric column as the file names it (``auto``: the task's own)."""
         m = self.metric.get(env, "auto") if isinstance(self.metric, dict) else self.metric
         if m == "auto":
             from rmjax.envs.registry import report_metric
 
             return report_metric(env)
         return m
+
+    def metric_for(self, env: str) -> str:
+        """The column the report shows for ``env``: :data:`BEST_NORMALIZED_METRIC` under
+        ``normalise = "best"`` (UserError if the task's own metric is not reward_per_step)."""
+        m = self.base_metric_for(env)
+        if self.normalise != "best":
+            return m
+        if m != "reward_per_step":
+            raise UserError(f"[report] normalise = 'best' divides reward_per_step, but the "
+                            f"metric of {env} is {m!r}: set metric = \"reward_per_step\" or "
+                            f"normalise = \"none\"")
+        return BEST_NORMALIZED_METRIC
+
+    def window_for(self, env: str) -> int | None:
+        if isinstance(self.window, dict):
+            return self.window.get(env)
+        return self.window
 
     def threshold_for(self, env: str) -> float | None:
         if isinstance(self.threshold, dict):
@@ -330,7 +391,12 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
             if "algo" not in merged:
                 learner = merged.get("learner")
                 merged["algo"] = default_algo(env, learner if isinstance(learner, str) else None)
-            full = merge(task_defaults(env, merged.get("learner")), merged)
+            window = report.window_for(env)
+            if window is not None and merged.get("stats_window", window) != window:
+                raise UserError(f"{where}: key 'stats_window' = {merged['stats_window']!r} "
+                                f"conflicts with [report] window = {window} ({env}); set one")
+            full = merge(merge(task_defaults(env, merged.get("learner")),
+                               {} if window is None else {"stats_window": window}), merged)
             cfg = resolve_config(full, source=f"{where} ({env}, {merged['algo']})")
             rname = run_name(cfg, parts, tag)
             if rname in origin:

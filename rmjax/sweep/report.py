@@ -21,7 +21,7 @@ import numpy as np
 
 from rmjax.errors import UserError
 from rmjax.sweep import store
-from rmjax.sweep.experiment import ReportSpec
+from rmjax.sweep.experiment import BEST_NORMALIZED_METRIC, ReportSpec
 from rmjax.train.checkpoint import atomic_write_text
 
 PLOTS_DIR = "plots"
@@ -191,6 +191,66 @@ def run_row(run: RunData, metric: str, threshold: float | None) -> dict[str, Any
     return row
 
 
+# -- normalise = "best" ------------------------------------------------------------------------
+
+def _task_columns(df, prefix: str) -> list[str]:
+    """``<prefix><k>`` for k = 0, 1, ... as far as the metrics have them (round robins)."""
+    cols = []
+    while df is not None and f"{prefix}{len(cols)}" in df.columns:
+        cols.append(f"{prefix}{len(cols)}")
+    return cols
+
+
+def best_rates(env_runs: list[RunData]) -> np.ndarray:
+    """Per task of ``env_runs``' task (one entry for a single task): the best reward per step
+    that any episode of any of these runs reached (the running maximum the runs record,
+    ``best_reward_per_step`` or ``best_reward_per_step_t<k>``), NaN where none ended."""
+    per_run = []
+    for r in env_runs:
+        cols = _task_columns(r.metrics, "best_reward_per_step_t") or (
+            ["best_reward_per_step"] if r.metrics is not None
+            and "best_reward_per_step" in r.metrics.columns else [])
+        if not cols:
+            raise UserError(f"{r.directory}: metrics.csv has no best_reward_per_step columns "
+                            "(recorded before normalise = 'best' existed): rerun it, or set "
+                            "[report] normalise = \"none\"")
+        per_run.append(r.metrics[cols].to_numpy(dtype=float))
+    sizes = {a.shape[1] for a in per_run}
+    if len(sizes) > 1:
+        raise UserError(f"{env_runs[0].env}: its runs record different numbers of tasks "
+                        f"({sorted(sizes)}): normalise = 'best' needs the same tasks in all")
+    stacked = np.concatenate(per_run, axis=0)
+    seen = np.isfinite(stacked).any(axis=0)
+    return np.where(seen, np.nanmax(np.where(np.isfinite(stacked), stacked, -np.inf), axis=0),
+                    np.nan)
+
+
+def add_best_normalized(env_runs: list[RunData]) -> np.ndarray:
+    """Add :data:`BEST_NORMALIZED_METRIC` to every run's metrics: each episode's reward per
+    step over its task's best (:func:`best_rates`), averaged over the run's window, as the
+    original's ``export_results.py`` does for the water world. A round robin sums the
+    per-task shares of the window's mean (``reward_per_step_share_t<k>``) over each task's
+    best; a single task divides ``reward_per_step``. A task whose best is not positive
+    makes the column NaN. Returns the best rates."""
+    best = best_rates(env_runs)
+    scale = np.where(best > 0, best, np.nan)
+    for r in env_runs:
+        shares = _task_columns(r.metrics, "reward_per_step_share_t")
+        if shares:
+            values = (r.metrics[shares].to_numpy(dtype=float) / scale).sum(axis=1)
+            if not np.isfinite(scale).all():
+                values = np.full(len(r.metrics), np.nan)
+        else:
+            values = r.metrics["reward_per_step"].to_numpy(dtype=float) / scale[0]
+        r.metrics[BEST_NORMALIZED_METRIC] = values
+    return best
+
+
+def _windows(env_runs: list[RunData]) -> str:
+    found = sorted({r.config.get("stats_window") for r in env_runs} - {None})
+    return ", ".join(f"{w:,}" for w in found) or "?"
+
+
 # -- the report --------------------------------------------------------------------------------
 
 def run_labels(env: str, env_runs: list[RunData]) -> list[str]:
@@ -341,7 +401,24 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         metric = spec.metric_for(env)
         threshold = spec.threshold_for(env)
         out += [f"## {env}", "", f"Metric: `{metric}`" +
-                (f"; threshold {threshold:g}." if threshold is not None else "."), ""]
+                (f"; threshold {threshold:g}." if threshold is not None else ".")]
+        if "eval" not in metric and _windows(env_runs) != "?":
+            out += [f"Each point averages the last {_windows(env_runs)} training episodes "
+                    "(`stats_window`)."]
+        out += [""]
+        window = spec.window_for(env)
+        if window is not None and any(r.config.get("stats_window") != window for r in env_runs):
+            notes.append(f"{env}: `[report] window = {window}` but some runs were trained "
+                         f"with another `stats_window` ({_windows(env_runs)}); rerun them")
+        if spec.normalise == "best":
+            best = add_best_normalized(env_runs)
+            out += ["Normalised by the best: each episode's reward per step divided by the "
+                    "best reward per step any episode of any run below reached on its task "
+                    "(as the original's `export_results.py` for the water world): "
+                    + ", ".join(_fmt(b) for b in best) + ".", ""]
+            if not (best > 0).all():
+                notes.append(f"{env}: no episode of any run reached a positive reward per "
+                             "step on some task, so its normalised curve is undefined (NaN)")
         header = ["algo", "run", "seeds", "steps", f"final median", "q25", "q75"]
         if threshold is not None:
             header += [f"steps to {threshold:g}", "seeds reaching"]

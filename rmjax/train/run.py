@@ -73,8 +73,13 @@ def reference_rates(env) -> dict | None:
 
 
 # Per-task parts of a round robin's reward per step (f32[seeds, tasks]), from the loop's
-# summary and evaluation: read by the normalisation, not written as metric columns.
-PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts")
+# summary and evaluation: read by the normalisation; the training ones are also written as
+# one column per task (TASK_COLUMNS), for the report's normalise = "best".
+PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts",
+              "best_reward_per_step_parts")
+# parts key -> the column of task k (rmjax.sweep.report reads them back)
+TASK_COLUMNS = {"reward_per_step_parts": "reward_per_step_share_t{}",
+                "best_reward_per_step_parts": "best_reward_per_step_t{}"}
 
 
 def normalized_metrics(row: dict, parts: dict, reference: dict) -> dict:
@@ -114,6 +119,10 @@ def _rows_for_chunk(config, steps, summary, evals, elapsed, reference) -> list[d
         if reference is not None:
             row.update(normalized_metrics(row, {k: v[i] for k, v in parts.items()},
                                           reference))
+        for key, column in TASK_COLUMNS.items():
+            if key in parts:
+                row.update({column.format(t): float(x)
+                            for t, x in enumerate(np.asarray(parts[key][i]))})
         row["wall_time_s"] = elapsed
         rows.append(row)
     return rows

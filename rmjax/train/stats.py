@@ -15,6 +15,10 @@ episode's task (``recent_tasks``), so that :func:`summarize` can split the windo
 reward per step into each task's share (``reward_per_step_parts``) and the host normalise
 every episode by its own task's optimum (:func:`rmjax.train.run.reference_rates`). A single
 task keeps no such field (``None``: no leaf, so its carry and checkpoints are unchanged).
+
+Every run also keeps the best reward per step of any completed episode so far, per task
+(``best_per_step``), for the report's ``normalise = "best"`` (the original's water export
+divides by the best episode of any agent on each task).
 """
 
 from __future__ import annotations
@@ -40,6 +44,8 @@ class EpisodeStats(NamedTuple):
     env_terminations: jax.Array  # i32: the environment's own ends (e.g. NaN physics)
     events: dict  # name -> f32 totals (e.g. laps)
     recent_tasks: jax.Array | None = None  # i32[W]: each recent episode's task (round robins)
+    # f32[num_tasks]: the best reward per step of a completed episode, per task (-inf: none)
+    best_per_step: jax.Array | None = None
 
 
 def init_stats(num_envs: int, window: int, event_names: tuple[str, ...],
@@ -54,6 +60,7 @@ def init_stats(num_envs: int, window: int, event_names: tuple[str, ...],
         fall_offs=z, env_terminations=z,
         events={k: jnp.float32(0) for k in event_names},
         recent_tasks=jnp.zeros((window,), jnp.int32) if num_tasks > 1 else None,
+        best_per_step=jnp.full((num_tasks,), -jnp.inf, jnp.float32),
     )
 
 
@@ -75,6 +82,11 @@ def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
     if recent_tasks is not None:
         recent_tasks = recent_tasks.at[slots].set(task_index, mode="drop")
     n_ended = jnp.sum(ended.astype(jnp.int32))
+    best = stats.best_per_step
+    if best is not None:
+        rate = jnp.where(ended, ret / length, -jnp.inf)
+        task = task_index if recent_tasks is not None else jnp.zeros_like(length)
+        best = best.at[task].max(rate)
     env_term = transition["env_terminated"]
     rm_terminal = transition["terminated"] & ~transition["fell_off"] & ~env_term
     failure = rm_terminal & (reward < 0)
@@ -94,6 +106,7 @@ def update_stats(stats: EpisodeStats, reward: jax.Array, ended: jax.Array,
         env_terminations=stats.env_terminations + jnp.sum(env_term.astype(jnp.int32)),
         events={k: v + jnp.sum(transition["events"][k]) for k, v in stats.events.items()},
         recent_tasks=recent_tasks,
+        best_per_step=best,
     )
 
 
@@ -101,7 +114,9 @@ def summarize(stats: EpisodeStats, num_tasks: int = 1) -> dict[str, jax.Array]:
     """Scalars per seed: mean return and reward per step over the recent window; for a round
     robin (``num_tasks > 1``) also ``reward_per_step_parts`` f32[num_tasks]: task t's
     episodes' sum of reward per step over the window's episode count (the parts add up to
-    ``reward_per_step``; NaN before the first episode)."""
+    ``reward_per_step``; NaN before the first episode); ``best_reward_per_step``: the best
+    reward per step of any completed episode so far (NaN: none yet), for a round robin per
+    task too (``best_reward_per_step_parts`` f32[num_tasks])."""
     window = stats.recent_returns.shape[0]
     filled = jnp.arange(window) < stats.recent_count
     n = jnp.maximum(stats.recent_count, 1)
@@ -125,4 +140,10 @@ def summarize(stats: EpisodeStats, num_tasks: int = 1) -> dict[str, jax.Array]:
         shares = jnp.where(filled, per_step, 0.0)
         sums = jnp.zeros((num_tasks,), jnp.float32).at[stats.recent_tasks].add(shares)
         out["reward_per_step_parts"] = jnp.where(has, sums / n, jnp.nan)
+    if stats.best_per_step is not None:
+        best = stats.best_per_step
+        seen = jnp.isfinite(best)
+        out["best_reward_per_step"] = jnp.where(jnp.any(seen), jnp.max(best), jnp.nan)
+        if stats.recent_tasks is not None:
+            out["best_reward_per_step_parts"] = jnp.where(seen, best, jnp.nan)
     return out
