@@ -3,7 +3,8 @@
 For every task: a table per algorithm (seeds, steps, final metric median and 25th/75th
 percentiles, steps to reach the threshold, wall time, device), the learning curves, and for
 tasks whose registry entry asks for it (the swimmer) the path of a trained policy; then the
-IQM comparison of the final point.
+IQM comparison of the final point. ``[report] normalise = "best"`` first adds each run's
+reward per step over the best any run reached on the task (:func:`add_best_normalized`).
 ``rmjax plot DIR`` calls :func:`write_report` without training.
 """
 
@@ -221,8 +222,7 @@ def best_rates(env_runs: list[RunData]) -> np.ndarray:
                         f"({sorted(sizes)}): normalise = 'best' needs the same tasks in all")
     stacked = np.concatenate(per_run, axis=0)
     seen = np.isfinite(stacked).any(axis=0)
-    return np.where(seen, np.nanmax(np.where(np.isfinite(stacked), stacked, -np.inf), axis=0),
-                    np.nan)
+    return np.where(seen, np.where(np.isfinite(stacked), stacked, -np.inf).max(axis=0), np.nan)
 
 
 def add_best_normalized(env_runs: list[RunData]) -> np.ndarray:
