@@ -71,7 +71,7 @@ def summarise(arrays) -> list[list[float]]:
     return out
 
 
-# Columns added after the recording (the report's normalise = "best"; tests/test_stats_best.py)
+# Columns added after the recording (the report's normalise = "best"; tests/test_round_robin.py)
 LATER_COLUMNS = ("best_reward_per_step", "reward_per_step_share_t")
 
 
