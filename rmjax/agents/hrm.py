@@ -393,7 +393,7 @@ LEARNER = LearnerSpec(
     name="hrm", table="hrm", config_cls=HRMConfig, build=build,
     action_spaces=("discrete", "continuous"), driver="hierarchical", obs_kind="index",
     schedule=(1, 1), variant=variant,
-    extra_keys=("kind", "buffer_size", "options", "controller"),
+    extra_keys=("kind", "buffer_size", "scale_with_options", "options", "controller"),
     # The tabular tasks' run settings, as Q-learning's (SPEC 2.3).
     task_defaults={**TABULAR_RUN_DEFAULTS, "hrm": {}})
 

@@ -497,8 +497,10 @@ def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAda
     """A hierarchical learner (HRM): it knows the RM, so it is built with it (``rm`` carries
     the run's RS potential; ``shaping`` under ``--algo rs``), learns from the loop's raw
     record of every step (``Learner.learn_record``) and keeps its per-environment state (the
-    current option) in the actor state, which the loop hands it after each iteration. One
-    step per iteration, so the actor state it is handed is the one the step was taken with."""
+    current option) in the actor state, which the loop hands it after each iteration, and
+    which the loop's ``end_episodes`` passes through the learner's own (deep HRM's DDPG
+    options: a new perturbed actor for an environment whose episode ended). One step per
+    iteration, so the actor state it is handed is the one the step was taken with."""
     if experience.base_algorithm(config.algo) == "crm":
         raise UserError(f"--algo {config.algo} does not combine with learner '{spec.name}', "
                         "which already learns every option off-policy from every step (use "
