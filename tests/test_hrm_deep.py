@@ -245,8 +245,9 @@ def test_random_choice_over_all_options_and_what_an_invalid_option_does(rm, over
     _, actor = learner.act(state, obs, learner.init_actor_state(state, jax.random.key(1), n),
                            jax.random.key(2), True)
     assert set(np.asarray(actor.option).tolist()) == {0, 1, 2, 3, 4}
-    greedy, _ = learner.act(state, obs, learner.init_actor_state(state, None, n),
+    _, greedy = learner.act(state, obs, learner.init_actor_state(state, None, n),
                             jax.random.key(3), False)
+    assert set(np.asarray(greedy.option).tolist()) <= {0, 1}  # the mask on the greedy choice
     valid_only = _learner(rm, controller={**TINY["controller"], "epsilon": 1.0})
     vstate = valid_only.init(jax.random.key(0))
     _, vactor = valid_only.act(vstate, obs, valid_only.init_actor_state(vstate, None, n),
@@ -454,8 +455,8 @@ def test_slider_deep_hrm_ddpg_options_run():
     # one controller update per option termination after the first two (learning_starts 1)
     ends = int(np.asarray(st.controller_steps)[0])
     assert ends > 2 and np.asarray(st.controller.updates).tolist() == [ends - 2]
-    # 2 environments: 400 steps, train phases of 50 updates at t = 100, 200, 300
-    assert np.asarray(st.options.step).tolist() == [150]
+    # 200 steps of 2 environments (t = 0..199): one train phase of 50 updates, at t = 100
+    assert np.asarray(st.options.step).tolist() == [50]
     assert np.all(np.isfinite(np.asarray(jax.tree.leaves(st.options.actor_params)[0])))
 
 
