@@ -9,7 +9,9 @@ resumed bit for bit), the slider task and the cheetah (DDPG options)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
+import types
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +199,9 @@ def over_all(rm):
     learner = _learner(rm, controller={**TINY["controller"], "random_over": "all",
                                        "learning_starts": 2, "target_update_every": 2,
                                        "epsilon": 1.0})
-    return learner, jax.jit(learner.learn_record)
+    return types.SimpleNamespace(learner=learner, state=jax.jit(learner.init)(jax.random.key(0)),
+                                 learn=jax.jit(learner.learn_record),
+                                 act=jax.jit(learner.act, static_argnums=4))
 
 
 def test_controller_trains_once_per_termination_counted_in_terminations(rm, over_all):
@@ -205,8 +209,7 @@ def test_controller_trains_once_per_termination_counted_in_terminations(rm, over
     ``c`` of earlier terminations is past learning_starts (2), copies its target when ``c`` is
     moreover a multiple of target_update_every (2); environment steps without a termination
     neither count nor train, even once learning has started."""
-    learner, learn = over_all
-    state = learner.init(jax.random.key(0))
+    learner, learn, state = over_all.learner, over_all.learn, over_all.state
     actor = _running(learner, state, rm, 0)  # option 0 (0 -> 1), valid at u = 0
     term, stay = _record(0, 1, E, 1.0), _record(0, 0, 0, 0.0)
     seen = []
@@ -238,31 +241,31 @@ def test_random_choice_over_all_options_and_what_an_invalid_option_does(rm, over
     ones). An option drawn where it is not valid runs its own policy and ends, as the
     original's did_option_terminate, when the step's label leaves its own start state, not
     when the RM state changes."""
-    learner, learn = over_all
-    state = learner.init(jax.random.key(0))
+    learner, learn, act, state = over_all.learner, over_all.learn, over_all.act, over_all.state
     n = 400
     obs = _obs(rm, [0] * n)  # valid at u = 0: options 0 (0 -> 1) and 1 (0 -> 2)
-    _, actor = learner.act(state, obs, learner.init_actor_state(state, jax.random.key(1), n),
-                           jax.random.key(2), True)
+    _, actor = act(state, obs, learner.init_actor_state(state, jax.random.key(1), n),
+                   jax.random.key(2), True)
     assert set(np.asarray(actor.option).tolist()) == {0, 1, 2, 3, 4}
-    _, greedy = learner.act(state, obs, learner.init_actor_state(state, None, n),
-                            jax.random.key(3), False)
+    _, greedy = act(state, obs, learner.init_actor_state(state, None, n), jax.random.key(3),
+                    False)
     assert set(np.asarray(greedy.option).tolist()) <= {0, 1}  # the mask on the greedy choice
-    valid_only = _learner(rm, controller={**TINY["controller"], "epsilon": 1.0})
-    vstate = valid_only.init(jax.random.key(0))
-    _, vactor = valid_only.act(vstate, obs, valid_only.init_actor_state(vstate, None, n),
-                               jax.random.key(2), True)
-    assert set(np.asarray(vactor.option).tolist()) == {0, 1}
+    valid = jnp.asarray(hrm.rm_options(rm).valid)[jnp.zeros(n, jnp.int32)]
+    for over, drawn in ((False, {0, 1}), (True, {0, 1, 2, 3, 4})):  # the default: valid ones
+        pick = jax.jit(jax.vmap(functools.partial(hrm_deep.choose_option, epsilon=1.0,
+                                                  random_over_all=over)))
+        got = pick(jnp.zeros((n, 5)), valid, jax.random.split(jax.random.key(4), n))
+        assert set(np.asarray(got).tolist()) == drawn
 
     # Option 3 (2 -> 3) drawn at u = 0. Label f takes the RM 0 -> 2 but leaves 2 where it is:
     # the option runs on (act keeps it although the RM state moved).
     actor = _running(learner, state, rm, 3, u=0)
     state2, actor2, m = learn(state, actor, _record(0, 2, F, 0.0), jax.random.key(4))
     assert int(actor2.option[0]) == 3 and int(state2.controller_steps) == 0
-    _, actor3 = learner.act(state2, _obs(rm, [2]), actor2, jax.random.key(5), True)
+    _, actor3 = act(state2, _obs(rm, [2]), actor2, jax.random.key(5), True)
     assert int(actor3.option[0]) == 3 and int(actor3.steps[0]) == 1
-    # Label e (from 2: 2 -> 3) ends it, wherever the RM is (here 2 -> 3 as well, and from
-    # 0 -> 1 below): the SMDP row is stored for (u = 0, option 3).
+    # Label e leaves its start state 2 (2 -> 3): that ends it, whatever the RM does (here at
+    # 2 -> 3; had it been at 0, 0 -> 1); the SMDP row is stored for (u = 0, option 3).
     for u, un in ((2, 3), (0, 1)):
         state3, actor4, _ = learn(state2, actor2, _record(u, un, E, 1.0), jax.random.key(6))
         assert int(actor4.option[0]) == -1 and int(state3.controller_steps) == 1
@@ -274,13 +277,13 @@ def test_random_choice_over_all_options_and_what_an_invalid_option_does(rm, over
 def test_controller_target_is_double_q_over_the_valid_options(rm):
     """controller_update: the target's option is the online network's best among those valid
     at s', valued by the target network (Baselines' double_q), with the dueling network."""
-    learner = _learner(rm)
-    state = learner.init(jax.random.key(0)).controller
-    assert {"state_value_out", "action_value_out"} <= set(state.params["params"])
-    cfg = hrm_deep.DeepHRMConfig.make(TINY, continuous=False).controller_dqn()
     from rmjax.agents import dqn
 
+    cfg = hrm_deep.DeepHRMConfig.make(TINY, continuous=False).controller_dqn()
+    state = jax.jit(lambda k: dqn.init(k, cfg, D + rm.num_states, 5))(jax.random.key(0))
+    assert {"state_value_out", "action_value_out"} <= set(state.params["params"])
     net = dqn.make_network(cfg, 5)
+    update = jax.jit(hrm_deep.controller_update, static_argnums=(3, 4))
     target = jax.tree.map(lambda p: p + 0.5 * jax.random.normal(jax.random.key(7), p.shape),
                           state.params)
     state = state._replace(target_params=target)
@@ -305,10 +308,10 @@ def test_controller_target_is_double_q_over_the_valid_options(rm):
     double = loss(q_t[np.arange(B), online.argmax(-1)])
     plain = loss(np.where(valid, q_t, -np.inf).max(-1))
     assert abs(double - plain) > 1e-3  # the case tells them apart
-    _, m = hrm_deep.controller_update(state, batch, valid, cfg, net)
+    _, m = update(state, batch, valid, cfg, net)
     assert float(m["controller_loss"]) == pytest.approx(double, rel=1e-5)
     single = dataclasses.replace(cfg, double=False)
-    _, m = hrm_deep.controller_update(state, batch, valid, single, net)
+    _, m = update(state, batch, valid, single, net)
     assert float(m["controller_loss"]) == pytest.approx(plain, rel=1e-5)
 
 
@@ -318,26 +321,27 @@ def ddpg_options(rm):
                          "updates_per_train": 3}, "buffer_size": 64,
              "controller": {"hidden": [4], "head_hidden": [4], "batch_size": 2,
                             "buffer_size": 16}}
-    return hrm_deep.build(table, Sizes(obs_size=D + rm.num_states, action_size=2), rm=rm)
+    learner = hrm_deep.build(table, Sizes(obs_size=D + rm.num_states, action_size=2), rm=rm)
+    return learner, jax.jit(learner.init)(jax.random.key(0))
 
 
 def test_ddpg_options_explore_with_parameter_noise(rm, ddpg_options):
     """Continuous options (the cheetah's): a DDPG with adaptive parameter noise by default,
     one perturbed actor per environment, redrawn when its episode ends (the original's
     options.reset())."""
-    learner = ddpg_options
+    learner, state = ddpg_options
     assert learner.info["hrm"]["options_learner_settings"]["ddpg"]["noise_type"] == \
         "adaptive-param"
-    state = learner.init(jax.random.key(0))
     actors = learner.init_actor_state(state, jax.random.key(1), 2)
     redrawn = jax.jit(learner.end_episodes)(state, actors, jnp.asarray([True, False]))
     old, new = jax.tree.leaves(actors.inner.params), jax.tree.leaves(redrawn.inner.params)
     assert all(bool(jnp.any(a[0] != b[0])) for a, b in zip(old, new))
     assert all(bool(jnp.all(a[1] == b[1])) for a, b in zip(old, new))
     obs = _obs(rm, [0, 0])
-    noisy, _ = learner.act(state, obs, actors, jax.random.key(2), True)
-    greedy, _ = learner.act(state, obs, learner.init_actor_state(state, None, 2),
-                            jax.random.key(2), False)
+    act = jax.jit(learner.act, static_argnums=4)
+    noisy, _ = act(state, obs, actors, jax.random.key(2), True)
+    greedy, _ = act(state, obs, learner.init_actor_state(state, None, 2), jax.random.key(2),
+                    False)
     assert not np.allclose(np.asarray(noisy), np.asarray(greedy))
 
 
@@ -345,8 +349,7 @@ def test_ddpg_options_train_per_train_every_steps(rm, ddpg_options):
     """``updates_per_train`` updates at every ``train_every``-th step (the original's 50 per
     100: at step t, 0-based, with t % 100 == 0 and t >= 100), the parameter noise adapted
     before the first of them once the replay holds a batch."""
-    learner = ddpg_options
-    state = learner.init(jax.random.key(0))
+    learner, state = ddpg_options
     learn = jax.jit(learner.learn_record)
     rec = _record(0, 0, 0, 0.0)
     rec["action"] = jnp.zeros((1, 1, 2))
