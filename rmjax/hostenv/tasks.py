@@ -160,16 +160,20 @@ def doom_hrm_defaults(name: str) -> dict:
     """The ``hrm`` table a Doom task starts from (deep HRM, the hierarchical DQN of seed 001
     section 3.4 over the task's RM): options and controller are both the Doom DQN (the Nature
     torso over the frames; the option's or RM state's one-hot joins after the convolutions),
-    gamma 0.99 as the DQN's; the controller's replay holds 10k option transitions. ``r_max``
+    gamma 0.99 as the DQN's; the controller's replay holds 10k option transitions, and it starts
+    learning and copies its target after 100 option terminations. ``r_max``
     is 100, in the game's units as the original's cheetah runs set it to theirs (1000): the
     options' rewards are scaled by ``reward_scale`` with the game's, so 1 would vanish."""
     dqn_table = doom_dqn_defaults(name)
     controller = {k: dqn_table[k] for k in ("hidden", "torso", "lr", "batch_size",
-                                            "learning_starts", "target_update_every",
                                             "reward_scale")}
+    # The controller's counters count option terminations (as the original dhrm's): its
+    # learning start and target copy are the original's 100 of them, not the DQN's 5k / 1k
+    # environment steps (at ~20 steps an option those would start it near 100k steps).
     return {"gamma": dqn_table["gamma"], "r_max": 100.0,
             "options": {k: v for k, v in dqn_table.items() if k != "gamma"},
-            "controller": dict(controller, epsilon=0.05, buffer_size=10_000)}
+            "controller": dict(controller, epsilon=0.05, buffer_size=10_000,
+                               learning_starts=100, target_update_every=100)}
 
 
 def register_builtin() -> None:
