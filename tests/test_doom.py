@@ -23,7 +23,7 @@ from rmjax.hostenv.tasks import DOOM_TASKS
 from rmjax.train.defaults import task_defaults
 
 DOOM_RMS = ("doom_basic", "doom_defend_the_center", "doom_health_gathering", "doom_plain",
-            "doom_health_subgoals", "doom_deathmatch")
+            "doom_health_subgoals", "doom_deathmatch", "doom_my_way_home")
 
 
 def _need_vizdoom():
@@ -46,7 +46,8 @@ def test_doom_rms_show(capsys, name):
 def test_doom_tasks_compile_without_the_engine(task):
     t = rmjax.envs.make_task(task)
     assert t.obs_shape == (60 * 80 * 4,) and t.frame_shape == (60, 80, 4)
-    assert set(t.rm.props) <= set(doom.DoomLabeller.prop_names)
+    assert set(t.rm.props) <= set(t.labeller.prop_names)
+    assert set(doom.DoomLabeller.prop_names) <= set(t.labeller.prop_names)
     assert t.rm.feature_names[0] == "game_reward" and t.rm.num_states >= 2
     assert t.num_actions == len(doom.SCENARIOS[DOOM_TASKS[task]]["actions"])
     assert t.episode_length * 4 > doom.SCENARIO_TIMEOUTS[DOOM_TASKS[task]]
@@ -95,6 +96,60 @@ def test_labels_from_game_variables():
     assert events["deaths"] == 1 and events["suicides"] == 1 and events["frags"] == -1
     assert events["health_pickups"] == 0
     assert _props(low, low, low_health=20)[0] == set()  # the thresholds are options
+
+
+def test_wayhome_labels_rooms_and_the_vest():
+    lab = doom.WayhomeLabeller()
+    rooms = [p for p in lab.prop_names if p.startswith("room_")]
+    assert rooms == list(doom.WAYHOME_ROOMS) and len(rooms) == 10
+
+    def labels(before, after, reward=0.0):
+        props, _, events = lab(before, 0, reward, after)
+        return {n for n, p in zip(lab.prop_names, props) if p}, dict(zip(lab.event_names, events))
+
+    base = _vars(POSITION_X=0.0, POSITION_Y=0.0)
+    for name, (x0, x1, y0, y1) in doom.WAYHOME_ROOMS.items():
+        for x, y in (((x0 + x1) / 2, (y0 + y1) / 2), (x0, y0), (x1 - 0.5, y1 - 0.5)):
+            got, _ = labels(base, _vars(POSITION_X=x, POSITION_Y=y))
+            assert got - {"moved"} == {name}, (name, x, y, got)
+        assert doom.wayhome_room(x1, (y0 + y1) / 2) != name  # half-open: the wall beyond
+    # the corridors between rooms, and outside the map: no room
+    for x, y in ((1040, -64), (864, 48), (576, 48), (352, -176), (0, 0), (2000, -352)):
+        assert labels(base, _vars(POSITION_X=x, POSITION_Y=y))[0] - {"moved"} == set()
+    # rooms sharing a wall (room_d above room_e at y = -544) never fire together
+    assert labels(base, _vars(POSITION_X=500, POSITION_Y=-544))[0] - {"moved"} == {"room_d"}
+    # the vest: ARMOR went up (it ends the episode; +1 from the scenario)
+    at_j = _vars(POSITION_X=1040, POSITION_Y=-320)
+    got, events = labels(at_j, _vars(POSITION_X=1040, POSITION_Y=-330, ARMOR=100), 0.9996)
+    assert got == {"room_j", "picked_armor", "moved"} and events["vests"] == 1
+    assert events["game_reward"] == pytest.approx(0.9996)
+    assert labels(at_j, at_j)[1]["vests"] == 0 and "picked_armor" not in labels(at_j, at_j)[0]
+
+
+def test_wayhome_rm_follows_the_route():
+    t = rmjax.envs.make_task("doom-wayhome")
+    rm, lab = t.rm, t.labeller
+    assert t.num_actions == 3 and type(lab) is doom.WayhomeLabeller
+    assert set(rm.props) == {"room_g", "room_h", "room_i", "picked_armor"}
+    assert rm.state_names == ("explore", "reached_g", "reached_h", "reached_i")
+    next_state = np.asarray(rm.next_state)
+
+    def label(x, y, armor=0):
+        props, _, _ = lab(_vars(), 0, 0.0, _vars(POSITION_X=x, POSITION_Y=y, ARMOR=armor))
+        on = {n for n, p in zip(lab.prop_names, props) if p}
+        return sum(1 << i for i, p in enumerate(rm.props) if p in on)
+
+    # room_c, a corridor, room_g, room_h, back to room_g, room_i, the vest in room_j
+    route = [(464, 48), (576, 48), (688, 48), (1040, 48), (688, 48), (1040, -176),
+             (1040, -320), (1040, -340, 100)]
+    u, seen = int(rm.initial_state), []
+    for point in route:
+        u = int(next_state[u, label(*point)])
+        seen.append(rm.state_names[u] if u < rm.num_states else "home")
+    assert seen == ["explore", "explore", "reached_g", "reached_h", "reached_h", "reached_i",
+                    "reached_i", "home"]
+    # a start next to the vest skips the rooms before it
+    assert int(next_state[rm.initial_state, label(1040, -176)]) == 3
 
 
 def test_nature_torso_layout_and_shapes():
@@ -208,3 +263,26 @@ def test_short_doom_training_run_checkpoint_and_resume(monkeypatch, tmp_path):
     frames, backend = render.episode_frames(policy.env, eps[0], max_frames=5)
     assert backend == "observation frames" and 1 <= len(frames) <= 6
     assert frames[0].size[0] == 4 * task.frame_shape[1]  # 80 x 60 frames scaled 4 times
+
+
+def test_wayhome_env_steps():
+    _need_vizdoom()
+    task = rmjax.envs.make_task("doom-wayhome")
+    env = task.env_fn()
+    try:
+        obs, info = env.reset(seed=3)
+        assert obs.shape == task.obs_shape == (19200,) and env.num_actions == 3
+        v = doom.VARIABLES.index("POSITION_X")
+        for a in (2, 2, 0, 2, 1, 2):
+            obs2, r, term, trunc, info2 = env.step(a)
+            props, feats, events = task.labeller(info, a, r, info2)
+            assert r == pytest.approx(-0.0004) and not (term or trunc)  # 4 tics x -0.0001
+            assert feats[0] == pytest.approx(r) and events[-1] == 0  # no vest
+            x, y = info2["vars"][v], info2["vars"][v + 1]
+            on = [n for n, p in zip(task.labeller.prop_names, props) if p]
+            room = doom.wayhome_room(x, y)
+            assert [n for n in on if n.startswith("room_")] == ([room] if room else [])
+            info = info2
+        assert info["vars"][doom.VARIABLES.index("ARMOR")] == 0  # the vest is the armour
+    finally:
+        env.close()

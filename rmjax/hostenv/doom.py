@@ -3,7 +3,7 @@
 Needs the ``doom`` extra (``vizdoom==1.3.2``: ``make venv-doom``); this module imports
 ``vizdoom`` only when a game starts, so the tasks can be listed and their RMs compiled without
 it. The scenarios are the ones the wheel ships (``vizdoom.scenarios_path``): ``basic``,
-``defend_the_center``, ``health_gathering``, ``deathmatch``.
+``defend_the_center``, ``health_gathering``, ``deathmatch``, ``my_way_home``.
 
 :class:`DoomEnv` (Gymnasium's ``reset``/``step`` signatures) preprocesses as seed 001 section
 4.1: the screen is rendered in grey (``GRAY8``) at 160 x 120, averaged down to 80 x 60, each
@@ -18,8 +18,9 @@ screen then).
 
 Actions are a discrete list of button combinations per scenario (:data:`SCENARIOS`): the
 three buttons of basic, defend_the_center and health_gathering one at a time (as seed 001
-and ViZDoom's examples); deathmatch a list of 10 moves, turns, fire and their combinations
-over the scenario's buttons.
+and ViZDoom's examples); my_way_home turn left, turn right and forward one at a time (its
+cfg also has the two strafes); deathmatch a list of 10 moves, turns, fire and their
+combinations over the scenario's buttons.
 
 :class:`DoomLabeller` turns the game variables before and after a step (``info["vars"]``)
 into the propositions of seed 000's predicates that game variables can decide:
@@ -47,6 +48,12 @@ count as items), ``health_pickups`` (steps whose health went up while alive, not
 respawn: health_gathering's medikits), ``damage_taken``, ``shots``, ``game_reward`` (the
 scenario's own reward, which an RM paying a subgoal bonus adds to: the return to compare
 across RMs).
+
+:class:`WayhomeLabeller` (my_way_home) adds the map's rooms: ``room_a`` .. ``room_j``, the
+player's position (``POSITION_X``/``POSITION_Y``) inside the room's box (:data:`WAYHOME_ROOMS`,
+the map's sectors; corridors label none), ``picked_armor`` (``ARMOR`` went up: the green
+armour, the scenario's "vest", whose pickup pays +1 and ends the episode) and the event
+``vests`` (episodes that reached it).
 """
 
 from __future__ import annotations
@@ -65,6 +72,9 @@ SCENARIOS: dict[str, dict] = {
                           "actions": ((0,), (1,), (2,))},
     "health_gathering": {"cfg": "health_gathering.cfg", "buttons": None,
                          "actions": ((0,), (1,), (2,))},
+    "my_way_home": {"cfg": "my_way_home.cfg",
+                    "buttons": ("TURN_LEFT", "TURN_RIGHT", "MOVE_FORWARD"),
+                    "actions": ((0,), (1,), (2,))},
     "deathmatch": {
         "cfg": "deathmatch.cfg",
         "buttons": ("ATTACK", "MOVE_FORWARD", "MOVE_BACKWARD", "TURN_LEFT", "TURN_RIGHT",
@@ -75,14 +85,14 @@ SCENARIOS: dict[str, dict] = {
     },
 }
 SCENARIO_TIMEOUTS = {"basic": 300, "defend_the_center": 2100, "health_gathering": 2100,
-                     "deathmatch": 4200}  # the cfg files' episode_timeout (tics)
+                     "deathmatch": 4200, "my_way_home": 2100}  # the cfg files' episode_timeout
 SCENARIO_START_TICS = {"basic": 14, "defend_the_center": 10, "health_gathering": 1,
-                       "deathmatch": 1}
+                       "deathmatch": 1, "my_way_home": 10}
 
 # Game variables read after every step (info["vars"], in this order).
 VARIABLES = ("HEALTH", "KILLCOUNT", "DAMAGE_TAKEN", "ITEMCOUNT", "POSITION_X", "POSITION_Y",
              "DEATHCOUNT", "FRAGCOUNT", "DEAD", "SELECTED_WEAPON_AMMO",
-             *(f"AMMO{i}" for i in range(10)))
+             *(f"AMMO{i}" for i in range(10)), "ARMOR")
 _V = {name: i for i, name in enumerate(VARIABLES)}
 # Short names usable in ``obs_variables`` -> how to read them from info["vars"].
 OBS_VARIABLES = ("health", "ammo", "weapon_ammo", "kills", "items")
@@ -271,3 +281,45 @@ class DoomLabeller:
                            float(d_ammo < 0), reward,
                            float(picked_health and b[_V["DEAD"]] <= 0)], np.float32)
         return props, features, events
+
+
+# my_way_home's rooms: name -> (x0, x1, y0, y1), the bounding boxes of the map's room sectors
+# in map units (read with ``DoomGame.set_sectors_info_enabled``; docs/host_envs.md has the
+# sketch). Half-open (x0 <= x < x1) so rooms that share a wall never both fire. The vest
+# (the green armour) lies in room_j at (1040, -352); the only way in is room_h -> room_i.
+WAYHOME_ROOMS: dict[str, tuple[float, float, float, float]] = {
+    "room_a": (160.0, 320.0, -256.0, -96.0),
+    "room_b": (384.0, 544.0, -256.0, -96.0),
+    "room_c": (384.0, 544.0, -32.0, 128.0),
+    "room_d": (384.0, 544.0, -544.0, -384.0),
+    "room_e": (432.0, 576.0, -704.0, -544.0),
+    "room_f": (608.0, 768.0, -256.0, -96.0),
+    "room_g": (608.0, 768.0, -32.0, 128.0),
+    "room_h": (960.0, 1120.0, -32.0, 128.0),
+    "room_i": (960.0, 1120.0, -256.0, -96.0),
+    "room_j": (992.0, 1088.0, -416.0, -256.0),
+}
+
+
+def wayhome_room(x: float, y: float) -> str | None:
+    """The my_way_home room holding the point (x, y), or None (a corridor)."""
+    for name, (x0, x1, y0, y1) in WAYHOME_ROOMS.items():
+        if x0 <= x < x1 and y0 <= y < y1:
+            return name
+    return None
+
+
+class WayhomeLabeller(DoomLabeller):
+    """:class:`DoomLabeller` and my_way_home's rooms and vest (module doc)."""
+
+    prop_names = (*DoomLabeller.prop_names, "picked_armor", *WAYHOME_ROOMS)
+    event_names = (*DoomLabeller.event_names, "vests")
+
+    def __call__(self, before: dict, action, reward: float, after: dict):
+        props, features, events = super().__call__(before, action, reward, after)
+        a = after["vars"]
+        armor = a[_V["ARMOR"]] > before["vars"][_V["ARMOR"]]
+        room = wayhome_room(a[_V["POSITION_X"]], a[_V["POSITION_Y"]])
+        rooms = np.array([name == room for name in WAYHOME_ROOMS], bool)
+        return (np.concatenate([props, [armor], rooms]), features,
+                np.concatenate([events, np.array([armor], np.float32)]))

@@ -1,6 +1,6 @@
 """The registered host tasks: the ViZDoom scenarios (``doom-basic``, ``doom-defend``,
-``doom-health``, ``doom-deathmatch``) and the toy corridor (``host-corridor``), their options
-and run defaults.
+``doom-health``, ``doom-deathmatch``, ``doom-wayhome``: my_way_home, labelled with its rooms)
+and the toy corridor (``host-corridor``), their options and run defaults.
 
 Task options (``env_options``; unknown keys are one-line errors):
 
@@ -28,12 +28,15 @@ from rmjax.hostenv import doom, toy
 from rmjax.hostenv.task import HostTask, host_task, register_host_task
 
 DOOM_TASKS = {"doom-basic": "basic", "doom-defend": "defend_the_center",
-              "doom-health": "health_gathering", "doom-deathmatch": "deathmatch"}
+              "doom-health": "health_gathering", "doom-deathmatch": "deathmatch",
+              "doom-wayhome": "my_way_home"}
 POOL_OPTIONS = ("workers", "step_timeout_s")
 # Environment steps per seed by default (seed 001 trains 10k episodes; budgets in
 # docs/host_envs.md).
 DOOM_STEPS = {"doom-basic": 200_000, "doom-defend": 500_000, "doom-health": 500_000,
-              "doom-deathmatch": 1_000_000}
+              "doom-deathmatch": 1_000_000, "doom-wayhome": 500_000}
+# Scenarios whose labeller adds map-specific propositions (the rest: DoomLabeller).
+DOOM_LABELLERS = {"my_way_home": doom.WayhomeLabeller}
 
 
 def _pool_options(name: str, options: dict) -> dict:
@@ -65,8 +68,9 @@ def make_doom_task(name: str, **options) -> HostTask:
                   "episode_timeout": options.get("episode_timeout"),
                   "doom_skill": options.get("doom_skill")}
         probe = doom.DoomEnv(scenario, **env_kw)
-        labeller = doom.DoomLabeller(low_health=float(options.get("low_health", 40.0)),
-                                     low_ammo=float(options.get("low_ammo", 5.0)))
+        labeller = DOOM_LABELLERS.get(scenario, doom.DoomLabeller)(
+            low_health=float(options.get("low_health", 40.0)),
+            low_ammo=float(options.get("low_ammo", 5.0)))
     except (TypeError, ValueError) as exc:
         raise UserError(f"environment '{name}': {exc}") from None
     default_length = math.ceil(probe.episode_timeout / probe.frame_skip) + 1
