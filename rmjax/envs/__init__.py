@@ -4,7 +4,8 @@
   :func:`names` (``swimmer-circle``, ``cheetah-rm1``, ``cheetah-rm2``, ``office-t1`` ..
   ``office-t4``, ``office``, ``craft-m1``, ``craft-single-m1``, ``water-m1``,
   ``water-single-m1``; the host tasks ``doom-basic``, ``doom-defend``, ``doom-health``,
-  ``doom-deathmatch``, ``host-corridor``: :mod:`rmjax.hostenv`), :func:`register` for more.
+  ``doom-deathmatch``, ``doom-wayhome``, ``host-corridor``: :mod:`rmjax.hostenv`),
+  :func:`register` for more.
 - :class:`Task`, :class:`RMProductEnv`, :class:`NanGuard` (NaN physics ends the episode);
   modules ``swimmer``, ``cheetah``, ``office``, ``craft``, ``water`` (docs/worlds.md).
 """
