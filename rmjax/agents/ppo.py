@@ -224,7 +224,7 @@ class ActorCritic(nn.Module):
         return out, value[..., 0]
 
 
-def _net(config: PPOConfig, outputs: int) -> ActorCritic:
+def make_net(config: PPOConfig, outputs: int) -> ActorCritic:
     torso = None
     if config.torso is not None:
         from rmjax.agents import conv
@@ -241,7 +241,7 @@ def _outputs(state: PPOState) -> int:
 def forward(state: PPOState, params, obs: jax.Array):
     """``(policy outputs, V)`` for network inputs ``obs`` (normalised inside)."""
     x = normalize_obs(state, jnp.asarray(obs, jnp.float32))
-    return _net(state.config, _outputs(state)).apply(params["net"], x)
+    return make_net(state.config, _outputs(state)).apply(params["net"], x)
 
 
 # -- distributions ------------------------------------------------------------------------------
@@ -288,7 +288,7 @@ def init(key: jax.Array, config: PPOConfig, obs_size: int, action_size: int,
     """Fresh learner; ``obs_size`` is the network input size (env obs + U)."""
     config = as_leaves(config)
     outputs = num_actions if num_actions is not None else action_size
-    net_params = _net(config, outputs).init(key, jnp.zeros((1, obs_size), jnp.float32))
+    net_params = make_net(config, outputs).init(key, jnp.zeros((1, obs_size), jnp.float32))
     params = {"net": net_params}
     if num_actions is None:
         params["log_std"] = jnp.full((action_size,), config.init_log_std, jnp.float32)
@@ -375,7 +375,7 @@ def scale_rewards(state: PPOState, reward: jax.Array, ended: jax.Array):
     return scaled, ret_rms, returns
 
 
-def _mean(x, mask=None) -> jax.Array:
+def masked_mean(x, mask=None) -> jax.Array:
     """The mean of ``x``, over the rows where ``mask`` (``None``: all) is true."""
     if mask is None:
         return jnp.mean(x)
@@ -386,7 +386,7 @@ def _mean(x, mask=None) -> jax.Array:
 def clipped_surrogate_loss(ratio, advantage, clip_eps, mask=None) -> jax.Array:
     """``-mean(min(rho A, clip(rho, 1 - eps, 1 + eps) A))`` (over ``mask``'s rows)."""
     clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
-    return -_mean(jnp.minimum(ratio * advantage, clipped * advantage), mask)
+    return -masked_mean(jnp.minimum(ratio * advantage, clipped * advantage), mask)
 
 
 def value_loss_fn(value, value_old, target, clip_eps, clip: bool = True,
@@ -394,9 +394,9 @@ def value_loss_fn(value, value_old, target, clip_eps, clip: bool = True,
     """``0.5 mean(max((V - R)^2, (V_clip - R)^2))`` with ``V_clip = V_old + clip(V - V_old,
     -eps, eps)``; ``0.5 mean((V - R)^2)`` when not ``clip`` (over ``mask``'s rows)."""
     if not clip:
-        return 0.5 * _mean(jnp.square(value - target), mask)
+        return 0.5 * masked_mean(jnp.square(value - target), mask)
     v_clip = value_old + jnp.clip(value - value_old, -clip_eps, clip_eps)
-    return 0.5 * _mean(jnp.maximum(jnp.square(value - target), jnp.square(v_clip - target)),
+    return 0.5 * masked_mean(jnp.maximum(jnp.square(value - target), jnp.square(v_clip - target)),
                        mask)
 
 
@@ -411,17 +411,17 @@ def loss(state: PPOState, params, obs, action, logp_old, value_old, advantage, t
     ratio = jnp.exp(log_ratio)
     adv = advantage
     if cfg.normalize_advantages:
-        mean = _mean(adv, mask)
-        std = jnp.sqrt(_mean(jnp.square(adv - mean), mask))
+        mean = masked_mean(adv, mask)
+        std = jnp.sqrt(masked_mean(jnp.square(adv - mean), mask))
         adv = (adv - mean) / (std + 1e-8)
     policy_loss = clipped_surrogate_loss(ratio, adv, cfg.clip_eps, mask)
     value_loss = value_loss_fn(value, value_old, target, cfg.clip_eps, cfg.clip_value_loss,
                                mask)
-    ent = _mean(entropy(state, params, out), mask)
+    ent = masked_mean(entropy(state, params, out), mask)
     total = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * ent
     parts = {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": ent,
-             "approx_kl": _mean((ratio - 1.0) - log_ratio, mask),
-             "clip_fraction": _mean((jnp.abs(ratio - 1.0) > cfg.clip_eps)
+             "approx_kl": masked_mean((ratio - 1.0) - log_ratio, mask),
+             "clip_fraction": masked_mean((jnp.abs(ratio - 1.0) > cfg.clip_eps)
                                     .astype(jnp.float32), mask)}
     return total, parts
 

@@ -23,6 +23,7 @@ _LEARNERS: dict[str, tuple[str, dict]] = {
     "sac": ("rmjax.agents.sac", {}),
     "hrm": ("rmjax.agents.hrm", {}),
     "ppo": ("rmjax.agents.ppo", {}),
+    "a2c": ("rmjax.agents.a2c", {}),
 }
 
 

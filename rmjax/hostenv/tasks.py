@@ -151,6 +151,18 @@ DOOM_PPO = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]
             "clip_eps": 0.1, "ent_coef": 0.01}
 
 
+# A2C on the Doom tasks (the a2c table, over its own defaults: seed 000's lr and gamma): the
+# Nature torso shared by the policy and value heads, as DOOM_PPO, and the DQN's reward scale.
+# Its rollout is A3C's t_max: give ``steps_per_iteration = 5`` (these tasks' run defaults set
+# 1, DQN's schedule, for every learner).
+DOOM_A2C = {"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]}}
+
+
+def doom_a2c_defaults(name: str) -> dict:
+    """The ``a2c`` table a Doom task starts from (:data:`DOOM_A2C` and its reward scale)."""
+    return dict(DOOM_A2C, reward_scale=DOOM_REWARD_SCALE.get(name, 1.0))
+
+
 def doom_dqn_defaults(name: str) -> dict:
     """The ``dqn`` table a Doom task starts from (:data:`DOOM_DQN` and its reward scale)."""
     return dict(DOOM_DQN, reward_scale=DOOM_REWARD_SCALE.get(name, 1.0))
@@ -178,6 +190,7 @@ def register_builtin() -> None:
                            default_learner="ddqn", run_defaults=run_defaults(name),
                            learner_defaults={"dqn": doom_dqn_defaults(name),
                                              "ppo": dict(DOOM_PPO),
+                                             "a2c": doom_a2c_defaults(name),
                                              "hrm": doom_hrm_defaults(name)})
     register_host_task("host-corridor", make_corridor_task, default_learner="qlearning",
                        run_defaults=run_defaults("host-corridor"))

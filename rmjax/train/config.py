@@ -70,6 +70,7 @@ class TrainConfig(pydantic.BaseModel):
     sac: dict[str, Any] = pydantic.Field(default_factory=dict)
     hrm: dict[str, Any] = pydantic.Field(default_factory=dict)
     ppo: dict[str, Any] = pydantic.Field(default_factory=dict)
+    a2c: dict[str, Any] = pydantic.Field(default_factory=dict)
     env_options: dict[str, Any] = pydantic.Field(default_factory=dict)
 
     @property
@@ -108,7 +109,7 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
 
 
-LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac", "hrm", "ppo")  # a TrainConfig field each; see rmjax.agents.registry
+LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac", "hrm", "ppo", "a2c")  # a TrainConfig field each; see rmjax.agents.registry
 
 
 def learner_keys(table: str) -> list[str]:
