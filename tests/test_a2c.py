@@ -138,7 +138,10 @@ def test_learns_a_two_armed_bandit(bandit):
     K, N = 8, 2
     obs = jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0]), (K, N, 3))
     done = jnp.ones((K, N), bool)
-    probs = lambda s: float(jax.nn.softmax(ppo.forward(s, s.params, obs[0, :1])[0])[0, 1])  # noqa: E731
+
+    def probs(s):
+        return float(jax.nn.softmax(ppo.forward(s, s.params, obs[0, :1])[0])[0, 1])
+
     start = probs(state)
 
     @jax.jit
@@ -191,7 +194,8 @@ def test_spec_config_checks_and_tables(tmp_path):
 
     path = tmp_path / "exp.toml"
     path.write_text(f'name = "t"\n[defaults]\nsteps = 64\nlearner = "a2c"\nalgo = "cpb"\n'
-                    f'env = "{LINE}"\n[defaults.a2c]\nlr = 2e-3\nhidden = [4]\n[[grid]]\nseeds = 1\n')
+                    f'env = "{LINE}"\n[defaults.a2c]\nlr = 2e-3\nhidden = [4]\n'
+                    '[[grid]]\nseeds = 1\n')
     (run,) = load_experiment(path).runs
     assert run.config.learner == "a2c" and run.config.a2c == {"lr": 2e-3, "hidden": [4]}
     # the Doom tasks start a2c from the Nature torso
