@@ -275,8 +275,9 @@ def test_experiment_file():
     exp = load_experiment(ROOT / "experiments" / "doom_deathmatch_a2c.toml")
     assert [r.name for r in exp.runs] == [
         f"doom-deathmatch__cpb__{t}"
-        for t in ("none", "shaping-attack", "shaping-defence", "shaping-all")]
+        for t in ("none", "shaping-attack", "shaping-defence", "shaping-all", "none-lr7e-4")]
     assert all(r.config.learner == "a2c" and r.config.steps_per_iteration == 5
                for r in exp.runs)
     assert [r.config.abstract_mdp.get("shape_categories") for r in exp.runs] == [
-        None, [0], [1], None]
+        None, [0], [1], None, None]
+    assert [r.config.a2c.get("lr") for r in exp.runs] == [None] * 4 + [7e-4]
