@@ -24,7 +24,7 @@ from rmjax.train.config import ALGOS, parse_set_options
 @click.argument("env")
 @click.option("--algo", type=click.Choice(ALGOS), default=None,
               help="[default: crm; cpb for the learners CRM does not combine with: on-policy "
-                   "(ppo) and hierarchical (hrm)]")
+                   "(ppo, a2c) and hierarchical (hrm)]")
 @click.option("--learner", type=click.Choice(learner_names()), default=None,
               help="learner (default: the task's own, e.g. ddpg for swimmer-circle)")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
