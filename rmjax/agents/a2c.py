@@ -27,10 +27,9 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from rmjax.agents import conv, ppo
+from rmjax.agents import ppo
 from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite, config_from_table
 from rmjax.agents.ddpg import CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, update_obs_normaliser
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES
 from rmjax.agents.td3 import as_leaves, check_number, init_rms
 
 OPTIMIZERS = ("rmsprop", "adam")
@@ -64,28 +63,9 @@ class A2CConfig:
     obs_clip: Any = 10.0  # normalize_obs: inputs clipped to [-obs_clip, obs_clip]
 
     def __post_init__(self):
-        hidden = self.hidden
-        if (not isinstance(hidden, tuple)
-                or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0
-                           for h in hidden)):
-            raise ValueError(f"hidden must be a list of positive layer widths, got {hidden!r}")
-        if not hidden and self.torso is None:
-            raise ValueError("hidden must not be empty without a conv torso")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
-                             f"got {self.activation!r}")
-        if self.matmul_dtype not in MATMUL_DTYPES:
-            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
-                             f"got {self.matmul_dtype!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        for name in ("layer_norm", "normalize_obs", "anneal_lr"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
-        object.__setattr__(self, "torso", conv.parse_torso(self.torso))
-        if self.torso is not None and self.normalize_obs:
-            raise ValueError("normalize_obs must be false with a conv torso (the torso scales "
-                             "the frame bytes itself)")
+        ppo.check_policy_network(self, ("layer_norm", "normalize_obs", "anneal_lr"))
         check_number("lr", self.lr, 0.0, low_open=True)
         check_number("gamma", self.gamma, 0.0, 1.0)
         for name in ("vf_coef", "ent_coef", "max_grad_norm"):

@@ -107,6 +107,29 @@ def _torso_config(value):
     return conv.parse_torso(value)
 
 
+def check_policy_network(cfg, flags: tuple[str, ...]) -> None:
+    """The network fields an on-policy config shares (PPO's, A2C's): ``hidden``, ``torso``,
+    ``activation``, ``matmul_dtype``, the true/false ``flags``; parses the torso in place."""
+    hidden = cfg.hidden
+    if (not isinstance(hidden, tuple)
+            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in hidden)):
+        raise ValueError(f"hidden must be a list of positive layer widths, got {hidden!r}")
+    if not hidden and cfg.torso is None:
+        raise ValueError("hidden must not be empty without a conv torso")
+    if cfg.activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
+                         f"got {cfg.activation!r}")
+    if cfg.matmul_dtype not in MATMUL_DTYPES:
+        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {cfg.matmul_dtype!r}")
+    for name in flags:
+        if not isinstance(getattr(cfg, name), bool):
+            raise ValueError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
+    object.__setattr__(cfg, "torso", _torso_config(cfg.torso))
+    if cfg.torso is not None and cfg.normalize_obs:
+        raise ValueError("normalize_obs must be false with a conv torso (the torso scales "
+                         "the frame bytes itself)")
+
+
 @struct.dataclass
 class PPOConfig:
     """PPO hyperparameters (defaults and their source: the module doc). Static (shape- or
@@ -140,29 +163,10 @@ class PPOConfig:
     reward_clip: Any = 10.0  # normalised rewards are clipped to [-reward_clip, reward_clip]
 
     def __post_init__(self):
-        hidden = self.hidden
-        if (not isinstance(hidden, tuple)
-                or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0
-                           for h in hidden)):
-            raise ValueError(f"hidden must be a list of positive layer widths, got {hidden!r}")
-        if not hidden and self.torso is None:
-            raise ValueError("hidden must not be empty without a conv torso")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
-                             f"got {self.activation!r}")
-        if self.matmul_dtype not in MATMUL_DTYPES:
-            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
-                             f"got {self.matmul_dtype!r}")
-        for name in ("layer_norm", "normalize_obs", "normalize_reward", "normalize_advantages",
-                     "clip_value_loss", "anneal_lr"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        check_policy_network(self, ("layer_norm", "normalize_obs", "normalize_reward",
+                                    "normalize_advantages", "clip_value_loss", "anneal_lr"))
         check_int("epochs", self.epochs, 1)
         check_int("minibatches", self.minibatches, 1)
-        object.__setattr__(self, "torso", _torso_config(self.torso))
-        if self.torso is not None and self.normalize_obs:
-            raise ValueError("normalize_obs must be false with a conv torso (the torso scales "
-                             "the frame bytes itself)")
         check_number("lr", self.lr, 0.0, low_open=True)
         check_number("gamma", self.gamma, 0.0, 1.0)
         check_number("gae_lambda", self.gae_lambda, 0.0, 1.0)
