@@ -229,11 +229,13 @@ def test_other_exploration_policies_and_shifted_multinomial_acting_state():
 def test_invalid_config_values_are_one_line_user_errors(options, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         dqn.DQNConfig(**options)
-    cfg = resolve_config(merge(task_defaults("water-single-m1"), {
-        "env": "water-single-m1", "steps": 100, "dqn": {"hidden": [4], **options}}))
+    # Types and ranges fail when the config is resolved, the learner's own checks at build.
     with pytest.raises(UserError) as err:
-        make_train(cfg)
-    assert str(err.value).startswith("dqn: ") and "\n" not in str(err.value)
+        make_train(resolve_config(merge(task_defaults("water-single-m1"), {
+            "env": "water-single-m1", "steps": 100, "dqn": {"hidden": [4], **options}})))
+    msg = str(err.value)
+    assert (msg.startswith("dqn: ") or f"key 'dqn.{next(iter(options))}'" in msg) \
+        and "\n" not in msg
 
 
 def test_registry_ddqn_and_water_defaults():

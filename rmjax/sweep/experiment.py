@@ -36,7 +36,7 @@ from typing import Any
 import pydantic
 
 from rmjax.errors import UserError
-from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_keys, config_keys,
+from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_table, config_keys,
                                 merge, resolve_config)
 from rmjax.train.defaults import default_algo, default_learner, task_defaults
 
@@ -157,8 +157,8 @@ def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
         if key in LEARNER_TABLES or key == "env_options":
             if not isinstance(value, dict):
                 raise UserError(f"{where}: key '{key}' must be a table, got {value!r}")
-        if key in LEARNER_TABLES:
-            check_learner_keys(key, value, where)
+        if key in LEARNER_TABLES:  # in a [[grid]] table a list is an axis: each value
+            check_learner_table(key, value, where, axes=allow_meta)
 
 
 def _learner_table(values: dict) -> tuple[str, str]:

@@ -114,13 +114,162 @@ LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac", "hrm", "ppo")  # a T
 def learner_keys(table: str) -> list[str]:
     """Valid keys of a learner table: its config's fields (+ extras such as DDPG's ``noise``,
     Baselines' noise string like ``adaptive-param_0.2``)."""
+    return _learner_spec(table).valid_keys()
+
+
+def _learner_spec(table: str):
+    """The spec of the first registered learner whose config table is ``table`` (learners
+    sharing a table share its config class: ``dqn`` and ``ddqn``)."""
     from rmjax.agents import registry
 
     for name in registry.names():
         spec = registry.get(name)
         if spec.table == table:
-            return spec.valid_keys()
+            return spec
     raise ValueError(f"unknown learner table {table!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """An allowed interval of a learner setting (``integer``: whole numbers only)."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    integer: bool = False
+
+    def contains(self, x: float) -> bool:
+        if x != x:  # NaN
+            return False
+        if self.low is not None and (x <= self.low if self.low_open else x < self.low):
+            return False
+        return self.high is None or (x < self.high if self.high_open else x <= self.high)
+
+    def text(self) -> str:
+        if self.low is not None and self.high is not None:
+            return (f"in {'(' if self.low_open else '['}{self.low:g}, "
+                    f"{self.high:g}{')' if self.high_open else ']'}")
+        if self.low is not None:
+            return f"{'>' if self.low_open else '>='} {self.low:g}"
+        if self.high is not None:
+            return f"{'<' if self.high_open else '<='} {self.high:g}"
+        return ""
+
+
+_POSITIVE, _UNIT = Range(0, low_open=True), Range(0, 1)
+_NON_NEGATIVE, _SIZE = Range(0), Range(1, integer=True)
+# The ranges of learner settings, by key name (shell patterns, first match wins), for every
+# learner table: a new learner's keys get them by following the usual names. Keys named in
+# ``_LAYER_KEYS`` are lists of layer widths, each an integer >= 1.
+LEARNER_RANGES: tuple[tuple[str, Range], ...] = (
+    ("lr", _POSITIVE), ("*_lr", _POSITIVE),
+    ("gamma", Range(0, 1, low_open=True)),
+    ("epsilon", _UNIT), ("*_epsilon", _UNIT), ("exploration_*_eps", _UNIT),
+    ("exploration_fraction", _UNIT), ("beta0", _UNIT), ("gae_lambda", _UNIT),
+    ("tau", Range(0, 1, low_open=True)),
+    ("batch_size", _SIZE), ("*buffer_size", _SIZE), ("epochs", _SIZE), ("minibatches", _SIZE),
+    ("*_every", _SIZE), ("policy_delay", _SIZE), ("learning_starts", Range(0, integer=True)),
+    ("*_coef", _NON_NEGATIVE), ("*_stddev", _NON_NEGATIVE), ("*_noise", _NON_NEGATIVE),
+    ("noise_clip", _NON_NEGATIVE), ("critic_l2", _NON_NEGATIVE), ("alpha", _NON_NEGATIVE),
+    ("clip_eps", _POSITIVE), ("eps", _POSITIVE), ("huber_delta", _POSITIVE),
+    ("*grad_norm*", _POSITIVE), ("obs_clip", _POSITIVE), ("reward_clip", _POSITIVE),
+    ("init_alpha", _POSITIVE),
+)
+_LAYER_KEYS = ("hidden", "*_hidden")
+
+
+def learner_range(key: str) -> Range | None:
+    import fnmatch
+
+    return next((r for pattern, r in LEARNER_RANGES if fnmatch.fnmatchcase(key, pattern)), None)
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _learner_field_kinds(config_cls) -> dict[str, tuple[type | None, bool]]:
+    """``key -> (kind, may be None)``: each config field's kind is its default's type (bool,
+    int, float, str, tuple or dict; None when it has no typed default)."""
+    out = {}
+    for f in dataclasses.fields(config_cls):
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
+        kind = next((k for k in (bool, int, float, str, tuple, dict) if isinstance(default, k)),
+                    None)
+        out[f.name] = (kind, default is None or "None" in str(f.type))
+    return out
+
+
+_KIND_TEXT = {bool: "true or false", int: "an integer", float: "a number", str: "a string",
+              tuple: "a list", dict: "a table"}
+
+
+def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bool) -> str | None:
+    """What ``value`` of learner setting ``key`` should have been, or None when it fits."""
+    import fnmatch
+
+    if value is None and nullable:
+        return None
+    if any(fnmatch.fnmatchcase(key, p) for p in _LAYER_KEYS):
+        ok = isinstance(value, (list, tuple)) and all(
+            isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in value)
+        return None if ok else "a list of layer widths (integers >= 1)"
+    rng = learner_range(key)
+    if rng is not None and kind in (None, int, float):
+        integer = rng.integer or kind is int
+        ok = (isinstance(value, int) and not isinstance(value, bool)) if integer \
+            else _is_number(value)
+        if not ok or not rng.contains(float(value)):
+            return f"{'an integer' if integer else 'a number'} {rng.text()}"
+        return None
+    if kind is None:
+        return None  # no typed default (an extra key, a None default): the learner checks it
+    fits = {bool: lambda v: isinstance(v, bool),
+            int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+            float: lambda v: _is_number(v) and v == v,
+            str: lambda v: isinstance(v, str),
+            tuple: lambda v: isinstance(v, (list, tuple)),
+            dict: lambda v: isinstance(v, dict)}[kind]
+    return None if fits(value) else _KIND_TEXT[kind]
+
+
+def check_learner_values(table: str, values: dict[str, Any], source: str, *,
+                         axes: bool = False) -> None:
+    """Types and ranges of a learner table's values: the types from its config class's
+    defaults, the ranges from :data:`LEARNER_RANGES`. ``axes``: a ``[[grid]]`` table, where
+    a list is the set of values a key takes (each is checked)."""
+    if not values:
+        return
+    try:
+        kinds = _learner_field_kinds(_learner_spec(table).config_cls)
+    except ValueError:
+        return  # check_learner_keys reports the table
+    for key, value in values.items():
+        kind, nullable = kinds.get(key, (None, True))
+        candidates = value if axes and isinstance(value, list) else [value]
+        for v in candidates:
+            want = _learner_value_problem(key, v, kind, nullable)
+            if want is not None:
+                hint = ""
+                if axes and isinstance(value, list) and kind is tuple:
+                    hint = (" (in a [[grid]] table a list is the set of values a key takes: "
+                            f"write [{value!r}] for one list)")
+                raise UserError(f"{source}: key '{table}.{key}': expected {want}, got {v!r}"
+                                + hint)
+
+
+def check_learner_table(table: str, values: dict[str, Any], source: str, *,
+                        axes: bool = False) -> None:
+    """A learner table's keys (:func:`check_learner_keys`), then its values' types and
+    ranges (:func:`check_learner_values`)."""
+    check_learner_keys(table, values, source)
+    check_learner_values(table, values, source, axes=axes)
 
 
 def check_learner_keys(table: str, values: dict[str, Any], source: str) -> None:
@@ -164,7 +313,7 @@ def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainCo
     except TypeError as exc:  # e.g. a non-string key
         raise UserError(f"{source}: {exc}") from None
     for table in LEARNER_TABLES:
-        check_learner_keys(table, getattr(cfg, table), source)
+        check_learner_table(table, getattr(cfg, table), source)
     check_abstract_mdp(cfg, source)
     if cfg.learner is not None:
         from rmjax.agents import registry

@@ -83,7 +83,7 @@ from rmjax.agents.base import TD_ABS_KEY, Learner, LearnerSpec, Sizes
 from rmjax.envs import registry as env_registry
 from rmjax.errors import UserError
 from rmjax.experience import abstract, prioritized, replay
-from rmjax.train.config import TrainConfig, check_abstract_mdp, check_learner_keys
+from rmjax.train.config import TrainConfig, check_abstract_mdp, check_learner_table
 from rmjax.train.defaults import learner_name
 
 
@@ -206,7 +206,7 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
 
 def _build(spec: LearnerSpec, config: TrainConfig, env, **build_kwargs) -> Learner:
     options = {**spec.option_defaults, **dict(getattr(config, spec.table))}
-    check_learner_keys(spec.table, options, "config")  # also for configs built without resolve
+    check_learner_table(spec.table, options, "config")  # also for configs built without resolve
     if spec.obs_kind == "index":
         sizes = Sizes(obs_size=int(env.env_observation_size) * env.num_rm_states,
                       action_size=int(env.action_size),
