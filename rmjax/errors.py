@@ -24,3 +24,11 @@ class UserError(Exception):
             where += ": "
         self.bare_message = message
         super().__init__((where + message).replace("\n", " "))
+
+
+def did_you_mean(word: str, choices) -> str:
+    """`` (did you mean 'x'?)`` for the closest of ``choices`` to ``word``, or ``""``."""
+    import difflib
+
+    close = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1)
+    return f" (did you mean '{close[0]}'?)" if close else ""

@@ -20,7 +20,7 @@ import pathlib
 from collections.abc import Iterable, Mapping, Sequence
 
 from rmjax import rm as rm_lib
-from rmjax.errors import UserError
+from rmjax.errors import UserError, did_you_mean
 
 ASSETS = pathlib.Path(__file__).resolve().parent / "assets"
 
@@ -29,8 +29,8 @@ def check_options(task: str, options: Mapping, valid: Iterable[str]) -> None:
     valid = sorted(valid)
     for key in options:
         if key not in valid:
-            raise UserError(f"environment '{task}': unknown option '{key}' (valid options: "
-                            f"{', '.join(valid)})")
+            raise UserError(f"environment '{task}': unknown option '{key}'"
+                            f"{did_you_mean(key, valid)} (valid options: {', '.join(valid)})")
 
 
 def _load_one(task: str, entry) -> rm_lib.RewardMachine:

@@ -98,8 +98,12 @@ class AbstractMDPConfig:
         values = dict(values or {})
         for key in values:
             if key not in cls.keys():
-                raise ValueError(f"unknown key 'abstract_mdp.{key}' (valid keys: "
-                                 f"{', '.join('abstract_mdp.' + k for k in cls.keys())})")
+                from rmjax.errors import did_you_mean
+
+                full = ["abstract_mdp." + k for k in cls.keys()]
+                raise ValueError(f"unknown key 'abstract_mdp.{key}'"
+                                 f"{did_you_mean('abstract_mdp.' + key, full)} (valid keys: "
+                                 f"{', '.join(full)})")
         out = dict(values)
 
         def int_at_least(name, lo):

@@ -35,7 +35,7 @@ from typing import Any
 
 import pydantic
 
-from rmjax.errors import UserError
+from rmjax.errors import UserError, did_you_mean
 from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_table, config_keys,
                                 merge, resolve_config)
 from rmjax.train.defaults import default_algo, default_learner, task_defaults
@@ -153,7 +153,8 @@ def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
     valid = config_keys() + (list(GRID_META_KEYS) if allow_meta else [])
     for key, value in table.items():
         if key not in valid:
-            raise UserError(f"{where}: unknown key '{key}' (valid keys: {_valid_list(valid)})")
+            raise UserError(f"{where}: unknown key '{key}'{did_you_mean(key, valid)} "
+                            f"(valid keys: {_valid_list(valid)})")
         if key in LEARNER_TABLES or key == "env_options":
             if not isinstance(value, dict):
                 raise UserError(f"{where}: key '{key}' must be a table, got {value!r}")

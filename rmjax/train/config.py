@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 import pydantic
 
-from rmjax.errors import UserError
+from rmjax.errors import UserError, did_you_mean
 
 ALGOS = ("cpb", "crm", "rs", "crm-rs")
 
@@ -102,7 +102,8 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     err = exc.errors()[0]
     key = ".".join(str(p) for p in err["loc"]) or "<root>"
     if err["type"] == "extra_forbidden":
-        return (f"{source}: unknown key '{key}' (valid keys: {', '.join(config_keys())})")
+        return (f"{source}: unknown key '{key}'{did_you_mean(key, config_keys())} "
+                f"(valid keys: {', '.join(config_keys())})")
     if err["type"] == "missing":
         return f"{source}: missing required key '{key}'"
     return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
@@ -282,8 +283,10 @@ def check_learner_keys(table: str, values: dict[str, Any], source: str) -> None:
                         "uses that table") from None
     for key in values:
         if key not in valid:
-            raise UserError(f"{source}: unknown key '{table}.{key}' (valid keys: "
-                            f"{', '.join(table + '.' + v for v in valid)})")
+            full = [f"{table}.{v}" for v in valid]
+            raise UserError(f"{source}: unknown key '{table}.{key}'"
+                            f"{did_you_mean(f'{table}.{key}', full)} (valid keys: "
+                            f"{', '.join(full)})")
 
 
 def check_abstract_mdp(cfg: TrainConfig, source: str = "config"):
