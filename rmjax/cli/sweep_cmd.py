@@ -10,6 +10,7 @@ import click
 
 from rmjax.cli import cli
 from rmjax.cli.layout import layout_options, resolve_processes
+from rmjax.cli.outdir import output_errors, prepare_output_dir
 
 
 def _fmt(x) -> str:
@@ -78,6 +79,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
             c = run.config
             click.echo(f"{run.name}\t{state}\t{c.seeds} seeds x {c.steps:,} steps")
         return
+    prepare_output_dir(results, "--results")  # a path under a file, read-only, a full disk
     enable_compilation_cache()
     warning = slow_bfloat16_warning([run.config for run in experiment.select(only)])
     if warning:
@@ -96,11 +98,13 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
         elif o.status == "failed":
             console.print(f"[red]{o.name}: failed: {o.error}[/red]")
 
-    result = run_sweep(experiment, results, only=only, progress=progress, on_outcome=on_outcome,
-                       launcher=None if launcher == "local" else launcher, address=address,
-                       ray_options={"cpus_per_run": ray_cpus_per_run},
-                       write_report=not no_report, processes=resolve_processes(processes),
-                       watchdog_s=watchdog, tensorboard=not no_tensorboard)
+    with output_errors(results, "--results"):
+        result = run_sweep(experiment, results, only=only, progress=progress,
+                           on_outcome=on_outcome,
+                           launcher=None if launcher == "local" else launcher, address=address,
+                           ray_options={"cpus_per_run": ray_cpus_per_run},
+                           write_report=not no_report, processes=resolve_processes(processes),
+                           watchdog_s=watchdog, tensorboard=not no_tensorboard)
     _final_table(result, console)
     if not no_report:
         click.echo(f"report: {result.directory / 'report.md'}")

@@ -15,6 +15,7 @@ import click
 from rmjax.cli import cli
 from rmjax.cli.cache import enable_compilation_cache
 from rmjax.cli.layout import layout_options, resolve_processes
+from rmjax.cli.outdir import output_errors, prepare_output_dir
 from rmjax.cli.precision import slow_bfloat16_warning
 from rmjax.agents.registry import names as learner_names
 from rmjax.train.config import ALGOS, merge, parse_set_options, resolve_config
@@ -71,15 +72,18 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     suffix = f"-{config.learner}" if config.learner else ""
     slug = re.sub(r"[^A-Za-z0-9._-]+", "-", env).strip("-")  # an import path: no '/', ':'
     out = pathlib.Path(out_dir or f"results/train/{slug}-{algo}{suffix}")
+    option = "--out" if out_dir else "the output directory"
+    prepare_output_dir(out, option)  # a path under a file, read-only, a full disk: now
 
     layout = {"processes": resolve_processes(processes), "watchdog_s": watchdog,
               "tensorboard": not no_tensorboard}
-    if no_progress:
-        result = run_to_dir(config, out, **layout)
-    else:
-        from rmjax.cli.progress import training_progress
+    with output_errors(out, option):
+        if no_progress:
+            result = run_to_dir(config, out, **layout)
+        else:
+            from rmjax.cli.progress import training_progress
 
-        with training_progress(f"{env} {algo} x{seeds}", config.steps) as progress_fn:
-            result = run_to_dir(config, out, progress_fn, **layout)
+            with training_progress(f"{env} {algo} x{seeds}", config.steps) as progress_fn:
+                result = run_to_dir(config, out, progress_fn, **layout)
     click.echo(json.dumps({"out": str(out), **{k: result.summary[k] for k in
                                              ("steps", "complete") if k in result.summary}}))

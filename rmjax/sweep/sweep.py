@@ -159,8 +159,8 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
                                         processes=processes, watchdog_s=watchdog_s,
                                         tensorboard=tensorboard)
             except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
-                if not keep_going:
-                    raise
+                if not keep_going or _output_failure(exc, exp_dir):
+                    raise  # the next runs could not write their results either
                 msg = str(exc) if isinstance(exc, UserError) else \
                     f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
                 _write_error(exp_dir / run.name, exc)
@@ -177,6 +177,15 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
 
         _write(exp_dir, experiment.report)
     return SweepResult(experiment, exp_dir, outcomes)
+
+
+def _output_failure(exc: BaseException, exp_dir: pathlib.Path) -> bool:
+    """A write under the experiment directory failed (a full disk, a read-only directory)."""
+    from rmjax.errors import output_error
+    from rmjax.train.checkpoint import CheckpointWriteError
+
+    return isinstance(exc, CheckpointWriteError) or (
+        isinstance(exc, OSError) and output_error(exc, exp_dir, "") is not None)
 
 
 def _write_error(run_dir: pathlib.Path, exc: BaseException) -> None:
