@@ -83,3 +83,44 @@ def test_processes_auto_is_inline_when_a_gpu_is_visible(monkeypatch):
 
     if importlib.util.find_spec("jax_cuda12_plugin") is None:  # the CPU install
         assert processes.accelerator_visible() is False
+
+
+def _run_column(text: str) -> list[str]:
+    """The run column's cells of a rendered table, lines of a folded cell joined."""
+    cells, current = [], ""
+    for line in text.splitlines():
+        if not line.startswith("│"):
+            continue
+        parts = line.split("│")
+        first, status = parts[1].strip(), parts[2].strip()
+        if status and current:  # a new row starts where the status column has text
+            cells.append(current)
+            current = ""
+        current += first
+    return cells + ([current] if current else [])
+
+
+@pytest.mark.parametrize("width", [200, 100, 60])
+def test_sweep_summary_table_keeps_whole_run_names(width):
+    import io
+
+    from rich.console import Console
+
+    from rmjax.cli.sweep_cmd import _final_table
+    from rmjax.sweep.experiment import parse_experiment
+    from rmjax.sweep.sweep import RunOutcome, SweepResult
+
+    exp = parse_experiment({"name": "long", "defaults": {"steps": 10}, "grid": [
+        {"env": "office-t3", "algo": ["cpb", "crm"], "qlearning": {"lr": [0.1, 0.25]},
+         "tag": "a-rather-long-tag-for-this-run"}]}, "long.toml")
+    outcomes = [RunOutcome(r.name, "done", {"steps": 10, "normalized_reward_per_step":
+                                            {"median": 0.5}}, 1.0) for r in exp.runs]
+    buf = io.StringIO()
+    console = Console(file=buf, width=width)
+    _final_table(SweepResult(exp, pathlib.Path("results/long"), outcomes), console)
+    text = buf.getvalue()
+    names = [r.name for r in exp.runs]
+    assert max(map(len, names)) > 50 and "…" not in text
+    assert _run_column(text) == names
+    if width >= 150:  # room enough: every name on one line
+        assert all(any(name in line for line in text.splitlines()) for name in names)

@@ -341,7 +341,7 @@ def test_cli_trains_water_with_dqn(tmp_path):
          "--steps", "10", "--out", str(tmp_path / "bad"), "--no-progress",
          "--set", "dqn.lr=-1"], capture_output=True, text=True, timeout=300)
     lines = bad.stderr.strip().splitlines()
-    assert bad.returncode == 2 and len(lines) == 1 and "dqn: lr must be" in lines[0], bad.stderr
+    assert bad.returncode == 2 and len(lines) == 1 and "key 'dqn.lr'" in lines[0], bad.stderr
 
 
 def test_water_experiment_protocol():

@@ -162,6 +162,17 @@ def test_train_cli_writes_config_metrics_summary(tmp_path):
     assert sorted(metrics.seed.unique()) == [0, 1] and metrics.step.max() == 1000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is True
+    # stdout: each seed's final metrics, their median, then the JSON line
+    lines = proc.stdout.strip().splitlines()
+    assert lines[0] == "final metrics (2 seeds):" and json.loads(lines[-1])["complete"] is True
+    header, seed0, seed1, median = (ln.split() for ln in lines[1:5])
+    assert header[:2] == ["seed", "step"] and "reward_per_step" in header
+    assert seed0[:2] == ["0", "1000"] and seed1[0] == "1" and median[0] == "median"
+    for col in ("reward_per_step", "episodes"):
+        i = header.index(col)
+        assert float(median[i]) == pytest.approx(summary[col]["median"], rel=1e-3)
+        last = metrics[metrics.step == 1000].sort_values("seed")[col].tolist()
+        assert [float(seed0[i]), float(seed1[i])] == pytest.approx(last, rel=1e-3)
 
 
 @pytest.mark.parametrize("args, message", [

@@ -23,8 +23,14 @@ def _final_table(result, console) -> None:
     from rich.table import Table
 
     table = Table(title=f"experiment {result.experiment.name} -> {result.directory}")
+    # Nothing is cut off ("…"): a narrow terminal folds cells over lines, and the run names
+    # (what --only takes) keep one line each as long as the other columns leave room.
+    longest = max((len(o.name) for o in result.outcomes), default=3)
     for col in ("run", "status", "seeds", "steps", "final median", "metric", "time"):
-        table.add_column(col, justify="left" if col in ("run", "status", "metric") else "right")
+        table.add_column(col, justify="left" if col in ("run", "status", "metric") else "right",
+                         overflow="fold",
+                         min_width=min(longest, max(20, console.width - 80)) if col == "run"
+                         else None)
     spec = result.experiment.report
     for o in result.outcomes:
         run = result.experiment.run(o.name)

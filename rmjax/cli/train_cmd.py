@@ -7,10 +7,12 @@
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import re
 
 import click
+import numpy as np
 
 from rmjax.cli import cli
 from rmjax.cli.cache import enable_compilation_cache
@@ -85,5 +87,59 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
 
             with training_progress(f"{env} {algo} x{seeds}", config.steps) as progress_fn:
                 result = run_to_dir(config, out, progress_fn, **layout)
+    text = final_metrics_text(result.rows)
+    if text:
+        click.echo(text)
     click.echo(json.dumps({"out": str(out), **{k: result.summary[k] for k in
                                              ("steps", "complete") if k in result.summary}}))
+
+
+# Columns of the final table, in this order where the run has them (metrics.csv's first ones).
+FINAL_COLUMNS = ("episodes", "episode_return", "reward_per_step", "eval_return",
+                 "eval_reward_per_step", "normalized_reward_per_step",
+                 "normalized_eval_reward_per_step")
+MAX_SEED_ROWS = 20  # more seeds: the median and quartiles only
+
+
+def _number(x) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def final_metrics_text(rows: list[dict]) -> str:
+    """Each seed's metrics at its last point, then their median (and quartiles), as aligned
+    text; ``""`` without rows."""
+    last: dict = {}
+    for r in rows:
+        if r["seed"] not in last or r["step"] >= last[r["seed"]]["step"]:
+            last[r["seed"]] = r
+    if not last:
+        return ""
+    cols = [c for c in FINAL_COLUMNS if any(_number(r.get(c)) is not None for r in last.values())]
+    table = [["seed", "step", *cols]]
+    seeds = sorted(last)
+    if len(seeds) <= MAX_SEED_ROWS:
+        table += [[str(s), str(last[s]["step"]),
+                   *(_fmt(_number(last[s].get(c))) for c in cols)] for s in seeds]
+    if len(seeds) > 1:
+        for name, q in (("q25", 25), ("median", 50), ("q75", 75)):
+            if name != "median" and len(seeds) <= MAX_SEED_ROWS:
+                continue
+            cells = []
+            for c in cols:
+                vals = [v for v in (_number(last[s].get(c)) for s in seeds) if v is not None]
+                cells.append(_fmt(float(np.percentile(vals, q))) if vals else "-")
+            table.append([name, str(max(last[s]["step"] for s in seeds)), *cells])
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    lines = ["  ".join(cell.rjust(w) if i else cell.ljust(w)
+                       for i, (cell, w) in enumerate(zip(row, widths))).rstrip()
+             for row in table]
+    return f"final metrics ({len(seeds)} seed{'s' if len(seeds) > 1 else ''}):\n" \
+        + "\n".join(lines)
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4g}"
