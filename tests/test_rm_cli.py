@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -250,3 +251,50 @@ def rmjax_rm_path(name: str):
     from rmjax.rm import builtin_path
 
     return builtin_path(name)
+
+
+REACH_A = """\
+rm reach_a
+props a n
+states u0
+initial u0
+terminal goal
+unmatched fall-off
+u0 -> goal : a & !n  reward 1
+u0 -> u0   : !a & !n
+"""
+
+
+def test_check_against_a_task_and_env_show_with_the_same_rm(capsys, tmp_path):
+    from rmjax.envs.office_oracle import office_oracle
+
+    code, out, err = run_main(capsys, "rm", "check", "office_t3", "--env", "office-t3")
+    steps = office_oracle("office-t3").optimal_steps
+    assert code == 0 and err == "" and "ok (original text format" in out
+    assert "task office-t3: the RM fits (propositions it labels: a b c d e f g n)" in out
+    assert f"oracle: optimal steps {steps}, optimal reward / step" in out
+    path = tmp_path / "reach_a.rm"
+    path.write_text(REACH_A)
+    code, out, _ = run_main(capsys, "rm", "check", str(path), "--env", "office-t3")
+    assert code == 0 and "oracle: optimal steps 1, optimal reward / step 1" in out
+    code, out, _ = run_main(capsys, "env", "show", "office-t3", "--set",
+                            f"env_options.rm={path}")
+    rows = [re.split(r"\s{2,}", line.strip()) for line in out.splitlines()]
+    facts = {r[0]: r[-1] for r in rows if len(r) == 2}
+    assert code == 0 and facts["oracle: optimal steps"] == "1" and "reach_a" in out
+    assert facts["RM props"] == "a n"
+    # not a grid world: the fit, no oracle
+    code, out, _ = run_main(capsys, "rm", "check", "swimmer_circle", "--env", "swimmer-circle")
+    assert code == 0 and "task swimmer-circle: the RM fits" in out and "oracle" not in out
+
+
+def test_check_against_a_task_it_does_not_fit_in_a_subprocess(tmp_path):
+    path = tmp_path / "reach_a.rm"
+    path.write_text(REACH_A.replace("props a n", "props a n zz").replace("a & !n", "a & !n & zz"))
+    for args in (["rm", "check", str(path), "--env", "office-t3"],
+                 ["env", "show", "office-t3", "--set", f"env_options.rm={path}"]):
+        proc = run_subprocess(*args)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(lines) == 1
+        assert "ok" not in proc.stdout and str(path) in lines[0]
+        assert "propositions ['zz'] that the office world does not label" in lines[0]

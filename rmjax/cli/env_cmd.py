@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import click
 import numpy as np
 from rich.console import Console
@@ -52,11 +54,17 @@ def compact_rm_table(rm) -> Table:
     return t
 
 
-def _show_rm(console: Console, name: str, task) -> None:
+def _show_rm(console: Console, name: str, task, rm_option=None) -> None:
     from rmjax.envs import registry
 
-    # The built-in RM file(s) the task runs, for the readable edge table.
-    sources = registry.entry(name).builtin_rms
+    # The RM file(s) the task runs (the built-in ones, or the rm option's), for the readable
+    # edge table.
+    if rm_option is None:
+        sources = registry.entry(name).builtin_rms
+    else:
+        entries = rm_option if isinstance(rm_option, (list, tuple)) else [rm_option]
+        sources = [str(e) for e in entries] if all(
+            isinstance(e, (str, os.PathLike)) for e in entries) else ()
     try:
         from rmjax.cli import rm_cmd
     except ImportError:  # pragma: no cover
@@ -70,18 +78,40 @@ def _show_rm(console: Console, name: str, task) -> None:
     console.print(compact_rm_table(task.rm))
 
 
+def _env_options(pairs) -> dict:
+    """``--set env_options.KEY=VALUE`` pairs as the task's options (other keys: an error)."""
+    from rmjax.errors import UserError
+    from rmjax.train.config import parse_set_options
+
+    values = parse_set_options(pairs)
+    other = sorted(k for k in values if k != "env_options")
+    if other:
+        raise UserError(f"--set: key '{other[0]}': env show takes task options only "
+                        "(--set env_options.KEY=VALUE, e.g. env_options.rm=my_task.rm)")
+    options = values.get("env_options", {})
+    if not isinstance(options, dict):
+        raise UserError("--set: env_options is a table: --set env_options.KEY=VALUE")
+    return options
+
+
 @env_group.command("show")
 @click.argument("name")
-def show_command(name: str) -> None:
+@click.option("--set", "overrides", multiple=True, metavar="env_options.KEY=VALUE",
+              help="a task option, e.g. --set env_options.rm=my_task.rm (repeatable): the "
+                   "task as a run with these options makes it")
+def show_command(name: str, overrides) -> None:
     """Observation / action sizes, episode length, labels and the reward machine of NAME
     (a registered task or an import path 'package.module:function' / 'file.py:function')."""
     import rmjax.envs
+    from rmjax.envs import registry
     from rmjax.hostenv import is_host_task
 
+    registry.check(name)
+    options = _env_options(overrides)
     if is_host_task(name):
-        _show_host_task(name)
+        _show_host_task(name, options)
         return
-    env = rmjax.envs.make(name)
+    env = rmjax.envs.make(name, **options)  # a user RM that does not fit: one-line error
     task = env.task
     console, info = _title_and_table(task)
     info.add_row("observation (env)", str(env.env_observation_size))
@@ -101,7 +131,7 @@ def show_command(name: str) -> None:
         info.add_row("oracle: optimal steps", str(oracle.optimal_steps))
         info.add_row("oracle: optimal reward / step", f"{oracle.optimal_reward_per_step:.6g}")
     console.print(info)
-    _show_rm(console, name, task)
+    _show_rm(console, name, task, options.get("rm"))
 
 
 def _title_and_table(task) -> tuple[Console, Table]:
@@ -119,12 +149,12 @@ def _rm_rows(info: Table, rm) -> None:
     info.add_row("reward features", " ".join(rm.feature_names) or "(none)")
 
 
-def _show_host_task(name: str) -> None:
+def _show_host_task(name: str, options: dict) -> None:
     """``rmjax env show`` for a host-environment task (ViZDoom: docs/host_envs.md)."""
     import rmjax.envs
     from rmjax.train.defaults import task_defaults
 
-    task = rmjax.envs.make_task(name)
+    task = rmjax.envs.make_task(name, **options)
     lab = task.labeller
     console, info = _title_and_table(task)
     obs = f"{task.obs_shape[0]} values, {np.dtype(task.obs_dtype).name}"
@@ -144,4 +174,4 @@ def _show_host_task(name: str) -> None:
     info.add_row("default learner", f"{learner} ({defaults.get('num_envs', 1)} environments "
                  "per seed)")
     console.print(info)
-    _show_rm(console, name, task)
+    _show_rm(console, name, task, options.get("rm"))

@@ -184,16 +184,50 @@ def _write(path: str, text: str) -> None:
         raise UserError(f"cannot write: {exc.strerror}", path=path) from None
 
 
+def task_fit_lines(env_name: str, rm: RewardMachine) -> list[str]:
+    """``rm`` as the ``rm`` option of task ``env_name``: a one-line UserError where the task
+    does not label its propositions or provide its reward terms; else what the task makes of
+    it (for the grid tasks, the exact oracle's optimal steps)."""
+    import rmjax.envs
+    from rmjax.envs import registry
+    from rmjax.hostenv import is_host_task
+
+    registry.check(env_name)
+    task = rmjax.envs.make_task(env_name, rm=rm)  # the props/features check of every task
+    lines = [f"  task {env_name}: the RM fits (propositions it labels: "
+             f"{' '.join(task.prop_names) or '(none)'})"]
+    if is_host_task(env_name):
+        return lines
+    from rmjax.train.run import grid_oracle_of, is_grid_env
+
+    env = rmjax.envs.make(env_name, rm=rm)
+    if not is_grid_env(env):  # the exact oracle is the grid worlds'
+        return lines
+    oracle = grid_oracle_of(env)
+    if oracle is None:
+        lines.append("  oracle: no episode on this grid is rewarded (the RM's reward cannot "
+                     "be reached)")
+    else:
+        lines.append(f"  oracle: optimal steps {oracle.optimal_steps}, optimal reward / step "
+                     f"{oracle.optimal_reward_per_step:.6g}")
+    return lines
+
+
 @rm_group.command("check")
 @click.argument("file")
 @click.option("--strict", is_flag=True, help="Exit with status 1 when there are warnings.")
-def check(file: str, strict: bool) -> None:
+@click.option("--env", "env_name", default=None, metavar="TASK",
+              help="Also check FILE as TASK's reward machine (env_options.rm): its "
+                   "propositions and reward terms; the grid tasks print the oracle's optimal "
+                   "steps.")
+def check(file: str, strict: bool, env_name: str | None) -> None:
     """Validate FILE: its size (states, propositions, edges) and any warnings (unreachable
-    states, dead ends, unused propositions, edges never taken). A malformed file is a
-    one-line error (exit status 2)."""
+    states, dead ends, unused propositions, edges never taken). A malformed file, or with
+    --env one that does not fit the task, is a one-line error (exit status 2)."""
     from rmjax.rm.lint import lint
 
     rm = load_rm_arg(file)
+    fit = task_fit_lines(env_name, rm) if env_name is not None else []
     result = lint(rm)
     fmt = {"original": "original text format", "native": "native format"}.get(
         rm.source_format, rm.source_format)
@@ -205,6 +239,8 @@ def check(file: str, strict: bool) -> None:
                + (f" ({' '.join(rm.props)}); {result.num_labels} labels" if rm.props else ""))
     click.echo(f"  edges: {result.num_edges}")
     click.echo(f"  reward features: {' '.join(rm.feature_names) or 'none (constant rewards)'}")
+    for line in fit:
+        click.echo(line)
     if not result.warnings:
         click.echo("  no warnings")
         return

@@ -40,16 +40,22 @@ def seed_keys(config: TrainConfig) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
 
 
+def is_grid_env(env) -> bool:
+    """A product env on the office grid or a craft map (the tasks with an exact oracle)."""
+    from rmjax.envs.craft import CraftEnv
+    from rmjax.envs.office import OfficeEnv
+
+    return isinstance(env.unwrapped, (OfficeEnv, CraftEnv))
+
+
 def grid_oracle_of(env):
     """The exact oracle (:func:`rmjax.envs.office_oracle.grid_oracle`) of a product env on the
     office grid or a craft map, whatever its RM (built-in or a user's file) and options,
     cached per task content; None for other environments or where no successful episode
     exists."""
-    from rmjax.envs.craft import CraftEnv
-    from rmjax.envs.office import OfficeEnv
     from rmjax.envs.office_oracle import grid_oracle
 
-    if not isinstance(env.unwrapped, (OfficeEnv, CraftEnv)):
+    if not is_grid_env(env):
         return None
     try:
         return grid_oracle(env.task)
