@@ -117,3 +117,15 @@ def test_a_new_learner_is_validated_without_its_own_code(monkeypatch):
     assert "expected true or false" in _error("toy", {"normalize": 1})
     assert "expected a number >= 0" in _error("toy", {"value_coef": -1})
     assert C.learner_range("value_coef") is not None
+
+
+def test_the_learners_own_checks_run_at_resolution():
+    """Choices that only the learner knows (activation names, losses) fail when the config
+    is resolved too, not when the run starts."""
+    swim = merge(task_defaults("swimmer-circle"), {"env": "swimmer-circle"})
+    with pytest.raises(UserError, match=r"^--set: ddpg: activation must be one of .*'rellu'"):
+        resolve_config(merge(swim, {"ddpg": {"activation": "rellu"}}), source="--set")
+    water = merge(task_defaults("water-m1"), {"env": "water-m1"})
+    with pytest.raises(UserError, match=r"^f: dqn: loss must be one of"):
+        resolve_config(merge(water, {"dqn": {"loss": "l1"}}), source="f")
+    resolve_config(merge(water, {"dqn": {"hidden": [8], "head_hidden": [4]}}))

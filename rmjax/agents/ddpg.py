@@ -58,7 +58,7 @@ import optax
 from flax import struct
 
 from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite, config_table
-from rmjax.agents.networks import Actor, Critic, path_names
+from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, Actor, Critic, path_names
 
 NOISE_TYPES = ("normal", "adaptive-param", "none")
 
@@ -96,6 +96,12 @@ class DDPGConfig:
     def __post_init__(self):
         if self.noise_type not in NOISE_TYPES:
             raise ValueError(f"noise_type must be one of {NOISE_TYPES}, got {self.noise_type!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
+                             f"got {self.activation!r}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
+                             f"got {self.matmul_dtype!r}")
 
     @classmethod
     def from_noise_string(cls, noise: str, **kwargs) -> "DDPGConfig":

@@ -243,14 +243,17 @@ def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bo
 def check_learner_values(table: str, values: dict[str, Any], source: str, *,
                          axes: bool = False) -> None:
     """Types and ranges of a learner table's values: the types from its config class's
-    defaults, the ranges from :data:`LEARNER_RANGES`. ``axes``: a ``[[grid]]`` table, where
-    a list is the set of values a key takes (each is checked)."""
+    defaults, the ranges from :data:`LEARNER_RANGES`; then (not for ``axes``) the config
+    class is built from the table's fields, running the learner's own checks (choices such as
+    ``activation``). ``axes``: a ``[[grid]]`` table, where a list is the set of values a key
+    takes (each is checked)."""
     if not values:
         return
     try:
-        kinds = _learner_field_kinds(_learner_spec(table).config_cls)
+        spec = _learner_spec(table)
     except ValueError:
         return  # check_learner_keys reports the table
+    kinds = _learner_field_kinds(spec.config_cls)
     for key, value in values.items():
         kind, nullable = kinds.get(key, (None, True))
         candidates = value if axes and isinstance(value, list) else [value]
@@ -263,6 +266,14 @@ def check_learner_values(table: str, values: dict[str, Any], source: str, *,
                             f"write [{value!r}] for one list)")
                 raise UserError(f"{source}: key '{table}.{key}': expected {want}, got {v!r}"
                                 + hint)
+    if axes:
+        return
+    fields = {k: tuple(v) if kinds[k][0] is tuple and isinstance(v, list) else v
+              for k, v in values.items() if k in kinds}
+    try:
+        spec.config_cls(**fields)
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"{source}: {table}: {exc}".replace("\n", " ")) from None
 
 
 def check_learner_table(table: str, values: dict[str, Any], source: str, *,
