@@ -186,16 +186,32 @@ def test_output_error_reasons(tmp_path):
 
 @pytest.mark.slow
 def test_disk_filling_up_during_a_run(tmp_path):
-    """A disk with room for the first files only: the run stops with the one-line error."""
-    if not _mount_tmpfs(tmp_path / "small", "size=16k"):
+    """Disks with room for the first files only: the run, and the sweep (which does not go
+    on to its next run), stop with the one-line error."""
+    small = {name: tmp_path / name for name in ("train", "sweep")}
+    if not all(_mount_tmpfs(path, "size=16k") for path in small.values()):
+        for path in small.values():
+            subprocess.run(["umount", "-l", str(path)], capture_output=True)
         pytest.skip("needs a tmpfs mount (root)")
+    (tmp_path / "two.toml").write_text(
+        'name = "two"\n[defaults]\nsteps = 300\n[[grid]]\nenv = "office-t3"\n'
+        'algo = ["cpb", "crm"]\n')
+    common = ["--no-progress", "--processes", "inline"]
+    env = dict(os.environ, RMJAX_CPU_DEVICES="1",
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    args = {"train": ["train", "office-t3", "--steps", "300", *common, "--out",
+                      str(small["train"] / "run")],
+            "sweep": ["sweep", str(tmp_path / "two.toml"), "--results", str(small["sweep"]),
+                      "--no-report", *common]}
     try:
-        env = dict(os.environ, RMJAX_CPU_DEVICES="1",
-                   PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-        done = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--steps",
-                               "300", "--no-progress", "--processes", "inline", "--out",
-                               str(tmp_path / "small" / "run")], capture_output=True,
-                              text=True, env=env, timeout=600)
+        procs = {k: subprocess.Popen([sys.executable, "-m", "rmjax", *a], env=env, text=True,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                 for k, a in args.items()}
+        done = {k: (p.communicate(timeout=600), p.returncode) for k, p in procs.items()}
+        went_on = (small["sweep"] / "two" / "office-t3__crm").exists()
     finally:
-        subprocess.run(["umount", "-l", str(tmp_path / "small")], capture_output=True)
-    _one_line_error((done.returncode, done.stdout, done.stderr), "no space left on the device")
+        for path in small.values():
+            subprocess.run(["umount", "-l", str(path)], capture_output=True)
+    for name, ((out, err), status) in done.items():
+        _one_line_error((status, out, err), "no space left on the device")
+    assert not went_on

@@ -61,7 +61,10 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
            "seed": seed_index, "episodes": rows, "mean": mean}
     if video is not None:
         frames, backend = render.episode_frames(policy.env, first, max_frames=max_frames)
-        render.write_video(frames, video, fps=fps)
+        from rmjax.cli.outdir import output_errors
+
+        with output_errors(video, "--video"):
+            render.write_video(frames, video, fps=fps)
         out["video"] = {"path": str(video), "frames": len(frames), "backend": backend}
     if as_json:
         click.echo(json.dumps(out, indent=2))

@@ -33,7 +33,10 @@ def export_command(run_dir, seed_index, out, no_check, as_json):
 
     enable_compilation_cache()
     policy = load_stored_policy(run_dir, seed_index)  # a host task's too (ViZDoom)
-    spec = export.export_policy(policy, out)
+    from rmjax.cli.outdir import output_errors
+
+    with output_errors(out, "--out"):
+        spec = export.export_policy(policy, out)
     target = pathlib.Path(out)
     npz = target if target.suffix.lower() == ".npz" else target / export_loader.NPZ_NAME
     check = None if no_check else export.check_export(policy, npz)

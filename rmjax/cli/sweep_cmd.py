@@ -131,5 +131,6 @@ def plot_command(results_dir, no_swimmer_path):
         from rmjax.cli.cache import enable_compilation_cache
 
         enable_compilation_cache()
-    report = write_report(path, swimmer_path=False if no_swimmer_path else None)
+    with output_errors(path, "RESULTS_DIR"):
+        report = write_report(path, swimmer_path=False if no_swimmer_path else None)
     click.echo(f"report: {report}")

@@ -2,8 +2,10 @@
 
 Unknown or mistyped keys are errors that name the key and list the valid ones (the CLI's
 ``--set key=value`` and the experiment files go through :func:`resolve_config`). Learner
-settings live in ``ddpg`` / ``qlearning`` sub-tables whose keys are checked against the
-learner's own config dataclass.
+settings live in ``ddpg`` / ``qlearning`` / ... sub-tables whose keys are checked against the
+learner's own config dataclass, in the same pass their values: types from that dataclass's
+defaults, ranges from :data:`LEARNER_RANGES` (one table, by key name, for every learner),
+then the dataclass's own checks (:func:`check_learner_values`; docs/learners.md).
 """
 
 from __future__ import annotations
