@@ -101,8 +101,8 @@ def test_rm_that_does_not_fit_the_task_is_a_one_line_error(tmp_path):
         ("office-t1", dict(rm=_rm(tmp_path, SWIMMER_CD, "s.rm")), "that the office world does "
                                                                    "not label"),
         ("office-t1", dict(rm=str(tmp_path / "missing.rm")), "missing.rm: no such file"),
-        ("office", dict(rmm=1), "unknown option 'rmm' (valid options: episode_length, gamma_rs, "
-                                "rm)"),
+        ("office", dict(rmm=1), "unknown option 'rmm' (did you mean 'rm'?) (valid options: "
+                                "episode_length, gamma_rs, rm)"),
         ("cheetah-rm2", dict(rm=office_rm), "that the half-cheetah does not label"),
         ("cheetah-rm1", dict(episode_length=0), "option 'episode_length'"),
     ]
