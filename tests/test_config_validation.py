@@ -129,3 +129,23 @@ def test_the_learners_own_checks_run_at_resolution():
     with pytest.raises(UserError, match=r"^f: dqn: loss must be one of"):
         resolve_config(merge(water, {"dqn": {"loss": "l1"}}), source="f")
     resolve_config(merge(water, {"dqn": {"hidden": [8], "head_hidden": [4]}}))
+
+
+def test_cross_field_checks_wait_for_the_whole_table(tmp_path):
+    """[defaults] and [[grid]] each hold part of a run's table: a check across fields (PPO:
+    no observation normaliser with a conv torso) applies to the merged table only."""
+    from rmjax.agents import ppo
+
+    torso = {"kind": "nature", "frame_shape": [8, 8, 1], "convs": [[4, 2, 1]], "dense": 8}
+    with pytest.raises(ValueError, match="normalize_obs must be false"):
+        ppo.PPOConfig(torso=torso)
+    path = tmp_path / "exp.toml"
+    path.write_text('[defaults]\nlearner = "ppo"\nppo.torso = { kind = "nature", frame_shape '
+                    '= [8, 8, 1], convs = [[4, 2, 1]], dense = 8 }\n[[grid]]\n'
+                    'env = "water-single-m1"\nppo.normalize_obs = false\n')
+    run, = load_experiment(path).runs
+    assert run.config.ppo["normalize_obs"] is False
+    path.write_text(path.read_text().replace("ppo.normalize_obs = false", "seeds = 1"))
+    with pytest.raises(UserError, match=r"\[\[grid\]\] #1 \(water-single-m1, .*ppo: "
+                                        r"normalize_obs must be false"):
+        load_experiment(path)

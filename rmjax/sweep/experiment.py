@@ -159,7 +159,7 @@ def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
             if not isinstance(value, dict):
                 raise UserError(f"{where}: key '{key}' must be a table, got {value!r}")
         if key in LEARNER_TABLES:  # in a [[grid]] table a list is an axis: each value
-            check_learner_table(key, value, where, axes=allow_meta)
+            check_learner_table(key, value, where, axes=allow_meta, partial=True)
 
 
 def _learner_table(values: dict) -> tuple[str, str]:

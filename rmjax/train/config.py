@@ -243,12 +243,13 @@ def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bo
 
 
 def check_learner_values(table: str, values: dict[str, Any], source: str, *,
-                         axes: bool = False) -> None:
+                         axes: bool = False, partial: bool = False) -> None:
     """Types and ranges of a learner table's values: the types from its config class's
-    defaults, the ranges from :data:`LEARNER_RANGES`; then (not for ``axes``) the config
-    class is built from the table's fields, running the learner's own checks (choices such as
-    ``activation``). ``axes``: a ``[[grid]]`` table, where a list is the set of values a key
-    takes (each is checked)."""
+    defaults, the ranges from :data:`LEARNER_RANGES`; then the config class is built from the
+    table's fields, running the learner's own checks (choices such as ``activation``).
+    ``axes``: a ``[[grid]]`` table, where a list is the set of values a key takes (each is
+    checked). ``partial``: a part of a run's table (an experiment file's ``[defaults]`` or
+    ``[[grid]]``), whose cross-field checks wait for the whole table (not built)."""
     if not values:
         return
     try:
@@ -268,7 +269,7 @@ def check_learner_values(table: str, values: dict[str, Any], source: str, *,
                             f"write [{value!r}] for one list)")
                 raise UserError(f"{source}: key '{table}.{key}': expected {want}, got {v!r}"
                                 + hint)
-    if axes:
+    if axes or partial:
         return
     fields = {k: tuple(v) if kinds[k][0] is tuple and isinstance(v, list) else v
               for k, v in values.items() if k in kinds}
@@ -279,11 +280,11 @@ def check_learner_values(table: str, values: dict[str, Any], source: str, *,
 
 
 def check_learner_table(table: str, values: dict[str, Any], source: str, *,
-                        axes: bool = False) -> None:
-    """A learner table's keys (:func:`check_learner_keys`), then its values' types and
-    ranges (:func:`check_learner_values`)."""
+                        axes: bool = False, partial: bool = False) -> None:
+    """A learner table's keys (:func:`check_learner_keys`), then its values
+    (:func:`check_learner_values`)."""
     check_learner_keys(table, values, source)
-    check_learner_values(table, values, source, axes=axes)
+    check_learner_values(table, values, source, axes=axes, partial=partial)
 
 
 def check_learner_keys(table: str, values: dict[str, Any], source: str) -> None:
