@@ -102,7 +102,7 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(tmp_path, small_off
     cfg, trainer = small_office_trainer
     # A fresh run that diverges in its first chunk stops with a clear message, writing nothing.
     bad = office_config(algo="crm", seeds=2, steps=2_000, eval_points=4,
-                        qlearning={"lr": float("nan")})
+                        qlearning={"init_value": float("inf")})
     with pytest.raises(TrainingDiverged, match=r"NaN/inf.*seed\(s\) \[0, 1\].*no checkpoint"):
         train(bad, out_dir=str(tmp_path / "fresh"))
     assert not checkpoint.exists(tmp_path / "fresh")
