@@ -229,13 +229,14 @@ def test_other_exploration_policies_and_shifted_multinomial_acting_state():
 def test_invalid_config_values_are_one_line_user_errors(options, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         dqn.DQNConfig(**options)
-    # Types and ranges fail when the config is resolved, the learner's own checks at build.
+    # The config's resolution fails already: types and ranges naming the key, or the
+    # config class's own check.
     with pytest.raises(UserError) as err:
-        make_train(resolve_config(merge(task_defaults("water-single-m1"), {
-            "env": "water-single-m1", "steps": 100, "dqn": {"hidden": [4], **options}})))
+        resolve_config(merge(task_defaults("water-single-m1"), {
+            "env": "water-single-m1", "steps": 100, "dqn": {"hidden": [4], **options}}))
     msg = str(err.value)
-    assert (msg.startswith("dqn: ") or f"key 'dqn.{next(iter(options))}'" in msg) \
-        and "\n" not in msg
+    assert "\n" not in msg and (msg.startswith(f"config: key 'dqn.{next(iter(options))}'")
+                                or msg.startswith("config: dqn: ")), msg
 
 
 def test_registry_ddqn_and_water_defaults():
