@@ -229,11 +229,14 @@ def test_other_exploration_policies_and_shifted_multinomial_acting_state():
 def test_invalid_config_values_are_one_line_user_errors(options, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         dqn.DQNConfig(**options)
-    cfg = resolve_config(merge(task_defaults("water-single-m1"), {
-        "env": "water-single-m1", "steps": 100, "dqn": {"hidden": [4], **options}}))
+    # The config's resolution fails already: types and ranges naming the key, or the
+    # config class's own check.
     with pytest.raises(UserError) as err:
-        make_train(cfg)
-    assert str(err.value).startswith("dqn: ") and "\n" not in str(err.value)
+        resolve_config(merge(task_defaults("water-single-m1"), {
+            "env": "water-single-m1", "steps": 100, "dqn": {"hidden": [4], **options}}))
+    msg = str(err.value)
+    assert "\n" not in msg and (msg.startswith(f"config: key 'dqn.{next(iter(options))}'")
+                                or msg.startswith("config: dqn: ")), msg
 
 
 def test_registry_ddqn_and_water_defaults():
@@ -371,7 +374,7 @@ def test_cli_trains_water_with_dqn(tmp_path):
          "--steps", "10", "--out", str(tmp_path / "bad"), "--no-progress",
          "--set", "dqn.lr=-1"], capture_output=True, text=True, timeout=300)
     lines = bad.stderr.strip().splitlines()
-    assert bad.returncode == 2 and len(lines) == 1 and "dqn: lr must be" in lines[0], bad.stderr
+    assert bad.returncode == 2 and len(lines) == 1 and "key 'dqn.lr'" in lines[0], bad.stderr
 
 
 def test_water_experiment_protocol():

@@ -10,6 +10,7 @@ import click
 
 from rmjax.cli import cli
 from rmjax.cli.layout import layout_options, resolve_processes
+from rmjax.cli.outdir import output_errors, prepare_output_dir
 
 
 def _fmt(x) -> str:
@@ -22,8 +23,14 @@ def _final_table(result, console) -> None:
     from rich.table import Table
 
     table = Table(title=f"experiment {result.experiment.name} -> {result.directory}")
+    # Nothing is cut off ("…"): a narrow terminal folds cells over lines, and the run names
+    # (what --only takes) keep one line each as long as the other columns leave room.
+    longest = max((len(o.name) for o in result.outcomes), default=3)
     for col in ("run", "status", "seeds", "steps", "final median", "metric", "time"):
-        table.add_column(col, justify="left" if col in ("run", "status", "metric") else "right")
+        table.add_column(col, justify="left" if col in ("run", "status", "metric") else "right",
+                         overflow="fold",
+                         min_width=min(longest, max(20, console.width - 80)) if col == "run"
+                         else None)
     spec = result.experiment.report
     for o in result.outcomes:
         run = result.experiment.run(o.name)
@@ -78,6 +85,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
             c = run.config
             click.echo(f"{run.name}\t{state}\t{c.seeds} seeds x {c.steps:,} steps")
         return
+    prepare_output_dir(results, "--results")  # a path under a file, read-only, a full disk
     enable_compilation_cache()
     warning = slow_bfloat16_warning([run.config for run in experiment.select(only)])
     if warning:
@@ -96,11 +104,13 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
         elif o.status == "failed":
             console.print(f"[red]{o.name}: failed: {o.error}[/red]")
 
-    result = run_sweep(experiment, results, only=only, progress=progress, on_outcome=on_outcome,
-                       launcher=None if launcher == "local" else launcher, address=address,
-                       ray_options={"cpus_per_run": ray_cpus_per_run},
-                       write_report=not no_report, processes=resolve_processes(processes),
-                       watchdog_s=watchdog, tensorboard=not no_tensorboard)
+    with output_errors(results, "--results"):
+        result = run_sweep(experiment, results, only=only, progress=progress,
+                           on_outcome=on_outcome,
+                           launcher=None if launcher == "local" else launcher, address=address,
+                           ray_options={"cpus_per_run": ray_cpus_per_run},
+                           write_report=not no_report, processes=resolve_processes(processes),
+                           watchdog_s=watchdog, tensorboard=not no_tensorboard)
     _final_table(result, console)
     if not no_report:
         click.echo(f"report: {result.directory / 'report.md'}")
@@ -121,5 +131,6 @@ def plot_command(results_dir, no_swimmer_path):
         from rmjax.cli.cache import enable_compilation_cache
 
         enable_compilation_cache()
-    report = write_report(path, swimmer_path=False if no_swimmer_path else None)
+    with output_errors(path, "RESULTS_DIR"):
+        report = write_report(path, swimmer_path=False if no_swimmer_path else None)
     click.echo(f"report: {report}")
