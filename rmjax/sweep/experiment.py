@@ -64,6 +64,22 @@ class ReportSpec(pydantic.BaseModel):
         "'cpb__plain', or the full run name) that the probability of improvement compares "
         "every other run of a task with; default: the task's CPB run, or its plainest one "
         "when several runs use CPB")
+    reference: str | dict[str, str] | None = pydantic.Field(
+        None, description="published results drawn beside ours (rmjax.sweep.reference): "
+        "'original', 'original:<domain>', a directory of the same format, or a table env -> "
+        "one of these")
+    reference_steps: list[pydantic.PositiveInt] | None = pydantic.Field(
+        None, description="step counts of the reference's per-seed table (default: all the "
+        "per-seed data has, up to our runs' length)")
+
+    @pydantic.field_validator("reference")
+    @classmethod
+    def _check_reference(cls, value):
+        if value is not None:
+            from rmjax.sweep.reference import check_setting
+
+            check_setting(value)
+        return value
 
     def metric_for(self, env: str) -> str:
         m = self.metric.get(env, "auto") if isinstance(self.metric, dict) else self.metric
@@ -146,7 +162,8 @@ def _pydantic_message(exc: pydantic.ValidationError, where: str, valid: list[str
         return f"{where}: unknown key '{key}' (valid keys: {_valid_list(valid)})"
     if err["type"] == "missing":
         return f"{where}: missing required key '{key}'"
-    return f"{where}: key '{key}': {err['msg']} (got {err.get('input')!r})"
+    msg = err["msg"].removeprefix("Value error, ")  # a validator's own message
+    return f"{where}: key '{key}': {msg} (got {err.get('input')!r})"
 
 
 def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:

@@ -57,18 +57,28 @@ def curve_stats(df, metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 
 
 def learning_curves(curves: list[tuple[str, Any]], metric: str, path: str | pathlib.Path, *,
-                    title: str, threshold: float | None = None) -> pathlib.Path:
-    """``curves``: ``(label, metrics DataFrame)`` per line (label = algorithm or run name)."""
+                    title: str, threshold: float | None = None,
+                    reference: list | None = None) -> pathlib.Path:
+    """``curves``: ``(label, metrics DataFrame)`` per line (label = algorithm or run name).
+    ``reference``: :class:`rmjax.sweep.reference.Band` s, each drawn as a dashed median
+    with a hatched 25-75 band in the colour of the curve labelled ``band.like``."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    colors = {}
     for i, (label, df) in enumerate(curves):
+        colors[label] = color = _color(label.split(" ")[0], i)
         if df is None or metric not in df.columns or df.empty:
             continue
         steps, mean, q25, q75 = curve_stats(df, metric)
-        color = _color(label.split(" ")[0], i)
         nseeds = df["seed"].nunique()
         ax.plot(steps, mean, color=color, lw=1.8, label=f"{label} ({nseeds} seeds)")
         ax.fill_between(steps, q25, q75, color=color, alpha=0.2, lw=0)
+    for band in reference or []:
+        color = colors.get(band.like, "0.3")
+        ax.plot(band.steps, band.q50, color=color, lw=1.2, ls="--", label=band.label)
+        ax.fill_between(band.steps, band.q25, band.q75, color=color, alpha=0.08, lw=0)
+        ax.fill_between(band.steps, band.q25, band.q75, facecolor="none", edgecolor=color,
+                        hatch="///", alpha=0.5, lw=0)
     if threshold is not None:
         ax.axhline(threshold, color="0.4", ls="--", lw=1, label=f"threshold {threshold:g}")
     ax.set_xlabel("environment steps")

@@ -293,7 +293,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                  swimmer_path: bool | None = None) -> pathlib.Path:
     """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
     from rmjax.envs import registry
-    from rmjax.sweep import plots
+    from rmjax.sweep import plots, reference
 
     exp_dir = pathlib.Path(exp_dir)
     if not exp_dir.is_dir():
@@ -362,10 +362,15 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
 
         curve_path = plot_dir / f"curves_{_file_slug(env)}.png"
         labels = run_labels(env, env_runs)
+        overlay = reference.task_overlay(spec.reference, env, env_runs, labels, metric,
+                                         steps=spec.reference_steps)
         plots.learning_curves([(lab, r.metrics) for lab, r in zip(labels, env_runs)], metric,
                               curve_path, title=f"{env}: {metric.replace('_', ' ')}",
-                              threshold=threshold)
+                              threshold=threshold, reference=overlay and overlay.bands)
         out += [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})", ""]
+        if overlay is not None:
+            out += overlay.lines
+            notes += overlay.notes
 
         cols = [e for e in spec.events
                 if any(r.metrics is not None and e in r.metrics.columns for r in env_runs)]
