@@ -140,7 +140,11 @@ def test_wrong_type(tmp_path):
 
 def test_bad_report_and_env(tmp_path):
     msg = _error(tmp_path, BASE + "[report]\nmetrc = 'x'\n")
-    assert "[report]: unknown key 'metrc'" in msg and "metric, swimmer_path, threshold" in msg
+    from rmjax.sweep.experiment import ReportSpec
+
+    assert "[report]: unknown key 'metrc'" in msg
+    assert f"(valid keys: {', '.join(sorted(ReportSpec.model_fields))})" in msg
+    assert "metric, " in msg and "swimmer_path, threshold" in msg
     msg = _error(tmp_path, BASE + "[report]\nthreshold = 'high'\n")
     assert "[report]: key 'threshold'" in msg
     msg = _error(tmp_path, BASE.replace('env = "office-t3"', 'env = "office-t9"'))
