@@ -2,7 +2,8 @@
 
 - :func:`learning_curves`: the metric (running average of reward per step, normalised for
   office) against environment steps; mean over seeds with the 25th-75th percentile band, one
-  line per algorithm, one figure per task.
+  line per algorithm, one figure per task; with ``[report] reference``, the published
+  results' median and 25th-75th band beside each (:mod:`rmjax.sweep.reference`).
 - :func:`final_comparison`: IQM of the final-point metric with stratified-bootstrap 95%
   confidence intervals (rliable), one panel per task (plus an aggregate over tasks sharing a
   normalised metric). The probability of improvement, performance profiles and IQM curves
