@@ -177,7 +177,9 @@ LEARNER_RANGES: tuple[tuple[str, Range], ...] = (
     ("*_coef", _NON_NEGATIVE), ("*_stddev", _NON_NEGATIVE), ("*_noise", _NON_NEGATIVE),
     ("noise_clip", _NON_NEGATIVE), ("critic_l2", _NON_NEGATIVE), ("alpha", _NON_NEGATIVE),
     ("clip_eps", _POSITIVE), ("eps", _POSITIVE), ("huber_delta", _POSITIVE),
-    ("*grad_norm*", _POSITIVE), ("obs_clip", _POSITIVE), ("reward_clip", _POSITIVE),
+    # a gradient-norm clip of 0 is "no clip" where a learner allows it (a2c); PPO's own check
+    # refuses it when its table is built
+    ("*grad_norm*", _NON_NEGATIVE), ("obs_clip", _POSITIVE), ("reward_clip", _POSITIVE),
     ("init_alpha", _POSITIVE),
 )
 _LAYER_KEYS = ("hidden", "*_hidden")
