@@ -416,12 +416,12 @@ def test_normalise_best_needs_the_best_columns_and_a_reward_metric(tmp_path):
 
 
 @pytest.mark.parametrize("report, message", [
-    ({"window": 0}, "key 'window': Value error, must be a whole number of episodes >= 1"),
-    ({"window": "100"}, "key 'window': Value error, must be a whole number"),
-    ({"window": {"water-m1": 2.5}}, "key 'window': Value error, water-m1: must be a whole"),
-    ({"normalise": "max"}, "key 'normalise': Value error, must be one of 'none', 'best'"),
+    ({"window": 0}, "key 'window': must be a whole number of episodes >= 1"),
+    ({"window": "100"}, "key 'window': must be a whole number"),
+    ({"window": {"water-m1": 2.5}}, "key 'window': water-m1: must be a whole"),
+    ({"normalise": "max"}, "key 'normalise': must be one of 'none', 'best'"),
     ({"normalise": "best", "metric": "eval_return"},
-     "key 'normalise': Value error, 'best' divides reward_per_step"),
+     "key 'normalise': 'best' divides reward_per_step"),
 ])
 def test_bad_report_window_or_normalise_is_a_one_line_error(report, message):
     from rmjax.sweep.experiment import parse_experiment
