@@ -56,6 +56,9 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
     assert cells[:4] == ["cpb", "`office-t3__cpb`", "2", "2,000"]
     assert "(cpu)" in rows[0]  # device from config.json
     assert "steps to 0.5" in report and "## Final-point comparison" in report
+    # 2 seeds a run: the report says its intervals mean little (issue 28)
+    assert ("**Fewer than 5 seeds** in `office-t3__cpb` (2), `office-t3__crm` (2)" in report
+            or "**Fewer than 5 seeds** in `office-t3__crm` (2), `office-t3__cpb` (2)" in report)
     pngs = sorted(p.name for p in (exp_dir / "plots").glob("*.png"))
     assert pngs == ["curves_office-t3.png", "final_iqm.png", "iqm_over_steps.png",
                     "performance_profiles.png", "prob_improvement.png"]

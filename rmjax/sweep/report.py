@@ -349,6 +349,20 @@ def event_rate_row(run: RunData, events: list[str]) -> list[str] | None:
     return cells
 
 
+MIN_SEEDS_FOR_INTERVALS = 5  # below it the report says its intervals mean little
+
+
+def fewer_seeds_than(runs, n: int) -> list[tuple[str, int]]:
+    """``(run name, seeds)`` of the runs with results from fewer than ``n`` seeds."""
+    out = []
+    for r in runs:
+        if r.metrics is not None and not r.metrics.empty and "seed" in r.metrics:
+            k = int(r.metrics["seed"].nunique())
+            if k < n:
+                out.append((r.name, k))
+    return out
+
+
 def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                  swimmer_path: bool | None = None) -> pathlib.Path:
     """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
@@ -517,6 +531,12 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                 f"95% confidence intervals ({method}, {spec.bootstrap_reps} resamples).", "",
                 _markdown_table(["task", "algo", "IQM", "95% CI", "scores"], iqm_rows), "",
                 f"![final-point IQM]({PLOTS_DIR}/{cmp_path.name})", ""]
+        few = fewer_seeds_than(runs, MIN_SEEDS_FOR_INTERVALS)
+        if few:
+            out += [f"**Fewer than {MIN_SEEDS_FOR_INTERVALS} seeds** in "
+                    + ", ".join(f"`{name}` ({n})" for name, n in few)
+                    + ": bootstrap intervals and probabilities over so few seeds say little; "
+                    "read them as a description of these seeds, not as a test.", ""]
     # rliable's aggregates: probability of improvement over CPB, performance profiles, IQM
     # over training (rmjax.sweep.aggregates), labelled as in the tables above.
     from rmjax.sweep import aggregates
