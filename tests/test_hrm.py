@@ -108,7 +108,7 @@ def test_controller_only_picks_valid_options(rm):
         assert (opts.u1[chosen] == u).all()
         assert np.asarray(actor2.start).tolist() == np.asarray(obs).tolist()
     # Greedy acting (no actor state, as evaluation calls it) chooses among valid ones too.
-    greedy = jax.vmap(lambda q, v, k: hrm._choose(q, v, k, 0.0, False))(
+    greedy = jax.vmap(lambda q, v, k: hrm.choose_option(q, v, k, 0.0, False))(
         state.q_controller[obs], jnp.asarray(opts.valid)[u], jax.random.split(
             jax.random.key(4), n))
     assert (opts.u1[np.asarray(greedy)] == u).all()

@@ -19,7 +19,6 @@ PPO's, read through a state with the same fields. Defaults and their sources: do
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
@@ -76,11 +75,7 @@ class A2CConfig:
         check_number("init_log_std", self.init_log_std)
 
     def table(self) -> dict:
-        """The config as its table (JSON-able: the torso as a table)."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if self.torso is not None:
-            out["torso"] = {"kind": "nature", **dataclasses.asdict(self.torso)}
-        return out
+        return ppo.config_table(self)
 
 
 @struct.dataclass

@@ -187,8 +187,10 @@ def _masked_max(q_rows, valid):
     return jnp.max(jnp.where(valid, q_rows, -jnp.inf), axis=-1)
 
 
-def _choose(q_rows, valid, key, epsilon, random_ties=True):
-    """Epsilon-greedy among the ``valid`` columns of ``q_rows`` (ties random, or the first)."""
+def choose_option(q_rows, valid, key, epsilon, random_ties=True, random_over_all=False):
+    """Epsilon-greedy among the ``valid`` columns of ``q_rows`` (ties random, or the first);
+    with ``random_over_all`` the epsilon draw is uniform over all columns, invalid ones
+    included (the original dhrm's ``build_act``; the greedy choice stays masked)."""
     k_tie, k_eps, k_rand = jax.random.split(key, 3)
     q = jnp.where(valid, q_rows, -jnp.inf)
     best = valid & (q >= jnp.max(q, axis=-1, keepdims=True))
@@ -196,7 +198,8 @@ def _choose(q_rows, valid, key, epsilon, random_ties=True):
         greedy = jnp.argmax(jnp.where(best, jax.random.uniform(k_tie, q.shape), -1.0), axis=-1)
     else:
         greedy = jnp.argmax(best, axis=-1)
-    rand = jnp.argmax(jnp.where(valid, jax.random.uniform(k_rand, q.shape), -1.0), axis=-1)
+    pool = jnp.ones_like(valid) if random_over_all else valid
+    rand = jnp.argmax(jnp.where(pool, jax.random.uniform(k_rand, q.shape), -1.0), axis=-1)
     explore = jax.random.uniform(k_eps, greedy.shape) < epsilon
     return jnp.where(explore, rand, greedy).astype(jnp.int32)
 
@@ -240,7 +243,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         eps = state.config.epsilon
         greedy = explore is False
         eps = 0.0 if greedy else jnp.where(jnp.asarray(explore), eps, 0.0)
-        chosen = jax.vmap(lambda q, v, k: _choose(q, v, k, eps, not greedy))(
+        chosen = jax.vmap(lambda q, v, k: choose_option(q, v, k, eps, not greedy))(
             state.q_controller[obs], valid_j[u], jax.random.split(k_opt, n))
         if actor_state is None:
             # Stateless greedy acting: the controller's greedy option at every step.
@@ -256,7 +259,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
                                     jnp.where(need, 0, actor_state.steps))
         q_rows = state.q_options[cell * O + option]
         all_valid = jnp.ones((A,), bool)
-        actions = jax.vmap(lambda q, k: _choose(q, all_valid, k, eps))(
+        actions = jax.vmap(lambda q, k: choose_option(q, all_valid, k, eps))(
             q_rows, jax.random.split(k_act, n))
         return actions, new_actor
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from rmjax.agents import dqn
 from rmjax.agents.base import Learner, Sizes, Transition, all_finite
-from rmjax.agents.hrm import option_targets, rm_options
+from rmjax.agents.hrm import choose_option, option_targets, rm_options
 from rmjax.rm.compiled import CompiledRM
 
 # The options' training schedule (keys of ``hrm.options`` that are not the learner's own):
@@ -192,24 +192,6 @@ class DeepActingState(NamedTuple):
     inner: Any
 
 
-def choose_option(q: jax.Array, valid: jax.Array, key: jax.Array, epsilon,
-                  random_over_all: bool, random_ties: bool = True) -> jax.Array:
-    """One controller choice from ``q [O]``: the best ``valid`` option (ties random, or the
-    first), or with probability ``epsilon`` a uniform one among the valid options, or among
-    all of them with ``random_over_all`` (the original's ``build_act``)."""
-    k_tie, k_eps, k_rand = jax.random.split(key, 3)
-    qm = jnp.where(valid, q, -jnp.inf)
-    best = valid & (qm >= jnp.max(qm, axis=-1, keepdims=True))
-    if random_ties:
-        greedy = jnp.argmax(jnp.where(best, jax.random.uniform(k_tie, q.shape), -1.0), axis=-1)
-    else:
-        greedy = jnp.argmax(best, axis=-1)
-    pool = jnp.ones_like(valid) if random_over_all else valid
-    rand = jnp.argmax(jnp.where(pool, jax.random.uniform(k_rand, q.shape), -1.0), axis=-1)
-    explore = jax.random.uniform(k_eps, greedy.shape) < epsilon
-    return jnp.where(explore, rand, greedy).astype(jnp.int32)
-
-
 def controller_update(state: dqn.DQNState, batch: dict, valid_next: jax.Array,
                       cfg: dqn.DQNConfig, net) -> tuple[dqn.DQNState, dict]:
     """One semi-MDP DQN gradient step (no target copy: the caller paces it): target
@@ -348,7 +330,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         greedy = explore is False
         eps = 0.0 if greedy else jnp.where(jnp.asarray(explore), c_eps, 0.0)
         q = cnet.apply(state.controller.params, obs)
-        chosen = jax.vmap(lambda q_, v, k: choose_option(q_, v, k, eps, over_all, not greedy))(
+        chosen = jax.vmap(lambda q_, v, k: choose_option(q_, v, k, eps, not greedy, over_all))(
             q, valid_j[u], jax.random.split(k_opt, n))
         if actor_state is None:
             option, new_actor, inner_actor = chosen, None, None

@@ -107,6 +107,14 @@ def _torso_config(value):
     return conv.parse_torso(value)
 
 
+def config_table(cfg) -> dict:
+    """An on-policy config (PPO's, A2C's) as its table (JSON-able: the torso as a table)."""
+    out = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    if cfg.torso is not None:
+        out["torso"] = {"kind": "nature", **dataclasses.asdict(cfg.torso)}
+    return out
+
+
 def check_policy_network(cfg, flags: tuple[str, ...]) -> None:
     """The network fields an on-policy config shares (PPO's, A2C's): ``hidden``, ``torso``,
     ``activation``, ``matmul_dtype``, the true/false ``flags``; parses the torso in place."""
@@ -178,11 +186,7 @@ class PPOConfig:
         check_number("init_log_std", self.init_log_std)
 
     def table(self) -> dict:
-        """The config as its table (JSON-able: the torso as a table)."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if self.torso is not None:
-            out["torso"] = {"kind": "nature", **dataclasses.asdict(self.torso)}
-        return out
+        return config_table(self)
 
 
 @struct.dataclass
