@@ -39,6 +39,13 @@ def _rm_entries(options: dict) -> list:
     return list(rm) if isinstance(rm, (list, tuple)) else [rm]
 
 
+def _rm_key(options: dict, i: int) -> str:
+    """The manifest key of the ``i``-th RM entry: ``env_options.rm``, or ``env_options.rm[i]``
+    in a round robin's list."""
+    listed = isinstance(options.get("rm"), (list, tuple))
+    return f"env_options.rm[{i}]" if listed else "env_options.rm"
+
+
 def _is_user_file(value) -> bool:
     return isinstance(value, (str, os.PathLike)) and os.path.isfile(value)
 
@@ -51,8 +58,7 @@ def file_refs(config) -> list[tuple[str, str]]:
     entries = _rm_entries(options)
     for i, entry in enumerate(entries):
         if _is_user_file(entry):
-            key = "env_options.rm" if not isinstance(options["rm"], (list, tuple)) else f"env_options.rm[{i}]"
-            refs.append((key, str(entry)))
+            refs.append((_rm_key(options, i), str(entry)))
     if _is_user_file(options.get("map")):
         refs.append(("env_options.map", str(options["map"])))
     target = str(config.env).rsplit(":", 1)[0] if ":" in str(config.env) else ""
@@ -129,11 +135,8 @@ def localize(config, run_dir: str | os.PathLike, files: list[dict] | None = None
     options = dict((config.get("env_options") if as_dict else config.env_options) or {})
     copies = {e["key"]: str((run_dir / e["stored"]).resolve()) for e in files}
     if "rm" in options:
-        rm = options["rm"]
-        if isinstance(rm, (list, tuple)):
-            options["rm"] = [copies.get(f"env_options.rm[{i}]", e) for i, e in enumerate(rm)]
-        else:
-            options["rm"] = copies.get("env_options.rm", rm)
+        rm = [copies.get(_rm_key(options, i), e) for i, e in enumerate(_rm_entries(options))]
+        options["rm"] = rm if isinstance(options["rm"], (list, tuple)) else rm[0]
     if "env_options.map" in copies:
         options["map"] = copies["env_options.map"]
     update = {"env_options": options}
@@ -152,7 +155,8 @@ def rm_identity(config_record: dict, files: list[dict] | None) -> tuple[str | No
     from rmjax.envs import registry
 
     cfg = config_record.get("config", config_record)
-    entries = _rm_entries(dict(cfg.get("env_options") or {}))
+    options = dict(cfg.get("env_options") or {})
+    entries = _rm_entries(options)
     by_key = {e["key"]: e for e in files or ()}
     names, hashes = [], []
     if not entries:
@@ -160,9 +164,8 @@ def rm_identity(config_record: dict, files: list[dict] | None) -> tuple[str | No
             entries = list(registry.entry(cfg.get("env", "")).builtin_rms)
         except UserError:
             entries = []
-    single = not isinstance((cfg.get("env_options") or {}).get("rm"), (list, tuple))
     for i, entry in enumerate(entries):
-        stored = by_key.get("env_options.rm" if single else f"env_options.rm[{i}]")
+        stored = by_key.get(_rm_key(options, i))
         if stored is not None:
             names.append(pathlib.Path(stored["source"]).name)
             hashes.append(stored["sha256"])
