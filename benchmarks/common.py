@@ -114,7 +114,7 @@ def configure(devices: int | None = None, cache_dir: str | None = None) -> None:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
     os.environ.setdefault("MPLBACKEND", "Agg")
     import rmjax  # noqa: F401  (sets jax_num_cpu_devices)
-    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.train.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
 

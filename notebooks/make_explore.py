@@ -96,7 +96,7 @@ print("observation:", env.observation_size, "=", env.env_observation_size, "(gri
       env.num_rm_states, "(RM one-hot); actions:", env.unwrapped.num_actions)"""),
     ("md", """The exact oracle (value iteration on the product MDP) gives a shortest successful
 episode; step the wrapped environment along it and watch the RM state."""),
-    ("code", """from rmjax.envs.office_oracle import oracle_for_task
+    ("code", """from rmjax.envs.grid_oracle import oracle_for_task
 
 oracle = oracle_for_task(task)
 actions = oracle.optimal_paths[0]

@@ -262,13 +262,16 @@ class _HostFrameDrawer:
 
 def drawer_for(env):
     """A frame drawer for the product env ``env``'s inner environment; UserError if none."""
+    from rmjax.envs.grid import GridEnv
+
     inner = env.unwrapped
     frame_shape = getattr(getattr(env, "task", None), "frame_shape", None)
     if frame_shape is not None:  # a host task that sees frames (ViZDoom)
         return _HostFrameDrawer(frame_shape)
     if hasattr(inner, "mj_model"):
-        return _MujocoDrawer(inner.mj_model, side_view="cheetah" in type(inner).__name__.lower())
-    if hasattr(inner, "grid") or type(inner).__name__ == "OfficeEnv":
+        return _MujocoDrawer(inner.mj_model,
+                             side_view=getattr(inner, "camera_view", "top") == "side")
+    if isinstance(inner, GridEnv) or hasattr(inner, "grid"):  # office, craft, a user grid
         return _GridDrawer(inner)
     raise UserError(f"no renderer for task '{env.task.name}' ({type(inner).__name__}); "
                     "--video supports grid worlds (office, craft), MuJoCo tasks and host "

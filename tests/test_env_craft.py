@@ -13,7 +13,7 @@ import rmjax.envs
 import rmjax.rm as rmlib
 from rmjax.envs import craft
 from rmjax.envs.craft import DOWN, LEFT, RIGHT, UP, CraftEnv, load_map, make_craft_task
-from rmjax.envs.office_oracle import greedy_steps, grid_oracle, product_mdp
+from rmjax.envs.grid_oracle import greedy_steps, grid_oracle, product_mdp
 from rmjax.envs.grid import cell_label_fn
 from rmjax.envs.product import RMProductEnv
 from rmjax.errors import UserError

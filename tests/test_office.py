@@ -10,7 +10,7 @@ import pytest
 from rmjax.envs import office
 from rmjax.envs.office import (DOWN, LEFT, NUM_CELLS, RIGHT, UP, cell_of, make_office_task,
                                transition_table, xy_of)
-from rmjax.envs.office_oracle import (episode_statistics, greedy_steps, office_oracle,
+from rmjax.envs.grid_oracle import (episode_statistics, greedy_steps, office_oracle,
                                       policy_reward_per_step, product_mdp)
 from rmjax.envs.product import RMProductEnv
 
@@ -166,7 +166,7 @@ def test_oracle_numbers():
         assert o.epsilon_renewal_reward_per_step < o.optimal_reward_per_step
         assert o.policy.shape == (NUM_CELLS, make_office_task(name).rm.num_states)
     assert ratios["office-t3"] == pytest.approx(0.646, abs=0.005)  # SPEC: "about 0.65"
-    # Regression values (exact computation, see office_oracle's docstring).
+    # Regression values (exact computation, see rmjax.envs.grid_oracle's docstring).
     assert office_oracle("office-t1").epsilon_reward_per_step == pytest.approx(0.0525282, rel=1e-5)
     assert office_oracle("office-t3").epsilon_reward_per_step == pytest.approx(0.0222817, rel=1e-5)
     rr = office_oracle("office")
@@ -179,7 +179,7 @@ def test_epsilon_statistics_match_simulation():
     o = office_oracle("office-t1")
     mdp = product_mdp(make_office_task("office-t1"))
     u0 = int(mdp.initial_states[0])
-    from rmjax.envs.office_oracle import action_probabilities
+    from rmjax.envs.grid_oracle import action_probabilities
 
     probs = action_probabilities(o.q_values, 0.1)
     exp_r, exp_l, exp_ratio = episode_statistics(mdp, probs, u0)

@@ -14,7 +14,7 @@ from rmjax.agents.base import Transition
 from rmjax.experience import product_index, step_rows
 from rmjax.experience.rows import counterfactual_rows, real_row, shape_rewards
 from rmjax.envs.office import make_office_task
-from rmjax.envs.office_oracle import greedy_steps, office_oracle, product_mdp
+from rmjax.envs.grid_oracle import greedy_steps, office_oracle, product_mdp
 from rmjax.envs.product import RMProductEnv
 
 

@@ -295,7 +295,7 @@ u0 -> u0   : !a & !n
 
 
 def test_check_against_a_task_and_env_show_with_the_same_rm(capsys, tmp_path):
-    from rmjax.envs.office_oracle import office_oracle
+    from rmjax.envs.grid_oracle import office_oracle
 
     code, out, err = run_main(capsys, "rm", "check", "office_t3", "--env", "office-t3")
     steps = office_oracle("office-t3").optimal_steps

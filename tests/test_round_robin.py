@@ -13,7 +13,8 @@ import rmjax.envs
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 from rmjax.train.loop import eval_episode_count, make_train
-from rmjax.train.run import normalized_metrics, reference_rates, seed_keys, train
+from rmjax.envs.grid_oracle import reference_rates
+from rmjax.train.run import normalized_metrics, seed_keys, train
 from rmjax.train.stats import init_stats, summarize, update_stats
 
 
@@ -70,7 +71,7 @@ def test_greedy_evaluation_of_the_oracle_covers_every_task_and_scores_one(rr_tra
 
 
 def reference_oracle(trainer):
-    from rmjax.train.run import grid_oracle_of
+    from rmjax.envs.grid_oracle import grid_oracle_of
 
     return grid_oracle_of(trainer.env).q_values
 

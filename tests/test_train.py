@@ -58,7 +58,7 @@ def test_office_t3_crm_reaches_optimum_before_cpb(office_t3_runs):
 
 
 def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
-    from rmjax.envs.office_oracle import office_oracle
+    from rmjax.envs.grid_oracle import office_oracle
 
     oracle = office_oracle("office-t3")
     for row in office_t3_runs["crm"].rows[-10:]:

@@ -127,7 +127,7 @@ def test_product_wrapper_props_check_stays_one_line():
 
 
 def test_user_rm_trains_on_office_from_the_cli(tmp_path, capsys):
-    from rmjax.train.run import reference_rates
+    from rmjax.envs.grid_oracle import reference_rates
 
     path = _rm(tmp_path, OFFICE_A, "reach_a.rm")
     out = tmp_path / "run"

@@ -15,29 +15,16 @@ or an integer product-state index ``cell * U + rm_state`` for tabular ones
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
+# The batch a learner trains on is the experience layer's type; learners import it from here.
+from rmjax.experience.rows import Transition  # noqa: F401
+
 ACTION_SPACES = ("discrete", "continuous")
 DRIVERS = ("online", "off-policy", "hierarchical", "on-policy")
-
-
-class Transition(NamedTuple):
-    """A batch of experiences as a learner sees them (any leading shape)."""
-
-    obs: jax.Array  # f32[..., D] network input, or int32[...] state index
-    action: jax.Array  # f32[..., A], or int32[...] for discrete actions
-    reward: jax.Array  # f32[...]
-    next_obs: jax.Array
-    terminal: jax.Array  # bool[...]: the target must not bootstrap
-    # f32[...] importance-sampling weights of the rows (prioritized replay); from the online
-    # and on-policy drivers, 0 on a host env's dropped steps (not to be applied); None: all 1
-    weight: jax.Array | None = None
-    # bool[...]: on-policy rollouts ([K, N] in time order): the episode ended after this row
-    # (terminal, or truncated by the time limit); None elsewhere
-    ended: jax.Array | None = None
 
 
 # Reserved metrics key: a learner that trains on prioritized replay returns the per-row |TD

@@ -124,7 +124,7 @@ def show_command(name: str, overrides) -> None:
     info.add_row("propositions (labels)", " ".join(task.prop_names) or "(none)")
     _rm_rows(info, task.rm)
     info.add_row("tasks (round robin)", str(int(task.rm.initial_states.shape[0])))
-    from rmjax.train.run import grid_oracle_of
+    from rmjax.envs.grid_oracle import grid_oracle_of
 
     oracle = grid_oracle_of(env)  # the grid worlds' exact oracle, else None
     if oracle is not None:

@@ -33,7 +33,7 @@ def eval_command(run_dir, seed_index, episodes, key, video, max_frames, fps, as_
 
     if video is not None:
         render.mujoco_backend()  # MUJOCO_GL before anything imports mujoco or PyOpenGL
-    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.train import host_greedy
     from rmjax.train.greedy import episode_summary, greedy_episode, load_stored_policy
 

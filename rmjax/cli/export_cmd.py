@@ -28,7 +28,7 @@ def export_command(run_dir, seed_index, out, no_check, as_json):
     import pathlib
 
     from rmjax import export, export_loader
-    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.train.greedy import load_stored_policy
 
     enable_compilation_cache()

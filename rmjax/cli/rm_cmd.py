@@ -198,7 +198,7 @@ def task_fit_lines(env_name: str, rm: RewardMachine) -> list[str]:
              f"{' '.join(task.prop_names) or '(none)'})"]
     if is_host_task(env_name):
         return lines
-    from rmjax.train.run import grid_oracle_of, is_grid_env
+    from rmjax.envs.grid_oracle import grid_oracle_of, is_grid_env
 
     env = rmjax.envs.make(env_name, rm=rm)
     if not is_grid_env(env):  # the exact oracle is the grid worlds'

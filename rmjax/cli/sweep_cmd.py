@@ -71,7 +71,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
     """
     from rich.console import Console
 
-    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.cli.precision import slow_bfloat16_warning
     from rmjax.sweep.experiment import load_experiment
     from rmjax.sweep.sweep import check_existing, experiment_dir, run_sweep
@@ -128,7 +128,7 @@ def plot_command(results_dir, no_swimmer_path):
 
     path = pathlib.Path(results_dir)
     if not no_swimmer_path:
-        from rmjax.cli.cache import enable_compilation_cache
+        from rmjax.train.compile_cache import enable_compilation_cache
 
         enable_compilation_cache()
     with output_errors(path, "RESULTS_DIR"):

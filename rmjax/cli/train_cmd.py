@@ -15,7 +15,7 @@ import click
 import numpy as np
 
 from rmjax.cli import cli
-from rmjax.cli.cache import enable_compilation_cache
+from rmjax.train.compile_cache import enable_compilation_cache
 from rmjax.cli.layout import layout_options, resolve_processes
 from rmjax.cli.outdir import output_errors, prepare_output_dir
 from rmjax.cli.precision import slow_bfloat16_warning

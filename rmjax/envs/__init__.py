@@ -18,14 +18,4 @@ from rmjax.envs.product import RMProductEnv
 from rmjax.envs.registry import make, make_task, names, register
 
 
-
-def _register_host_tasks() -> None:
-    # The host-environment tasks (ViZDoom, rmjax.hostenv; run by rmjax.train.host_loop).
-    from rmjax.hostenv.tasks import register_builtin
-
-    register_builtin()
-
-
-_register_host_tasks()
-
 __all__ = ["NanGuard", "RMProductEnv", "Task", "make", "make_task", "names", "register"]

@@ -41,3 +41,6 @@ class Task:
     episode_length: int
     event_fn: EventFn = _no_events
     description: str = ""
+    # An exact oracle exists (the office and craft grids, rmjax.envs.grid_oracle): metrics
+    # are normalised by its optimal and epsilon-greedy reward rates.
+    has_oracle: bool = False

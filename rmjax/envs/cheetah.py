@@ -153,6 +153,8 @@ class CheetahEnv(MjxEnv):
     ``mjx.forward`` in ``reset`` (fills in the derived quantities of the start state).
     """
 
+    camera_view = "side"
+
     def __init__(self, *, forward_reward_weight: float = 1.0,
                  ctrl_cost_weight: float = CTRL_COST_WEIGHT,
                  reset_noise_scale: float = RESET_NOISE_SCALE,

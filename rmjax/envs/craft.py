@@ -225,7 +225,7 @@ class CraftEnv(GridEnv):
         self.grid = builtin_map(DEFAULT_MAP) if grid is None else grid
         super().__init__(self.grid.transition_table(), self.grid.start_cell)
 
-    # The grid protocol of the exact oracle (rmjax.envs.office_oracle).
+    # The grid protocol of the exact oracle (rmjax.envs.grid_oracle).
     def transition_table(self) -> np.ndarray:
         return self.grid.transition_table()
 
@@ -258,4 +258,5 @@ def make_craft_task(name: str, **options) -> Task:
         rm=compiled,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         description=desc,
+        has_oracle=True,
     )

@@ -17,6 +17,8 @@ class MjxEnv(Env):
     mj_model: object
     sys: object
     _frame_skip: int
+    # How `rmjax eval --video` looks at it: "top" (the swimmer's plane) or "side" (a runner).
+    camera_view: str = "top"
 
     @property
     def action_size(self) -> int:

@@ -186,4 +186,5 @@ def make_office_task(name: str, **options) -> Task:
         rm=compiled,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
         description=desc,
+        has_oracle=True,
     )

@@ -71,7 +71,9 @@ class TaskEntry:
     - ``report_metric``: the report's ``metric = "auto"`` for this task;
     - ``report_plots``: extra report plots (:data:`REPORT_PLOTS`);
     - ``builtin_rms``: the built-in RMs the task runs by default (``rmjax env show`` prints
-      them as written).
+      them as written);
+    - ``host``: a host-environment task (:mod:`rmjax.hostenv`), run by the host loop
+      (:mod:`rmjax.train.host_loop`) instead of the jitted one.
     """
 
     factory: TaskFactory | str
@@ -82,6 +84,7 @@ class TaskEntry:
     report_metric: str = "reward_per_step"
     report_plots: tuple[str, ...] = ()
     builtin_rms: tuple[str, ...] = ()
+    host: bool = False
 
     def __post_init__(self):
         assert all(p in REPORT_PLOTS for p in self.report_plots), self.report_plots
@@ -130,6 +133,9 @@ _LAZY: dict[str, TaskEntry] = {
 }
 # Tasks added with register().
 _FACTORIES: dict[str, TaskEntry] = {}
+# Packages above this one that register more built-in tasks, as "module:function" (called once,
+# at the first lookup): rmjax.hostenv builds on this registry, so it is named, not imported.
+_PROVIDERS: list[str] = ["rmjax.hostenv.tasks:register_builtin"]
 # Import-path tasks loaded so far: (path, search dirs) -> entry.
 _IMPORTED: dict[tuple, TaskEntry] = {}
 _SEARCH_DIRS: list[str] = []
@@ -138,9 +144,10 @@ _SEARCH_DIRS: list[str] = []
 def register(name: str, factory: TaskFactory, *, overwrite: bool = False,
              default_learner: str | None = "ddpg", run_defaults: Mapping | None = None,
              learner_defaults: Mapping | None = None, report_metric: str = "reward_per_step",
-             report_plots: tuple[str, ...] = ()) -> None:
+             report_plots: tuple[str, ...] = (), host: bool = False) -> None:
     """Register ``factory(**overrides) -> Task`` under ``name``, run by ``default_learner``
     unless a config names another; the other keywords as in :class:`TaskEntry`."""
+    _load_providers()
     if is_import_path(name):
         raise ValueError(f"task name '{name}' contains ':' (import paths need no registration)")
     if not overwrite and (name in _FACTORIES or name in _LAZY):
@@ -149,11 +156,19 @@ def register(name: str, factory: TaskFactory, *, overwrite: bool = False,
     _FACTORIES[name] = TaskEntry(factory, default_learner=default_learner,
                                  run_defaults=dict(run_defaults or {}),
                                  learner_defaults=dict(learner_defaults or {}),
-                                 report_metric=report_metric, report_plots=tuple(report_plots))
+                                 report_metric=report_metric, report_plots=tuple(report_plots),
+                                 host=host)
+
+
+def _load_providers() -> None:
+    while _PROVIDERS:  # popped first: a provider's register() calls come back here
+        module, func = _PROVIDERS.pop(0).split(":")
+        getattr(importlib.import_module(module), func)()
 
 
 def names() -> tuple[str, ...]:
     """Every registered task name, in registration order."""
+    _load_providers()
     return tuple(dict.fromkeys([*_LAZY, *_FACTORIES]))
 
 
@@ -306,6 +321,7 @@ def entry(name: str) -> TaskEntry:
     module); unknown names and bad import paths raise :class:`UserError`."""
     if not isinstance(name, str):
         raise UserError(f"environment: expected a task name or import path, got {name!r}")
+    _load_providers()
     if name in _FACTORIES:
         return _FACTORIES[name]
     if name in _LAZY:
@@ -322,6 +338,17 @@ def entry_or_default(name: str) -> TaskEntry:
         return entry(name)
     except UserError:
         return TaskEntry(factory="", default_learner=None)
+
+
+def is_host(name: str) -> bool:
+    """Whether registered task ``name`` is a host-environment task (False for import paths
+    and unknown names)."""
+    if is_import_path(name):
+        return False
+    try:
+        return entry(name).host
+    except UserError:
+        return False
 
 
 def check(name: str) -> None:

@@ -34,9 +34,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rmjax.agents.base import Transition
 from rmjax.experience import prioritized, replay
-from rmjax.experience.rows import Batch, counterfactual_rows, real_row, shape_rewards
+from rmjax.experience.rows import (Batch, Transition, counterfactual_rows, real_row,
+                                   shape_rewards)
 from rmjax.rm.compile import RMTables, value_iteration
 from rmjax.rm.compiled import CompiledRM
 

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rmjax.experience import replay
+from rmjax.experience import replay, schedules
 from rmjax.experience.rows import Batch, shape_rewards
 
 _INF = float("inf")
@@ -170,9 +170,7 @@ class PriorityConfig:
 
     def beta(self, steps) -> jax.Array:
         """``beta0 + (1 - beta0) * min(steps / beta_steps, 1)``."""
-        from rmjax.agents.exploration import linear
-
-        return linear(self.beta0, 1.0, self.beta_steps or 0)(steps)
+        return schedules.linear(self.beta0, 1.0, self.beta_steps or 0)(steps)
 
 
 @struct.dataclass

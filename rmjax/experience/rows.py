@@ -20,6 +20,22 @@ import jax.numpy as jnp
 from rmjax.rm.compiled import CompiledRM
 
 
+class Transition(NamedTuple):
+    """A batch of experiences as a learner sees them (any leading shape)."""
+
+    obs: jax.Array  # f32[..., D] network input, or int32[...] state index
+    action: jax.Array  # f32[..., A], or int32[...] for discrete actions
+    reward: jax.Array  # f32[...]
+    next_obs: jax.Array
+    terminal: jax.Array  # bool[...]: the target must not bootstrap
+    # f32[...] importance-sampling weights of the rows (prioritized replay); from the online
+    # and on-policy drivers, 0 on a host env's dropped steps (not to be applied); None: all 1
+    weight: jax.Array | None = None
+    # bool[...]: on-policy rollouts ([K, N] in time order): the episode ended after this row
+    # (terminal, or truncated by the time limit); None elsewhere
+    ended: jax.Array | None = None
+
+
 class Batch(NamedTuple):
     obs_env: jax.Array  # [..., O] (or int cell index for tabular envs)
     rm_state: jax.Array  # int32[...]

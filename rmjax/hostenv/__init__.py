@@ -18,15 +18,10 @@ See docs/host_envs.md.
 
 from __future__ import annotations
 
-# Registered task names served by the host loop (rmjax.train.host_loop) instead of the jitted
-# loop; filled by rmjax.hostenv.task.register_host_task.
-HOST_TASKS: set[str] = set()
-
 
 def is_host_task(name: str) -> bool:
-    """Whether registered task ``name`` is a host-environment task."""
-    if name in HOST_TASKS:
-        return True
-    import rmjax.envs  # noqa: F401  (registers the built-in host tasks)
+    """Whether registered task ``name`` is a host-environment task, served by the host loop
+    (rmjax.train.host_loop) instead of the jitted one."""
+    from rmjax.envs import registry  # here, not at the top: host workers import no JAX
 
-    return name in HOST_TASKS
+    return registry.is_host(name)

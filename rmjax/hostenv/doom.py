@@ -98,10 +98,6 @@ _V = {name: i for i, name in enumerate(VARIABLES)}
 OBS_VARIABLES = ("health", "ammo", "weapon_ammo", "kills", "items")
 
 
-def scenario_names() -> tuple[str, ...]:
-    return tuple(SCENARIOS)
-
-
 def _ammo(v: np.ndarray) -> float:
     return float(sum(v[_V[f"AMMO{i}"]] for i in range(10)))
 

@@ -36,7 +36,6 @@ from brax.envs.base import State
 
 from rmjax.envs.base import Task
 from rmjax.errors import UserError
-from rmjax.hostenv import HOST_TASKS
 from rmjax.rm.compiled import CompiledRM
 
 
@@ -87,8 +86,7 @@ def register_host_task(name: str, factory: Callable[..., HostTask], *,
     accepted = inspect.signature(registry.register).parameters
     extra = {k: v for k, v in entry.items() if k in accepted}
     registry.register(name, factory, overwrite=overwrite, default_learner=default_learner,
-                      **extra)
-    HOST_TASKS.add(name)
+                      host=True, **extra)
 
 
 class HostRMState(NamedTuple):

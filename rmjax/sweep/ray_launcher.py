@@ -26,7 +26,7 @@ def _train_run(config_json: dict, run_dir: str, extra: dict, base_dir: str | Non
     (``tasks/my_task.py:make_task``, ``my_tasks:make_task``) resolves against it too, as
     where the driver resolved it, wherever the worker starts."""
     import rmjax  # noqa: F401  (exposes the CPU devices before JAX starts)
-    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.envs import registry
     from rmjax.sweep.runner import run_to_dir
     from rmjax.train.config import resolve_config

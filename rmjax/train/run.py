@@ -17,6 +17,7 @@ import numpy as np
 
 from rmjax.errors import UserError
 from rmjax.train import checkpoint
+from rmjax.envs.grid_oracle import reference_rates
 from rmjax.train.config import TrainConfig
 from rmjax.train.loop import Trainer, make_train
 
@@ -38,54 +39,6 @@ class TrainResult:
 
 def seed_keys(config: TrainConfig) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
-
-
-def is_grid_env(env) -> bool:
-    """A product env on the office grid or a craft map (the tasks with an exact oracle)."""
-    from rmjax.envs.craft import CraftEnv
-    from rmjax.envs.office import OfficeEnv
-
-    return isinstance(env.unwrapped, (OfficeEnv, CraftEnv))
-
-
-def grid_oracle_of(env):
-    """The exact oracle (:func:`rmjax.envs.office_oracle.grid_oracle`) of a product env on the
-    office grid or a craft map, whatever its RM (built-in or a user's file) and options,
-    cached per task content; None for other environments or where no successful episode
-    exists."""
-    from rmjax.envs.office_oracle import grid_oracle
-
-    if not is_grid_env(env):
-        return None
-    try:
-        return grid_oracle(env.task)
-    except ValueError:  # the task cannot be completed: nothing to normalise by
-        return None
-
-
-def reference_rates(env) -> dict | None:
-    """Oracle reward rates used to normalise grid-world metrics (None for other tasks): the
-    oracle of the env's own task (:func:`grid_oracle_of`), and per task of a round robin
-    (``task_*``: one entry per task of the cycle; a single task's one entry equals the
-    total)."""
-    oracle = grid_oracle_of(env)
-    if oracle is None:
-        return None
-    return {"optimal_reward_per_step": float(oracle.optimal_reward_per_step),
-            "epsilon_reward_per_step": float(oracle.epsilon_reward_per_step),
-            "task_optimal_reward_per_step": [1.0 / s for s in oracle.task_optimal_steps],
-            "task_epsilon_reward_per_step": [float(r) for r in
-                                             oracle.task_epsilon_reward_per_step]}
-
-
-# Per-task parts of a round robin's reward per step (f32[seeds, tasks]), from the loop's
-# summary and evaluation: read by the normalisation; the training ones are also written as
-# one column per task (TASK_COLUMNS), for the report's normalise = "best".
-PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts",
-              "best_reward_per_step_parts")
-# parts key -> the column of task k (rmjax.sweep.report reads them back)
-TASK_COLUMNS = {"reward_per_step_parts": "reward_per_step_share_t{}",
-                "best_reward_per_step_parts": "best_reward_per_step_t{}"}
 
 
 def normalized_metrics(row: dict, parts: dict, reference: dict) -> dict:

@@ -13,7 +13,7 @@ How an episode ends, counted per step of the real transition:
 Round robins (``num_tasks > 1``: office, craft-m1, several RM files) also keep each recent
 episode's task (``recent_tasks``), so that :func:`summarize` can split the window's mean
 reward per step into each task's share (``reward_per_step_parts``) and the host normalise
-every episode by its own task's optimum (:func:`rmjax.train.run.reference_rates`). A single
+every episode by its own task's optimum (:func:`rmjax.envs.grid_oracle.reference_rates`). A single
 task keeps no such field (``None``: no leaf, so its carry and checkpoints are unchanged).
 
 Every run also keeps the best reward per step of any completed episode so far, per task

@@ -38,7 +38,7 @@ def main(spec_path: str) -> int:
         os.sched_setaffinity(0, {int(core)})  # before JAX sizes its thread pools
 
     import rmjax  # noqa: F401  (one CPU device, XLA flags: before anything starts JAX)
-    from rmjax.cli.cache import enable_compilation_cache
+    from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.errors import UserError
     from rmjax.train import processes
     from rmjax.train.checkpoint import atomic_write_text

@@ -1,4 +1,5 @@
-"""Persistent XLA compilation cache for CLI runs (MJX functions take 10-40 s to compile)."""
+"""Persistent XLA compilation cache for every rmjax process (CLI, seed workers, Ray tasks,
+benchmarks): MJX functions take 10-40 s to compile, so each is compiled once per machine."""
 
 from __future__ import annotations
 
