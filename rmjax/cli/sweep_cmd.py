@@ -50,12 +50,28 @@ def _final_table(result, console) -> None:
               show_default=True, help="result store root; runs go to RESULTS/<experiment>/<run>")
 @click.option("--only", multiple=True, metavar="RUN",
               help="run only the runs matching this name or shell pattern (repeatable)")
-@click.option("--launcher", type=click.Choice(["local", "ray"]), default="local",
-              show_default=True, help="run here, one run after another, or as Ray tasks")
+@click.option("--launcher", type=click.Choice(["local", "ray", "slurm"]), default="local",
+              show_default=True,
+              help="run here, one run after another, as Ray tasks, or as Slurm jobs")
 @click.option("--address", default="local", show_default=True,
               help="Ray: 'local' starts a local Ray instance, else a cluster address")
 @click.option("--ray-cpus-per-run", type=float, default=1.0, show_default=True,
               help="Ray: CPUs reserved by each run's task")
+@click.option("--slurm-partition", metavar="NAME", help="Slurm: partition ([slurm] partition)")
+@click.option("--slurm-time", metavar="TIME",
+              help="Slurm: time limit of each job, minutes or H:M:S / D-H:M ([slurm] time)")
+@click.option("--slurm-cpus-per-run", type=int, metavar="N",
+              help="Slurm: CPUs of each run's job ([slurm] cpus_per_run)")
+@click.option("--slurm-gpus-per-run", type=int, metavar="N",
+              help="Slurm: GPUs of each run's job ([slurm] gpus_per_run)")
+@click.option("--slurm-mem-gb", type=float, metavar="GB",
+              help="Slurm: memory of each run's job ([slurm] mem_gb)")
+@click.option("--slurm-sbatch", multiple=True, metavar="KEY=VALUE",
+              help="Slurm: an extra sbatch option, e.g. account=lab (repeatable; [slurm] sbatch)")
+@click.option("--slurm-max-requeues", type=int, metavar="N",
+              help="Slurm: requeues of a job that reaches its time limit ([slurm] max_requeues)")
+@click.option("--slurm-logs", metavar="DIR",
+              help="Slurm: directory for submitit's job files and logs ([slurm] logs)")
 @layout_options
 @click.option("--no-progress", is_flag=True, help="no progress bars")
 @click.option("--no-report", is_flag=True, help="do not write report.md and plots at the end")
@@ -63,7 +79,9 @@ def _final_table(result, console) -> None:
 @click.option("--no-tensorboard", is_flag=True,
               help="no TensorBoard event files in the runs' tb/ (local launcher)")
 def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_per_run,
-                  processes, watchdog, no_progress, no_report, list_runs, no_tensorboard):
+                  slurm_partition, slurm_time, slurm_cpus_per_run, slurm_gpus_per_run,
+                  slurm_mem_gb, slurm_sbatch, slurm_max_requeues, slurm_logs, processes, watchdog,
+                  no_progress, no_report, list_runs, no_tensorboard):
     """Run every run of EXPERIMENT_FILE (TOML) into the result store, then write the report.
 
     Finished runs are skipped and unfinished ones resume from their checkpoint, so an
@@ -73,10 +91,19 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
 
     from rmjax.cli.cache import enable_compilation_cache
     from rmjax.cli.precision import slow_bfloat16_warning
+    from rmjax.errors import UserError
     from rmjax.sweep.experiment import load_experiment
+    from rmjax.sweep.slurm_launcher import FLAGS, parse_sbatch_options
     from rmjax.sweep.sweep import check_existing, experiment_dir, run_sweep
 
     experiment = load_experiment(experiment_file)
+    slurm_options = {"partition": slurm_partition, "time": slurm_time,
+                     "cpus_per_run": slurm_cpus_per_run, "gpus_per_run": slurm_gpus_per_run,
+                     "mem_gb": slurm_mem_gb, "sbatch": parse_sbatch_options(slurm_sbatch),
+                     "max_requeues": slurm_max_requeues, "logs": slurm_logs}
+    given = [FLAGS[k] for k, v in slurm_options.items() if v not in (None, {})]
+    if given and launcher != "slurm":
+        raise UserError(f"{given[0]} applies to --launcher slurm only (got --launcher {launcher})")
     console = Console(stderr=True)
     if list_runs:
         exp_dir = experiment_dir(experiment, results)
@@ -109,6 +136,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
                            on_outcome=on_outcome,
                            launcher=None if launcher == "local" else launcher, address=address,
                            ray_options={"cpus_per_run": ray_cpus_per_run},
+                           slurm_options=slurm_options,
                            write_report=not no_report, processes=resolve_processes(processes),
                            watchdog_s=watchdog, tensorboard=not no_tensorboard)
     _final_table(result, console)

@@ -166,6 +166,7 @@ class ExperimentFile(pydantic.BaseModel):
     defaults: dict[str, Any] = pydantic.Field(default_factory=dict)
     grid: list[dict[str, Any]] = pydantic.Field(min_length=1)
     report: dict[str, Any] = pydantic.Field(default_factory=dict)
+    slurm: dict[str, Any] = pydantic.Field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +184,7 @@ class Experiment:
     report: ReportSpec
     source: str  # path of the file
     text: str  # the file's text (copied next to the results)
+    slurm: Any = None  # the [slurm] table (rmjax.sweep.slurm_launcher.SlurmSpec)
 
     def run(self, name: str) -> Run:
         for r in self.runs:
@@ -370,7 +372,7 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
             raise UserError(f"{source}: missing [[grid]] table (at least one is needed)") from None
         if loc and loc[0] == "grid" and err["type"] in ("too_short", "list_type", "dict_type"):
             raise UserError(f"{source}: 'grid' must be one or more [[grid]] tables") from None
-        if loc and loc[0] in ("defaults", "report") and err["type"] == "dict_type":
+        if loc and loc[0] in ("defaults", "report", "slurm") and err["type"] == "dict_type":
             raise UserError(f"{source}: '{loc[0]}' must be a table ([{loc[0]}])") from None
         raise UserError(_pydantic_message(exc, source, list(ExperimentFile.model_fields))) \
             from None
@@ -379,6 +381,9 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
     except pydantic.ValidationError as exc:
         raise UserError(_pydantic_message(exc, f"{source}: [report]",
                                           list(ReportSpec.model_fields))) from None
+    from rmjax.sweep.slurm_launcher import parse_spec
+
+    slurm = parse_spec(spec.slurm, source)
 
     name = spec.name or pathlib.Path(source).stem
     if not _NAME_RE.match(name):
@@ -424,7 +429,7 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
                     "give one of the tables a distinct 'tag'")
             origin[rname] = gi
             runs.append(Run(rname, cfg, gi))
-    return Experiment(name, spec.description, tuple(runs), report, source, text)
+    return Experiment(name, spec.description, tuple(runs), report, source, text, slurm)
 
 
 def load_experiment(path: str | pathlib.Path) -> Experiment:

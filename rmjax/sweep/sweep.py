@@ -112,6 +112,7 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
               on_outcome: Callable[[RunOutcome], None] | None = None,
               launcher: str | None = None, address: str | None = None,
               ray_options: dict | None = None,
+              slurm_options: dict | None = None,
               write_report: bool = True, keep_going: bool = True,
               processes: int | None = None,
               watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S,
@@ -123,8 +124,14 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
     cluster address); otherwise runs execute here, one after the other, each with its seeds
     spread over ``processes`` worker processes (None: in this process; see
     :func:`rmjax.sweep.runner.run_to_dir`); ``tensorboard=False`` writes no event files
-    (local runs; Ray tasks always write them).
+    (local runs; Ray tasks always write them). ``launcher="slurm"`` submits one Slurm job per
+    run through submitit (:mod:`rmjax.sweep.slurm_launcher`), with the experiment's ``[slurm]``
+    table overridden by ``slurm_options`` (its keys; None: not given).
     """
+    if launcher == "slurm":  # bad [slurm] values / flags fail before anything is written
+        from rmjax.sweep.slurm_launcher import SlurmSpec, with_overrides
+
+        slurm_spec = with_overrides(experiment.slurm or SlurmSpec(), dict(slurm_options or {}))
     exp_dir, runs, states = prepare(experiment, results, only)
     progress = progress or _no_progress
     outcomes: list[RunOutcome] = []
@@ -147,8 +154,14 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
         run_with_ray(todo, exp_dir, address or "local", states=states,
                      records={r.name: run_record(experiment, r) for r in todo},
                      progress=progress, on_outcome=record, **(ray_options or {}))
+    elif launcher == "slurm":
+        from rmjax.sweep.slurm_launcher import run_with_slurm
+
+        run_with_slurm(todo, exp_dir, slurm_spec, states=states,
+                       records={r.name: run_record(experiment, r) for r in todo},
+                       progress=progress, on_outcome=record)
     elif launcher is not None:
-        raise UserError(f"unknown launcher {launcher!r} (valid: ray)")
+        raise UserError(f"unknown launcher {launcher!r} (valid: ray, slurm)")
     else:
         from rmjax.sweep.runner import run_to_dir
 
