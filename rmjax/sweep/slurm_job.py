@@ -45,7 +45,10 @@ class SlurmRun(submitit.helpers.Checkpointable):
         extra = {**self.extra, "slurm_job_id": submitit.JobEnvironment().job_id,
                  "host": socket.gethostname(), "slurm_requeues": self.requeues}
         config = resolve_config(self.config_json, source=f"{self.run_dir}/config.json")
-        return run_to_dir(config, self.run_dir, extra_record=extra).summary
+        result = run_to_dir(config, self.run_dir, extra_record=extra)
+        print(f"rmjax: {self.run_dir} trained from chunk {result.resumed_from_chunk} to "
+              f"{result.summary.get('num_chunks', '?')}", flush=True)
+        return result.summary
 
     def checkpoint(self, *args, **kwargs) -> submitit.helpers.DelayedSubmission:
         # The run's own checkpoint (written after every chunk) holds the training state, so
