@@ -154,40 +154,63 @@ def _job_pid(logs: pathlib.Path) -> int | None:
     return children[0].pid if children else None
 
 
+def _sweep(exp_file, results, log):
+    env = {**os.environ, slurm_launcher.EXECUTOR_ENV: "local"}
+    # Output to a file: the jobs' controllers inherit it and outlive a killed driver.
+    return subprocess.Popen([sys.executable, "-m", "rmjax", "sweep", str(exp_file), "--results",
+                             str(results), "--launcher", "slurm", "--no-progress", "--no-report"],
+                            env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+
 @pytest.mark.slow  # three JAX processes compiling at once
 def test_sweep_through_local_executor_with_a_requeued_job(tmp_path):
+    """One job is signalled as Slurm does before its time limit, then the driver is killed;
+    a second driver waits for the three jobs it finds running rather than submitting again."""
     exp_file = tmp_path / "slurm.toml"
     exp_file.write_text(SWEEP)
     results = tmp_path / "results"
     exp_dir = results / "slurm"
+    logs = exp_dir / "slurm"
     target = exp_dir / "office-t1__crm__a"
-    env = {**os.environ, slurm_launcher.EXECUTOR_ENV: "local"}
-    proc = subprocess.Popen([sys.executable, "-m", "rmjax", "sweep", str(exp_file), "--results",
-                             str(results), "--launcher", "slurm", "--no-progress", "--no-report"],
-                            env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    signalled = False
+    names = [r.name for r in load_experiment(exp_file).runs]
+    out1, out2 = open(tmp_path / "driver1.txt", "w+"), open(tmp_path / "driver2.txt", "w+")
+    first = _sweep(exp_file, results, out1)
+    second = None
     try:
         deadline = time.monotonic() + 500
-        while time.monotonic() < deadline and proc.poll() is None and not signalled:
+        pid = None
+        while time.monotonic() < deadline and first.poll() is None and pid is None:
             summary = store.read_summary(target) or {}
             if seed_processes.has_checkpoint(target) and summary.get("chunks_done", 0) >= 2 \
                     and not summary.get("complete"):
-                pid = _job_pid(exp_dir / "slurm" / target.name)
-                if pid is not None:
-                    # What Slurm sends at --signal=USR2@<delay> before the time limit.
-                    # (submitit's LocalJob._interrupt() signals the controller, which dies.)
-                    os.kill(pid, signal.SIGUSR2)
-                    signalled = True
+                pid = _job_pid(logs / target.name)
             time.sleep(0.05)
-        out = proc.communicate(timeout=600)[0].decode()
+        assert pid is not None, "never caught the run mid-way:\n" + open(out1.name).read()
+        # What Slurm sends at --signal=USR2@<delay> before the time limit (submitit's
+        # LocalJob._interrupt() signals the local controller, which does not survive it).
+        os.kill(pid, signal.SIGUSR2)
+        first.kill()
+        first.wait(timeout=30)
+        jobs = {n: json.loads((logs / n / slurm_launcher.JOB_RECORD).read_text())["job_id"]
+                for n in names}
+        second = _sweep(exp_file, results, out2)
+        second.wait(timeout=600)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert signalled, "never caught the run mid-way"
-    assert proc.returncode == 0, out[-3000:]
+        for p in (first, second):
+            if p is not None and p.poll() is None:
+                p.kill()
+    out = open(out2.name).read()
+    assert second.returncode == 0, out[-3000:]
 
-    # submitit took it as the time limit, checkpointed and requeued it; it resumed mid-way.
-    log = next((exp_dir / "slurm" / target.name).glob("*_0_log.out")).read_text()
+    # One job per run, the same ones: the second driver waited for the jobs it found.
+    for n in names:
+        assert len(list((logs / n).glob("*_submitted.pkl"))) == 1, n
+        assert json.loads((logs / n / slurm_launcher.JOB_RECORD).read_text())["job_id"] == jobs[n]
+        assert store.is_complete(exp_dir / n), n
+
+    # submitit took the signal for the time limit, checkpointed and requeued the job, which
+    # resumed from the run's checkpoint mid-way.
+    log = next((logs / target.name).glob("*_0_log.out")).read_text()
     assert "this job is timed-out" in log and "(0 remaining timeouts)" in log, log
     assert "rmjax: requeueing" in log, log
     resumed = [int(line.split("trained from chunk ")[1].split()[0])
@@ -196,10 +219,6 @@ def test_sweep_through_local_executor_with_a_requeued_job(tmp_path):
     record = json.loads((target / "config.json").read_text())
     assert record["launcher"] == "slurm" and record["slurm_requeues"] == 1
     assert record["slurm_cluster"] == "local"
-
-    exp = load_experiment(exp_file)
-    for run in exp.runs:
-        assert store.is_complete(exp_dir / run.name), run.name
     twin = exp_dir / "office-t1__crm__b"
     assert json.loads((twin / "config.json").read_text())["slurm_requeues"] == 0
 

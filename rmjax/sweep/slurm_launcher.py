@@ -170,9 +170,10 @@ def parse_sbatch_options(items) -> dict[str, str]:
     return out
 
 
-def _executor(folder: pathlib.Path, spec: SlurmSpec):
+def _cluster() -> str:
+    """``"slurm"`` (sbatch must be here) or ``"local"`` (:data:`EXECUTOR_ENV`)."""
     try:
-        import submitit
+        import submitit  # noqa: F401
     except ImportError:
         raise UserError("--launcher slurm needs submitit: pip install 'rmjax[slurm]'") from None
     cluster = os.environ.get(EXECUTOR_ENV, "slurm")
@@ -181,45 +182,117 @@ def _executor(folder: pathlib.Path, spec: SlurmSpec):
     if cluster == "slurm" and shutil.which("sbatch") is None:
         raise UserError("--launcher slurm: sbatch is not on PATH (run rmjax sweep on a login "
                         f"node of the cluster; {EXECUTOR_ENV}=local runs the jobs here)")
-    return submitit.AutoExecutor(folder=folder, cluster=cluster,
-                                 slurm_max_num_timeout=spec.max_requeues,
-                                 local_max_num_timeout=spec.max_requeues), cluster
+    return cluster
+
+
+def _executor(folder: pathlib.Path, spec: SlurmSpec, cluster: str, name: str):
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=folder, cluster=cluster,
+                                     slurm_max_num_timeout=spec.max_requeues,
+                                     local_max_num_timeout=spec.max_requeues)
+    executor.update_parameters(**spec.submitit_parameters(name))
+    return executor
 
 
 def logs_dir(exp_dir: pathlib.Path, spec: SlurmSpec) -> pathlib.Path:
     return pathlib.Path(spec.logs) / exp_dir.name if spec.logs else exp_dir / LOGS_DIR
 
 
+class _EarlierLocalJob:
+    """A local-executor job submitted by an earlier driver (its controller's pid is its id):
+    running while that process lives; then its result is read from its folder."""
+
+    def __init__(self, folder: pathlib.Path, job_id: str):
+        from submitit.local.local import LocalJob
+
+        self._job, self.job_id = LocalJob(folder=folder, job_id=job_id), job_id
+        self.paths = self._job.paths
+
+    def done(self) -> bool:
+        pid = int(self.job_id)
+        proc = pathlib.Path(f"/proc/{pid}")
+        if not pathlib.Path("/proc/self").is_dir():  # no procfs: is the pid in use at all
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                return True
+            except PermissionError:
+                pass
+            return False
+        try:
+            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            cmdline = (proc / "cmdline").read_bytes()
+        except (OSError, IndexError):
+            return True
+        return state == "Z" or b"submitit" not in cmdline  # a zombie, or the pid was reused
+
+    def exception(self):
+        return self._job.exception()
+
+    def result(self):
+        return self._job.result()
+
+
+def earlier_job(folder: pathlib.Path, cluster: str):
+    """The job an earlier ``rmjax sweep`` submitted for this run, if it is still queued or
+    running (a second job would train the same run at the same time); else None."""
+    try:
+        record = json.loads((folder / JOB_RECORD).read_text())
+        job_id = str(record["job_id"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if record.get("cluster") != cluster:
+        return None
+    if cluster == "local":
+        job = _EarlierLocalJob(folder, job_id)
+        return None if job.done() else job
+    import submitit
+
+    job = submitit.SlurmJob(folder=folder, job_id=job_id)
+    # sacct's answer now; UNKNOWN (sacct no longer knows the job) counts as over here.
+    state = (job.watcher.get_state(job_id, mode="force") or "UNKNOWN").upper().split()[0]
+    live = state in _LIVE_SLURM_STATES and not job.paths.result_pickle.exists()
+    return job if live else None
+
+
+_LIVE_SLURM_STATES = {"PENDING", "RUNNING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED",
+                      "CONFIGURING", "COMPLETING", "RESIZING", "SUSPENDED", "PREEMPTED",
+                      "READY", "SIGNALING", "STAGE_OUT"}
+
+
 def run_with_slurm(runs, exp_dir: pathlib.Path, spec: SlurmSpec, *, states: dict,
                    records: dict, progress: Callable, on_outcome: Callable,
-                   poll_s: float = 1.0, on_submit: Callable | None = None) -> None:
+                   poll_s: float = 1.0) -> None:
     """Submit one job per run, then wait, reporting each run as its job ends (``run_sweep``).
 
-    ``on_submit(run, job)`` is called after each submission (tests use it to interrupt one)."""
+    A run whose job from an earlier call (its driver was killed, say) is still queued or
+    running is not submitted again: this call waits for that job instead."""
     import contextlib
 
     from rmjax.sweep.ray_launcher import _poll_progress
     from rmjax.sweep.slurm_job import SlurmRun
     from rmjax.sweep.sweep import RunOutcome
+    from rmjax.train.checkpoint import atomic_write_text
 
+    cluster = _cluster()
     logs = logs_dir(exp_dir, spec)
     pending = {}
     with contextlib.ExitStack() as stack:
         bars = {}
         for run in runs:
-            run_dir = exp_dir / run.name
+            run_dir, folder = exp_dir / run.name, logs / run.name
             run_dir.mkdir(parents=True, exist_ok=True)
-            executor, cluster = _executor(logs / run.name, spec)
-            executor.update_parameters(**spec.submitit_parameters(f"{exp_dir.name}/{run.name}"))
-            extra = {**records[run.name], "launcher": "slurm", "slurm_cluster": cluster}
-            job = executor.submit(SlurmRun(run.config.model_dump(mode="json"), str(run_dir),
-                                           extra, str(pathlib.Path.cwd())))
-            (logs / run.name / JOB_RECORD).write_text(json.dumps(
-                {"job_id": job.job_id, "cluster": cluster, "submitted": time.time()}))
+            job = earlier_job(folder, cluster)
+            if job is None:
+                executor = _executor(folder, spec, cluster, f"{exp_dir.name}/{run.name}")
+                extra = {**records[run.name], "launcher": "slurm", "slurm_cluster": cluster}
+                job = executor.submit(SlurmRun(run.config.model_dump(mode="json"),
+                                               str(run_dir), extra, str(pathlib.Path.cwd())))
+                atomic_write_text(folder / JOB_RECORD, json.dumps(
+                    {"job_id": job.job_id, "cluster": cluster, "submitted": time.time()}))
             pending[run.name] = (run, job, time.perf_counter())
             bars[run.name] = stack.enter_context(progress(run))
-            if on_submit is not None:
-                on_submit(run, job)
         seen: dict = {}
         while pending:
             for name, (run, job, t0) in list(pending.items()):
