@@ -114,6 +114,44 @@ def test_cli_errors(capsys, tmp_path, monkeypatch):
     assert err.count("\n") == 1
 
 
+FAILING_TASK = """
+import os
+import sys
+
+sys.path.insert(0, {examples!r})
+from line_task import make_task as _line
+
+
+def make_task(**options):
+    if os.environ.get("SUBMITIT_EXECUTOR"):  # set in every submitit job
+        raise RuntimeError("this node has no line")
+    return _line(**options)
+"""
+
+
+def test_a_failing_job_is_reported_in_one_line(tmp_path, monkeypatch):
+    """A run whose job raises is 'failed' with the job's error and its log; nothing compiles."""
+    from rmjax.sweep.sweep import run_sweep
+
+    task = tmp_path / "fail_task.py"
+    task.write_text(FAILING_TASK.format(examples=str(ROOT / "examples")))
+    exp = tmp_path / "e.toml"
+    exp.write_text(f'name = "f"\n[defaults]\nsteps = 10\n[[grid]]\nenv = "{task}:make_task"\n'
+                   'algo = "crm"\n[slurm]\ntime = 5\n')
+    monkeypatch.setenv(slurm_launcher.EXECUTOR_ENV, "local")
+    result = run_sweep(load_experiment(exp), tmp_path / "r", launcher="slurm",
+                       write_report=False)
+    [outcome] = result.outcomes
+    logs = tmp_path / "r" / "f" / "slurm" / outcome.name
+    job_id = json.loads((logs / slurm_launcher.JOB_RECORD).read_text())["job_id"]
+    assert outcome.status == "failed"
+    assert outcome.error == (f"RuntimeError: this node has no line (job {job_id}; log: "
+                             f"{logs / f'{job_id}_0_log.err'})"), outcome.error
+    assert "this node has no line" in (logs / f"{job_id}_0_log.err").read_text()
+    # Its job is over: a second call would submit a new one rather than wait for it.
+    assert slurm_launcher.earlier_job(logs, "local") is None
+
+
 # Three office runs of many short chunks; __a and __b are the same configuration, so __b is
 # the uninterrupted twin of __a, which is signalled mid-way.
 SWEEP = """
