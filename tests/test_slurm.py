@@ -47,6 +47,9 @@ def test_time_formats(value, minutes):
     ({"gpus_per_run": "one"}, "exp.toml: [slurm]: key 'gpus_per_run': Input should be a "
                               "valid integer"),
     ({"sbatch": {"time": "1:00:00"}}, "key 'sbatch': option 'time' is set by rmjax"),
+    ({"sbatch": {"cpus_per_task": 2}}, "key 'sbatch': option 'cpus_per_task' is set by rmjax"),
+    ({"sbatch": {"exclusive": False}}, "key 'sbatch': option 'exclusive' = false: leave the "
+                                       "option out instead"),
     ({"sbatch": {"--account": "lab"}}, "key 'sbatch': option '--account' is not an sbatch "
                                        "option name"),
     ({"setup": "module load cuda"}, "exp.toml: [slurm]: key 'setup': Input should be a valid "

@@ -58,6 +58,10 @@ def parse_time(value: Any) -> int:
     return minutes
 
 
+# sbatch options the launcher writes itself (submitit writes '_' as '-').
+_SET_BY_RMJAX = {"time", "partition", "cpus-per-task", "output", "error", "signal", "array"}
+
+
 class SlurmSpec(pydantic.BaseModel):
     """The ``[slurm]`` table: resources of each run's job (flags ``--slurm-*`` override)."""
 
@@ -92,13 +96,14 @@ class SlurmSpec(pydantic.BaseModel):
     @pydantic.field_validator("sbatch")
     @classmethod
     def _sbatch(cls, v):
-        for key in v:
+        for key, value in v.items():
             if not re.match(r"^[a-z][a-z0-9_-]*$", key):
                 raise ValueError(f"option {key!r} is not an sbatch option name (without '--')")
-            if key in ("time", "partition", "cpus-per-task", "cpus_per_task", "output", "error",
-                       "signal", "array"):
+            if key.replace("_", "-") in _SET_BY_RMJAX:
                 raise ValueError(f"option {key!r} is set by rmjax (use the [slurm] key or flag "
                                  "for it, when there is one)")
+            if value is False:
+                raise ValueError(f"option {key!r} = false: leave the option out instead")
         return v
 
     def submitit_parameters(self, name: str) -> dict[str, Any]:
@@ -179,9 +184,10 @@ def _cluster() -> str:
     cluster = os.environ.get(EXECUTOR_ENV, "slurm")
     if cluster not in ("slurm", "local"):
         raise UserError(f"{EXECUTOR_ENV}={cluster!r}: expected 'slurm' or 'local'")
-    if cluster == "slurm" and shutil.which("sbatch") is None:
-        raise UserError("--launcher slurm: sbatch is not on PATH (run rmjax sweep on a login "
-                        f"node of the cluster; {EXECUTOR_ENV}=local runs the jobs here)")
+    missing = [c for c in ("sbatch", "srun") if shutil.which(c) is None]
+    if cluster == "slurm" and missing:
+        raise UserError(f"--launcher slurm: {missing[0]} is not on PATH (run rmjax sweep on a "
+                        f"login node of the cluster; {EXECUTOR_ENV}=local runs the jobs here)")
     return cluster
 
 
