@@ -281,6 +281,8 @@ def run_with_slurm(runs, exp_dir: pathlib.Path, spec: SlurmSpec, *, states: dict
     from rmjax.sweep.sweep import RunOutcome
     from rmjax.train.checkpoint import atomic_write_text
 
+    if not runs:  # every run is finished: no cluster needed to report them
+        return
     cluster = _cluster()
     logs = logs_dir(exp_dir, spec)
     pending = {}
