@@ -34,7 +34,7 @@ class SlurmRun(submitit.helpers.Checkpointable):
 
     def __call__(self) -> dict:
         import rmjax  # noqa: F401  (exposes the CPU devices before JAX starts)
-        from rmjax.cli.cache import enable_compilation_cache
+        from rmjax.train.compile_cache import enable_compilation_cache
         from rmjax.envs import registry
         from rmjax.sweep.runner import run_to_dir
         from rmjax.train.config import resolve_config
