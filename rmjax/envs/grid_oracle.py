@@ -353,13 +353,3 @@ def reference_rates(env) -> dict | None:
             "task_optimal_reward_per_step": [1.0 / s for s in oracle.task_optimal_steps],
             "task_epsilon_reward_per_step": [float(r) for r in
                                              oracle.task_epsilon_reward_per_step]}
-
-
-# Per-task parts of a round robin's reward per step (f32[seeds, tasks]), from the loop's
-# summary and evaluation: read by the normalisation; the training ones are also written as
-# one column per task (TASK_COLUMNS), for the report's normalise = "best".
-PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts",
-              "best_reward_per_step_parts")
-# parts key -> the column of task k (rmjax.sweep.report reads them back)
-TASK_COLUMNS = {"reward_per_step_parts": "reward_per_step_share_t{}",
-                "best_reward_per_step_parts": "best_reward_per_step_t{}"}

@@ -15,9 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rmjax.envs.grid_oracle import reference_rates
 from rmjax.errors import UserError
 from rmjax.train import checkpoint
-from rmjax.envs.grid_oracle import reference_rates
 from rmjax.train.config import TrainConfig
 from rmjax.train.loop import Trainer, make_train
 
@@ -39,6 +39,16 @@ class TrainResult:
 
 def seed_keys(config: TrainConfig) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
+
+
+# Per-task parts of a round robin's reward per step (f32[seeds, tasks]), from the loop's
+# summary and evaluation: read by the normalisation; the training ones are also written as
+# one column per task (TASK_COLUMNS), for the report's normalise = "best".
+PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts",
+              "best_reward_per_step_parts")
+# parts key -> the column of task k (rmjax.sweep.report reads them back)
+TASK_COLUMNS = {"reward_per_step_parts": "reward_per_step_share_t{}",
+                "best_reward_per_step_parts": "best_reward_per_step_t{}"}
 
 
 def normalized_metrics(row: dict, parts: dict, reference: dict) -> dict:
