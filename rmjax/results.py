@@ -5,7 +5,8 @@
 columns ``run, env, algo, learner, seed, step`` first, then what the run was trained on
 (``rm``: the RM files' names, or the built-ins' names; ``rm_hash``: their SHA-256;
 ``env_options``: the task options as JSON), then every metric. A single run directory
-(``rmjax train --out DIR``) loads too.
+(``rmjax train --out DIR``) loads too, and so does an fsspec URL (``s3://bucket/prefix/exp``,
+read directly from the bucket, :mod:`rmjax.storage`).
 
     >>> import rmjax.results
     >>> df = rmjax.results.load("results/cpu")
@@ -32,7 +33,9 @@ def load(exp_dir: str | pathlib.Path):
     from rmjax.sweep import store
     from rmjax.train.defaults import default_learner
 
-    path = pathlib.Path(exp_dir)
+    from rmjax import storage
+
+    path = storage.path(exp_dir)
     if not path.is_dir():
         raise UserError(f"{path}: no such results directory")
     if (path / "config.json").is_file():  # one run directory

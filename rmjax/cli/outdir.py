@@ -20,7 +20,12 @@ PROBE_BYTES = b"rmjax write test\n"
 
 
 def prepare_output_dir(path: str | os.PathLike, option: str) -> pathlib.Path:
-    """``path`` created (with its parents) and known writable, or a one-line UserError."""
+    """``path`` created (with its parents) and known writable, or a one-line UserError. An
+    fsspec URL (``s3://bucket/prefix``) gets a probe object written and removed."""
+    from rmjax import storage
+
+    if storage.is_remote(path):
+        return storage.check_writable(storage.path(path), option)
     path = pathlib.Path(path)
     try:
         path.mkdir(parents=True, exist_ok=True)

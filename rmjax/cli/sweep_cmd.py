@@ -46,8 +46,10 @@ def _final_table(result, console) -> None:
 
 @cli.command("sweep")
 @click.argument("experiment_file", type=click.Path(dir_okay=False))
-@click.option("--results", "results", type=click.Path(file_okay=False), default="results",
-              show_default=True, help="result store root; runs go to RESULTS/<experiment>/<run>")
+@click.option("--results", "results", type=click.Path(file_okay=False), default=None,
+              help="result store root, a directory or an fsspec URL (s3://bucket/prefix); runs "
+                   "go to RESULTS/<experiment>/<run> [default: the file's [sweep] results, "
+                   "else results]")
 @click.option("--only", multiple=True, metavar="RUN",
               help="run only the runs matching this name or shell pattern (repeatable)")
 @click.option("--launcher", type=click.Choice(["local", "ray"]), default="local",
@@ -77,6 +79,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
     from rmjax.sweep.sweep import check_existing, experiment_dir, run_sweep
 
     experiment = load_experiment(experiment_file)
+    results = results or experiment.results or "results"
     console = Console(stderr=True)
     if list_runs:
         exp_dir = experiment_dir(experiment, results)
@@ -124,9 +127,10 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
               help="skip the swimmer rollout (it loads the checkpoint and compiles the env)")
 def plot_command(results_dir, no_swimmer_path):
     """Regenerate RESULTS_DIR/report.md and RESULTS_DIR/plots/ from stored results."""
+    from rmjax import storage
     from rmjax.sweep.report import write_report
 
-    path = pathlib.Path(results_dir)
+    path = storage.path(results_dir)
     if not no_swimmer_path:
         from rmjax.cli.cache import enable_compilation_cache
 

@@ -166,6 +166,16 @@ class ExperimentFile(pydantic.BaseModel):
     defaults: dict[str, Any] = pydantic.Field(default_factory=dict)
     grid: list[dict[str, Any]] = pydantic.Field(min_length=1)
     report: dict[str, Any] = pydantic.Field(default_factory=dict)
+    sweep: dict[str, Any] = pydantic.Field(default_factory=dict)
+
+
+class SweepSpec(pydantic.BaseModel):
+    """The ``[sweep]`` table: where ``rmjax sweep`` puts the results (``--results`` wins)."""
+
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+
+    results: str | None = pydantic.Field(
+        None, description="result store root: a directory or an fsspec URL (s3://bucket/prefix)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +193,7 @@ class Experiment:
     report: ReportSpec
     source: str  # path of the file
     text: str  # the file's text (copied next to the results)
+    results: str | None = None  # [sweep] results
 
     def run(self, name: str) -> Run:
         for r in self.runs:
@@ -370,7 +381,7 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
             raise UserError(f"{source}: missing [[grid]] table (at least one is needed)") from None
         if loc and loc[0] == "grid" and err["type"] in ("too_short", "list_type", "dict_type"):
             raise UserError(f"{source}: 'grid' must be one or more [[grid]] tables") from None
-        if loc and loc[0] in ("defaults", "report") and err["type"] == "dict_type":
+        if loc and loc[0] in ("defaults", "report", "sweep") and err["type"] == "dict_type":
             raise UserError(f"{source}: '{loc[0]}' must be a table ([{loc[0]}])") from None
         raise UserError(_pydantic_message(exc, source, list(ExperimentFile.model_fields))) \
             from None
@@ -380,6 +391,15 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
         raise UserError(_pydantic_message(exc, f"{source}: [report]",
                                           list(ReportSpec.model_fields))) from None
 
+    try:
+        sweep = SweepSpec(**spec.sweep)
+    except pydantic.ValidationError as exc:
+        raise UserError(_pydantic_message(exc, f"{source}: [sweep]",
+                                          list(SweepSpec.model_fields))) from None
+    if sweep.results is not None:
+        from rmjax import storage
+
+        storage.path(sweep.results)  # an unknown protocol is an error now, not after training
     name = spec.name or pathlib.Path(source).stem
     if not _NAME_RE.match(name):
         raise UserError(f"{source}: key 'name': {name!r} is not a valid directory name "
@@ -424,7 +444,8 @@ def parse_experiment(data: dict[str, Any], source: str, text: str = "") -> Exper
                     "give one of the tables a distinct 'tag'")
             origin[rname] = gi
             runs.append(Run(rname, cfg, gi))
-    return Experiment(name, spec.description, tuple(runs), report, source, text)
+    return Experiment(name, spec.description, tuple(runs), report, source, text,
+                      sweep.results)
 
 
 def load_experiment(path: str | pathlib.Path) -> Experiment:

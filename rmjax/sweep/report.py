@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.sweep import store
 from rmjax.sweep.experiment import BEST_NORMALIZED_METRIC, ReportSpec
@@ -62,17 +63,23 @@ class RunData:
 
 def _experiment_order(exp_dir: pathlib.Path) -> list[str]:
     try:
-        from rmjax.sweep.experiment import load_experiment
+        from rmjax.sweep.experiment import load_experiment, parse_experiment
 
-        exp = load_experiment(exp_dir / "experiment.toml")
+        if storage.is_remote(exp_dir):
+            path = exp_dir / "experiment.toml"
+            text = path.read_text()
+            exp = parse_experiment(tomllib.loads(text), str(path), text)
+        else:
+            exp = load_experiment(exp_dir / "experiment.toml")
         return [r.name for r in exp.runs]
-    except (UserError, OSError):
+    except (UserError, OSError, tomllib.TOMLDecodeError):
         return []
 
 
 def collect_runs(exp_dir: str | pathlib.Path) -> list[RunData]:
-    """Every run directory under ``exp_dir`` that has a config and metrics."""
-    exp_dir = pathlib.Path(exp_dir)
+    """Every run directory under ``exp_dir`` (a path or an fsspec URL) that has a config and
+    metrics."""
+    exp_dir = storage.path(exp_dir)
     found = []
     for d in sorted(p for p in exp_dir.iterdir() if p.is_dir()):
         cfg = d / "config.json"
@@ -81,7 +88,7 @@ def collect_runs(exp_dir: str | pathlib.Path) -> list[RunData]:
         try:
             record = json.loads(cfg.read_text())
             metrics = store.read_metrics(d)
-        except (json.JSONDecodeError, OSError, ValueError):
+        except (json.JSONDecodeError, OSError, ValueError):  # a run being written: skip it
             continue
         found.append(RunData(d.name, d, record, store.read_summary(d) or {}, metrics))
     order = {n: i for i, n in enumerate(_experiment_order(exp_dir))}
@@ -91,7 +98,7 @@ def collect_runs(exp_dir: str | pathlib.Path) -> list[RunData]:
 
 def load_report_spec(exp_dir: str | pathlib.Path) -> ReportSpec:
     """The ``[report]`` table of the experiment file copied into ``exp_dir`` (defaults if none)."""
-    path = pathlib.Path(exp_dir) / "experiment.toml"
+    path = storage.path(exp_dir) / "experiment.toml"
     if not path.is_file():
         return ReportSpec()
     try:
@@ -364,11 +371,16 @@ def fewer_seeds_than(runs, n: int) -> list[tuple[str, int]]:
 
 
 def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
-                 swimmer_path: bool | None = None) -> pathlib.Path:
-    """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs."""
+                 swimmer_path: bool | None = None, location: str | None = None) -> pathlib.Path:
+    """Write ``plots/*.png`` and ``report.md`` under ``exp_dir`` from its stored runs.
+
+    ``exp_dir`` may be an fsspec URL (:func:`_write_remote_report`); ``location`` is the
+    name the report gives its results (default ``exp_dir``)."""
     from rmjax.envs import registry
     from rmjax.sweep import plots, reference
 
+    if storage.is_remote(exp_dir):
+        return _write_remote_report(storage.path(exp_dir), spec, swimmer_path)
     exp_dir = pathlib.Path(exp_dir)
     if not exp_dir.is_dir():
         raise UserError(f"{exp_dir}: no such results directory")
@@ -399,7 +411,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
     devices = sorted({r.record.get("device", "?") for r in runs})
     commits = sorted({str(r.record.get("git_commit")) for r in runs})
     out += [f"Generated {datetime.datetime.now().isoformat(timespec='seconds')} from "
-            f"`{exp_dir}` ({len(runs)} runs; device: {', '.join(devices)}; "
+            f"`{location or exp_dir}` ({len(runs)} runs; device: {', '.join(devices)}; "
             f"git commit: {', '.join(c[:12] for c in commits)}).", "",
             "Each run trains all its seeds in one vmapped call; runs execute one after the "
             "other (or as Ray tasks). Final values are each seed's metric at its last "
@@ -560,3 +572,31 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
     path = exp_dir / "report.md"
     atomic_write_text(path, "\n".join(out))
     return path
+
+
+def _write_remote_report(exp_dir, spec: ReportSpec | None, swimmer_path: bool | None):
+    """The report of a remote experiment: its files downloaded into a temporary directory
+    (without TensorBoard events; checkpoints only for a swimmer rollout), the report made
+    there, then ``plots/`` and ``report.md`` (last) uploaded."""
+    import tempfile
+
+    if not exp_dir.is_dir():
+        raise UserError(f"{exp_dir}: no such results directory")
+    spec = spec or load_report_spec(exp_dir)
+    do_path = spec.swimmer_path if swimmer_path is None else swimmer_path
+
+    def wanted(rel: str) -> bool:
+        parts = rel.split("/")
+        if "tb" in parts[1:2] or parts[0] in (PLOTS_DIR, "report.md"):
+            return False
+        return do_path or not any(p.startswith("checkpoint.") for p in parts)
+
+    with tempfile.TemporaryDirectory(prefix="rmjax-report-") as tmp:
+        local = pathlib.Path(tmp) / exp_dir.name
+        storage.download(exp_dir, local, keep=wanted)
+        write_report(local, spec, swimmer_path=do_path, location=str(exp_dir))
+        plots_out = {f"{PLOTS_DIR}/{p.name}": p.read_bytes()
+                     for p in sorted((local / PLOTS_DIR).glob("*")) if p.is_file()}
+        storage.upload(plots_out, exp_dir)
+        storage.upload({"report.md": (local / "report.md").read_bytes()}, exp_dir)
+    return exp_dir / "report.md"

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import pathlib
 from typing import Callable
 
+from rmjax import storage
 from rmjax.sweep import store
 from rmjax.train import checkpoint, inputs, processes as seed_processes
 from rmjax.train.config import TrainConfig, config_differences
@@ -33,8 +35,43 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     A run directory resumes with the layout it was started with, whatever ``processes`` says.
     Host tasks (:mod:`rmjax.hostenv`) run :func:`rmjax.train.host_loop.run_to_dir` (one process
     with its environment worker pool; ``processes`` does not apply).
+
+    The run's lock (:class:`rmjax.sweep.store.RunLock`) is held throughout: a run already
+    being trained elsewhere raises :class:`rmjax.sweep.store.RunLocked`. A remote
+    ``run_dir`` (an fsspec URL, :mod:`rmjax.storage`) trains in a local staging copy,
+    downloaded first and uploaded after every chunk (:class:`rmjax.sweep.store.StagedRun`).
     """
-    run_dir = pathlib.Path(run_dir)
+    kwargs = dict(extra_record=extra_record, stop_after_chunks=stop_after_chunks,
+                  processes=processes, watchdog_s=watchdog_s, tensorboard=tensorboard)
+    if not storage.is_remote(run_dir):
+        with store.run_lock(run_dir):
+            return _run_here(config, pathlib.Path(run_dir), progress_fn, **kwargs)
+    import tempfile
+
+    remote = storage.path(run_dir)
+    with store.run_lock(remote), tempfile.TemporaryDirectory(prefix="rmjax-stage-") as tmp:
+        staged = store.StagedRun(remote, pathlib.Path(tmp) / remote.name)
+        staged.download()
+
+        def push_then_report(info: dict) -> None:
+            staged.push()
+            if progress_fn is not None:
+                progress_fn(info)
+
+        try:
+            result = _run_here(config, staged.local, push_then_report, **kwargs)
+        except BaseException:
+            with contextlib.suppress(Exception):  # keep what it did; the error matters more
+                staged.push()
+            raise
+        staged.push()  # the final results
+        return result
+
+
+def _run_here(config: TrainConfig, run_dir: pathlib.Path,
+              progress_fn: Callable[[dict], None] | None, *, extra_record: dict | None,
+              stop_after_chunks: int | None, processes: int | None, watchdog_s: float,
+              tensorboard: bool) -> TrainResult:
     run_dir.mkdir(parents=True, exist_ok=True)
     _refuse_other_config(run_dir, config)
     # The run trains on its own copies of the RM / map / task files (config.json keeps the

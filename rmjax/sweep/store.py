@@ -6,19 +6,33 @@
 ``<run>/tb/seed_<s>/``  TensorBoard event files of both (rmjax.sweep.tracking)
 ``<run>/summary.json``  final-point statistics over seeds; ``"complete": true`` once done
 ``<run>/checkpoint.msgpack``  the training carry (see rmjax.train.checkpoint)
+``<run>/run.lock``      who trains the run now (:class:`RunLock`; removed when it stops)
+
+The root may be a local directory or an fsspec URL (:mod:`rmjax.storage`). A run in a
+remote store trains in a local staging copy (:class:`StagedRun`): downloaded when it starts
+or resumes, uploaded after every chunk, so a machine with an empty disk resumes from the
+bucket alone.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import os
 import pathlib
 import platform
+import socket
 import subprocess
+import threading
+import time
+import uuid
 from typing import Any
 
+from rmjax import storage
+from rmjax.errors import UserError
+from rmjax.train import checkpoint
 from rmjax.train.checkpoint import atomic_write_text
 from rmjax.train.config import TrainConfig
 
@@ -118,28 +132,28 @@ def write_learner(run_dir: str | os.PathLike, rows: list[dict]) -> None:
     """``learner.csv`` from every learner row so far (nothing without rows: a run resumed
     from a checkpoint older than the tracking has none before its resume point)."""
     if rows:
-        atomic_write_text(pathlib.Path(run_dir) / LEARNER_CSV, learner_csv(rows))
+        atomic_write_text(storage.path(run_dir) / LEARNER_CSV, learner_csv(rows))
 
 
 def write_config(run_dir: str | os.PathLike, config: TrainConfig, extra: dict | None = None):
     record = {"config": config.model_dump(mode="json"), **environment_record(), **(extra or {})}
-    atomic_write_text(pathlib.Path(run_dir) / "config.json",
+    atomic_write_text(storage.path(run_dir) / "config.json",
                       json.dumps(record, indent=2, default=str) + "\n")
 
 
 def write_results(run_dir: str | os.PathLike, rows: list[dict], summary: dict) -> None:
-    run_dir = pathlib.Path(run_dir)
+    run_dir = storage.path(run_dir)
     atomic_write_text(run_dir / "metrics.csv", metrics_csv(rows))
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
 
 
 def read_summary(run_dir: str | os.PathLike) -> dict | None:
-    path = pathlib.Path(run_dir) / "summary.json"
-    if not path.is_file():
-        return None
+    path = storage.path(run_dir) / "summary.json"
     try:
+        if not path.is_file():
+            return None
         return json.loads(path.read_text())
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, FileNotFoundError):
         return None
 
 
@@ -151,4 +165,233 @@ def is_complete(run_dir: str | os.PathLike) -> bool:
 def read_metrics(run_dir: str | os.PathLike):
     import pandas as pd
 
-    return pd.read_csv(pathlib.Path(run_dir) / "metrics.csv")
+    path = storage.path(run_dir) / "metrics.csv"
+    if storage.is_remote(path):
+        return pd.read_csv(io.BytesIO(path.read_bytes()))
+    return pd.read_csv(path)
+
+
+# -- run locks ---------------------------------------------------------------------------------
+
+LOCK_NAME = "run.lock"
+HEARTBEAT_S = 30.0  # the holder rewrites its lock this often
+STALE_S = 300.0  # a lock not rewritten for this long belongs to a dead holder
+
+
+class RunLocked(UserError):
+    """Another live process trains this run."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a killed process its parent has not reaped yet is dead too
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+class RunLock:
+    """``<run>/run.lock``: at most one process trains a run at a time, across machines.
+
+    Taken by exclusive creation (``O_EXCL`` locally, a conditional PUT on object storage)
+    and rewritten every ``heartbeat_s`` by a thread. A lock left by a dead holder (same host
+    and its process gone, or no heartbeat for ``stale_s``) is taken over.
+    """
+
+    def __init__(self, run_dir, *, heartbeat_s: float = HEARTBEAT_S, stale_s: float = STALE_S):
+        self.run_dir = storage.path(run_dir)
+        self.path = self.run_dir / LOCK_NAME
+        self.heartbeat_s, self.stale_s = heartbeat_s, stale_s
+        self.token = uuid.uuid4().hex
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _body(self) -> bytes:
+        return json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
+                           "token": self.token, "heartbeat": time.time()}).encode()
+
+    def _create(self) -> bool:
+        if isinstance(self.path, storage.RemotePath):
+            return self.path.create_exclusive(self._body())
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(self._body())
+        return True
+
+    def _read(self) -> tuple[bytes, dict] | None:
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return None
+        try:
+            return raw, json.loads(raw)
+        except ValueError:  # torn by a crash mid-write (local): nobody holds it
+            return raw, {}
+
+    def _stale(self, held: dict) -> bool:
+        if time.time() - float(held.get("heartbeat", 0)) > self.stale_s:
+            return True
+        return held.get("host") == socket.gethostname() and not _pid_alive(int(held["pid"]))
+
+    def acquire(self) -> "RunLock":
+        for _ in range(3):
+            if self._create():
+                self._thread = threading.Thread(target=self._beat, daemon=True,
+                                                name="rmjax-run-lock")
+                self._thread.start()
+                return self
+            found = self._read()
+            if found is None:
+                continue  # released meanwhile
+            raw, held = found
+            if not self._stale(held):
+                since = time.strftime("%Y-%m-%d %H:%M:%S",
+                                      time.localtime(float(held.get("heartbeat", 0))))
+                raise RunLocked(f"{self.run_dir}: this run is being trained by process "
+                                f"{held.get('pid')} on {held.get('host')} (lock {self.path}, "
+                                f"last renewed {since}); if that process is gone, delete the "
+                                "lock or wait for it to go stale")
+            again = self._read()  # remove the dead holder's lock unless it changed meanwhile
+            if again is not None and again[0] == raw:
+                self.path.unlink(missing_ok=True)
+        raise RunLocked(f"{self.run_dir}: could not take the run's lock {self.path} (another "
+                        "process keeps taking it)")
+
+    def _ours(self) -> bool:
+        found = self._read()
+        return found is not None and found[1].get("token") == self.token
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.heartbeat_s):
+            try:
+                if not self._ours():
+                    return  # taken over (we were thought dead): leave it to the new holder
+                atomic_write_text(self.path, self._body().decode())
+            except Exception:  # noqa: BLE001 - a missed heartbeat is retried next time
+                continue
+
+    def release(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        with contextlib.suppress(Exception):
+            if self._ours():
+                self.path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def run_lock(run_dir, **kwargs):
+    """Hold the run's :class:`RunLock` for the body; :class:`RunLocked` if someone else does."""
+    lock = RunLock(run_dir, **kwargs).acquire()
+    try:
+        yield lock
+    finally:
+        lock.release()
+
+
+# -- remote runs, trained in a local staging copy ---------------------------------------------
+
+SUMMARY = "summary.json"
+
+
+def _is_temporary(rel: str) -> bool:
+    name = rel.rsplit("/", 1)[-1]
+    return name.startswith(".") and name.endswith(".tmp")  # atomic_write_bytes' temporaries
+
+
+class StagedRun:
+    """A remote run directory mirrored in a local one: :meth:`download` once, then
+    :meth:`push` after every chunk and at the end.
+
+    A push uploads what changed since the last one, in an order that keeps the remote copy
+    resumable at every moment: first the files other than checkpoint manifests and
+    ``summary.json`` (the checkpoint's new blocks among them), then each manifest whose blocks
+    are all uploaded (a seed worker may be saving meanwhile: a manifest whose blocks are
+    already gone waits for the next push), then ``summary.json`` (``"complete": true`` last),
+    and only then removes remote files gone locally that no uploaded manifest names.
+    """
+
+    def __init__(self, remote: "storage.RemotePath", local: pathlib.Path):
+        self.remote, self.local = remote, pathlib.Path(local)
+        self.sent: dict[str, tuple[int, int]] = {}  # rel -> (size, mtime_ns) uploaded
+        self.present: set[str] = set()  # remote files (as far as this copy knows)
+        self.manifest_blocks: dict[str, set[str]] = {}  # remote manifest rel -> its blocks
+
+    def _local_files(self) -> dict[str, tuple[int, int]]:
+        out = {}
+        for root, _dirs, files in os.walk(self.local):
+            for f in files:
+                full = pathlib.Path(root) / f
+                rel = full.relative_to(self.local).as_posix()
+                if _is_temporary(rel):
+                    continue
+                try:
+                    st = full.stat()
+                except FileNotFoundError:
+                    continue
+                out[rel] = (st.st_size, st.st_mtime_ns)
+        return out
+
+    def download(self) -> None:
+        rels = storage.download(self.remote, self.local,
+                                keep=lambda r: r != LOCK_NAME and not _is_temporary(r))
+        for rel in rels:
+            self.present.add(rel)
+            if rel.rsplit("/", 1)[-1] == checkpoint.CHECKPOINT_NAME:
+                self.manifest_blocks[rel] = checkpoint.referenced_blocks(
+                    (self.local / rel).read_bytes())
+        self.sent = {rel: st for rel, st in self._local_files().items() if rel in self.present}
+
+    def _upload(self, rels: list[str], files: dict[str, tuple[int, int]]) -> dict[str, bytes]:
+        payload, done = {}, {}
+        for rel in rels:
+            try:
+                payload[(self.remote / rel).path] = (self.local / rel).read_bytes()
+            except FileNotFoundError:  # removed since the listing (an old block)
+                continue
+            done[rel] = payload[(self.remote / rel).path]
+        if payload:
+            self.remote.fs.pipe(payload)  # each file one PUT (atomic), sent concurrently
+        for rel in done:
+            self.sent[rel] = files[rel]
+            self.present.add(rel)
+        return done
+
+    def push(self) -> None:
+        files = self._local_files()
+        changed = [rel for rel, st in files.items() if self.sent.get(rel) != st]
+        is_manifest = [r for r in changed if r.rsplit("/", 1)[-1] == checkpoint.CHECKPOINT_NAME]
+        self._upload([r for r in changed if r not in is_manifest and r != SUMMARY], files)
+        for rel in is_manifest:
+            try:
+                data = (self.local / rel).read_bytes()
+                blocks = checkpoint.referenced_blocks(data)
+            except (FileNotFoundError, ValueError):
+                continue
+            blocks_dir = posixpath_join(rel.rpartition("/")[0], checkpoint.BLOCKS_DIR)
+            if all(posixpath_join(blocks_dir, b) in self.present for b in blocks):
+                if self._upload([rel], files):
+                    self.manifest_blocks[rel] = blocks
+        if SUMMARY in changed:
+            self._upload([SUMMARY], files)
+        kept = {posixpath_join(posixpath_join(m.rpartition("/")[0], checkpoint.BLOCKS_DIR), b)
+                for m, blocks in self.manifest_blocks.items() for b in blocks}
+        gone = [r for r in self.present if r not in files and r not in kept]
+        if gone:
+            self.remote.fs.rm([(self.remote / r).path for r in gone])
+            self.present.difference_update(gone)
+            for r in gone:
+                self.sent.pop(r, None)
+
+
+def posixpath_join(head: str, tail: str) -> str:
+    return f"{head}/{tail}" if head else tail

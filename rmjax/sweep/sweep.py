@@ -20,6 +20,7 @@ import pathlib
 import time
 from typing import Any, Callable, ContextManager
 
+from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.sweep import store
 from rmjax.sweep.experiment import Experiment, Run
@@ -53,7 +54,9 @@ class SweepResult:
 
 
 def experiment_dir(experiment: Experiment, results: str | pathlib.Path) -> pathlib.Path:
-    return pathlib.Path(results) / experiment.name
+    """``<results>/<name>``: a ``pathlib.Path``, or a :class:`rmjax.storage.RemotePath` for an
+    fsspec URL (``s3://bucket/prefix``)."""
+    return storage.path(results) / experiment.name
 
 
 def _describe(diffs: list[tuple[str, Any, Any]]) -> str:
@@ -188,7 +191,8 @@ def _output_failure(exc: BaseException, exp_dir: pathlib.Path) -> bool:
     from rmjax.train.checkpoint import CheckpointWriteError
 
     return isinstance(exc, CheckpointWriteError) or (
-        isinstance(exc, OSError) and output_error(exc, exp_dir, "") is not None)
+        isinstance(exc, OSError) and not storage.is_remote(exp_dir)
+        and output_error(exc, exp_dir, "") is not None)
 
 
 def _write_error(run_dir: pathlib.Path, exc: BaseException) -> None:

@@ -41,6 +41,7 @@ import jax
 import numpy as np
 from flax import serialization
 
+from rmjax import storage
 from rmjax.errors import UserError
 
 CHECKPOINT_NAME = "checkpoint.msgpack"
@@ -64,7 +65,11 @@ def _no_space(path: pathlib.Path, exc: OSError) -> CheckpointWriteError:
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview, *,
                        sync_dir: bool = False) -> None:
-    """Write ``data`` to ``path`` via a temporary file and ``os.replace`` (never torn)."""
+    """Write ``data`` to ``path`` via a temporary file and ``os.replace`` (never torn); a
+    remote ``path`` (:mod:`rmjax.storage`) is one PUT of the whole object."""
+    if storage.is_remote(path):
+        storage.path(path).write_bytes(data)
+        return
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -149,7 +154,14 @@ def _remove_unreferenced(blocks_dir: pathlib.Path, referenced: set[str]) -> None
 
 
 def exists(directory: str | os.PathLike) -> bool:
-    return (pathlib.Path(directory) / CHECKPOINT_NAME).is_file()
+    return (storage.path(directory) / CHECKPOINT_NAME).is_file()
+
+
+def referenced_blocks(manifest: bytes) -> set[str]:
+    """The block names a checkpoint manifest (``checkpoint.msgpack``'s bytes) refers to."""
+    state = serialization.msgpack_restore(manifest)
+    blocked = json.loads(state.get("blocked_json", "{}"))
+    return {name for entry in blocked.values() for name in entry["blocks"]}
 
 
 def _load_blocked(path: pathlib.Path, blocks_dir: pathlib.Path, entry: dict) -> np.ndarray:

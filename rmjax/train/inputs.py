@@ -21,6 +21,7 @@ import os
 import pathlib
 import shutil
 
+from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.train.checkpoint import atomic_write_text
 
@@ -68,7 +69,7 @@ def file_refs(config) -> list[tuple[str, str]]:
 
 
 def read_manifest(run_dir: str | os.PathLike) -> list[dict] | None:
-    path = pathlib.Path(run_dir) / MANIFEST
+    path = storage.path(run_dir) / MANIFEST
     if not path.is_file():
         return None
     try:
@@ -92,7 +93,7 @@ def _check(entry: dict, run_dir: pathlib.Path) -> None:
 def verify(run_dir: str | os.PathLike) -> list[dict] | None:
     """The stored inputs of the run in ``run_dir`` (``None`` for a new or older run), after
     checking that no original still present has changed (one-line :class:`UserError`)."""
-    run_dir = pathlib.Path(run_dir)
+    run_dir = storage.path(run_dir)
     files = read_manifest(run_dir)
     for entry in files or ():
         _check(entry, run_dir)

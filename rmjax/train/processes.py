@@ -39,6 +39,7 @@ import tempfile
 import time
 from typing import Callable
 
+from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.train import checkpoint
 from rmjax.train.checkpoint import atomic_write_text
@@ -114,12 +115,12 @@ def _layout(out_dir: pathlib.Path, num_seeds: int, processes: int) -> list[SeedG
 
 def uses_processes(out_dir: str | os.PathLike) -> bool:
     """Whether ``out_dir`` holds a run trained by worker processes."""
-    return (pathlib.Path(out_dir) / LAYOUT_NAME).is_file()
+    return (storage.path(out_dir) / LAYOUT_NAME).is_file()
 
 
 def worker_dirs(out_dir: str | os.PathLike) -> list[pathlib.Path]:
     """The workers' directories of a process-layout run, in seed order."""
-    root = pathlib.Path(out_dir) / "workers"
+    root = storage.path(out_dir) / "workers"
     return sorted((p for p in root.iterdir() if p.is_dir() and p.name.isdigit()),
                   key=lambda p: int(p.name)) if root.is_dir() else []
 
