@@ -52,13 +52,16 @@ def path(p) -> "pathlib.Path | RemotePath":
     return RemotePath.from_url(text)
 
 
-_FILESYSTEMS: dict[str, object] = {}
+_FILESYSTEMS: dict[tuple, object] = {}
 
 
 def _filesystem(protocol: str, url: str):
     import fsspec
 
-    if protocol not in _FILESYSTEMS:
+    # One instance per protocol and configuration (a test, say, moves AWS_ENDPOINT_URL).
+    key = (protocol, tuple(sorted((k, v) for k, v in os.environ.items()
+                                  if k.startswith(("AWS_", "FSSPEC_")))))
+    if key not in _FILESYSTEMS:
         try:
             cls = fsspec.get_filesystem_class(protocol)
         except (ValueError, ImportError) as exc:
@@ -68,12 +71,12 @@ def _filesystem(protocol: str, url: str):
             reason = "unknown protocol" if isinstance(exc, ValueError) else f"needs {exc}"
             raise UserError(f"{url}: {reason} '{protocol}://' (fsspec URLs such as "
                             f"{known}; S3 needs pip install 'rmjax[s3]')") from None
-        options = {}
+        options = {"skip_instance_cache": True}
         if protocol in ("s3", "s3a"):
             # Several processes write the same objects: never answer from a stale listing.
             options["use_listings_cache"] = False
-        _FILESYSTEMS[protocol] = cls(**options)
-    return _FILESYSTEMS[protocol]
+        _FILESYSTEMS[key] = cls(**options)
+    return _FILESYSTEMS[key]
 
 
 class RemotePath:
