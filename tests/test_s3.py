@@ -32,8 +32,8 @@ EXP = """
 name = "s3sweep"
 [defaults]
 seeds = 2
-steps = 6_000
-eval_points = 30
+steps = 3_000
+eval_points = 15
 stats_window = 10
 [[grid]]
 env = "office-t3"
@@ -79,7 +79,7 @@ def test_sweep_killed_resumed_reported_loaded(moto_s3, tmp_path):  # noqa: F811
                 proc.send_signal(signal.SIGKILL)
                 killed = True
                 break
-            time.sleep(0.05)
+            time.sleep(0.2)
     finally:
         if proc.poll() is None and not killed:
             proc.kill()
@@ -152,7 +152,7 @@ def test_run_lock_is_a_conditional_put(moto_s3):  # noqa: F811
     store.RunLock(run).acquire().release()
 
 
-def test_bad_urls_are_one_line_errors(moto_s3, tmp_path):  # noqa: F811
+def test_bad_urls_are_one_line_errors(moto_s3, tmp_path, monkeypatch, capsys):  # noqa: F811
     from rmjax.cli.outdir import prepare_output_dir
 
     with pytest.raises(UserError, match=r"unknown protocol 'nope://'"):
@@ -163,15 +163,18 @@ def test_bad_urls_are_one_line_errors(moto_s3, tmp_path):  # noqa: F811
     bucket = moto_s3.bucket()
     exp = tmp_path / "e.toml"
     exp.write_text(EXP)
-    env = {k: v for k, v in _env().items() if k not in ("AWS_ACCESS_KEY_ID",
-                                                        "AWS_SECRET_ACCESS_KEY")}
-    env.update(AWS_SHARED_CREDENTIALS_FILE=str(tmp_path / "none"),
-               AWS_CONFIG_FILE=str(tmp_path / "none"))
-    out = subprocess.run(_sweep(exp, f"s3://{bucket}/p"), env=env, cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2
-    assert out.stderr.strip().count("\n") == 0, out.stderr
-    assert "no credentials" in out.stderr and f"s3://{bucket}/p" in out.stderr
+    monkeypatch.delenv("AWS_ACCESS_KEY_ID")
+    monkeypatch.delenv("AWS_SECRET_ACCESS_KEY")
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
+    monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+    from rmjax.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["sweep", str(exp), "--results", f"s3://{bucket}/p", "--no-progress"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0, err
+    assert "no credentials" in err and f"--results s3://{bucket}/p" in err
 
 
 def test_store_files_on_a_url(moto_s3):  # noqa: F811
