@@ -22,7 +22,7 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
                stop_after_chunks: int | None = None,
                processes: int | None = None,
                watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S,
-               tensorboard: bool = True) -> TrainResult:
+               tensorboard: bool = True, lock_wait_s: float = 0.0) -> TrainResult:
     """Train ``config`` writing config/metrics/summary/checkpoint under ``run_dir``.
 
     Metrics, the learner's diagnostics (``learner.csv``) and a partial summary (``"complete":
@@ -37,19 +37,21 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     with its environment worker pool; ``processes`` does not apply).
 
     The run's lock (:class:`rmjax.sweep.store.RunLock`) is held throughout: a run already
-    being trained elsewhere raises :class:`rmjax.sweep.store.RunLocked`. A remote
+    being trained elsewhere raises :class:`rmjax.sweep.store.RunLocked` (after waiting up to
+    ``lock_wait_s`` for that holder to finish or go stale). A remote
     ``run_dir`` (an fsspec URL, :mod:`rmjax.storage`) trains in a local staging copy,
     downloaded first and uploaded after every chunk (:class:`rmjax.sweep.store.StagedRun`).
     """
     kwargs = dict(extra_record=extra_record, stop_after_chunks=stop_after_chunks,
                   processes=processes, watchdog_s=watchdog_s, tensorboard=tensorboard)
     if not storage.is_remote(run_dir):
-        with store.run_lock(run_dir):
+        with store.run_lock(run_dir, wait_s=lock_wait_s):
             return _run_here(config, pathlib.Path(run_dir), progress_fn, **kwargs)
     import tempfile
 
     remote = storage.path(run_dir)
-    with store.run_lock(remote), tempfile.TemporaryDirectory(prefix="rmjax-stage-") as tmp:
+    with store.run_lock(remote, wait_s=lock_wait_s), \
+            tempfile.TemporaryDirectory(prefix="rmjax-stage-") as tmp:
         staged = store.StagedRun(remote, pathlib.Path(tmp) / remote.name)
         staged.download()
 

@@ -200,13 +200,16 @@ class RunLock:
 
     Taken by exclusive creation (``O_EXCL`` locally, a conditional PUT on object storage)
     and rewritten every ``heartbeat_s`` by a thread. A lock left by a dead holder (same host
-    and its process gone, or no heartbeat for ``stale_s``) is taken over.
+    and its process gone, or no heartbeat for ``stale_s``) is taken over. A live-looking
+    holder raises :class:`RunLocked` at once, or after ``wait_s`` seconds of waiting for it
+    to release or go stale (a retry after a machine was lost waits ``stale_s``).
     """
 
-    def __init__(self, run_dir, *, heartbeat_s: float = HEARTBEAT_S, stale_s: float = STALE_S):
+    def __init__(self, run_dir, *, heartbeat_s: float = HEARTBEAT_S, stale_s: float = STALE_S,
+                 wait_s: float = 0.0):
         self.run_dir = storage.path(run_dir)
         self.path = self.run_dir / LOCK_NAME
-        self.heartbeat_s, self.stale_s = heartbeat_s, stale_s
+        self.heartbeat_s, self.stale_s, self.wait_s = heartbeat_s, stale_s, wait_s
         self.token = uuid.uuid4().hex
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -243,6 +246,16 @@ class RunLock:
         return held.get("host") == socket.gethostname() and not _pid_alive(int(held["pid"]))
 
     def acquire(self) -> "RunLock":
+        deadline = time.monotonic() + self.wait_s
+        while True:
+            try:
+                return self._try_acquire()
+            except RunLocked:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(min(self.heartbeat_s, max(0.1, deadline - time.monotonic())))
+
+    def _try_acquire(self) -> "RunLock":
         for _ in range(3):
             if self._create():
                 self._thread = threading.Thread(target=self._beat, daemon=True,
