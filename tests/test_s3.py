@@ -188,3 +188,28 @@ def test_store_files_on_a_url(moto_s3):  # noqa: F811
         {"seed": 0, "step": 10, "episode_return": 1.5}]
     assert [p.name for p in storage.path(run).iterdir()] == ["metrics.csv", "summary.json"]
     assert storage.path("file:///tmp/x") == pathlib.Path("/tmp/x")
+
+
+def test_sweep_results_key(moto_s3, tmp_path, capsys):  # noqa: F811
+    """``[sweep] results`` is the store root when --results is not given; bad keys are
+    one-line errors."""
+    from rmjax.cli import main
+
+    bucket = moto_s3.bucket()
+    exp = tmp_path / "keyed.toml"
+    exp.write_text(EXP.replace('name = "s3sweep"', 'name = "keyed"')
+                   + f'[sweep]\nresults = "s3://{bucket}/root"\n')
+    assert load_experiment(exp).results == f"s3://{bucket}/root"
+    done = f"s3://{bucket}/root/keyed/office-t3__cpb"
+    store.write_results(done, [], {"complete": True})
+    with pytest.raises(SystemExit) as exit_:
+        main(["sweep", str(exp), "--list"])
+    assert exit_.value.code == 0
+    listed = dict(line.split("\t")[:2] for line in capsys.readouterr().out.splitlines())
+    assert listed == {"office-t3__cpb": "complete", "office-t3__crm": "new"}
+    exp.write_text(EXP + '[sweep]\nresult = "x"\n')
+    with pytest.raises(UserError, match=r"\[sweep\]: unknown key 'result'.*results"):
+        load_experiment(exp)
+    exp.write_text(EXP + '[sweep]\nresults = "nope://x/y"\n')
+    with pytest.raises(UserError, match="unknown protocol 'nope://'"):
+        load_experiment(exp)
