@@ -213,3 +213,41 @@ def test_sweep_results_key(moto_s3, tmp_path, capsys):  # noqa: F811
     exp.write_text(EXP + '[sweep]\nresults = "nope://x/y"\n')
     with pytest.raises(UserError, match="unknown protocol 'nope://'"):
         load_experiment(exp)
+
+
+def test_staged_upload_keeps_the_bucket_resumable(moto_s3, tmp_path):  # noqa: F811
+    """A manifest goes up only once every block it names is in the bucket; blocks the bucket's
+    manifest still names are never deleted."""
+    import numpy as np
+
+    from rmjax.train import checkpoint
+
+    remote = storage.path(f"s3://{moto_s3.bucket()}/e/run")
+    local = tmp_path / "stage"
+    big = checkpoint.BLOCK_BYTES // 4 + 1  # float32s: just over one block
+    template = {"x": np.zeros(big, np.float32)}
+    staged = store.StagedRun(remote, local)
+    staged.download()
+    checkpoint.save(local, {"x": np.full(big, 1.0, np.float32)}, {"chunks_done": 1})
+    staged.push()
+
+    def restored_from_bucket(where):
+        fresh = store.StagedRun(remote, tmp_path / where)
+        fresh.download()
+        return checkpoint.restore(fresh.local, template)
+
+    carry, progress = restored_from_bucket("a")
+    assert progress["chunks_done"] == 1 and float(carry["x"][0]) == 1.0
+    checkpoint.save(local, {"x": np.full(big, 2.0, np.float32)}, {"chunks_done": 2})
+    blocks = sorted((local / checkpoint.BLOCKS_DIR).iterdir())
+    held = blocks[0].read_bytes()
+    blocks[0].unlink()  # as if a later save had already removed it before this push read it
+    staged.push()
+    carry, progress = restored_from_bucket("b")  # still the first checkpoint, whole
+    assert progress["chunks_done"] == 1 and float(carry["x"][0]) == 1.0
+    blocks[0].write_bytes(held)
+    staged.push()
+    carry, progress = restored_from_bucket("c")
+    assert progress["chunks_done"] == 2 and float(carry["x"][-1]) == 2.0
+    names = {p.name for p in (remote / checkpoint.BLOCKS_DIR).iterdir()}
+    assert names == {p.name for p in (local / checkpoint.BLOCKS_DIR).iterdir()}
