@@ -201,8 +201,18 @@ def _executor(folder: pathlib.Path, spec: SlurmSpec, cluster: str, name: str):
     return executor
 
 
-def logs_dir(exp_dir: pathlib.Path, spec: SlurmSpec) -> pathlib.Path:
-    return pathlib.Path(spec.logs) / exp_dir.name if spec.logs else exp_dir / LOGS_DIR
+def logs_dir(exp_dir, spec: SlurmSpec) -> pathlib.Path:
+    """Where submitit keeps the jobs' files: a file system the login and compute nodes share
+    (results on object storage need ``logs``: submitit writes plain files)."""
+    from rmjax import storage
+
+    if spec.logs:
+        return pathlib.Path(spec.logs) / exp_dir.name
+    if storage.is_remote(exp_dir):
+        raise UserError(f"--launcher slurm with results at {exp_dir}: set [slurm] logs (or "
+                        "--slurm-logs) to a directory the compute nodes share; submitit's job "
+                        "files cannot go to object storage")
+    return exp_dir / LOGS_DIR
 
 
 class _EarlierLocalJob:
