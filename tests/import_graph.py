@@ -17,7 +17,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "rmjax"
 
 # Lower numbers are lower layers. Same number: may import each other, but not in a circle.
 LAYERS = {
-    "errors": 0, "_quiet": 0, "rm": 0,
+    "errors": 0, "_quiet": 0, "storage": 0, "rm": 0,
     "envs": 1, "experience": 1,
     "hostenv": 2,
     "agents": 3,
