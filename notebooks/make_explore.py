@@ -145,7 +145,7 @@ results["crm"].tail(SEEDS)"""),
 The running average of reward per step of the epsilon-greedy training episodes, divided by the
 expected reward per step of the optimal policy with the same epsilon; mean over seeds with the
 25th-75th percentile band (what `rmjax sweep` plots)."""),
-    ("code", """from rmjax.sweep.plots import curve_stats
+    ("code", """from rmjax.report.plots import curve_stats
 
 fig, ax = plt.subplots(figsize=(6.4, 4))
 for algo, df in results.items():
@@ -155,8 +155,8 @@ for algo, df in results.items():
 ax.axhline(0.9, ls="--", color="0.5", lw=1)
 ax.set(xlabel="environment steps", ylabel="normalised reward per step", title=ENV)
 ax.legend();"""),
-    ("code", """from rmjax.sweep.plots import interval_estimates
-from rmjax.sweep.report import final_values, steps_to_threshold
+    ("code", """from rmjax.report.plots import interval_estimates
+from rmjax.report.markdown import final_values, steps_to_threshold
 
 scores = {algo: final_values(df, "normalized_reward_per_step") for algo, df in results.items()}
 estimates, method = interval_estimates({k: v[:, None] for k, v in scores.items()}, reps=500)

@@ -29,7 +29,7 @@ def load(exp_dir: str | pathlib.Path):
     """One DataFrame of every run's metrics under ``exp_dir`` (see the module doc)."""
     import pandas as pd
 
-    from rmjax.sweep.report import collect_runs
+    from rmjax.report.markdown import collect_runs
     from rmjax.sweep import store
     from rmjax.train.defaults import default_learner
 

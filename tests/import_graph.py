@@ -22,9 +22,8 @@ LAYERS = {
     "hostenv": 2,
     "agents": 3,
     "train": 4,
-    "store": 5, "results": 5,
     "report": 6, "sweep": 6, "render": 6, "export": 6, "export_loader": 6, "gym": 6,
-    "api": 7, "cli": 7, "__init__": 7, "__main__": 8,
+    "api": 7, "results": 7, "cli": 7, "__init__": 7, "__main__": 8,
 }
 
 

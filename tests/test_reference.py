@@ -1,4 +1,4 @@
-"""The report's reference overlay (rmjax.sweep.reference) on small stored result trees."""
+"""The report's reference overlay (rmjax.report.reference) on small stored result trees."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from rmjax.errors import UserError
-from rmjax.sweep import reference, store
+from rmjax.report import reference, store
 from rmjax.sweep.experiment import ReportSpec, load_experiment, parse_experiment
-from rmjax.sweep.report import write_report
+from rmjax.report.markdown import write_report
 
 ORIGINAL = reference.SOURCES["original"]
 STEPS = [50_000, 100_000, 250_000, 500_000]
@@ -131,7 +131,7 @@ def test_per_seed_table_against_the_shipped_cheetah_seeds(cheetah_dir):
 
 
 def test_the_plot_gets_the_reference_bands(cheetah_dir, monkeypatch):
-    from rmjax.sweep import plots
+    from rmjax.report import plots
 
     seen = {}
     real = plots.learning_curves
@@ -158,7 +158,7 @@ def test_the_plot_gets_the_reference_bands(cheetah_dir, monkeypatch):
 
 def test_hrm_runs_map_to_the_originals_hrm_and_a_task_without_a_domain_is_noted(
         tmp_path, monkeypatch):
-    from rmjax.sweep import plots
+    from rmjax.report import plots
 
     exp_dir = tmp_path / "office"
     vals = {"normalized_reward_per_step": [[0.1, 0.5, 0.8, 0.9]] * 2}

@@ -14,8 +14,8 @@ import pytest
 
 from rmjax.errors import UserError
 from rmjax.sweep.experiment import load_experiment
-from rmjax.sweep.plots import interval_estimates, iqm
-from rmjax.sweep.report import final_values, steps_to_threshold
+from rmjax.report.plots import interval_estimates, iqm
+from rmjax.report.markdown import final_values, steps_to_threshold
 from rmjax.sweep.sweep import run_sweep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -121,7 +121,7 @@ def test_report_uses_rliable(tmp_path, monkeypatch):
     import rliable.library as rly
 
     from rmjax.sweep.experiment import ReportSpec
-    from rmjax.sweep.report import write_report
+    from rmjax.report.markdown import write_report
 
     calls = []
     for fn in ("get_interval_estimates", "create_performance_profile"):
@@ -160,7 +160,7 @@ def test_report_uses_rliable(tmp_path, monkeypatch):
 def test_aggregates_are_rliables(monkeypatch):
     from rliable import metrics as rmetrics
 
-    from rmjax.sweep import aggregates
+    from rmjax.report import aggregates
 
     rng = np.random.default_rng(1)
     x, y = rng.normal(1.0, 1.0, (6, 2)), rng.normal(0.0, 1.0, (8, 2))
@@ -230,7 +230,7 @@ def test_first_lap_per_seed_table():
 
     import pandas as pd
 
-    from rmjax.sweep.report import RunData, first_event_rows
+    from rmjax.report.markdown import RunData, first_event_rows
 
     df = pd.DataFrame({"seed": [0, 0, 0, 1, 1, 1], "step": [10, 20, 30, 10, 20, 30],
                        "laps": [0.0, 2.0, 5.0, 0.0, 0.0, 0.0],
@@ -247,7 +247,7 @@ def test_events_per_episode_over_the_last_interval_and_the_run():
 
     import pandas as pd
 
-    from rmjax.sweep.report import RunData, event_rate_row
+    from rmjax.report.markdown import RunData, event_rate_row
 
     # cumulative counts, as host tasks record them; two seeds pooled
     df = pd.DataFrame({"seed": [0, 0, 1, 1], "step": [100, 200, 100, 200],
@@ -266,7 +266,7 @@ def test_run_labels_match_across_tasks():
     cross-task aggregates pair the same variant on every task."""
     import types
 
-    from rmjax.sweep.report import run_labels
+    from rmjax.report.markdown import run_labels
 
     runs = lambda env: [types.SimpleNamespace(algo=a, name=f"{env}__{n}")  # noqa: E731
                         for a, n in [("cpb", "cpb"), ("rs", "rs"),
@@ -279,7 +279,7 @@ def test_run_labels_match_across_tasks():
 def test_baseline_is_the_plain_cpb_run_when_several_runs_use_cpb():
     """HRM and shaping run as ``--algo cpb`` beside plain CPB: the probability of improvement
     still compares every run against the plain one (it had no section at all before)."""
-    from rmjax.sweep.aggregates import _pairs, baseline_label
+    from rmjax.report.aggregates import _pairs, baseline_label
 
     assert baseline_label([("cpb", "cpb"), ("crm", "crm"), ("cpb__hrm", "cpb")]) == "cpb"
     assert baseline_label([("x__cpb__hrm", "cpb"), ("x__cpb", "cpb")]) == "x__cpb"
@@ -296,7 +296,7 @@ def test_baseline_is_the_plain_cpb_run_when_several_runs_use_cpb():
 
 
 def test_a_baseline_may_be_given_as_the_full_run_name():
-    from rmjax.sweep.report import baseline_as_label
+    from rmjax.report.markdown import baseline_as_label
 
     tasks = [("swimmer-circle", "reward_per_step",
               [("crm__ddpg.matmul_dtype=float32", "crm", None),
@@ -311,7 +311,7 @@ def test_a_baseline_may_be_given_as_the_full_run_name():
 
 def test_a_baseline_naming_no_run_is_said_in_the_report(tmp_path):
     from rmjax.sweep.experiment import ReportSpec
-    from rmjax.sweep.report import write_report
+    from rmjax.report.markdown import write_report
 
     exp_dir = tmp_path / "fake"
     rng = np.random.default_rng(0)
@@ -356,7 +356,7 @@ def test_normalise_by_the_best_episode_of_any_run(tmp_path):
     best of any run (round robin: t0 0.2 from crm, t1 0.25 from cpb; single: 0.05), and each
     point is the window's per-task shares over their task's best."""
     from rmjax.sweep.experiment import ReportSpec
-    from rmjax.sweep.report import add_best_normalized, collect_runs, write_report
+    from rmjax.report.markdown import add_best_normalized, collect_runs, write_report
 
     nan = math.nan
     exp_dir = tmp_path / "water"
@@ -400,7 +400,7 @@ def test_normalise_by_the_best_episode_of_any_run(tmp_path):
 
 def test_normalise_best_needs_the_best_columns_and_a_reward_metric(tmp_path):
     from rmjax.sweep.experiment import ReportSpec
-    from rmjax.sweep.report import write_report
+    from rmjax.report.markdown import write_report
 
     exp_dir = tmp_path / "old"
     _stored_run(exp_dir, "water-single-m1", "cpb",

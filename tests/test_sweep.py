@@ -170,6 +170,6 @@ def test_ray_launcher(tmp_path):
 
 
 def test_no_ray_import_without_launcher():
-    code = ("import sys, rmjax.cli.sweep_cmd, rmjax.sweep.sweep, rmjax.sweep.report; "
+    code = ("import sys, rmjax.cli.sweep_cmd, rmjax.sweep.sweep, rmjax.report.markdown; "
             "assert 'ray' not in sys.modules, 'ray imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, env=_env())

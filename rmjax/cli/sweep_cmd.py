@@ -155,7 +155,7 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
 def plot_command(results_dir, no_swimmer_path):
     """Regenerate RESULTS_DIR/report.md and RESULTS_DIR/plots/ from stored results."""
     from rmjax import storage
-    from rmjax.sweep.report import write_report
+    from rmjax.report.markdown import write_report
 
     path = storage.path(results_dir)
     if not no_swimmer_path:

@@ -51,7 +51,7 @@ from rmjax.errors import UserError
 
 TaskFactory = Callable[..., Task]
 
-# Report plots an entry may ask for (rmjax.sweep.report draws them).
+# Report plots an entry may ask for (rmjax.report.markdown draws them).
 REPORT_PLOTS = ("swimmer_path",)
 NORMALIZED_METRIC = "normalized_reward_per_step"
 

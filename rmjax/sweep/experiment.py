@@ -44,7 +44,7 @@ from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_table
 from rmjax.train.defaults import default_algo, default_learner, task_defaults
 
 GRID_META_KEYS = ("tag",)
-# The report's metric under normalise = "best" (rmjax.sweep.report.add_best_normalized).
+# The report's metric under normalise = "best" (rmjax.report.markdown.add_best_normalized).
 BEST_NORMALIZED_METRIC = "normalized_by_best_reward_per_step"
 NORMALISE = ("none", "best")
 Episodes = Annotated[int, pydantic.Field(ge=1)]
@@ -80,7 +80,7 @@ class ReportSpec(pydantic.BaseModel):
         "every other run of a task with; default: the task's CPB run, or its plainest one "
         "when several runs use CPB")
     reference: str | dict[str, str] | None = pydantic.Field(
-        None, description="published results drawn beside ours (rmjax.sweep.reference): "
+        None, description="published results drawn beside ours (rmjax.report.reference): "
         "'original', 'original:<domain>', a directory of the same format, or a table env -> "
         "one of these")
     reference_steps: list[pydantic.PositiveInt] | None = pydantic.Field(
@@ -91,7 +91,7 @@ class ReportSpec(pydantic.BaseModel):
     @classmethod
     def _check_reference(cls, value):
         if value is not None:
-            from rmjax.sweep.reference import check_setting
+            from rmjax.report.reference import check_setting
 
             check_setting(value)
         return value

@@ -192,7 +192,7 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
     order = {r.name: i for i, r in enumerate(runs)}
     outcomes.sort(key=lambda o: order[o.name])
     if write_report:
-        from rmjax.sweep.report import write_report as _write
+        from rmjax.report.markdown import write_report as _write
 
         _write(exp_dir, experiment.report)
     return SweepResult(experiment, exp_dir, outcomes)

@@ -1,5 +1,5 @@
 """A stored policy: restore one seed's learner from a run directory and roll out greedy
-episodes with it (what ``rmjax eval`` and :func:`rmjax.sweep.plots.rollout_greedy` share).
+episodes with it (what ``rmjax eval`` and :func:`rmjax.report.plots.rollout_greedy` share).
 
 - :func:`load_policy`: the run's config and trainer, and seed ``i``'s learner state, from
   ``RUN_DIR/checkpoint.msgpack`` (single-process runs) or ``RUN_DIR/workers/<g>/``

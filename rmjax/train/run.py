@@ -46,7 +46,7 @@ def seed_keys(config: TrainConfig) -> jax.Array:
 # one column per task (TASK_COLUMNS), for the report's normalise = "best".
 PARTS_KEYS = ("reward_per_step_parts", "eval_reward_per_step_parts",
               "best_reward_per_step_parts")
-# parts key -> the column of task k (rmjax.sweep.report reads them back)
+# parts key -> the column of task k (rmjax.report.markdown reads them back)
 TASK_COLUMNS = {"reward_per_step_parts": "reward_per_step_share_t{}",
                 "best_reward_per_step_parts": "best_reward_per_step_t{}"}
 

@@ -3,43 +3,23 @@
 - :func:`learning_curves`: the metric (running average of reward per step, normalised for
   office) against environment steps; mean over seeds with the 25th-75th percentile band, one
   line per algorithm, one figure per task; with ``[report] reference``, the published
-  results' median and 25th-75th band beside each (:mod:`rmjax.sweep.reference`).
+  results' median and 25th-75th band beside each (:mod:`rmjax.report.reference`).
 - :func:`final_comparison`: IQM of the final-point metric with stratified-bootstrap 95%
   confidence intervals (rliable), one panel per task (plus an aggregate over tasks sharing a
   normalised metric). The probability of improvement, performance profiles and IQM curves
-  over training are in :mod:`rmjax.sweep.aggregates`.
+  over training are in :mod:`rmjax.report.aggregates`.
 - :func:`swimmer_path`: the head's path of a trained swimmer policy (one greedy episode from
   the run's checkpoint) over the quadrant map and the kill zone.
 """
 
 from __future__ import annotations
 
-import os
 import pathlib
 from typing import Any
 
 import numpy as np
 
-os.environ.setdefault("MPLBACKEND", "Agg")
-
-ALGO_COLORS = {"cpb": "tab:blue", "crm": "tab:orange", "rs": "tab:green", "crm-rs": "tab:red"}
-
-
-def _pyplot():
-    import matplotlib
-
-    if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _color(algo: str, i: int) -> str:
-    return ALGO_COLORS.get(algo, f"C{(i + 4) % 10}")
-
-
-# -- learning curves ---------------------------------------------------------------------------
+from rmjax.report import style
 
 def curve_stats(df, metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """steps, mean, q25, q75 over seeds of ``metric`` (NaN where no seed has a value yet)."""
@@ -61,13 +41,13 @@ def learning_curves(curves: list[tuple[str, Any]], metric: str, path: str | path
                     title: str, threshold: float | None = None,
                     reference: list | None = None) -> pathlib.Path:
     """``curves``: ``(label, metrics DataFrame)`` per line (label = algorithm or run name).
-    ``reference``: :class:`rmjax.sweep.reference.Band` s, each drawn as a dashed median
+    ``reference``: :class:`rmjax.report.reference.Band` s, each drawn as a dashed median
     with a hatched 25-75 band in the colour of the curve labelled ``band.like``."""
-    plt = _pyplot()
+    plt = style.pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     colors = {}
     for i, (label, df) in enumerate(curves):
-        colors[label] = color = _color(label.split(" ")[0], i)
+        colors[label] = color = style.color(label.split(" ")[0], i)
         if df is None or metric not in df.columns or df.empty:
             continue
         steps, mean, q25, q75 = curve_stats(df, metric)
@@ -109,17 +89,17 @@ def interval_estimates(score_dict: dict[str, np.ndarray], reps: int = 2000,
     """IQM with stratified-bootstrap 95% CIs per algorithm: ``{algo: (iqm, lo, hi)}``.
 
     ``score_dict[algo]`` is ``[num_runs, num_tasks]``. Computed by ``rliable.library``
-    (:func:`rmjax.sweep.aggregates.interval_estimates`; a clear error, no fallback, when it
+    (:func:`rmjax.report.aggregates.interval_estimates`; a clear error, no fallback, when it
     does not import). Returns the estimates and the name of the method used.
     """
-    from rmjax.sweep import aggregates
+    from rmjax.report import aggregates
 
     return aggregates.interval_estimates(score_dict, reps, seed), aggregates.METHOD
 
 
 def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Path:
     """One panel per entry ``{"title", "metric", "estimates": {algo: (iqm, lo, hi)}}``."""
-    plt = _pyplot()
+    plt = style.pyplot()
     n = max(1, len(panels))
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 0.5 + 0.55 * max(
         [len(p["estimates"]) for p in panels] + [2])), dpi=110, squeeze=False)
@@ -127,7 +107,7 @@ def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Pa
         algos = list(panel["estimates"])
         for i, algo in enumerate(algos):
             m, lo, hi = panel["estimates"][algo]
-            color = _color(algo, i)
+            color = style.color(algo, i)
             ax.barh(i, hi - lo, left=lo, height=0.6, color=color, alpha=0.35)
             ax.plot([m, m], [i - 0.3, i + 0.3], color=color, lw=2.5)
         ax.set_yticks(range(len(algos)), algos)
@@ -166,7 +146,7 @@ def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
 
-    plt = _pyplot()
+    plt = style.pyplot()
     xy = np.asarray(rollout["obs_env"])[:, 8:10]
     reward = np.asarray(rollout["reward"])
     lim = max(1.5, float(np.abs(xy).max()) * 1.1)

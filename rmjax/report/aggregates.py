@@ -32,6 +32,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from rmjax.errors import UserError
+from rmjax.report import style
 
 METHOD = "rliable stratified bootstrap"
 BASELINE_ALGO = "cpb"
@@ -68,6 +69,15 @@ def _matrix(scores) -> np.ndarray:
 
 
 # -- statistics --------------------------------------------------------------------------------
+
+def final_values(df, metric: str) -> np.ndarray:
+    """The metric at each seed's last evaluation point (NaNs dropped)."""
+    if df is None or metric not in df.columns or df.empty:
+        return np.array([])
+    last = df.sort_values("step").groupby("seed").tail(1)
+    vals = last[metric].to_numpy(dtype=float)
+    return vals[np.isfinite(vals)]
+
 
 def interval_estimates(score_dict: dict[str, np.ndarray], reps: int = 2000,
                        seed: int = 0) -> dict[str, tuple[float, float, float]]:
@@ -159,33 +169,12 @@ def _stack_tasks(per_task: list[np.ndarray]) -> np.ndarray:
 
 # -- figures -------------------------------------------------------------------------------------
 
-def _pyplot():
-    from rmjax.sweep.plots import _pyplot as pyplot
-
-    return pyplot()
-
-
-def _color(algo: str, i: int) -> str:
-    from rmjax.sweep.plots import _color as color
-
-    return color(algo, i)
-
-
-def _save(fig, path: pathlib.Path) -> pathlib.Path:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path)
-    _pyplot().close(fig)
-    return path
-
-
 def plot_probability_of_improvement(rows: list[dict], path) -> pathlib.Path:
     """One bar (P and its CI) per ``{"task", "x", "y", "p", "lo", "hi"}``."""
-    plt = _pyplot()
+    plt = style.pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 0.6 + 0.45 * max(2, len(rows))), dpi=110)
     for i, r in enumerate(rows):
-        color = _color(r["x"], i)
+        color = style.color(r["x"], i)
         ax.barh(i, r["hi"] - r["lo"], left=r["lo"], height=0.6, color=color, alpha=0.35)
         ax.plot([r["p"], r["p"]], [i - 0.3, i + 0.3], color=color, lw=2.5)
     ax.set_yticks(range(len(rows)), [f"{r['task']}: {r['x']} > {r['y']}" for r in rows],
@@ -196,19 +185,19 @@ def plot_probability_of_improvement(rows: list[dict], path) -> pathlib.Path:
     ax.set_xlabel("P(X > Y)")
     ax.set_title("probability of improvement (95% CIs)", fontsize=9)
     ax.grid(axis="x", alpha=0.3)
-    return _save(fig, path)
+    return style.save(fig, path)
 
 
 def plot_curves(panels: list[dict], path, *, xlabel: str, ylabel: str, ylim=None,
                 logy: bool = False) -> pathlib.Path:
     """Panels ``{"title", "x": {algo: x} or array, "curves": {algo: (y, lo, hi)}}``."""
-    plt = _pyplot()
+    plt = style.pyplot()
     n = max(1, len(panels))
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), dpi=110, squeeze=False)
     for ax, panel in zip(axes[0], panels):
         for i, (algo, (y, lo, hi)) in enumerate(panel["curves"].items()):
             x = panel["x"][algo] if isinstance(panel["x"], dict) else panel["x"]
-            color = _color(algo.split(" ")[0], i)
+            color = style.color(algo.split(" ")[0], i)
             ax.plot(x, y, color=color, lw=1.8, label=algo)
             ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
         ax.set_title(panel["title"], fontsize=9)
@@ -219,7 +208,7 @@ def plot_curves(panels: list[dict], path, *, xlabel: str, ylabel: str, ylim=None
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="best")
-    return _save(fig, path)
+    return style.save(fig, path)
 
 
 # -- the report's sections -----------------------------------------------------------------------
@@ -270,8 +259,6 @@ def report_sections(tasks: list[tuple[str, str, list[tuple[str, str, Any]]]], *,
     report's tables show them. Tasks that share a normalised metric are also aggregated.
     ``baseline``: the label every run is compared with (:func:`baseline_label`).
     """
-    from rmjax.sweep.report import final_values
-
     finals = []  # (env, metric, {label: final values}, {label: algo})
     for env, metric, curves in tasks:
         scores = {lab: final_values(df, metric) for lab, _, df in curves}

@@ -22,6 +22,7 @@ import numpy as np
 
 from rmjax import storage
 from rmjax.errors import UserError
+from rmjax.report.aggregates import final_values
 from rmjax.sweep import store
 from rmjax.sweep.experiment import BEST_NORMALIZED_METRIC, ReportSpec
 from rmjax.train.checkpoint import atomic_write_text
@@ -109,15 +110,6 @@ def load_report_spec(exp_dir: str | pathlib.Path) -> ReportSpec:
 
 
 # -- statistics --------------------------------------------------------------------------------
-
-def final_values(df, metric: str) -> np.ndarray:
-    """The metric at each seed's last evaluation point (NaNs dropped)."""
-    if df is None or metric not in df.columns or df.empty:
-        return np.array([])
-    last = df.sort_values("step").groupby("seed").tail(1)
-    vals = last[metric].to_numpy(dtype=float)
-    return vals[np.isfinite(vals)]
-
 
 def steps_to_threshold(df, metric: str, threshold: float) -> tuple[float, int, int]:
     """(median over seeds of the first step with metric >= threshold (inf: never), reached, n)."""
@@ -289,7 +281,7 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def _swimmer_rollout_plot(run: RunData, metric: str, path: pathlib.Path) -> str | None:
-    from rmjax.sweep import plots
+    from rmjax.report import plots
 
     vals = run.metrics.sort_values("step").groupby("seed").tail(1) \
         if run.metrics is not None and metric in run.metrics.columns else None
@@ -377,7 +369,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
     ``exp_dir`` may be an fsspec URL (:func:`_write_remote_report`); ``location`` is the
     name the report gives its results (default ``exp_dir``)."""
     from rmjax.envs import registry
-    from rmjax.sweep import plots, reference
+    from rmjax.report import plots, reference
 
     if storage.is_remote(exp_dir):
         return _write_remote_report(storage.path(exp_dir), spec, swimmer_path)
@@ -550,8 +542,8 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
                     + ": bootstrap intervals and probabilities over so few seeds say little; "
                     "read them as a description of these seeds, not as a test.", ""]
     # rliable's aggregates: probability of improvement over CPB, performance profiles, IQM
-    # over training (rmjax.sweep.aggregates), labelled as in the tables above.
-    from rmjax.sweep import aggregates
+    # over training (rmjax.report.aggregates), labelled as in the tables above.
+    from rmjax.report import aggregates
 
     stat_tasks = []
     for env in envs:
