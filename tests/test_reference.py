@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from rmjax.errors import UserError
-from rmjax.report import reference, store
+from rmjax.report import reference
+from rmjax.sweep import store
 from rmjax.sweep.experiment import ReportSpec, load_experiment, parse_experiment
 from rmjax.report.markdown import write_report
 
