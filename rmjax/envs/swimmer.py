@@ -61,6 +61,8 @@ START_XY = (-0.5, 0.5)
 RESET_NOISE_SCALE = 0.1
 CTRL_COST_WEIGHT = 1e-4
 KILL_RADIUS = 0.25  # the kill zone is a disc of diameter 0.5 at the origin
+# The quadrants the RM circles through, A -> B -> C -> D -> A: the signs of (x, y) in each
+QUADRANTS = {"A": (-1, 1), "B": (-1, -1), "C": (1, -1), "D": (1, 1)}
 EPISODE_LENGTH = 1000
 SOLVER_ITERATIONS = 2
 SOLVER_LS_ITERATIONS = 6

@@ -132,19 +132,23 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
 
     Returns ``obs_env`` (the environment observations from the reset through the episode's
     last step, ``[T + 1, obs]``), ``rm_state`` (``[T + 1]``), ``reward`` and ``done``
-    (``[T]``), where T is the episode's length.
+    (``[T]``), where T is the episode's length, and ``events`` (the task's event counts per
+    step, e.g. the swimmer's ``laps`` and ``killed``, each ``[T]``).
     """
     from rmjax.train.greedy import greedy_episode, load_policy
 
     ep = greedy_episode(load_policy(run_dir, seed_index, config), key=key)
-    return {k: ep[k] for k in ("obs_env", "rm_state", "reward", "done")}
+    return {k: ep[k] for k in ("obs_env", "rm_state", "reward", "done", "events")}
 
 
 def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
                  title: str) -> pathlib.Path:
-    """Head path (obs_env[..., 8:10]) over the quadrant map A..D and the kill zone E."""
+    """Head path (obs_env[..., 8:10]) over the quadrant map A..D and the kill zone E, with the
+    steps where the task's events counted a lap or the kill zone (:mod:`rmjax.envs.swimmer`)."""
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
+
+    from rmjax.envs.swimmer import KILL_RADIUS, QUADRANTS
 
     plt = style.pyplot()
     xy = np.asarray(rollout["obs_env"])[:, 8:10]
@@ -153,10 +157,10 @@ def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
     fig, ax = plt.subplots(figsize=(5.0, 5.0), dpi=110)
     ax.axhline(0, color="0.5", lw=0.8)
     ax.axvline(0, color="0.5", lw=0.8)
-    for label, (qx, qy) in {"A": (-1, 1), "B": (-1, -1), "C": (1, -1), "D": (1, 1)}.items():
+    for label, (qx, qy) in QUADRANTS.items():
         ax.text(qx * lim * 0.85, qy * lim * 0.85, label, fontsize=16, color="0.5",
                 ha="center", va="center")
-    ax.add_patch(Circle((0, 0), 0.25, color="tab:red", alpha=0.3, lw=0))
+    ax.add_patch(Circle((0, 0), KILL_RADIUS, color="tab:red", alpha=0.3, lw=0))
     ax.text(0, 0, "E", color="tab:red", ha="center", va="center", fontsize=12)
     if len(xy) > 1:
         segs = np.stack([xy[:-1], xy[1:]], axis=1)
@@ -165,11 +169,12 @@ def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
         ax.add_collection(lc)
         fig.colorbar(lc, ax=ax, fraction=0.046, pad=0.04, label="step")
     ax.plot(*xy[0], "ko", ms=5, label="start")
-    laps = np.flatnonzero(reward > 500)
+    events = rollout.get("events", {})
+    laps = np.flatnonzero(np.asarray(events.get("laps", np.zeros(len(reward)))) > 0)
     if laps.size:
         ax.plot(xy[laps + 1, 0], xy[laps + 1, 1], "*", color="gold", mec="k", ms=11,
                 label=f"lap ({laps.size})")
-    kills = np.flatnonzero(reward < -500)
+    kills = np.flatnonzero(np.asarray(events.get("killed", np.zeros(len(reward)))) > 0)
     if kills.size:
         ax.plot(xy[kills + 1, 0], xy[kills + 1, 1], "x", color="tab:red", ms=10, mew=2,
                 label="kill zone")
