@@ -52,7 +52,7 @@ def test_train_help_lists_tasks_and_keys(capsys):
     assert info.value.code == 0
     text = capsys.readouterr().out
     import rmjax.envs
-    from rmjax.train.config import LEARNER_TABLES, TrainConfig
+    from rmjax.train.config import TrainConfig
 
     for section in ("Tasks", "Config keys", "Learner settings"):
         assert f"\n{section} " in text
@@ -61,8 +61,7 @@ def test_train_help_lists_tasks_and_keys(capsys):
         assert f"\n  {name} " in tasks
     keys = text.split("\nConfig keys")[1].split("\nLearner settings")[0]
     for key in TrainConfig.model_fields:
-        if key not in LEARNER_TABLES:
-            assert f"\n  {key} " in keys, key
+        assert f"\n  {key} " in keys, key
     assert "actor_lr" in text.split("\nLearner settings")[1]
 
 

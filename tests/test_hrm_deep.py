@@ -367,14 +367,21 @@ def test_ddpg_options_train_per_train_every_steps(rm, ddpg_options):
 
 
 def test_kind_by_task_and_setting():
-    assert hrm.kind_for("office-t3", None, {}) == "tabular"
-    assert hrm.kind_for("craft-m1", "discrete", {}) == "tabular"
-    assert hrm.kind_for("water-m1", None, {}) == "deep"
-    assert hrm.kind_for("cheetah-rm2", None, {}) == "deep"
-    assert hrm.kind_for("office-t3", "discrete", {"kind": "deep"}) == "deep"
-    assert hrm.kind_for(None, "continuous", {}) == "deep"
+    """The driver hands HRM its task's own learner (HRM imports no task registry)."""
+    from rmjax.train.defaults import task_learner
+
+    def kind(task, space, table):
+        return hrm.kind_for(task_learner(task), space, table)
+
+    assert kind("office-t3", None, {}) == "tabular"
+    assert kind("craft-m1", "discrete", {}) == "tabular"
+    assert kind("water-m1", None, {}) == "deep"
+    assert kind("cheetah-rm2", None, {}) == "deep"
+    assert kind("office-t3", "discrete", {"kind": "deep"}) == "deep"
+    assert kind(None, "continuous", {}) == "deep"
+    assert task_learner("no-such-task") is None
     with pytest.raises(ValueError, match="kind"):
-        hrm.kind_for("office-t3", None, {"kind": "big"})
+        kind("office-t3", None, {"kind": "big"})
     from rmjax.train.defaults import task_defaults
 
     assert task_defaults("water-m1", "hrm")["steps"] == 2_000_000

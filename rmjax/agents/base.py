@@ -134,6 +134,58 @@ class Learner:
 
 
 @dataclasses.dataclass(frozen=True)
+class Range:
+    """An allowed interval of a learner setting (``integer``: whole numbers only)."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    integer: bool = False
+
+    def contains(self, x: float) -> bool:
+        if x != x:  # NaN
+            return False
+        if self.low is not None and (x <= self.low if self.low_open else x < self.low):
+            return False
+        return self.high is None or (x < self.high if self.high_open else x <= self.high)
+
+    def text(self) -> str:
+        if self.low is not None and self.high is not None:
+            return (f"in {'(' if self.low_open else '['}{self.low:g}, "
+                    f"{self.high:g}{')' if self.high_open else ']'}")
+        if self.low is not None:
+            return f"{'>' if self.low_open else '>='} {self.low:g}"
+        if self.high is not None:
+            return f"{'<' if self.high_open else '<='} {self.high:g}"
+        return ""
+
+
+_POSITIVE, _UNIT = Range(0, low_open=True), Range(0, 1)
+_NON_NEGATIVE, _SIZE = Range(0), Range(1, integer=True)
+# The ranges of learner settings by key name (shell patterns, first match wins): every
+# learner's spec starts from these (``LearnerSpec.ranges``), so a new learner's keys get them
+# by following the usual names. Keys named in ``LAYER_KEYS`` are lists of layer widths.
+RANGES: tuple[tuple[str, Range], ...] = (
+    ("lr", _POSITIVE), ("*_lr", _POSITIVE),
+    ("gamma", Range(0, 1, low_open=True)),
+    ("epsilon", _UNIT), ("*_epsilon", _UNIT), ("exploration_*_eps", _UNIT),
+    ("exploration_fraction", _UNIT), ("beta0", _UNIT), ("gae_lambda", _UNIT),
+    ("tau", Range(0, 1, low_open=True)),
+    ("batch_size", _SIZE), ("*buffer_size", _SIZE), ("epochs", _SIZE), ("minibatches", _SIZE),
+    ("*_every", _SIZE), ("policy_delay", _SIZE), ("learning_starts", Range(0, integer=True)),
+    ("*_coef", _NON_NEGATIVE), ("*_stddev", _NON_NEGATIVE), ("*_noise", _NON_NEGATIVE),
+    ("noise_clip", _NON_NEGATIVE), ("critic_l2", _NON_NEGATIVE), ("alpha", _NON_NEGATIVE),
+    ("clip_eps", _POSITIVE), ("eps", _POSITIVE), ("huber_delta", _POSITIVE),
+    # a gradient-norm clip of 0 is "no clip" where a learner allows it (a2c); PPO's own check
+    # refuses it when its table is built
+    ("*grad_norm*", _NON_NEGATIVE), ("obs_clip", _POSITIVE), ("reward_clip", _POSITIVE),
+    ("init_alpha", _POSITIVE),
+)
+LAYER_KEYS = ("hidden", "*_hidden")
+
+
+@dataclasses.dataclass(frozen=True)
 class LearnerSpec:
     """A learner as the registry knows it.
 
@@ -146,7 +198,11 @@ class LearnerSpec:
 ``Learner.learn_record``; a hierarchical learner is reward-machine aware, built as
 ``build(options, sizes, rm=CompiledRM, shaping=bool)``). ``schedule`` gives the default ``steps_per_iteration`` and
     ``updates_per_iteration``; ``task_defaults`` the run settings a task using this learner
-    starts from.
+    starts from. Its config table is ``table``: keys from ``config_cls`` (types from its
+    defaults) and ``extra_keys``, value ranges from ``ranges`` (by key name). ``export(state,
+    info, num_actions, action_size) -> (spec, arrays)`` writes its greedy actor for ``rmjax
+    export`` (:mod:`rmjax.agents.export_ops`); ``None``: not exportable, ``export_note`` says
+    why.
     """
 
     name: str
@@ -160,9 +216,13 @@ class LearnerSpec:
     schedule: tuple[int, int] = (1, 1)  # default (steps_per_iteration, updates_per_iteration)
     task_defaults: dict = dataclasses.field(default_factory=dict)
     option_defaults: dict = dataclasses.field(default_factory=dict)  # e.g. ddqn: double=True
-    # a family of specs (HRM: tabular or deep): variant(task name | None, action space | None,
-    # the learner's table) -> the spec a run uses (its build, obs_kind, task_defaults)
+    # a family of specs (HRM: tabular or deep): variant(the task's own learner's spec | None,
+    # action space | None, the learner's table) -> the spec a run uses (its build, obs_kind,
+    # task_defaults); the driver looks the task's learner up
     variant: Callable[[Any, Any, dict], "LearnerSpec"] | None = None
+    ranges: tuple[tuple[str, Range], ...] = RANGES
+    export: Callable[..., tuple[dict, dict]] | None = None
+    export_note: str = ""
 
     def __post_init__(self):
         assert self.driver in DRIVERS, self.driver

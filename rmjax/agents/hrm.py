@@ -46,8 +46,8 @@ plots), it re-chooses the greedy option at every step.
 
 **Tabular or deep.** ``--learner hrm`` stands for both: :func:`variant` (the spec's
 ``LearnerSpec.variant``) picks this tabular learner or deep HRM (:mod:`rmjax.agents.hrm_deep`)
-by ``hrm.kind`` (``auto``: :func:`kind_for`); both share :func:`rm_options` and
-:func:`option_targets`.
+by ``hrm.kind`` (``auto``: :func:`kind_for`, from the task's own learner, which the driver
+passes); both share :mod:`rmjax.agents.hrm_options`.
 
 Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr`` 0.5,
 ``epsilon`` 0.1, ``q_init`` 2.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
@@ -65,6 +65,8 @@ import numpy as np
 from flax import struct
 
 from rmjax.agents.base import Learner, LearnerSpec, Sizes, all_finite
+from rmjax.agents.hrm_options import (Options, choose_option, controller_reward,  # noqa: F401
+                                     masked_max, option_targets, rm_options)
 from rmjax.agents.qlearning import TABULAR_RUN_DEFAULTS
 from rmjax.rm.compiled import CompiledRM
 
@@ -101,35 +103,6 @@ class HRMConfig:
         return cls(**out, use_self_loops=cfg.use_self_loops)
 
 
-class Options(NamedTuple):
-    """The options of an RM (static numpy arrays)."""
-
-    u1: np.ndarray  # int32[O]: start state
-    u2: np.ndarray  # int32[O]: target state (U: the terminal)
-    valid: np.ndarray  # bool[U, O]: the options starting at each RM state
-
-
-def rm_options(rm: CompiledRM, use_self_loops: bool = False) -> Options:
-    """One option per RM edge ``u1 -> u2`` (``u1 != u2`` unless ``use_self_loops``)."""
-    ns = np.asarray(rm.next_state)
-    fo = np.asarray(rm.falls_off)
-    U = rm.num_states
-    edges = []
-    for u1 in range(U):
-        for u2 in sorted({int(ns[u1, l]) for l in range(ns.shape[1]) if not fo[u1, l]}):
-            if u2 != u1 or use_self_loops:
-                edges.append((u1, u2))
-    u1 = np.array([e[0] for e in edges], np.int32)
-    u2 = np.array([e[1] for e in edges], np.int32)
-    valid = u1[None, :] == np.arange(U)[:, None]
-    names = rm.state_names or tuple(str(u) for u in range(U))
-    empty = [names[u] for u in range(U) if not valid[u].any()]
-    if empty:
-        raise ValueError(f"RM state(s) {', '.join(empty)} have no option (no edge to another "
-                         "state); use_self_loops = true gives them their self-loops")
-    return Options(u1, u2, valid)
-
-
 @struct.dataclass
 class HRMState:
     q_options: jax.Array  # f32[cells * O, A]
@@ -147,27 +120,6 @@ class ActingState(NamedTuple):
     steps: jax.Array  # int32[N]: steps so far
 
 
-def option_targets(transition: dict, rm: CompiledRM, opts: Options, cfg, shaping: bool = False):
-    """Every option's experience of one step, shared by tabular and deep HRM: ``(reward,
-    done, valid)``, each ``[O]``. ``reward = R(u1, label)`` (RS-shaped under ``shaping``)
-    ``+ r_max`` if the option's edge was taken, ``+ r_min`` if it ended any other way;
-    ``done`` when the environment terminated or the RM left ``u1``; ``valid``: the step's
-    reachable-state filter (``crm_valid``) at ``u1``. ``cfg``: anything with ``gamma``,
-    ``r_min`` and ``r_max``."""
-    u1, u2 = jnp.asarray(opts.u1), jnp.asarray(opts.u2)
-    label = transition["label"]
-    un = rm.next_state[u1, label]
-    r = rm.reward_of(u1, label, transition["features"])
-    env_done = transition["env_terminated"]
-    if shaping:
-        ended = rm.is_terminal[un] | env_done
-        r = r + cfg.gamma * jnp.where(ended, 0.0, rm.potential[un]) - rm.potential[u1]
-    done = env_done | (un != u1)
-    taken = (u1 != u2) & (un == u2) & ~rm.falls_off[u1, label]
-    r = r + jnp.where(taken, cfg.r_max, jnp.where(done, cfg.r_min, 0.0))
-    return r.astype(jnp.float32), done, transition["crm_valid"][u1]
-
-
 def option_rows(transition: dict, action, rm: CompiledRM, opts: Options, cfg: HRMConfig,
                 shaping: bool = False):
     """The option rows of one step: ``(s, a, r, s2, done, valid)``, each ``[O]``; ``s`` and
@@ -181,27 +133,6 @@ def option_rows(transition: dict, action, rm: CompiledRM, opts: Options, cfg: HR
     s2 = cell_index(transition["next_obs_env"]) * O + o
     a = jnp.broadcast_to(jnp.asarray(action, jnp.int32), (O,))
     return s, a, r, s2, done, valid
-
-
-def _masked_max(q_rows, valid):
-    return jnp.max(jnp.where(valid, q_rows, -jnp.inf), axis=-1)
-
-
-def choose_option(q_rows, valid, key, epsilon, random_ties=True, random_over_all=False):
-    """Epsilon-greedy among the ``valid`` columns of ``q_rows`` (ties random, or the first);
-    with ``random_over_all`` the epsilon draw is uniform over all columns, invalid ones
-    included (the original dhrm's ``build_act``; the greedy choice stays masked)."""
-    k_tie, k_eps, k_rand = jax.random.split(key, 3)
-    q = jnp.where(valid, q_rows, -jnp.inf)
-    best = valid & (q >= jnp.max(q, axis=-1, keepdims=True))
-    if random_ties:
-        greedy = jnp.argmax(jnp.where(best, jax.random.uniform(k_tie, q.shape), -1.0), axis=-1)
-    else:
-        greedy = jnp.argmax(best, axis=-1)
-    pool = jnp.ones_like(valid) if random_over_all else valid
-    rand = jnp.argmax(jnp.where(pool, jax.random.uniform(k_rand, q.shape), -1.0), axis=-1)
-    explore = jax.random.uniform(k_eps, greedy.shape) < epsilon
-    return jnp.where(explore, rand, greedy).astype(jnp.int32)
 
 
 def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
@@ -289,10 +220,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
 
         u, un = tr["rm_state"], tr["next_rm_state"]
         terminated = tr["terminated"]
-        r_c = reward
-        if shaping:
-            pot = rm.potential
-            r_c = r_c + c.gamma * jnp.where(terminated, 0.0, pot[un]) - pot[u]
+        r_c = controller_reward(reward, u, un, terminated, rm, c.gamma, shaping)
         ret = actor_state.ret + c.gamma ** actor_state.steps.astype(jnp.float32) * r_c
         k = actor_state.steps + 1
         ends = (un != u) | terminated | tr["truncated"]
@@ -304,7 +232,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
 
         def controller_update(qc, row):
             start, o, ret_, k_, s2_, u2_, term_, end_ = row
-            boot = _masked_max(qc[s2_], valid_j[u2_])
+            boot = masked_max(qc[s2_], valid_j[u2_])
             target = ret_ + jnp.where(term_, 0.0, c.gamma ** k_.astype(jnp.float32) * boot)
             td = target - qc[start, o]
             return qc.at[start, o].add(jnp.where(end_, c.controller_lr * td, 0.0)), \
@@ -342,47 +270,35 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
 KINDS = ("auto", "tabular", "deep")
 
 
-def kind_for(task: str | None, space: str | None, table: dict) -> str:
+def kind_for(own: LearnerSpec | None, space: str | None, table: dict) -> str:
     """``"tabular"`` or ``"deep"``: ``hrm.kind`` when it is set, else (``auto``) deep for
-    continuous actions and for tasks whose own learner is a network learner (water), tabular
-    for the grid worlds (office, craft: a tabular default learner) and for discrete-action
-    tasks of unknown kind."""
+    continuous actions and for tasks whose own learner ``own`` (the driver looks it up; None:
+    no task or an unknown one) is a network learner (water), tabular for the grid worlds
+    (office, craft: a tabular default learner) and for discrete-action tasks of unknown
+    kind."""
     kind = table.get("kind", "auto")
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if kind != "auto":
         return kind
-    if task:
-        from rmjax.agents import registry
-        from rmjax.envs.registry import default_learner
-
-        try:
-            own = registry.get(default_learner(task))
-        except Exception:  # noqa: BLE001 - an unknown task: decide by the action space
-            own = None
-        if own is not None and own.name != "hrm":
-            if space is None:
-                space = own.action_spaces[0]
-            if space == "discrete":
-                return "tabular" if own.obs_kind == "index" else "deep"
+    if own is not None and own.name != "hrm":
+        if space is None:
+            space = own.action_spaces[0]
+        if space == "discrete":
+            return "tabular" if own.obs_kind == "index" else "deep"
     return "deep" if space == "continuous" else "tabular"
 
 
-def variant(task: str | None, space: str | None, table: dict) -> LearnerSpec:
-    """The HRM spec a run uses (:func:`kind_for`): tabular (this module) or deep
-    (:mod:`rmjax.agents.hrm_deep`), whose run defaults follow the action space."""
-    if kind_for(task, space, table) == "tabular":
+def variant(own: LearnerSpec | None, space: str | None, table: dict) -> LearnerSpec:
+    """The HRM spec a run uses (:func:`kind_for`; ``own``: the task's own learner's spec):
+    tabular (this module) or deep (:mod:`rmjax.agents.hrm_deep`), whose run defaults follow
+    the action space."""
+    if kind_for(own, space, table) == "tabular":
         return TABULAR
     from rmjax.agents import dqn, ddpg, hrm_deep
 
-    if space is None and task:
-        try:
-            from rmjax.agents import registry
-            from rmjax.envs.registry import default_learner
-
-            space = registry.get(default_learner(task)).action_spaces[0]
-        except Exception:  # noqa: BLE001
-            space = None
+    if space is None and own is not None:
+        space = own.action_spaces[0]
     base = ddpg.LEARNER if space == "continuous" else dqn.LEARNER
     defaults = {k: v for k, v in base.task_defaults.items() if k not in ("ddpg", "dqn")}
     defaults.update(steps_per_iteration=1, updates_per_iteration=1, hrm={})
@@ -397,6 +313,7 @@ LEARNER = LearnerSpec(
     action_spaces=("discrete", "continuous"), driver="hierarchical", obs_kind="index",
     schedule=(1, 1), variant=variant,
     extra_keys=("kind", "buffer_size", "scale_with_options", "options", "controller"),
+    export_note="its options and controller act through a per-episode option",
     # The tabular tasks' run settings, as Q-learning's (SPEC 2.3).
     task_defaults={**TABULAR_RUN_DEFAULTS, "hrm": {}})
 

@@ -1,10 +1,10 @@
 """Deep hierarchical RL over reward machines (deep HRM; the original reward_machines code's
 ``dhrm``), on the hierarchical driver (:func:`rmjax.train.drivers.make_hierarchical`). The
-tabular learner and the option definitions are :mod:`rmjax.agents.hrm`; ``--learner hrm``
+tabular learner is :mod:`rmjax.agents.hrm`, the option definitions :mod:`rmjax.agents.hrm_options`; ``--learner hrm``
 picks this one by the task (:func:`rmjax.agents.hrm.variant`, ``hrm.kind``).
 
-Options are :func:`rmjax.agents.hrm.rm_options` (one per RM edge) and learn from every step's
-option experience (:func:`rmjax.agents.hrm.option_targets`, shared with tabular HRM). One
+Options are :func:`rmjax.agents.hrm_options.rm_options` (one per RM edge) and learn from every step's
+option experience (:func:`rmjax.agents.hrm_options.option_targets`, shared with tabular HRM). One
 options learner serves all ``O`` options over ``obs_env ++ one_hot(option, O)``: the
 :mod:`rmjax.agents.dqn` learner for discrete actions, :mod:`rmjax.agents.ddpg` for continuous
 ones, on a ring replay of option rows with its own training schedule. The controller is a
@@ -26,7 +26,8 @@ import jax.numpy as jnp
 
 from rmjax.agents import dqn
 from rmjax.agents.base import Learner, Sizes, Transition, all_finite
-from rmjax.agents.hrm import choose_option, option_targets, rm_options
+from rmjax.agents.hrm_options import (choose_option, controller_reward, option_targets,
+                                     rm_options)
 from rmjax.rm.compiled import CompiledRM
 
 # The options' training schedule (keys of ``hrm.options`` that are not the learner's own):
@@ -430,10 +431,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         # -- controller: the step's reward to each env's option; an SMDP row at its end ------
         u, un = tr["rm_state"], tr["next_rm_state"]
         terminated = tr["terminated"]
-        r_c = reward
-        if shaping:
-            pot = rm.potential
-            r_c = r_c + cfg.gamma * jnp.where(terminated, 0.0, pot[un]) - pot[u]
+        r_c = controller_reward(reward, u, un, terminated, rm, cfg.gamma, shaping)
         ret = actor_state.ret + cfg.gamma ** actor_state.steps.astype(f32) * r_c
         k = actor_state.steps + 1
         start = actor_state.start  # the controller input obs_env ++ one_hot(u) at the start

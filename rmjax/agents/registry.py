@@ -1,6 +1,7 @@
 """Learner names -> learner modules. Adding a learner is one file with a ``LEARNER`` spec
-(:class:`~rmjax.agents.base.LearnerSpec`) plus one line here (and its config table in
-``rmjax.train.config.LEARNER_TABLES``); see docs/learners.md.
+(:class:`~rmjax.agents.base.LearnerSpec`: its config class, ranges and export) plus one line
+here, or one :func:`register` call (a plugin or a test); see docs/learners.md. Its config
+table (``[myq]`` in TOML, ``--set myq.lr=...``) then exists with nothing else to edit.
 
 Entries are ``name: (module, option_defaults)``; modules are imported on first use. Several
 names may share a module and config table with different defaults (``ddqn`` is ``dqn`` with
@@ -25,6 +26,14 @@ _LEARNERS: dict[str, tuple[str, dict]] = {
     "ppo": ("rmjax.agents.ppo", {}),
     "a2c": ("rmjax.agents.a2c", {}),
 }
+# The learner a task runs when neither it nor the config names one, by its action space.
+_BY_ACTION_SPACE = {"discrete": "qlearning", "continuous": "ddpg"}
+
+
+def register(name: str, module: str, **option_defaults) -> None:
+    """Register learner ``name``: the ``LEARNER`` spec of ``module`` (imported on first use),
+    with ``option_defaults`` over its table's defaults."""
+    _LEARNERS[name] = (module, dict(option_defaults))
 
 
 def names() -> tuple[str, ...]:
@@ -46,3 +55,19 @@ def get(name: str) -> LearnerSpec:
 def tables() -> tuple[str, ...]:
     """Every learner config table name (``ddpg``, ``qlearning``, ``dqn``, ...), once each."""
     return tuple(dict.fromkeys(get(n).table for n in names()))
+
+
+def table_spec(table: str) -> LearnerSpec:
+    """The spec of the first learner whose config table is ``table`` (learners sharing a
+    table share its config class: ``dqn`` and ``ddqn``); ``KeyError`` when none is."""
+    for name in names():
+        spec = get(name)
+        if spec.table == table:
+            return spec
+    raise KeyError(f"unknown learner table {table!r}")
+
+
+def default_for(action_space: str) -> str:
+    """The learner for a task that names none: tabular ``qlearning`` for discrete actions,
+    else ``ddpg``."""
+    return _BY_ACTION_SPACE[action_space]

@@ -15,10 +15,10 @@ BFLOAT16_MATMUL_FLAGS = ("amx_bf16", "avx512_bf16")
 
 def bfloat16_tables(config) -> list[str]:
     """The learner tables of a resolved ``TrainConfig`` that ask for bfloat16 matmuls."""
-    from rmjax.train.config import LEARNER_TABLES
+    from rmjax.train.config import learner_tables
 
-    return [t for t in LEARNER_TABLES
-            if (getattr(config, t, None) or {}).get("matmul_dtype") == "bfloat16"]
+    return [t for t in learner_tables()
+            if config.learner_table(t).get("matmul_dtype") == "bfloat16"]
 
 
 def slow_bfloat16_warning(configs, flags: set[str] | None = None,

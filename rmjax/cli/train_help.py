@@ -31,20 +31,19 @@ def _field_help(field) -> str:
 
 def task_rows() -> list[tuple[str, str]]:
     from rmjax.envs import registry
+    from rmjax.train.defaults import default_learner
 
-    return [(name, f"default learner {registry.default_learner(name)}")
+    return [(name, f"default learner {default_learner(name)}")
             for name in registry.names()] + [
         ("FILE.py:FUNCTION", "a user task by import path, or package.module:FUNCTION "
                              "(docs/tasks.md)")]
 
 
 def config_rows() -> list[tuple[str, str]]:
-    from rmjax.train.config import LEARNER_TABLES, TrainConfig
+    from rmjax.train.config import TrainConfig
 
     rows = []
     for name, field in TrainConfig.model_fields.items():
-        if name in LEARNER_TABLES:
-            continue
         if name == "env":
             rows.append((name, "the task: one of the Tasks above (required)"))
             continue
@@ -57,10 +56,10 @@ def config_rows() -> list[tuple[str, str]]:
 
 
 def learner_rows() -> list[tuple[str, str]]:
-    from rmjax.train.config import LEARNER_TABLES, learner_keys
+    from rmjax.train.config import learner_keys, learner_tables
 
     rows = []
-    for table in LEARNER_TABLES:
+    for table in learner_tables():
         try:
             keys = learner_keys(table)
         except (ValueError, ImportError):  # a table no registered learner uses (yet)

@@ -22,8 +22,9 @@ current directory, or to :func:`add_search_dir`'s directory; the file's director
 ``sys.path`` so it can import its neighbours). The function is called with the
 ``env_options`` as keywords. It may declare, as attributes of the function:
 
-- ``default_learner``: the learner a run uses unless the config names one (else tabular
-  ``qlearning`` for discrete actions, ``ddpg`` for continuous ones);
+- ``default_learner``: the learner a run uses unless the config names one (else the
+  learner registry's ``default_for`` its :func:`action_space`: tabular ``qlearning`` for
+  discrete actions, ``ddpg`` for continuous ones);
 - ``run_defaults``: run settings over the learner's defaults (``{"steps": 20000}``);
 - ``learner_defaults``: learner table -> settings, applied when the run's learner uses that
   table (``{"ddpg": {"batch_size": 100}}``);
@@ -63,7 +64,7 @@ class TaskEntry:
     - ``factory``: ``factory(*args, **overrides) -> Task``, or ``"module:function"``
       (imported on first use);
     - ``default_learner``: the learner a config without ``learner`` runs (``None``: by the
-      task's action space, tabular ``qlearning`` for discrete actions, else ``ddpg``);
+      task's :func:`action_space`, :func:`rmjax.train.defaults.default_learner`);
     - ``run_defaults``: run settings over the learner's own task defaults
       (:func:`rmjax.train.defaults.task_defaults`), e.g. ``{"stats_window": 400}``;
     - ``learner_defaults``: learner table -> settings merged into that table when the run's
@@ -329,28 +330,21 @@ def check(name: str) -> None:
     entry(name)
 
 
-def _action_space_learner(name: str) -> str:
-    """``qlearning`` for discrete actions (the base env has ``num_actions``), else ``ddpg``:
-    what :func:`rmjax.train.drivers.learner_spec` runs for an unregistered env."""
-    task = make_task(name)
-    env = getattr(task.env, "unwrapped", task.env)
-    return "qlearning" if (hasattr(env, "num_actions") or getattr(task, "num_actions", 0)) \
-        else "ddpg"
+_ACTION_SPACES: dict[tuple, str] = {}
 
 
-_BY_ACTIONS: dict[tuple, str] = {}
-
-
-def default_learner(name: str) -> str:
-    """The learner task ``name`` declares as its default (for an import-path task that
-    declares none: by its action space, which builds the task once)."""
-    e = entry(name)
-    if e.default_learner is not None:
-        return e.default_learner
-    key = (name, id(e))
-    if key not in _BY_ACTIONS:
-        _BY_ACTIONS[key] = _action_space_learner(name)
-    return _BY_ACTIONS[key]
+def action_space(name: str) -> str:
+    """``"discrete"`` when task ``name``'s base env has ``num_actions``, else
+    ``"continuous"`` (builds the task once; the learner registry's ``default_for`` maps it to
+    the learner of a task that declares none)."""
+    key = (name, id(entry(name)))
+    if key not in _ACTION_SPACES:
+        task = make_task(name)
+        env = getattr(task.env, "unwrapped", task.env)
+        _ACTION_SPACES[key] = ("discrete" if (hasattr(env, "num_actions")
+                                              or getattr(task, "num_actions", 0))
+                               else "continuous")
+    return _ACTION_SPACES[key]
 
 
 def report_metric(name: str) -> str:

@@ -39,8 +39,8 @@ from typing import Annotated, Any
 import pydantic
 
 from rmjax.errors import UserError, did_you_mean
-from rmjax.train.config import (LEARNER_TABLES, TrainConfig, check_learner_table, config_keys,
-                                merge, resolve_config)
+from rmjax.train.config import (TrainConfig, check_learner_table, config_keys,
+                                learner_tables, merge, resolve_config)
 from rmjax.train.defaults import default_algo, default_learner, task_defaults
 
 GRID_META_KEYS = ("tag",)
@@ -233,10 +233,11 @@ def _check_run_keys(table: dict, where: str, *, allow_meta: bool) -> None:
         if key not in valid:
             raise UserError(f"{where}: unknown key '{key}'{did_you_mean(key, valid)} "
                             f"(valid keys: {_valid_list(valid)})")
-        if key in LEARNER_TABLES or key == "env_options":
+        tables = learner_tables()
+        if key in tables or key == "env_options":
             if not isinstance(value, dict):
                 raise UserError(f"{where}: key '{key}' must be a table, got {value!r}")
-        if key in LEARNER_TABLES:  # in a [[grid]] table a list is an axis: each value
+        if key in tables:  # in a [[grid]] table a list is an axis: each value
             check_learner_table(key, value, where, axes=allow_meta, partial=True)
 
 
@@ -255,11 +256,12 @@ def _check_learner_table_matches(values: dict, grid_table: dict, where: str) -> 
     """Another learner's table is an error in a [[grid]] table; from [defaults] it is
     dropped (a [defaults] table may serve tasks with different learners)."""
     name, own = _learner_table(values)
-    for other in LEARNER_TABLES:
+    tables = learner_tables()
+    for other in tables:
         if other != own and grid_table.get(other):
             raise UserError(f"{where}: key '{other}' is set but env '{values['env']}' uses "
                             f"{name} (its settings table is '{own}')")
-    return {k: v for k, v in values.items() if k == own or k not in LEARNER_TABLES}
+    return {k: v for k, v in values.items() if k == own or k not in tables}
 
 
 def _check_env(env: Any, where: str) -> None:

@@ -153,7 +153,7 @@ def _learner_spec(cfg: dict):
     name = cfg.get("learner")
     try:
         if not name:
-            from rmjax.envs.registry import default_learner
+            from rmjax.train.defaults import default_learner
 
             name = default_learner(cfg.get("env", ""))
         return registry.get(name)

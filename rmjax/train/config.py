@@ -2,10 +2,12 @@
 
 Unknown or mistyped keys are errors that name the key and list the valid ones (the CLI's
 ``--set key=value`` and the experiment files go through :func:`resolve_config`). Learner
-settings live in ``ddpg`` / ``qlearning`` / ... sub-tables whose keys are checked against the
+settings live in ``ddpg`` / ``qlearning`` / ... sub-tables, one per table of a registered
+learner (:mod:`rmjax.agents.registry`; no field here), whose keys are checked against the
 learner's own config dataclass, in the same pass their values: types from that dataclass's
-defaults, ranges from :data:`LEARNER_RANGES` (one table, by key name, for every learner),
-then the dataclass's own checks (:func:`check_learner_values`; docs/learners.md).
+defaults, ranges from its spec's ``ranges`` (by key name, :data:`LEARNER_RANGES` unless the
+learner says otherwise), then the dataclass's own checks (:func:`check_learner_values`;
+docs/learners.md).
 """
 
 from __future__ import annotations
@@ -15,13 +17,28 @@ from typing import Any, Literal
 
 import pydantic
 
+from pydantic_core import PydanticCustomError
+
+from rmjax.agents.base import LAYER_KEYS as _LAYER_KEYS
+from rmjax.agents.base import RANGES as LEARNER_RANGES
+from rmjax.agents.base import Range  # noqa: F401 (part of this module's interface)
 from rmjax.errors import UserError, did_you_mean
 
 ALGOS = ("cpb", "crm", "rs", "crm-rs")
 
 
+def learner_tables() -> tuple[str, ...]:
+    """The learner config tables (``ddpg``, ``qlearning``, ...): one per registered learner
+    config, each a key of :class:`TrainConfig`."""
+    from rmjax.agents import registry
+
+    return registry.tables()
+
+
 class TrainConfig(pydantic.BaseModel):
-    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+    # Learner tables are the extra keys: each registered learner table, ``{}`` unless given
+    # (:meth:`_learner_tables`); any other extra key is an error.
+    model_config = pydantic.ConfigDict(extra="allow", frozen=True)
 
     env: str
     algo: Literal["cpb", "crm", "rs", "crm-rs"] = "crm"
@@ -64,24 +81,34 @@ class TrainConfig(pydantic.BaseModel):
         default_factory=dict, description="abstract-MDP shaping settings: abstraction "
         "(rm_state, labels, rm_state_labels or package.module:factory), update_every, gamma, "
         "vi_iterations, self_loops, categories, shape_categories (docs/shaping.md)")
-    # Learner settings, one table per learner config (LEARNER_TABLES).
-    ddpg: dict[str, Any] = pydantic.Field(default_factory=dict)
-    qlearning: dict[str, Any] = pydantic.Field(default_factory=dict)
-    dqn: dict[str, Any] = pydantic.Field(default_factory=dict)  # dqn and ddqn
-    td3: dict[str, Any] = pydantic.Field(default_factory=dict)
-    sac: dict[str, Any] = pydantic.Field(default_factory=dict)
-    hrm: dict[str, Any] = pydantic.Field(default_factory=dict)
-    ppo: dict[str, Any] = pydantic.Field(default_factory=dict)
-    a2c: dict[str, Any] = pydantic.Field(default_factory=dict)
     env_options: dict[str, Any] = pydantic.Field(default_factory=dict)
 
-    @property
-    def uses_crm(self) -> bool:
-        return self.algo in ("crm", "crm-rs")
+    @pydantic.model_validator(mode="wrap")
+    @classmethod
+    def _learner_tables(cls, values, handler):
+        cfg = handler(values)
+        extra = cfg.__pydantic_extra__
+        tables = learner_tables()
+        for key, value in extra.items():
+            if key not in tables:
+                raise PydanticCustomError("unknown_key", "unknown key {key}", {"key": key})
+            if not isinstance(value, dict):
+                raise PydanticCustomError("table_type", "{key}", {"key": key, "value": value})
+        # every table, in the registry's order (a dict each, as a declared field would be)
+        cfg.__pydantic_extra__ = {t: dict(extra.get(t, {})) for t in tables}
+        return cfg
 
-    @property
-    def uses_shaping(self) -> bool:
-        return self.algo in ("rs", "crm-rs")
+    @pydantic.model_serializer(mode="wrap")
+    def _ordered(self, handler):
+        # the learner tables where their fields stood, before env_options (config.json)
+        out = handler(self)
+        tail = {k: out.pop(k) for k in ("env_options",) if k in out}
+        tables = {k: out.pop(k) for k in list(out) if k not in type(self).model_fields}
+        return {**out, **tables, **tail}
+
+    def learner_table(self, table: str) -> dict[str, Any]:
+        """The settings of learner table ``table`` (``{}`` when none are given)."""
+        return (self.__pydantic_extra__ or {}).get(table, {})
 
 
 def config_differences(stored: dict[str, Any], current: TrainConfig) -> list[tuple[str, Any, Any]]:
@@ -98,21 +125,25 @@ def config_differences(stored: dict[str, Any], current: TrainConfig) -> list[tup
 
 
 def config_keys() -> list[str]:
-    return sorted(TrainConfig.model_fields)
+    return sorted({*TrainConfig.model_fields, *learner_tables()})
 
 
 def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     err = exc.errors()[0]
     key = ".".join(str(p) for p in err["loc"]) or "<root>"
+    if err["type"] in ("unknown_key", "table_type"):  # TrainConfig._learner_tables
+        key = err["ctx"]["key"]
+    if err["type"] == "table_type":
+        return f"{source}: key '{key}': Input should be a valid dictionary (got {err['ctx']['value']!r})"
+    if err["type"] == "unknown_key":
+        return (f"{source}: unknown key '{key}'{did_you_mean(key, config_keys())} "
+                f"(valid keys: {', '.join(config_keys())})")
     if err["type"] == "extra_forbidden":
         return (f"{source}: unknown key '{key}'{did_you_mean(key, config_keys())} "
                 f"(valid keys: {', '.join(config_keys())})")
     if err["type"] == "missing":
         return f"{source}: missing required key '{key}'"
     return f"{source}: key '{key}': {err['msg']} (got {err.get('input')!r})"
-
-
-LEARNER_TABLES = ("ddpg", "qlearning", "dqn", "td3", "sac", "hrm", "ppo", "a2c")  # a TrainConfig field each; see rmjax.agents.registry
 
 
 def learner_keys(table: str) -> list[str]:
@@ -126,69 +157,20 @@ def _learner_spec(table: str):
     sharing a table share its config class: ``dqn`` and ``ddqn``)."""
     from rmjax.agents import registry
 
-    for name in registry.names():
-        spec = registry.get(name)
-        if spec.table == table:
-            return spec
-    raise ValueError(f"unknown learner table {table!r}")
+    try:
+        return registry.table_spec(table)
+    except KeyError:
+        raise ValueError(f"unknown learner table {table!r}") from None
 
 
-@dataclasses.dataclass(frozen=True)
-class Range:
-    """An allowed interval of a learner setting (``integer``: whole numbers only)."""
-
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False
-    high_open: bool = False
-    integer: bool = False
-
-    def contains(self, x: float) -> bool:
-        if x != x:  # NaN
-            return False
-        if self.low is not None and (x <= self.low if self.low_open else x < self.low):
-            return False
-        return self.high is None or (x < self.high if self.high_open else x <= self.high)
-
-    def text(self) -> str:
-        if self.low is not None and self.high is not None:
-            return (f"in {'(' if self.low_open else '['}{self.low:g}, "
-                    f"{self.high:g}{')' if self.high_open else ']'}")
-        if self.low is not None:
-            return f"{'>' if self.low_open else '>='} {self.low:g}"
-        if self.high is not None:
-            return f"{'<' if self.high_open else '<='} {self.high:g}"
-        return ""
 
 
-_POSITIVE, _UNIT = Range(0, low_open=True), Range(0, 1)
-_NON_NEGATIVE, _SIZE = Range(0), Range(1, integer=True)
-# The ranges of learner settings, by key name (shell patterns, first match wins), for every
-# learner table: a new learner's keys get them by following the usual names. Keys named in
-# ``_LAYER_KEYS`` are lists of layer widths, each an integer >= 1.
-LEARNER_RANGES: tuple[tuple[str, Range], ...] = (
-    ("lr", _POSITIVE), ("*_lr", _POSITIVE),
-    ("gamma", Range(0, 1, low_open=True)),
-    ("epsilon", _UNIT), ("*_epsilon", _UNIT), ("exploration_*_eps", _UNIT),
-    ("exploration_fraction", _UNIT), ("beta0", _UNIT), ("gae_lambda", _UNIT),
-    ("tau", Range(0, 1, low_open=True)),
-    ("batch_size", _SIZE), ("*buffer_size", _SIZE), ("epochs", _SIZE), ("minibatches", _SIZE),
-    ("*_every", _SIZE), ("policy_delay", _SIZE), ("learning_starts", Range(0, integer=True)),
-    ("*_coef", _NON_NEGATIVE), ("*_stddev", _NON_NEGATIVE), ("*_noise", _NON_NEGATIVE),
-    ("noise_clip", _NON_NEGATIVE), ("critic_l2", _NON_NEGATIVE), ("alpha", _NON_NEGATIVE),
-    ("clip_eps", _POSITIVE), ("eps", _POSITIVE), ("huber_delta", _POSITIVE),
-    # a gradient-norm clip of 0 is "no clip" where a learner allows it (a2c); PPO's own check
-    # refuses it when its table is built
-    ("*grad_norm*", _NON_NEGATIVE), ("obs_clip", _POSITIVE), ("reward_clip", _POSITIVE),
-    ("init_alpha", _POSITIVE),
-)
-_LAYER_KEYS = ("hidden", "*_hidden")
-
-
-def learner_range(key: str) -> Range | None:
+def learner_range(key: str, ranges=LEARNER_RANGES) -> Range | None:
+    """The range of learner setting ``key`` in ``ranges`` (a spec's, by default the shared
+    :data:`LEARNER_RANGES`), or None."""
     import fnmatch
 
-    return next((r for pattern, r in LEARNER_RANGES if fnmatch.fnmatchcase(key, pattern)), None)
+    return next((r for pattern, r in ranges if fnmatch.fnmatchcase(key, pattern)), None)
 
 
 def _is_number(x) -> bool:
@@ -216,7 +198,8 @@ _KIND_TEXT = {bool: "true or false", int: "an integer", float: "a number", str: 
               tuple: "a list", dict: "a table"}
 
 
-def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bool) -> str | None:
+def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bool,
+                           ranges=LEARNER_RANGES) -> str | None:
     """What ``value`` of learner setting ``key`` should have been, or None when it fits."""
     import fnmatch
 
@@ -226,7 +209,7 @@ def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bo
         ok = isinstance(value, (list, tuple)) and all(
             isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in value)
         return None if ok else "a list of layer widths (integers >= 1)"
-    rng = learner_range(key)
+    rng = learner_range(key, ranges)
     if rng is not None and kind in (None, int, float):
         integer = rng.integer or kind is int
         ok = (isinstance(value, int) and not isinstance(value, bool)) if integer \
@@ -248,7 +231,7 @@ def _learner_value_problem(key: str, value: Any, kind: type | None, nullable: bo
 def check_learner_values(table: str, values: dict[str, Any], source: str, *,
                          axes: bool = False, partial: bool = False) -> None:
     """Types and ranges of a learner table's values: the types from its config class's
-    defaults, the ranges from :data:`LEARNER_RANGES`; then the config class is built from the
+    defaults, the ranges from its spec's ``ranges``; then the config class is built from the
     table's fields, running the learner's own checks (choices such as ``activation``).
     ``axes``: a ``[[grid]]`` table, where a list is the set of values a key takes (each is
     checked). ``partial``: a part of a run's table (an experiment file's ``[defaults]`` or
@@ -264,7 +247,7 @@ def check_learner_values(table: str, values: dict[str, Any], source: str, *,
         kind, nullable = kinds.get(key, (None, True))
         candidates = value if axes and isinstance(value, list) else [value]
         for v in candidates:
-            want = _learner_value_problem(key, v, kind, nullable)
+            want = _learner_value_problem(key, v, kind, nullable, spec.ranges)
             if want is not None:
                 hint = ""
                 if axes and isinstance(value, list) and kind is tuple:
@@ -332,8 +315,8 @@ def resolve_config(values: dict[str, Any], *, source: str = "config") -> TrainCo
         raise UserError(_format_validation_error(exc, source)) from None
     except TypeError as exc:  # e.g. a non-string key
         raise UserError(f"{source}: {exc}") from None
-    for table in LEARNER_TABLES:
-        check_learner_table(table, getattr(cfg, table), source)
+    for table in learner_tables():
+        check_learner_table(table, cfg.learner_table(table), source)
     check_abstract_mdp(cfg, source)
     if cfg.learner is not None:
         from rmjax.agents import registry

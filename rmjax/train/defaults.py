@@ -5,7 +5,7 @@ learner's file), then the task's own adjustments, which its registry entry carri
 (:class:`rmjax.envs.registry.TaskEntry`: ``learner_defaults`` for the learner's table, e.g.
 the cheetah's DDPG batch, and ``run_defaults``, e.g. the office round robin's
 ``stats_window``). The learner is ``config.learner``, or the one the task declares
-(:func:`rmjax.envs.registry.default_learner`). For a task given by import path the defaults
+(:func:`default_learner`). For a task given by import path the defaults
 also name that learner (``learner``), so that every layer runs the one the task declares.
 """
 
@@ -17,9 +17,27 @@ from rmjax.train.config import merge
 
 
 def default_learner(env_name: str) -> str:
-    from rmjax.envs.registry import default_learner as task_default
+    """The learner task ``env_name`` declares, else the registry's default for its action
+    space (an import-path task that declares none: built once to find it)."""
+    from rmjax.agents import registry
+    from rmjax.envs import registry as tasks
 
-    return task_default(env_name)
+    declared = tasks.entry(env_name).default_learner
+    return declared if declared is not None else registry.default_for(
+        tasks.action_space(env_name))
+
+
+def task_learner(env_name: str | None):
+    """The spec of task ``env_name``'s own learner, or None (no task, or one that cannot be
+    looked up): what a learner family (HRM) picks its member by."""
+    from rmjax.agents import registry
+
+    if not env_name:
+        return None
+    try:
+        return registry.get(default_learner(env_name))
+    except Exception:  # noqa: BLE001 - an unknown task: the family decides by action space
+        return None
 
 
 def learner_name(config) -> str:
@@ -40,7 +58,7 @@ def task_defaults(env_name: str, learner: str | None = None) -> dict[str, Any]:
     except KeyError:
         return {}  # resolve_config reports the unknown learner
     if spec.variant is not None:  # a family (HRM): the member for this task's default kind
-        spec = spec.variant(env_name, None, {})
+        spec = spec.variant(task_learner(env_name), None, {})
     out = merge(spec.task_defaults, {})
     if spec.name != learner or spec.option_defaults:
         out[spec.table] = {**spec.option_defaults, **out.get(spec.table, {})}

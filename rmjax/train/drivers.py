@@ -84,7 +84,7 @@ from rmjax.envs import registry as env_registry
 from rmjax.errors import UserError
 from rmjax.experience import abstract, prioritized, replay
 from rmjax.train.config import TrainConfig, check_abstract_mdp, check_learner_table
-from rmjax.train.defaults import learner_name
+from rmjax.train.defaults import learner_name, task_learner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,7 +180,7 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
     known = config.env in env_registry.names() or env_registry.is_import_path(config.env)
     if config.learner is None and not known:
         # An environment passed in directly (not registered): the usual learner for its actions.
-        name = "qlearning" if space == "discrete" else "ddpg"
+        name = registry.default_for(space)
     else:
         name = learner_name(config)
     try:
@@ -189,8 +189,8 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
         raise UserError(f"learner: {exc.args[0]}") from None
     if spec.variant is not None:  # a family (HRM: tabular or deep): the one for this task
         try:
-            spec = spec.variant(config.env if known else None, space,
-                                dict(getattr(config, spec.table)))
+            spec = spec.variant(task_learner(config.env if known else None), space,
+                                dict(config.learner_table(spec.table)))
         except ValueError as exc:
             raise UserError(f"{spec.table}: {exc}") from None
     if space not in spec.action_spaces:
@@ -198,14 +198,14 @@ def learner_spec(config: TrainConfig, env) -> LearnerSpec:
         raise UserError(f"learner '{name}' does not support the {space} actions of "
                         f"{config.env} (learners for it: {', '.join(fits)})")
     for table in registry.tables():
-        if table != spec.table and getattr(config, table, None):
+        if table != spec.table and config.learner_table(table):
             raise UserError(f"{table}.* settings do not apply to {config.env} with learner "
                             f"'{name}' (its settings table is '{spec.table}')")
     return spec
 
 
 def _build(spec: LearnerSpec, config: TrainConfig, env, **build_kwargs) -> Learner:
-    options = {**spec.option_defaults, **dict(getattr(config, spec.table))}
+    options = {**spec.option_defaults, **dict(config.learner_table(spec.table))}
     check_learner_table(spec.table, options, "config")  # also for configs built without resolve
     if spec.obs_kind == "index":
         sizes = Sizes(obs_size=int(env.env_observation_size) * env.num_rm_states,
