@@ -8,19 +8,13 @@ plus ``actor.json`` (the same description, readable) and ``load_actor.py`` (a co
 :mod:`rmjax.export_loader`, which needs numpy alone). :func:`check_export` compares the numpy
 policy with the JAX learner's greedy actions.
 
-Supported learners and what is exported:
-
-- ``ddpg``, ``td3``: the actor ``tanh(MLP(x))``;
-- ``sac``: the Gaussian actor's MLP; the greedy action ``tanh(mean)``;
-- ``dqn``, ``ddqn``: the Q-network (trunk, Q head, the dueling value head), greedy argmax;
-  with a conv torso (ViZDoom's frames) its Nature convolutions and dense layer come first;
-- ``ppo``: the policy tower (the value tower is not needed to act): continuous, the
-  Gaussian's mean clipped to ``[-1, 1]``; discrete, the argmax of the logits; a conv torso
-  as DQN's;
-- ``qlearning``: the Q-table over product states ``cell * U + u``, greedy argmax.
-
-``hrm`` (options and a controller over RM edges, acting with a per-episode option) is not: a
-one-line :class:`~rmjax.errors.UserError`, as for any learner not listed.
+Each learner exports itself (``LearnerSpec.export``, in its own file, from the ops of
+:mod:`rmjax.agents.export_ops`): ``ddpg``, ``td3`` the actor ``tanh(MLP(x))``; ``sac`` the
+Gaussian actor's MLP, the greedy action ``tanh(mean)``; ``dqn``, ``ddqn`` the Q-network (a
+conv torso first on frames), greedy argmax; ``ppo`` the policy tower; ``qlearning`` the
+Q-table over product states ``cell * U + u``. A learner without one (``hrm``: options and a
+controller acting through a per-episode option) is a one-line
+:class:`~rmjax.errors.UserError`.
 """
 
 from __future__ import annotations
@@ -29,24 +23,23 @@ import json
 import os
 import pathlib
 import shutil
-from typing import Any
 
 import numpy as np
 
 from rmjax import export_loader
+from rmjax.agents.export_ops import (DDPG_VAR_FLOOR, LAYER_NORM_EPSILON,  # noqa: F401
+                                     to_numpy as _np)
 from rmjax.errors import UserError
 
-SUPPORTED = ("ddpg", "td3", "sac", "ppo", "dqn", "ddqn", "qlearning")
 ACTOR_JSON = "actor.json"
 LOADER_NAME = "load_actor.py"
-LAYER_NORM_EPSILON = 1e-6  # flax.linen.LayerNorm's default, which the networks use
-DDPG_VAR_FLOOR = 1e-2  # rmjax.agents.ddpg.normalize_obs: std = sqrt(max(var, 1e-2))
 
 
-def _np(x) -> np.ndarray:
-    import jax
+def supported() -> tuple[str, ...]:
+    """The registered learners with an export (``LearnerSpec.export``)."""
+    from rmjax.agents import registry
 
-    return np.asarray(jax.device_get(x))
+    return tuple(n for n in registry.names() if registry.get(n).export is not None)
 
 
 def _learner_state(lstate):
@@ -56,139 +49,23 @@ def _learner_state(lstate):
     return lstate.learner if isinstance(lstate, (OffPolicyState, ShapedState)) else lstate
 
 
-def _mlp_ops(params: dict, arrays: dict, names: list[tuple[str, str | None]],
-             activation: str | None, hidden_activation: str) -> list[dict]:
-    """Ops for dense layers ``names`` = [(dense, layer_norm or None), ...]: every layer but
-    the last followed by its layer norm and ``hidden_activation``; ``activation`` after the
-    last (None: linear). Copies the layers' arrays into ``arrays``."""
-    ops = []
-    for i, (dense, norm) in enumerate(names):
-        arrays[f"{dense}/kernel"] = _np(params[dense]["kernel"]).astype(np.float32)
-        arrays[f"{dense}/bias"] = _np(params[dense]["bias"]).astype(np.float32)
-        ops.append({"dense": dense})
-        last = i == len(names) - 1
-        if norm is not None:
-            arrays[f"{norm}/scale"] = _np(params[norm]["scale"]).astype(np.float32)
-            arrays[f"{norm}/bias"] = _np(params[norm]["bias"]).astype(np.float32)
-            ops.append({"layer_norm": norm, "epsilon": LAYER_NORM_EPSILON})
-        act = activation if last else hidden_activation
-        if act is not None:
-            ops.append({"activation": act})
-    return ops
-
-
-def _trunk(params: dict, arrays: dict, hidden: int, layer_norm: bool, activation: str,
-           output: str | None) -> list[dict]:
-    """``hidden`` layers ``hidden_i`` (+ ``layer_norm_i``) with ``activation``, then
-    ``output`` (linear) when given; the names of :class:`rmjax.agents.networks.MLP`."""
-    names = [(f"hidden_{i}", f"layer_norm_{i}" if layer_norm else None) for i in range(hidden)]
-    if output is None:
-        return _mlp_ops(params, arrays, names, activation, activation)
-    return _mlp_ops(params, arrays, names + [(output, None)], None, activation)
-
-
-def _torso_ops(params: dict, arrays: dict, torso_cfg) -> list[dict]:
-    """The conv torso (:class:`rmjax.agents.conv.NatureTorso`, parameters ``params["torso"]``)
-    as one op, its arrays under ``torso/...``; ``[]`` without a torso."""
-    if torso_cfg is None:
-        return []
-    from rmjax.agents import conv
-
-    cfg = conv.parse_torso(torso_cfg)
-    tp = params["torso"]
-    for i in range(len(cfg.convs)):
-        arrays[f"torso/conv_{i}/kernel"] = _np(tp[f"conv_{i}"]["kernel"]).astype(np.float32)
-        arrays[f"torso/conv_{i}/bias"] = _np(tp[f"conv_{i}"]["bias"]).astype(np.float32)
-    arrays["torso/dense/kernel"] = _np(tp["dense"]["kernel"]).astype(np.float32)
-    arrays["torso/dense/bias"] = _np(tp["dense"]["bias"]).astype(np.float32)
-    return [{"torso": "nature", "prefix": "torso", "frame_shape": list(cfg.frame_shape),
-             "byte_inputs": int(cfg.byte_inputs), "convs": [list(c) for c in cfg.convs],
-             "dense": int(cfg.dense)}]
-
-
-def _normaliser(state, arrays: dict) -> dict | None:
-    cfg = state.config
-    if not cfg.normalize_obs:
-        return None
-    rms = state.obs_rms
-    arrays["obs_mean"] = _np(rms.mean).astype(np.float32)
-    arrays["obs_std"] = np.sqrt(np.maximum(_np(rms.var), DDPG_VAR_FLOOR)).astype(np.float32)
-    return {"clip": float(_np(cfg.obs_clip)), "count": float(_np(rms.count)),
-            "std": f"sqrt(max(var, {DDPG_VAR_FLOOR}))"}
-
-
 def actor_spec(name: str, lstate, info: dict, num_actions: int | None,
                action_size: int) -> tuple[dict, dict]:
     """``(spec, arrays)`` for the learner ``name``'s state ``lstate`` (the driver's state;
-    ``info`` the learner's run record): the ``kind``, ``network`` (or Q-table), ``action``,
-    ``normaliser`` and ``matmul_dtype`` entries of the export's spec, and its arrays."""
-    if name not in SUPPORTED:
-        why = (" (its options and controller act through a per-episode option)"
-               if name == "hrm" else "")
-        raise UserError(f"rmjax export supports the learners {', '.join(SUPPORTED)}; not "
+    ``info`` the learner's run record), from its spec's ``export``: the ``kind``, ``network``
+    (or Q-table), ``action``, ``normaliser`` and ``matmul_dtype`` entries of the export's
+    spec, and its arrays."""
+    from rmjax.agents import registry
+
+    try:
+        learner = registry.get(name)
+    except KeyError:
+        learner = None
+    if learner is None or learner.export is None:
+        why = f" ({learner.export_note})" if learner is not None and learner.export_note else ""
+        raise UserError(f"rmjax export supports the learners {', '.join(supported())}; not "
                         f"'{name}'{why}")
-    state = _learner_state(lstate)
-    arrays: dict[str, np.ndarray] = {}
-    spec: dict[str, Any] = {}
-    if name in ("ddpg", "td3", "sac"):
-        cfg = state.config
-        params = state.actor_params["params"]["mlp"]
-        ops = _trunk(params, arrays, len(cfg.hidden), bool(cfg.layer_norm), cfg.activation,
-                     "output")
-        spec["kind"] = "continuous"
-        spec["network"] = {"trunk": ops, "output": "tanh-mean" if name == "sac" else "tanh",
-                           "hidden": list(cfg.hidden), "activation": cfg.activation,
-                           "layer_norm": bool(cfg.layer_norm)}
-        spec["action"] = {"size": int(action_size), "low": -1.0, "high": 1.0}
-        spec["normaliser"] = _normaliser(state, arrays)
-        spec["matmul_dtype"] = cfg.matmul_dtype
-    elif name == "ppo":
-        cfg = state.config
-        net = state.params["net"]["params"]
-        ops = _torso_ops(net, arrays, cfg.torso) + _trunk(
-            net["actor"], arrays, len(cfg.hidden), bool(cfg.layer_norm), cfg.activation,
-            "output")
-        spec["network"] = {"trunk": ops, "hidden": list(cfg.hidden),
-                           "activation": cfg.activation, "layer_norm": bool(cfg.layer_norm)}
-        if state.discrete:
-            spec["kind"] = "discrete"
-            spec["network"]["output"] = "logits"
-            spec["action"] = {"num_actions": int(state.num_actions)}
-        else:
-            spec["kind"] = "continuous"
-            spec["network"]["output"] = "clip"
-            spec["action"] = {"size": int(action_size), "low": -1.0, "high": 1.0}
-        spec["normaliser"] = _normaliser(state, arrays)
-        spec["matmul_dtype"] = cfg.matmul_dtype
-    elif name in ("dqn", "ddqn"):
-        cfg = info["dqn"]
-        params = state.params["params"]
-        ops = _torso_ops(params, arrays, cfg.get("torso")) + _trunk(
-            params, arrays, len(cfg["hidden"]), bool(cfg["layer_norm"]), cfg["activation"],
-            None)
-        heads = {}
-        for prefix in ("action_value", "state_value") if cfg["dueling"] else ("action_value",):
-            names = [(f"{prefix}_hidden_{j}",
-                      f"{prefix}_layer_norm_{j}" if cfg["layer_norm"] else None)
-                     for j in range(len(cfg["head_hidden"]))] + [(f"{prefix}_out", None)]
-            heads[prefix] = _mlp_ops(params, arrays, names, None, "relu")  # Baselines' ReLU head
-        spec["kind"] = "discrete"
-        spec["network"] = {"trunk": ops, "heads": heads,
-                           "output": "dueling-q" if cfg["dueling"] else "q",
-                           "hidden": list(cfg["hidden"]), "activation": cfg["activation"],
-                           "layer_norm": bool(cfg["layer_norm"]),
-                           "head_hidden": list(cfg["head_hidden"]), "dueling": cfg["dueling"]}
-        spec["action"] = {"num_actions": int(num_actions)}
-        spec["normaliser"] = None
-        spec["matmul_dtype"] = cfg["matmul_dtype"]
-    else:  # qlearning
-        arrays["q"] = _np(state.q).astype(np.float32)
-        spec["kind"] = "discrete"
-        spec["table"] = {"states": int(arrays["q"].shape[0]),
-                         "actions": int(arrays["q"].shape[1])}
-        spec["action"] = {"num_actions": int(arrays["q"].shape[1])}
-        spec["normaliser"] = None
-    return spec, arrays
+    return learner.export(_learner_state(lstate), info, num_actions, action_size)
 
 
 def policy_spec(policy) -> tuple[dict, dict]:

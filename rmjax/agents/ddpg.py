@@ -469,8 +469,15 @@ CONTINUOUS_RUN_DEFAULTS = {
 
 # SPEC 2.1: 2 x 256, gamma 0.99, batch 64. The reward_machines code runs Baselines' DDPG with
 # its defaults: adaptive parameter noise 0.2 and observation normalisation.
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the actor ``tanh``."""
+    from rmjax.agents.export_ops import continuous_actor
+
+    return continuous_actor(state, "tanh", action_size)
+
+
 LEARNER = LearnerSpec(
-    name="ddpg", table="ddpg", config_cls=DDPGConfig, build=build,
+    name="ddpg", table="ddpg", config_cls=DDPGConfig, build=build, export=export,
     action_spaces=("continuous",), driver="off-policy", extra_keys=("noise",),
     schedule=(100, 50),
     task_defaults={**CONTINUOUS_RUN_DEFAULTS, "ddpg": {"noise": "adaptive-param_0.2"}})

@@ -460,8 +460,34 @@ WATER = {
     "prioritized": False,
 }
 
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the Q-network (trunk, Q head, the dueling value head), greedy argmax;
+    with a conv torso (ViZDoom's frames) its convolutions and dense layer come first."""
+    from rmjax.agents import export_ops as ops
+
+    arrays: dict = {}
+    cfg = info["dqn"]
+    params = state.params["params"]
+    trunk = ops.torso_ops(params, arrays, cfg.get("torso")) + ops.trunk(
+        params, arrays, len(cfg["hidden"]), bool(cfg["layer_norm"]), cfg["activation"], None)
+    heads = {}
+    for prefix in ("action_value", "state_value") if cfg["dueling"] else ("action_value",):
+        names = [(f"{prefix}_hidden_{j}", f"{prefix}_layer_norm_{j}" if cfg["layer_norm"] else None)
+                 for j in range(len(cfg["head_hidden"]))] + [(f"{prefix}_out", None)]
+        heads[prefix] = ops.mlp_ops(params, arrays, names, None, "relu")  # Baselines' ReLU head
+    spec = {"kind": "discrete",
+            "network": {"trunk": trunk, "heads": heads,
+                        "output": "dueling-q" if cfg["dueling"] else "q",
+                        "hidden": list(cfg["hidden"]), "activation": cfg["activation"],
+                        "layer_norm": bool(cfg["layer_norm"]),
+                        "head_hidden": list(cfg["head_hidden"]), "dueling": cfg["dueling"]},
+            "action": {"num_actions": int(num_actions)}, "normaliser": None,
+            "matmul_dtype": cfg["matmul_dtype"]}
+    return spec, arrays
+
+
 LEARNER = LearnerSpec(
-    name="dqn", table="dqn", config_cls=DQNConfig, build=build,
+    name="dqn", table="dqn", config_cls=DQNConfig, build=build, export=export,
     action_spaces=("discrete",), driver="off-policy", obs_kind="vector", schedule=(1, 1),
     task_defaults={
         # SPEC 2.4 / the RM code's run_water.sh: 2M steps, gamma 0.9; one update per step;

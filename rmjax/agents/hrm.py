@@ -61,7 +61,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from rmjax.agents.base import Learner, LearnerSpec, Sizes, all_finite

@@ -1,13 +1,14 @@
 """Deep hierarchical RL over reward machines (deep HRM; the original reward_machines code's
 ``dhrm``), on the hierarchical driver (:func:`rmjax.train.drivers.make_hierarchical`). The
-tabular learner is :mod:`rmjax.agents.hrm`, the option definitions :mod:`rmjax.agents.hrm_options`; ``--learner hrm``
-picks this one by the task (:func:`rmjax.agents.hrm.variant`, ``hrm.kind``).
+tabular learner is :mod:`rmjax.agents.hrm`, the option definitions
+:mod:`rmjax.agents.hrm_options`; ``--learner hrm`` picks this one by the task
+(:func:`rmjax.agents.hrm.variant`, ``hrm.kind``).
 
-Options are :func:`rmjax.agents.hrm_options.rm_options` (one per RM edge) and learn from every step's
-option experience (:func:`rmjax.agents.hrm_options.option_targets`, shared with tabular HRM). One
-options learner serves all ``O`` options over ``obs_env ++ one_hot(option, O)``: the
-:mod:`rmjax.agents.dqn` learner for discrete actions, :mod:`rmjax.agents.ddpg` for continuous
-ones, on a ring replay of option rows with its own training schedule. The controller is a
+Options are :func:`~rmjax.agents.hrm_options.rm_options` (one per RM edge) and learn from
+every step's option experience (:func:`~rmjax.agents.hrm_options.option_targets`, shared
+with tabular HRM). One options learner serves all ``O`` options over
+``obs_env ++ one_hot(option, O)``: the :mod:`rmjax.agents.dqn` learner for discrete
+actions, :mod:`rmjax.agents.ddpg` for continuous ones, on a ring replay of option rows with its own training schedule. The controller is a
 DQN over ``obs_env ++ one_hot(u)`` with one output per option, trained semi-MDP on its own
 replay once per option termination, its schedule counted in those terminations. The running
 option per environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`),

@@ -549,8 +549,34 @@ def build(options: dict, sizes: Sizes) -> Learner:
 
 # On-policy: one rollout of ``steps_per_iteration`` steps per environment, then one update
 # (its epochs and minibatches are the table's); the DDPG tasks' run settings otherwise.
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the policy tower (continuous: the Gaussian's mean clipped to
+    ``[-1, 1]``; discrete: the argmax of the logits), a conv torso first as DQN's."""
+    from rmjax.agents import export_ops as ops
+
+    arrays: dict = {}
+    spec: dict = {}
+    cfg = state.config
+    net = state.params["net"]["params"]
+    trunk = ops.torso_ops(net, arrays, cfg.torso) + ops.trunk(
+        net["actor"], arrays, len(cfg.hidden), bool(cfg.layer_norm), cfg.activation, "output")
+    spec["network"] = {"trunk": trunk, "hidden": list(cfg.hidden),
+                       "activation": cfg.activation, "layer_norm": bool(cfg.layer_norm)}
+    if state.discrete:
+        spec["kind"] = "discrete"
+        spec["network"]["output"] = "logits"
+        spec["action"] = {"num_actions": int(state.num_actions)}
+    else:
+        spec["kind"] = "continuous"
+        spec["network"]["output"] = "clip"
+        spec["action"] = {"size": int(action_size), "low": -1.0, "high": 1.0}
+    spec["normaliser"] = ops.normaliser(state, arrays)
+    spec["matmul_dtype"] = cfg.matmul_dtype
+    return spec, arrays
+
+
 LEARNER = LearnerSpec(
-    name="ppo", table="ppo", config_cls=PPOConfig, build=build,
+    name="ppo", table="ppo", config_cls=PPOConfig, build=build, export=export,
     action_spaces=("continuous", "discrete"), driver="on-policy",
     schedule=(2048, 1),
     task_defaults={**CONTINUOUS_RUN_DEFAULTS, "steps_per_iteration": 2048,

@@ -226,8 +226,19 @@ TABULAR_RUN_DEFAULTS = {
     "replay_capacity": 1,
 }
 
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the Q-table over product states ``cell * U + u``, greedy argmax."""
+    from rmjax.agents.export_ops import to_numpy
+
+    q = to_numpy(state.q).astype("float32")
+    spec = {"kind": "discrete", "table": {"states": int(q.shape[0]), "actions": int(q.shape[1])},
+            "action": {"num_actions": int(q.shape[1])}, "normaliser": None}
+    return spec, {"q": q}
+
+
 LEARNER = LearnerSpec(
     name="qlearning", table="qlearning", config_cls=QConfig, build=build,
+    export=export,
     action_spaces=("discrete",), driver="online", obs_kind="index", schedule=(1, 1),
     extra_keys=("exploration",),
     # SPEC 2.3: lr 0.5, epsilon 0.1, optimistic 2.0, gamma 0.9, 1e5 steps; training curves

@@ -5,13 +5,15 @@ table (``[myq]`` in TOML, ``--set myq.lr=...``) then exists with nothing else to
 
 Entries are ``name: (module, option_defaults)``; modules are imported on first use. Several
 names may share a module and config table with different defaults (``ddqn`` is ``dqn`` with
-double Q-learning on).
+double Q-learning on). An installed package adds its learners as entry points of the group
+``rmjax.learners`` (``myq = "mypackage.myq"``: name = module), read on first use.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.metadata
 
 from rmjax.agents.base import LearnerSpec
 
@@ -28,6 +30,16 @@ _LEARNERS: dict[str, tuple[str, dict]] = {
 }
 # The learner a task runs when neither it nor the config names one, by its action space.
 _BY_ACTION_SPACE = {"discrete": "qlearning", "continuous": "ddpg"}
+ENTRY_POINTS = "rmjax.learners"
+_plugins_read = False
+
+
+def _read_plugins() -> None:
+    global _plugins_read
+    if not _plugins_read:
+        _plugins_read = True
+        for ep in importlib.metadata.entry_points(group=ENTRY_POINTS):
+            _LEARNERS.setdefault(ep.name, (ep.value, {}))
 
 
 def register(name: str, module: str, **option_defaults) -> None:
@@ -37,11 +49,13 @@ def register(name: str, module: str, **option_defaults) -> None:
 
 
 def names() -> tuple[str, ...]:
+    _read_plugins()
     return tuple(_LEARNERS)
 
 
 def get(name: str) -> LearnerSpec:
     """The spec of learner ``name``; ``KeyError`` with the valid names when unknown."""
+    _read_plugins()
     if name not in _LEARNERS:
         raise KeyError(f"unknown learner '{name}' (valid: {', '.join(names())})")
     module, defaults = _LEARNERS[name]

@@ -328,8 +328,15 @@ def build(options: dict, sizes: Sizes) -> Learner:
 
 
 # Off-policy, the same schedule and run settings as DDPG and TD3 (see rmjax.agents.td3).
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the Gaussian actor's mean (``tanh-mean``)."""
+    from rmjax.agents.export_ops import continuous_actor
+
+    return continuous_actor(state, "tanh-mean", action_size)
+
+
 LEARNER = LearnerSpec(
-    name="sac", table="sac", config_cls=SACConfig, build=build,
+    name="sac", table="sac", config_cls=SACConfig, build=build, export=export,
     action_spaces=("continuous",), driver="off-policy",
     schedule=(100, 50),
     task_defaults=dict(CONTINUOUS_RUN_DEFAULTS))

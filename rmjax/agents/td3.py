@@ -370,8 +370,15 @@ def build(options: dict, sizes: Sizes) -> Learner:
 
 # Off-policy with Baselines' DDPG schedule (100 steps, 50 updates; see the module docstring)
 # and the DDPG tasks' run settings, so ``--learner td3`` changes the learner only.
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the actor ``tanh``."""
+    from rmjax.agents.export_ops import continuous_actor
+
+    return continuous_actor(state, "tanh", action_size)
+
+
 LEARNER = LearnerSpec(
-    name="td3", table="td3", config_cls=TD3Config, build=build,
+    name="td3", table="td3", config_cls=TD3Config, build=build, export=export,
     action_spaces=("continuous",), driver="off-policy",
     schedule=(100, 50),
     task_defaults=dict(CONTINUOUS_RUN_DEFAULTS))

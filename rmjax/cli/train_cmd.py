@@ -19,8 +19,24 @@ from rmjax.cli.cache import enable_compilation_cache
 from rmjax.cli.layout import layout_options, resolve_processes
 from rmjax.cli.outdir import output_errors, prepare_output_dir
 from rmjax.cli.precision import slow_bfloat16_warning
-from rmjax.agents.registry import names as learner_names
+from rmjax.agents import registry as learner_registry
 from rmjax.train.config import ALGOS, parse_set_options
+
+
+class LearnerChoice(click.Choice):
+    """The registered learner names when the command runs (a learner registered after this
+    module was imported, by a plugin or a test, is a valid ``--learner``)."""
+
+    def __init__(self):
+        super().__init__(())
+
+    @property
+    def choices(self):
+        return learner_registry.names()
+
+    @choices.setter
+    def choices(self, value):
+        pass  # click.Choice sets it; the registry is the list
 
 
 @cli.command("train")
@@ -28,7 +44,7 @@ from rmjax.train.config import ALGOS, parse_set_options
 @click.option("--algo", type=click.Choice(ALGOS), default=None,
               help="[default: crm; cpb for the learners CRM does not combine with: on-policy "
                    "(ppo, a2c) and hierarchical (hrm)]")
-@click.option("--learner", type=click.Choice(learner_names()), default=None,
+@click.option("--learner", type=LearnerChoice(), default=None,
               help="learner (default: the task's own, e.g. ddpg for swimmer-circle)")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
 @click.option("--steps", type=click.IntRange(min=1), default=None,

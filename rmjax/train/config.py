@@ -134,7 +134,8 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     if err["type"] in ("unknown_key", "table_type"):  # TrainConfig._learner_tables
         key = err["ctx"]["key"]
     if err["type"] == "table_type":
-        return f"{source}: key '{key}': Input should be a valid dictionary (got {err['ctx']['value']!r})"
+        return (f"{source}: key '{key}': Input should be a valid dictionary "
+                f"(got {err['ctx']['value']!r})")
     if err["type"] == "unknown_key":
         return (f"{source}: unknown key '{key}'{did_you_mean(key, config_keys())} "
                 f"(valid keys: {', '.join(config_keys())})")
