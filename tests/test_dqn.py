@@ -17,6 +17,7 @@ import pytest
 from click.testing import CliRunner
 
 from rmjax.agents import dqn, registry
+from rmjax.agents.common import adam
 from rmjax.agents.base import TD_ABS_KEY, Sizes, Transition
 from rmjax.errors import UserError
 from rmjax.train.config import merge, resolve_config
@@ -92,7 +93,7 @@ def test_loss_by_hand_with_weights_and_td_for_priorities(loss):
     weight = np.array([1.0, 0.5, 0.25, 0.8])
     params = linear_params(W_ONLINE, np.zeros(3))
     state = dqn.DQNState(params, linear_params(W_TARGET, np.zeros(3)),
-                         dqn._adam().init(params), jnp.int32(0), jnp.int32(0))
+                         adam().init(params), jnp.int32(0), jnp.int32(0))
     batch = Transition(jnp.asarray(obs, jnp.float32), jnp.asarray(action, jnp.float32),
                        jnp.asarray(REWARD, jnp.float32), jnp.asarray(NEXT_OBS, jnp.float32),
                        jnp.asarray(TERMINAL), jnp.asarray(weight, jnp.float32))

@@ -28,8 +28,8 @@ from flax import struct
 
 from rmjax.agents import ppo
 from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite, config_from_table
-from rmjax.agents.ddpg import CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, update_obs_normaliser
-from rmjax.agents.td3 import as_leaves, check_number, init_rms
+from rmjax.agents.common import RunningMeanStd, adam, as_leaves, check_number, init_rms
+from rmjax.agents.ddpg import CONTINUOUS_RUN_DEFAULTS, update_obs_normaliser
 
 OPTIMIZERS = ("rmsprop", "adam")
 
@@ -103,7 +103,7 @@ def _optimizer(config: A2CConfig):
     """The update direction (lr applied by the caller): RMSProp as A3C (TF's form, eps inside
     the root, as OpenAI Baselines' A2C) or Adam."""
     if config.optimizer == "adam":
-        return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-5)
+        return adam(eps=1e-5)
     return optax.scale_by_rms(decay=config.rms_decay, eps=config.rms_eps, eps_in_sqrt=True)
 
 

@@ -54,11 +54,12 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
 from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, all_finite, config_table
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, Actor, Critic, path_names
+from rmjax.agents.common import (RunningMeanStd, adam, as_leaves, check_activation,
+                                 check_matmul_dtype, soft_update)
+from rmjax.agents.networks import Actor, Critic, path_names
 
 NOISE_TYPES = ("normal", "adaptive-param", "none")
 
@@ -96,12 +97,8 @@ class DDPGConfig:
     def __post_init__(self):
         if self.noise_type not in NOISE_TYPES:
             raise ValueError(f"noise_type must be one of {NOISE_TYPES}, got {self.noise_type!r}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
-                             f"got {self.activation!r}")
-        if self.matmul_dtype not in MATMUL_DTYPES:
-            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
-                             f"got {self.matmul_dtype!r}")
+        check_activation(self.activation)
+        check_matmul_dtype(self.matmul_dtype)
 
     @classmethod
     def from_noise_string(cls, noise: str, **kwargs) -> "DDPGConfig":
@@ -120,15 +117,6 @@ class DDPGConfig:
             extra["param_noise_desired_stddev"] = float(value)
         extra.update(kwargs)
         return cls(noise_type=kind, **extra)
-
-
-class RunningMeanStd(NamedTuple):
-    """Running mean/variance of the network input (parallel-combination form of Baselines'
-    sum/sumsq/count statistics, which start at count = sumsq = 1e-2)."""
-
-    mean: jax.Array
-    var: jax.Array
-    count: jax.Array
 
 
 @struct.dataclass
@@ -157,23 +145,15 @@ def _critic(config: DDPGConfig) -> Critic:
     return Critic(tuple(config.hidden), config.activation, config.layer_norm, config.matmul_dtype)
 
 
-def _adam() -> optax.GradientTransformation:
-    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
-
-
-def _as_leaves(config: DDPGConfig) -> DDPGConfig:
-    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), config)
-
-
 def init(key: jax.Array, config: DDPGConfig, obs_size: int, action_size: int) -> DDPGState:
     """Fresh learner; ``obs_size`` is the network input size (env obs + U)."""
-    config = _as_leaves(config)
+    config = as_leaves(config)
     k_actor, k_critic = jax.random.split(key)
     obs = jnp.zeros((1, obs_size), jnp.float32)
     act = jnp.zeros((1, action_size), jnp.float32)
     actor_params = _actor(config, action_size).init(k_actor, obs)
     critic_params = _critic(config).init(k_critic, obs, act)
-    adam = _adam()
+    adam = adam()
     state = DDPGState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -345,10 +325,6 @@ def critic_l2_penalty(critic_params, coefficient) -> jax.Array:
     return coefficient * 0.5 * total
 
 
-def soft_update(target, online, tau):
-    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
-
-
 def td_target(state: DDPGState, reward, next_obs, terminal) -> jax.Array:
     """``y = r * reward_scale + gamma * (1 - terminal) * Q'(s', mu'(s'))`` (optionally clipped)."""
     cfg = state.config
@@ -383,7 +359,7 @@ def update(state: DDPGState, batch: Transition,
         critic_loss_fn, has_aux=True)(state.critic_params)
     actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
 
-    adam = _adam()
+    adam = adam()
     c_upd, critic_opt_state = adam.update(critic_grads, state.critic_opt_state)
     a_upd, actor_opt_state = adam.update(actor_grads, state.actor_opt_state)
     critic_params = jax.tree.map(lambda p, u: p - cfg.critic_lr * u, state.critic_params, c_upd)

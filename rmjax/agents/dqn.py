@@ -91,12 +91,12 @@ from typing import Any, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from rmjax.agents import exploration as xp
 from rmjax.agents.base import (TD_ABS_KEY, Learner, LearnerSpec, PrioritySpec, Sizes,
                                Transition, all_finite)
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, matmul_in, orthogonal
+from rmjax.agents.common import adam, adam_step, check_activation, check_matmul_dtype, hard_update
+from rmjax.agents.networks import ACTIVATIONS, matmul_in, orthogonal
 
 LOSSES = ("huber", "mse")
 
@@ -162,12 +162,8 @@ class DQNConfig:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen)
         set_("hidden", _layers("hidden", self.hidden, allow_empty=True))
         set_("head_hidden", _layers("head_hidden", self.head_hidden, allow_empty=True))
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got "
-                             f"{self.activation!r}")
-        if self.matmul_dtype not in MATMUL_DTYPES:
-            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got "
-                             f"{self.matmul_dtype!r}")
+        check_activation(self.activation)
+        check_matmul_dtype(self.matmul_dtype)
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         for k in ("layer_norm", "dueling", "double", "prioritized"):
@@ -301,13 +297,9 @@ class DQNState(NamedTuple):
     env_steps: jax.Array  # int32: environment steps collected (the exploration schedule's t)
 
 
-def _adam() -> optax.GradientTransformation:
-    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
-
-
 def init(key: jax.Array, cfg: DQNConfig, obs_size: int, num_actions: int) -> DQNState:
     params = make_network(cfg, num_actions).init(key, jnp.zeros((1, obs_size), jnp.float32))
-    return DQNState(params=params, target_params=params, opt_state=_adam().init(params),
+    return DQNState(params=params, target_params=params, opt_state=adam().init(params),
                     updates=jnp.int32(0), env_steps=jnp.int32(0))
 
 
@@ -376,11 +368,9 @@ def update(state: DQNState, batch: Transition, cfg: DQNConfig,
     (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     if cfg.grad_norm_clip is not None:
         grads = clip_by_norm(grads, cfg.grad_norm_clip)
-    upd, opt_state = _adam().update(grads, state.opt_state)
-    params = jax.tree.map(lambda p, u: p - cfg.lr * u, state.params, upd)
+    params, opt_state = adam_step(state.params, grads, state.opt_state, cfg.lr)
     updates = state.updates + 1
-    refresh = updates % cfg.target_update_every == 0
-    target = jax.tree.map(lambda o, t: jnp.where(refresh, o, t), params, state.target_params)
+    target = hard_update(state.target_params, params, updates % cfg.target_update_every == 0)
     new = state._replace(params=params, target_params=target, opt_state=opt_state,
                          updates=updates)
     metrics = {"loss": loss, "td_abs_mean": jnp.mean(jnp.abs(td)), "q_mean": jnp.mean(q_sa),

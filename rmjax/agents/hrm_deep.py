@@ -8,10 +8,10 @@ Options are :func:`~rmjax.agents.hrm_options.rm_options` (one per RM edge) and l
 every step's option experience (:func:`~rmjax.agents.hrm_options.option_targets`, shared
 with tabular HRM). One options learner serves all ``O`` options over
 ``obs_env ++ one_hot(option, O)``: the :mod:`rmjax.agents.dqn` learner for discrete
-actions, :mod:`rmjax.agents.ddpg` for continuous ones, on a ring replay of option rows with its own training schedule. The controller is a
-DQN over ``obs_env ++ one_hot(u)`` with one output per option, trained semi-MDP on its own
-replay once per option termination, its schedule counted in those terminations. The running
-option per environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`),
+actions, :mod:`rmjax.agents.ddpg` for continuous ones, on a ring replay of option rows
+with its own training schedule. The controller is a DQN over ``obs_env ++ one_hot(u)``
+with one output per option, trained semi-MDP on its own replay once per option
+termination, its schedule counted in those terminations. The running option per environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`),
 with the options learner's own (DDPG's perturbed actors). The defaults, the schedule and every
 difference from the original: docs/learners.md, "Deep HRM".
 """
@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from rmjax.agents import dqn
 from rmjax.agents.base import Learner, Sizes, Transition, all_finite
+from rmjax.agents.common import adam_step
 from rmjax.agents.hrm_options import (choose_option, controller_reward, option_targets,
                                      rm_options)
 from rmjax.rm.compiled import CompiledRM
@@ -220,8 +221,7 @@ def controller_update(state: dqn.DQNState, batch: dict, valid_next: jax.Array,
     (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     if cfg.grad_norm_clip is not None:
         grads = dqn.clip_by_norm(grads, cfg.grad_norm_clip)
-    upd, opt_state = dqn._adam().update(grads, state.opt_state)
-    params = jax.tree.map(lambda p, u: p - cfg.lr * u, state.params, upd)
+    params, opt_state = adam_step(state.params, grads, state.opt_state, cfg.lr)
     new = state._replace(params=params, opt_state=opt_state, updates=state.updates + 1)
     return new, {"controller_loss": loss, "controller_td_abs_mean": jnp.mean(jnp.abs(td)),
                  "controller_q_mean": jnp.mean(q_sa)}

@@ -86,16 +86,15 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 from jax.scipy.special import log_ndtr
 
 from rmjax.agents.base import (LearnerSpec, Learner, Sizes, Transition, all_finite,
                                config_from_table)
-from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, normalize_obs,
-                               update_obs_normaliser)
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, MLP
-from rmjax.agents.td3 import as_leaves, check_int, check_number, init_rms
+from rmjax.agents.common import (RunningMeanStd, adam, as_leaves, check_activation, check_int,
+                                 check_matmul_dtype, check_number, init_rms)
+from rmjax.agents.ddpg import CONTINUOUS_RUN_DEFAULTS, normalize_obs, update_obs_normaliser
+from rmjax.agents.networks import MLP
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -124,11 +123,8 @@ def check_policy_network(cfg, flags: tuple[str, ...]) -> None:
         raise ValueError(f"hidden must be a list of positive layer widths, got {hidden!r}")
     if not hidden and cfg.torso is None:
         raise ValueError("hidden must not be empty without a conv torso")
-    if cfg.activation not in ACTIVATIONS:
-        raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
-                         f"got {cfg.activation!r}")
-    if cfg.matmul_dtype not in MATMUL_DTYPES:
-        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got {cfg.matmul_dtype!r}")
+    check_activation(cfg.activation)
+    check_matmul_dtype(cfg.matmul_dtype)
     for name in flags:
         if not isinstance(getattr(cfg, name), bool):
             raise ValueError(f"{name} must be true or false, got {getattr(cfg, name)!r}")
@@ -287,7 +283,7 @@ def entropy(state: PPOState, params, out: jax.Array) -> jax.Array:
 # -- init and acting ----------------------------------------------------------------------------
 def _adam():
     """Adam's direction (CleanRL and PureJaxRL: eps 1e-5); lr applied by the caller."""
-    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-5)
+    return adam(eps=1e-5)
 
 
 def init(key: jax.Array, config: PPOConfig, obs_size: int, action_size: int,

@@ -53,14 +53,13 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from rmjax.agents.base import (LearnerSpec, Learner, Sizes, Transition, all_finite,
-                               config_from_table, config_table)
-from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, normalize_obs,
-                               soft_update, update_obs_normaliser)
+from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, config_from_table
+from rmjax.agents.common import (RunningMeanStd, adam, adam_step, as_leaves, check_int,
+                                 check_networks, check_number, init_rms,
+                                 off_policy_actor_critic, soft_update)
+from rmjax.agents.ddpg import CONTINUOUS_RUN_DEFAULTS, normalize_obs, update_obs_normaliser
 from rmjax.agents.networks import MLP
-from rmjax.agents.td3 import (adam, adam_step, apply_twin_critics, as_leaves, check_int,
-                              check_networks, check_number, critic_net, init_rms,
-                              init_twin_critics)
+from rmjax.agents.td3 import apply_twin_critics, critic_net, init_twin_critics
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -311,23 +310,12 @@ def config_from_options(options: dict) -> SACConfig:
 
 def build(options: dict, sizes: Sizes) -> Learner:
     """SAC for network inputs of ``sizes.obs_size`` and ``sizes.action_size`` actions."""
-    cfg = config_from_options(options)
-
-    def init_fn(key):
-        return init(key, cfg, sizes.obs_size, sizes.action_size)
-
-    def act_fn(state, obs, actor_state, key, explore):
-        return act(state, obs, key, explore), actor_state
-
-    return Learner(
-        init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
-        learning_starts=cfg.learning_starts,
-        is_finite=lambda s: all_finite((s.actor_params, s.critic_params, s.log_alpha)),
-        observe=update_obs_normaliser if cfg.normalize_obs else None,
-        info={"sac": config_table(cfg)})
+    return off_policy_actor_critic(
+        "sac", config_from_options(options), sizes, init=init, act=act, update=update,
+        observe=update_obs_normaliser,
+        params=lambda s: (s.actor_params, s.critic_params, s.log_alpha))
 
 
-# Off-policy, the same schedule and run settings as DDPG and TD3 (see rmjax.agents.td3).
 def export(state, info: dict, num_actions, action_size: int):
     """``rmjax export``: the Gaussian actor's mean (``tanh-mean``)."""
     from rmjax.agents.export_ops import continuous_actor

@@ -52,61 +52,19 @@ already trains on U times the batch). The paper's ratio is ``updates_per_iterati
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
-from rmjax.agents.base import (LearnerSpec, Learner, Sizes, Transition, all_finite,
-                               config_from_table, config_table)
-from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, RunningMeanStd, critic_l2_penalty, normalize_obs, soft_update,
+from rmjax.agents.base import LearnerSpec, Learner, Sizes, Transition, config_from_table
+from rmjax.agents.common import (RunningMeanStd, adam, adam_step, as_leaves, check_int,
+                                 check_networks, check_number, init_rms,
+                                 off_policy_actor_critic, soft_update)
+from rmjax.agents.ddpg import (CONTINUOUS_RUN_DEFAULTS, critic_l2_penalty, normalize_obs,
                                update_obs_normaliser)
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, Actor, Critic
-
-
-# -- config validation (shared with rmjax.agents.sac) ------------------------------------------
-def check_networks(config) -> None:
-    """The static network fields every actor-critic config here has."""
-    hidden = config.hidden
-    if (not isinstance(hidden, tuple) or not hidden
-            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0
-                       for h in hidden)):
-        raise ValueError(f"hidden must be a non-empty list of positive layer widths, "
-                         f"got {hidden!r}")
-    if config.activation not in ACTIVATIONS:
-        raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, "
-                         f"got {config.activation!r}")
-    if config.matmul_dtype not in MATMUL_DTYPES:
-        raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, "
-                         f"got {config.matmul_dtype!r}")
-    check_int("batch_size", config.batch_size, 1)
-    for name in ("layer_norm", "normalize_obs"):
-        if not isinstance(getattr(config, name), bool):
-            raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
-
-
-def check_int(name: str, value, low: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-
-
-def check_number(name: str, value, low: float = -math.inf, high: float = math.inf, *,
-                 low_open: bool = False, high_open: bool = False) -> None:
-    """Range check of a numeric leaf given as a Python number (arrays and tracers, as in a
-    sweep or inside a transformation, are left alone: a pytree rebuild re-runs the check)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        if isinstance(value, str):
-            raise ValueError(f"{name} must be a number, got {value!r}")
-        return
-    too_low = value <= low if low_open else value < low
-    too_high = value >= high if high_open else value > high
-    if math.isnan(value) or too_low or too_high:
-        lo = "(" if low_open else "["
-        hi = ")" if high_open else "]"
-        raise ValueError(f"{name} must be in {lo}{low}, {high}{hi}, got {value!r}")
+from rmjax.agents.networks import Actor, Critic
 
 
 @struct.dataclass
@@ -188,27 +146,6 @@ def apply_twin_critics(critic: Critic, params, obs: jax.Array, action: jax.Array
 def first_critic(params):
     """``Q1``'s parameters out of the stacked pair."""
     return jax.tree.map(lambda x: x[0], params)
-
-
-def adam() -> optax.GradientTransformation:
-    """Adam's direction (lr applied by the caller, so learning rates can be array leaves)."""
-    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
-
-
-def adam_step(params, grads, opt_state, lr):
-    updates, opt_state = adam().update(grads, opt_state)
-    return jax.tree.map(lambda p, u: p - lr * u, params, updates), opt_state
-
-
-def as_leaves(config):
-    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), config)
-
-
-def init_rms(obs_size: int) -> RunningMeanStd:
-    """DDPG's initial statistics (Baselines: count 1e-2)."""
-    return RunningMeanStd(mean=jnp.zeros((obs_size,), jnp.float32),
-                          var=jnp.ones((obs_size,), jnp.float32),
-                          count=jnp.asarray(1e-2, jnp.float32))
 
 
 def init(key: jax.Array, config: TD3Config, obs_size: int, action_size: int) -> TD3State:
@@ -352,24 +289,12 @@ def config_from_options(options: dict) -> TD3Config:
 
 def build(options: dict, sizes: Sizes) -> Learner:
     """TD3 for network inputs of ``sizes.obs_size`` and ``sizes.action_size`` actions."""
-    cfg = config_from_options(options)
-
-    def init_fn(key):
-        return init(key, cfg, sizes.obs_size, sizes.action_size)
-
-    def act_fn(state, obs, actor_state, key, explore):
-        return act(state, obs, key, explore), actor_state
-
-    return Learner(
-        init=init_fn, act=act_fn, update=update, batch_size=cfg.batch_size, gamma=cfg.gamma,
-        learning_starts=cfg.learning_starts,
-        is_finite=lambda s: all_finite((s.actor_params, s.critic_params)),
-        observe=update_obs_normaliser if cfg.normalize_obs else None,
-        info={"td3": config_table(cfg)})
+    return off_policy_actor_critic(
+        "td3", config_from_options(options), sizes, init=init, act=act, update=update,
+        observe=update_obs_normaliser,
+        params=lambda s: (s.actor_params, s.critic_params))
 
 
-# Off-policy with Baselines' DDPG schedule (100 steps, 50 updates; see the module docstring)
-# and the DDPG tasks' run settings, so ``--learner td3`` changes the learner only.
 def export(state, info: dict, num_actions, action_size: int):
     """``rmjax export``: the actor ``tanh``."""
     from rmjax.agents.export_ops import continuous_actor
