@@ -153,14 +153,14 @@ def init(key: jax.Array, config: DDPGConfig, obs_size: int, action_size: int) ->
     act = jnp.zeros((1, action_size), jnp.float32)
     actor_params = _actor(config, action_size).init(k_actor, obs)
     critic_params = _critic(config).init(k_critic, obs, act)
-    adam = adam()
+    opt = adam()
     state = DDPGState(
         actor_params=actor_params,
         critic_params=critic_params,
         target_actor_params=actor_params,
         target_critic_params=critic_params,
-        actor_opt_state=adam.init(actor_params),
-        critic_opt_state=adam.init(critic_params),
+        actor_opt_state=opt.init(actor_params),
+        critic_opt_state=opt.init(critic_params),
         param_noise_stddev=jnp.asarray(config.noise_stddev, jnp.float32),
         obs_rms=RunningMeanStd(mean=jnp.zeros((obs_size,), jnp.float32),
                                var=jnp.ones((obs_size,), jnp.float32),
@@ -359,9 +359,9 @@ def update(state: DDPGState, batch: Transition,
         critic_loss_fn, has_aux=True)(state.critic_params)
     actor_loss, actor_grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
 
-    adam = adam()
-    c_upd, critic_opt_state = adam.update(critic_grads, state.critic_opt_state)
-    a_upd, actor_opt_state = adam.update(actor_grads, state.actor_opt_state)
+    opt = adam()
+    c_upd, critic_opt_state = opt.update(critic_grads, state.critic_opt_state)
+    a_upd, actor_opt_state = opt.update(actor_grads, state.actor_opt_state)
     critic_params = jax.tree.map(lambda p, u: p - cfg.critic_lr * u, state.critic_params, c_upd)
     actor_params = jax.tree.map(lambda p, u: p - cfg.actor_lr * u, state.actor_params, a_upd)
 
