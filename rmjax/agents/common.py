@@ -2,8 +2,8 @@
 its step, config fields as float32 leaves, target-network updates (Polyak and hard), the
 observation statistics (:class:`RunningMeanStd`) and their start, the checks of their
 common config fields, and the :class:`~rmjax.agents.base.Learner` of an actor-critic
-off-policy learner that keeps no acting state (TD3, SAC: :func:`off_policy_actor_critic`). A new learner starts here and
-keeps only its own algorithm in its file.
+off-policy learner that keeps no acting state (TD3, SAC: :func:`off_policy_actor_critic`).
+A new learner starts here and keeps only its own algorithm in its file.
 """
 
 from __future__ import annotations

@@ -11,8 +11,9 @@ with tabular HRM). One options learner serves all ``O`` options over
 actions, :mod:`rmjax.agents.ddpg` for continuous ones, on a ring replay of option rows
 with its own training schedule. The controller is a DQN over ``obs_env ++ one_hot(u)``
 with one output per option, trained semi-MDP on its own replay once per option
-termination, its schedule counted in those terminations. The running option per environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`),
-with the options learner's own (DDPG's perturbed actors). The defaults, the schedule and every
+termination, its schedule counted in those terminations. The running option per
+environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`), with
+the options learner's own (DDPG's perturbed actors). The defaults, the schedule and every
 difference from the original: docs/learners.md, "Deep HRM".
 """
 
