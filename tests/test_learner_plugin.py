@@ -47,14 +47,22 @@ def _metrics(run_dir):
 def test_a_registered_copy_of_qlearning_trains_from_the_cli(myq, tmp_path, capsys):
     code, err = _train(capsys, tmp_path / "myq", "--learner", myq, "--set", "myq.lr=0.3")
     assert code == 0, err
-    record = json.loads((tmp_path / "myq" / "config.json").read_text())["config"]
-    assert record["learner"] == "myq" and record["myq"] == {"lr": 0.3}
-    assert record["qlearning"] == {}
-    # The same learner under its own name: the same numbers as Q-learning with that lr.
-    code, err = _train(capsys, tmp_path / "q", "--learner", "qlearning",
-                       "--set", "qlearning.lr=0.3")
-    assert code == 0, err
-    mine, theirs = _metrics(tmp_path / "myq"), _metrics(tmp_path / "q")
+    record = json.loads((tmp_path / "myq" / "config.json").read_text())
+    assert record["config"]["learner"] == "myq" and record["config"]["myq"] == {"lr": 0.3}
+    assert record["config"]["qlearning"] == {}
+    assert len(_metrics(tmp_path / "myq")) == 2
+    with open(tmp_path / "myq" / "learner.csv") as f:  # its own diagnostics, tracked
+        assert "q_mean" in next(csv.reader(f))
+
+
+@pytest.mark.slow
+def test_the_copy_gives_qlearnings_numbers(myq, tmp_path, capsys):
+    """The same learner under another name: the same metrics as Q-learning with that lr."""
+    for name in (myq, "qlearning"):
+        code, err = _train(capsys, tmp_path / name, "--learner", name,
+                           "--set", f"{name}.lr=0.3")
+        assert code == 0, err
+    mine, theirs = _metrics(tmp_path / myq), _metrics(tmp_path / "qlearning")
     assert len(mine) == 2 and mine == theirs
 
 
@@ -76,3 +84,16 @@ def test_its_table_without_it_registered_is_an_unknown_key():
 def test_default_for_action_space():
     assert registry.default_for("discrete") == "qlearning"
     assert registry.default_for("continuous") == "ddpg"
+
+
+def test_an_installed_package_registers_through_an_entry_point(myq, tmp_path, monkeypatch):
+    """An ``rmjax.learners`` entry point (what a package's metadata declares) is a
+    registry line too: ``name = module``."""
+    dist = tmp_path / "myq_plugin-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: myq-plugin\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[rmjax.learners]\nmyq2 = myq_learner\n")
+    monkeypatch.setattr(registry, "_plugins_read", False)
+    assert "myq2" in registry.names()
+    spec = registry.get("myq2")
+    assert spec.name == "myq2" and spec.table == "myq" and spec.export is not None
