@@ -18,6 +18,7 @@ import rmjax.envs
 from rmjax.cli import main
 from rmjax.envs import registry
 from rmjax.errors import UserError
+from rmjax.train.defaults import default_learner
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 LINE = "examples/line_task.py:make_task"
@@ -176,7 +177,7 @@ def test_import_path_forms_load_the_example(monkeypatch):
         env = rmjax.envs.make(name, length=5)
         assert env.task.name == "line" and env.env_observation_size == 5
         assert env.num_rm_states == 2 and env.task.rm.props == ("left", "right")
-        assert registry.default_learner(name) == "qlearning"  # declared by the function
+        assert default_learner(name) == "qlearning"  # declared by the function
     assert not registry.is_import_path("office-t3") and registry.is_import_path(LINE)
     assert LINE not in registry.names()
 
@@ -204,7 +205,7 @@ def test_import_path_defaults_and_report_metric(tmp_path, monkeypatch):
         "def not_a_task():\n    return 42\n"
         "VALUE = 1\n")
     monkeypatch.chdir(tmp_path)
-    assert registry.default_learner("plain_task.py:make_task") == "qlearning"
+    assert default_learner("plain_task.py:make_task") == "qlearning"
     assert task_defaults("plain_task.py:make_meta")["qlearning"] == {"lr": 0.5}
     assert ReportSpec().metric_for("plain_task.py:make_meta") == "episode_return"
     assert ReportSpec().metric_for("plain_task.py:make_task") == "reward_per_step"
