@@ -16,7 +16,6 @@ import dataclasses
 from typing import Any, Literal
 
 import pydantic
-
 from pydantic_core import PydanticCustomError
 
 from rmjax.agents.base import LAYER_KEYS as _LAYER_KEYS
@@ -136,10 +135,7 @@ def _format_validation_error(exc: pydantic.ValidationError, source: str) -> str:
     if err["type"] == "table_type":
         return (f"{source}: key '{key}': Input should be a valid dictionary "
                 f"(got {err['ctx']['value']!r})")
-    if err["type"] == "unknown_key":
-        return (f"{source}: unknown key '{key}'{did_you_mean(key, config_keys())} "
-                f"(valid keys: {', '.join(config_keys())})")
-    if err["type"] == "extra_forbidden":
+    if err["type"] in ("unknown_key", "extra_forbidden"):
         return (f"{source}: unknown key '{key}'{did_you_mean(key, config_keys())} "
                 f"(valid keys: {', '.join(config_keys())})")
     if err["type"] == "missing":
