@@ -91,12 +91,12 @@ from typing import Any, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from rmjax.agents import exploration as xp
 from rmjax.agents.base import (TD_ABS_KEY, Learner, LearnerSpec, PrioritySpec, Sizes,
                                Transition, all_finite)
-from rmjax.agents.networks import ACTIVATIONS, MATMUL_DTYPES, matmul_in, orthogonal
+from rmjax.agents.common import adam, adam_step, check_activation, check_matmul_dtype, hard_update
+from rmjax.agents.networks import ACTIVATIONS, matmul_in, orthogonal
 
 LOSSES = ("huber", "mse")
 
@@ -162,12 +162,8 @@ class DQNConfig:
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen)
         set_("hidden", _layers("hidden", self.hidden, allow_empty=True))
         set_("head_hidden", _layers("head_hidden", self.head_hidden, allow_empty=True))
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got "
-                             f"{self.activation!r}")
-        if self.matmul_dtype not in MATMUL_DTYPES:
-            raise ValueError(f"matmul_dtype must be one of {MATMUL_DTYPES}, got "
-                             f"{self.matmul_dtype!r}")
+        check_activation(self.activation)
+        check_matmul_dtype(self.matmul_dtype)
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         for k in ("layer_norm", "dueling", "double", "prioritized"):
@@ -301,13 +297,9 @@ class DQNState(NamedTuple):
     env_steps: jax.Array  # int32: environment steps collected (the exploration schedule's t)
 
 
-def _adam() -> optax.GradientTransformation:
-    return optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8)
-
-
 def init(key: jax.Array, cfg: DQNConfig, obs_size: int, num_actions: int) -> DQNState:
     params = make_network(cfg, num_actions).init(key, jnp.zeros((1, obs_size), jnp.float32))
-    return DQNState(params=params, target_params=params, opt_state=_adam().init(params),
+    return DQNState(params=params, target_params=params, opt_state=adam().init(params),
                     updates=jnp.int32(0), env_steps=jnp.int32(0))
 
 
@@ -376,11 +368,9 @@ def update(state: DQNState, batch: Transition, cfg: DQNConfig,
     (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     if cfg.grad_norm_clip is not None:
         grads = clip_by_norm(grads, cfg.grad_norm_clip)
-    upd, opt_state = _adam().update(grads, state.opt_state)
-    params = jax.tree.map(lambda p, u: p - cfg.lr * u, state.params, upd)
+    params, opt_state = adam_step(state.params, grads, state.opt_state, cfg.lr)
     updates = state.updates + 1
-    refresh = updates % cfg.target_update_every == 0
-    target = jax.tree.map(lambda o, t: jnp.where(refresh, o, t), params, state.target_params)
+    target = hard_update(state.target_params, params, updates % cfg.target_update_every == 0)
     new = state._replace(params=params, target_params=target, opt_state=opt_state,
                          updates=updates)
     metrics = {"loss": loss, "td_abs_mean": jnp.mean(jnp.abs(td)), "q_mean": jnp.mean(q_sa),
@@ -460,8 +450,34 @@ WATER = {
     "prioritized": False,
 }
 
+def export(state, info: dict, num_actions, action_size: int):
+    """``rmjax export``: the Q-network (trunk, Q head, the dueling value head), greedy argmax;
+    with a conv torso (ViZDoom's frames) its convolutions and dense layer come first."""
+    from rmjax.agents import export_ops as ops
+
+    arrays: dict = {}
+    cfg = info["dqn"]
+    params = state.params["params"]
+    trunk = ops.torso_ops(params, arrays, cfg.get("torso")) + ops.trunk(
+        params, arrays, len(cfg["hidden"]), bool(cfg["layer_norm"]), cfg["activation"], None)
+    heads = {}
+    for prefix in ("action_value", "state_value") if cfg["dueling"] else ("action_value",):
+        names = [(f"{prefix}_hidden_{j}", f"{prefix}_layer_norm_{j}" if cfg["layer_norm"] else None)
+                 for j in range(len(cfg["head_hidden"]))] + [(f"{prefix}_out", None)]
+        heads[prefix] = ops.mlp_ops(params, arrays, names, None, "relu")  # Baselines' ReLU head
+    spec = {"kind": "discrete",
+            "network": {"trunk": trunk, "heads": heads,
+                        "output": "dueling-q" if cfg["dueling"] else "q",
+                        "hidden": list(cfg["hidden"]), "activation": cfg["activation"],
+                        "layer_norm": bool(cfg["layer_norm"]),
+                        "head_hidden": list(cfg["head_hidden"]), "dueling": cfg["dueling"]},
+            "action": {"num_actions": int(num_actions)}, "normaliser": None,
+            "matmul_dtype": cfg["matmul_dtype"]}
+    return spec, arrays
+
+
 LEARNER = LearnerSpec(
-    name="dqn", table="dqn", config_cls=DQNConfig, build=build,
+    name="dqn", table="dqn", config_cls=DQNConfig, build=build, export=export,
     action_spaces=("discrete",), driver="off-policy", obs_kind="vector", schedule=(1, 1),
     task_defaults={
         # SPEC 2.4 / the RM code's run_water.sh: 2M steps, gamma 0.9; one update per step;

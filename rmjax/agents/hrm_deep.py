@@ -1,17 +1,19 @@
 """Deep hierarchical RL over reward machines (deep HRM; the original reward_machines code's
 ``dhrm``), on the hierarchical driver (:func:`rmjax.train.drivers.make_hierarchical`). The
-tabular learner and the option definitions are :mod:`rmjax.agents.hrm`; ``--learner hrm``
-picks this one by the task (:func:`rmjax.agents.hrm.variant`, ``hrm.kind``).
+tabular learner is :mod:`rmjax.agents.hrm`, the option definitions
+:mod:`rmjax.agents.hrm_options`; ``--learner hrm`` picks this one by the task
+(:func:`rmjax.agents.hrm.variant`, ``hrm.kind``).
 
-Options are :func:`rmjax.agents.hrm.rm_options` (one per RM edge) and learn from every step's
-option experience (:func:`rmjax.agents.hrm.option_targets`, shared with tabular HRM). One
-options learner serves all ``O`` options over ``obs_env ++ one_hot(option, O)``: the
-:mod:`rmjax.agents.dqn` learner for discrete actions, :mod:`rmjax.agents.ddpg` for continuous
-ones, on a ring replay of option rows with its own training schedule. The controller is a
-DQN over ``obs_env ++ one_hot(u)`` with one output per option, trained semi-MDP on its own
-replay once per option termination, its schedule counted in those terminations. The running
-option per environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`),
-with the options learner's own (DDPG's perturbed actors). The defaults, the schedule and every
+Options are :func:`~rmjax.agents.hrm_options.rm_options` (one per RM edge) and learn from
+every step's option experience (:func:`~rmjax.agents.hrm_options.option_targets`, shared
+with tabular HRM). One options learner serves all ``O`` options over
+``obs_env ++ one_hot(option, O)``: the :mod:`rmjax.agents.dqn` learner for discrete
+actions, :mod:`rmjax.agents.ddpg` for continuous ones, on a ring replay of option rows
+with its own training schedule. The controller is a DQN over ``obs_env ++ one_hot(u)``
+with one output per option, trained semi-MDP on its own replay once per option
+termination, its schedule counted in those terminations. The running option per
+environment and its SMDP bookkeeping are the actor state (:class:`DeepActingState`), with
+the options learner's own (DDPG's perturbed actors). The defaults, the schedule and every
 difference from the original: docs/learners.md, "Deep HRM".
 """
 
@@ -26,7 +28,9 @@ import jax.numpy as jnp
 
 from rmjax.agents import dqn
 from rmjax.agents.base import Learner, Sizes, Transition, all_finite
-from rmjax.agents.hrm import choose_option, option_targets, rm_options
+from rmjax.agents.common import adam_step
+from rmjax.agents.hrm_options import (choose_option, controller_reward, option_targets,
+                                     rm_options)
 from rmjax.rm.compiled import CompiledRM
 
 # The options' training schedule (keys of ``hrm.options`` that are not the learner's own):
@@ -218,8 +222,7 @@ def controller_update(state: dqn.DQNState, batch: dict, valid_next: jax.Array,
     (loss, (td, q_sa)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     if cfg.grad_norm_clip is not None:
         grads = dqn.clip_by_norm(grads, cfg.grad_norm_clip)
-    upd, opt_state = dqn._adam().update(grads, state.opt_state)
-    params = jax.tree.map(lambda p, u: p - cfg.lr * u, state.params, upd)
+    params, opt_state = adam_step(state.params, grads, state.opt_state, cfg.lr)
     new = state._replace(params=params, opt_state=opt_state, updates=state.updates + 1)
     return new, {"controller_loss": loss, "controller_td_abs_mean": jnp.mean(jnp.abs(td)),
                  "controller_q_mean": jnp.mean(q_sa)}
@@ -430,10 +433,7 @@ def build(options: dict, sizes: Sizes, *, rm: CompiledRM | None = None,
         # -- controller: the step's reward to each env's option; an SMDP row at its end ------
         u, un = tr["rm_state"], tr["next_rm_state"]
         terminated = tr["terminated"]
-        r_c = reward
-        if shaping:
-            pot = rm.potential
-            r_c = r_c + cfg.gamma * jnp.where(terminated, 0.0, pot[un]) - pot[u]
+        r_c = controller_reward(reward, u, un, terminated, rm, cfg.gamma, shaping)
         ret = actor_state.ret + cfg.gamma ** actor_state.steps.astype(f32) * r_c
         k = actor_state.steps + 1
         start = actor_state.start  # the controller input obs_env ++ one_hot(u) at the start
