@@ -8,8 +8,7 @@ from import_graph import circles, graph, upward
 # What issue 27 has not untangled yet; the list may only shrink.
 KNOWN_UPWARD = {("rmjax.train.host_loop", "rmjax.sweep.runner"),
                 ("rmjax.train.host_loop", "rmjax.sweep.store")}
-KNOWN_CIRCLES = [["rmjax.agents.hrm", "rmjax.agents.hrm_deep"],
-                 ["rmjax.report.markdown", "rmjax.sweep.experiment", "rmjax.sweep.ray_launcher",
+KNOWN_CIRCLES = [["rmjax.report.markdown", "rmjax.sweep.experiment", "rmjax.sweep.ray_launcher",
                   "rmjax.sweep.slurm_launcher", "rmjax.sweep.sweep"],
                  ["rmjax.sweep.runner", "rmjax.train.host_loop"]]
 
