@@ -165,7 +165,9 @@ def test_ray_launcher(tmp_path):
     assert record["steps"] == 2000 and record["seeds"] == 2
     import json
 
-    assert json.loads((run_dir / "config.json").read_text())["launcher"] == "ray"
+    launcher = json.loads((run_dir / "config.json").read_text())["launcher"]
+    assert launcher["name"] == "ray" and len(launcher["ray_node_id"]) == 56, launcher
+    assert not (run_dir / "run.lock").exists()
     assert len(pd.read_csv(run_dir / "metrics.csv")) == 2 * 2
 
 

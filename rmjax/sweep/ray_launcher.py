@@ -5,6 +5,12 @@ vmapped call), so a run resumes from its checkpoint wherever it is rescheduled, 
 the result directory is on a file system every node sees. The driver follows each run's
 progress by reading the run's ``summary.json`` (rewritten atomically after every chunk).
 
+A task whose worker or node dies is rerun by Ray on a live node and resumes from the
+checkpoint. The task holds the run's lock (:mod:`rmjax.sweep.runlock`) while it trains, so a
+rerun, or the task of a driver started again after the first one died, waits for a live
+holder and takes over a dead one's run. Each run's ``config.json`` records where it ran
+(``"launcher": {"name": "ray", "address", "ray_node_id", "host"}``).
+
 This module is the only one that imports Ray, and only when ``--launcher ray`` is used.
 """
 
@@ -16,15 +22,26 @@ import time
 from typing import Callable
 
 from rmjax.errors import UserError
-from rmjax.sweep import store
+from rmjax.sweep import runlock, store
 
 
-def _train_run(config_json: dict, run_dir: str, extra: dict, base_dir: str | None = None) -> dict:
-    """The Ray task body: one run, resumable, into ``run_dir``; returns its summary.
+def _train_run(config_json: dict, run_dir: str, extra: dict, base_dir: str | None = None,
+               lock_ttl_s: float = runlock.DEFAULT_TTL_S,
+               lock_beat_s: float = runlock.DEFAULT_BEAT_S) -> dict:
+    """The Ray task body: one run, resumable, into ``run_dir``; returns its summary and
+    whether this task trained it (``{"summary": ..., "trained": bool}``).
+
+    The task holds the run's lock (:mod:`rmjax.sweep.runlock`) while it trains, so a retry
+    or a second driver's task never trains the run at the same time as a live one; a run
+    found complete once the lock is taken (another task finished it) is not trained again.
 
     ``base_dir`` is the driver's directory: a user task's relative import path
     (``tasks/my_task.py:make_task``, ``my_tasks:make_task``) resolves against it too, as
     where the driver resolved it, wherever the worker starts."""
+    import socket
+
+    import ray
+
     import rmjax  # noqa: F401  (exposes the CPU devices before JAX starts)
     from rmjax.cli.cache import enable_compilation_cache
     from rmjax.envs import registry
@@ -33,10 +50,40 @@ def _train_run(config_json: dict, run_dir: str, extra: dict, base_dir: str | Non
 
     if base_dir is not None and pathlib.Path(base_dir).is_dir():
         registry.add_search_dir(base_dir)
-    enable_compilation_cache()
-    config = resolve_config(config_json, source=f"{run_dir}/config.json")
-    result = run_to_dir(config, run_dir, extra_record=extra)
-    return result.summary
+    node_id = ray.get_runtime_context().get_node_id()
+    where = {"ray_node_id": node_id, "host": socket.gethostname()}
+    lock = runlock.RunLock(run_dir, info={"ray_node_id": node_id}, ttl_s=lock_ttl_s,
+                           beat_s=lock_beat_s, owner_dead=_node_dead)
+    with lock:
+        if store.is_complete(run_dir):
+            return {"summary": store.read_summary(run_dir), "trained": False}
+        enable_compilation_cache()
+        config = resolve_config(config_json, source=f"{run_dir}/config.json")
+        launcher = {**extra.get("launcher", {}), **where}
+        if lock.took_over is not None:  # a dead task's run, resumed here
+            launcher["took_over_from"] = {k: lock.took_over.get(k)
+                                          for k in ("ray_node_id", "host", "pid")}
+
+        def check_lock(_info: dict) -> None:
+            lock.check()  # stop at the chunk's end if another task has taken the run over
+
+        result = run_to_dir(config, run_dir, check_lock,
+                            extra_record={**extra, "launcher": launcher})
+    return {"summary": result.summary, "trained": True}
+
+
+def _node_dead(holder: dict) -> bool:
+    """Ray says the lock holder's node is dead (its task cannot be running any more)."""
+    import ray
+
+    node = holder.get("ray_node_id")
+    if not node:
+        return False
+    try:
+        nodes = ray.nodes()
+    except Exception:  # noqa: BLE001 - no answer from the GCS: fall back to the heartbeat
+        return False
+    return any(n.get("NodeID") == node and not n.get("Alive") for n in nodes)
 
 
 def _init_ray(address: str, num_cpus: int | None):
@@ -60,12 +107,19 @@ def _init_ray(address: str, num_cpus: int | None):
 def run_with_ray(runs, exp_dir: pathlib.Path, address: str = "local", *, states: dict,
                  records: dict, progress: Callable, on_outcome: Callable,
                  num_cpus: int | None = None,
-                 cpus_per_run: float = 1, poll_s: float = 0.5) -> None:
-    """Submit one Ray task per run; report each as it finishes (see ``run_sweep``)."""
+                 cpus_per_run: float = 1, poll_s: float = 0.5, max_retries: int = 2,
+                 lock_ttl_s: float = runlock.DEFAULT_TTL_S,
+                 lock_beat_s: float = runlock.DEFAULT_BEAT_S) -> None:
+    """Submit one Ray task per run; report each as it finishes (see ``run_sweep``).
+
+    A task whose worker or node dies is resubmitted by Ray (``max_retries`` times) and
+    resumes from the run's checkpoint; a run another task finished meanwhile is reported
+    as skipped."""
     from rmjax.sweep.sweep import RunOutcome
 
     ray, started = _init_ray(address, num_cpus)
-    remote = ray.remote(num_cpus=cpus_per_run, max_retries=2)(_train_run)
+    # max_retries: Ray reruns a task whose worker process or node died (not one that raised).
+    remote = ray.remote(num_cpus=cpus_per_run, max_retries=max_retries)(_train_run)
     try:
         pending = {}
         with contextlib.ExitStack() as stack:
@@ -73,9 +127,9 @@ def run_with_ray(runs, exp_dir: pathlib.Path, address: str = "local", *, states:
             for run in runs:
                 run_dir = exp_dir / run.name
                 run_dir.mkdir(parents=True, exist_ok=True)
-                extra = {**records[run.name], "launcher": "ray", "ray_address": address}
+                extra = {**records[run.name], "launcher": {"name": "ray", "address": address}}
                 ref = remote.remote(run.config.model_dump(mode="json"), str(run_dir), extra,
-                                    str(pathlib.Path.cwd()))
+                                    str(pathlib.Path.cwd()), lock_ttl_s, lock_beat_s)
                 pending[ref] = (run, time.perf_counter())
                 bars[run.name] = stack.enter_context(progress(run))
             seen = {}
@@ -87,7 +141,7 @@ def run_with_ray(runs, exp_dir: pathlib.Path, address: str = "local", *, states:
                     run, t0 = pending.pop(ref)
                     status = "resumed" if states.get(run.name) == "partial" else "done"
                     try:
-                        summary = ray.get(ref)
+                        answer = ray.get(ref)
                     except Exception as exc:  # a failed task: report it, keep the others
                         cause = getattr(exc, "cause", None) or exc
                         msg = str(cause).strip().splitlines()[-1] if str(cause).strip() else \
@@ -97,7 +151,10 @@ def run_with_ray(runs, exp_dir: pathlib.Path, address: str = "local", *, states:
                                               time.perf_counter() - t0, msg))
                         continue
                     _poll_progress(run, exp_dir / run.name, bars.get(run.name), seen)
-                    on_outcome(RunOutcome(run.name, status, summary, time.perf_counter() - t0))
+                    if not answer["trained"]:
+                        status = "skipped"  # finished by another task while this one waited
+                    on_outcome(RunOutcome(run.name, status, answer["summary"],
+                                          time.perf_counter() - t0))
     finally:
         if started:
             ray.shutdown()
