@@ -5,8 +5,8 @@ when it ends. The lock is a JSON file created with ``O_EXCL`` (atomic on a local
 NFSv3+), naming its holder (token, host, pid, Ray node) and a heartbeat counter that a thread
 of the holder rewrites every ``beat_s`` seconds. A waiting task takes the lock over only when
 its holder is known dead: the holder's process is gone (same host), the caller's
-``owner_dead`` says so (the launcher asks Ray whether the holder's node is alive), or the
-heartbeat has not changed for ``ttl_s`` seconds as measured on the waiter's own clock (no
+``owner_dead`` says so (another host; the launcher asks Ray whether the holder's node is
+alive), or the heartbeat has not changed for ``ttl_s`` seconds as measured on the waiter's own clock (no
 clock agreement across machines needed). A live holder is never taken over.
 
 The holder checks at each heartbeat that the file is still its own; one that finds it taken
@@ -35,24 +35,33 @@ class LockLost(RuntimeError):
     """The run's lock was taken over while this process held it (it stalled past the TTL)."""
 
 
-def _start_time(pid: int) -> str | None:
-    """The process's start time in clock ticks since boot (Linux), which tells a pid's reuse."""
+def _stat(pid: int) -> list[str] | None:
+    """``/proc/<pid>/stat``'s fields after the command name (Linux; None elsewhere)."""
     try:
-        stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
         return None
-    return stat.rsplit(")", 1)[1].split()[19]
+
+
+def _start_time(pid: int) -> str | None:
+    """The process's start time in clock ticks since boot, which tells a pid's reuse."""
+    fields = _stat(pid)
+    return fields[19] if fields else None
 
 
 def process_alive(pid: int, start: str | None = None) -> bool:
+    """``pid`` runs and is the process that started at ``start`` (a zombie, killed but not
+    yet reaped, is dead)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    now = _start_time(pid)
-    return start is None or now is None or now == start
+    fields = _stat(pid)
+    if fields is None:
+        return True
+    return fields[0] != "Z" and (start is None or fields[19] == start)
 
 
 def read(path: str | os.PathLike) -> dict | None:
@@ -99,12 +108,13 @@ class RunLock:
         return True
 
     def _holder_dead(self, holder: dict, unchanged_s: float) -> bool:
-        if holder.get("host") == self.record["host"] and isinstance(holder.get("pid"), int) \
-                and not process_alive(holder["pid"], holder.get("pid_start")):
+        if unchanged_s >= self.ttl_s:  # no heartbeat for a whole TTL: dead or stalled
             return True
-        if self.owner_dead is not None and self.owner_dead(holder):
-            return True
-        return unchanged_s >= self.ttl_s
+        if holder.get("host") == self.record["host"] and isinstance(holder.get("pid"), int):
+            # Same host: the process itself says (even when its Ray node is already reported
+            # dead, wait until the process is gone, so that the two never overlap).
+            return not process_alive(holder["pid"], holder.get("pid_start"))
+        return self.owner_dead is not None and bool(self.owner_dead(holder))
 
     def _remove_dead(self, holder: dict) -> None:
         """Move the dead holder's file aside, then delete it; if what was moved is not that
