@@ -17,7 +17,7 @@ import time
 import pandas as pd
 import pytest
 
-from rmjax.sweep import runlock, store
+from rmjax.sweep import store
 from rmjax.train import processes as seed_processes
 
 ray = pytest.importorskip("ray")
@@ -47,6 +47,32 @@ threshold = 0.5
 bootstrap_reps = 10
 """
 RUNS = [f"office-t1__crm__seed={s}" for s in range(4)]
+
+
+LOCK = "run.lock"  # <run>/run.lock, held by the task training the run
+
+
+def _read_lock(run_dir):
+    try:
+        return json.loads((run_dir / LOCK).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _alive(holder):
+    """The lock holder's process runs (a zombie, killed and not yet reaped, does not; nor
+    another process with its pid, when the lock gives the start time)."""
+    try:
+        os.kill(holder["pid"], 0)
+    except ProcessLookupError:
+        return False
+    try:
+        stat = pathlib.Path(f"/proc/{holder['pid']}/stat").read_text()
+        fields = stat.rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return True
+    start = holder.get("pid_start")
+    return fields[0] != "Z" and (start is None or fields[19] == start)
 
 
 def _env():
@@ -148,7 +174,7 @@ def _metrics(run_dir, wall_time=False):
 def _assert_same_results(exp_dir, clean_dir):
     for name in RUNS:
         assert store.is_complete(exp_dir / name), name
-        assert not (exp_dir / name / runlock.LOCK_FILE).exists(), name
+        assert not (exp_dir / name / LOCK).exists(), name
         pd.testing.assert_frame_equal(_metrics(exp_dir / name), _metrics(clean_dir / name))
 
 
@@ -176,7 +202,7 @@ def test_sweep_runs_on_both_nodes(cluster, clean):
         assert len(rec["ray_node_id"]) == 56 and int(rec["ray_node_id"], 16) >= 0
         assert rec["host"] and "took_over_from" not in rec
         nodes[name] = rec["ray_node_id"]
-        assert not (exp_dir / name / runlock.LOCK_FILE).exists()
+        assert not (exp_dir / name / LOCK).exists()
     assert set(nodes.values()) == {head, worker}, nodes
 
 
@@ -229,7 +255,7 @@ def test_driver_killed_and_run_again(cluster, clean, tmp_path):
             caught = _wait_for(lambda: _in_flight(exp_dir), proc)
             assert caught is not None, log_path.read_text()[-3000:]
             # The locks of the runs in flight as it dies (their tasks die soon after).
-            holders = {n: runlock.read(exp_dir / n / runlock.LOCK_FILE) for n in RUNS}
+            holders = {n: _read_lock(exp_dir / n) for n in RUNS}
             holders = {n: h for n, h in holders.items() if h is not None}
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=30)
@@ -247,10 +273,10 @@ def test_driver_killed_and_run_again(cluster, clean, tmp_path):
             deadline = time.monotonic() + TIMEOUT_S
             while again.poll() is None and time.monotonic() < deadline:
                 for name, old in holders.items():
-                    now = runlock.read(exp_dir / name / runlock.LOCK_FILE)
+                    now = _read_lock(exp_dir / name)
                     # Taken by another task while the old holder still lives: trained twice.
                     if now is not None and now["token"] != old["token"] \
-                            and runlock.process_alive(old["pid"], old.get("pid_start")):
+                            and _alive(old):
                         stolen.append((name, old, now))
                 time.sleep(0.02)
         finally:
@@ -262,7 +288,7 @@ def test_driver_killed_and_run_again(cluster, clean, tmp_path):
         assert _stamps(exp_dir / name) == stamps, name
         assert f"{name}: already complete, skipped" in out
     for name, old in holders.items():
-        assert not runlock.process_alive(old["pid"], old.get("pid_start"))
+        assert not _alive(old)
         took = _launcher(exp_dir / name).get("took_over_from")
         assert took is None or took["pid"] == old["pid"], (name, took, old)
     assert "resumed" in out

@@ -6,8 +6,8 @@ NFSv3+), naming its holder (token, host, pid, Ray node) and a heartbeat counter 
 of the holder rewrites every ``beat_s`` seconds. A waiting task takes the lock over only when
 its holder is known dead: the holder's process is gone (same host), the caller's
 ``owner_dead`` says so (another host; the launcher asks Ray whether the holder's node is
-alive), or the heartbeat has not changed for ``ttl_s`` seconds as measured on the waiter's own clock (no
-clock agreement across machines needed). A live holder is never taken over.
+alive), or the heartbeat has not changed for ``ttl_s`` seconds on the waiter's own clock
+(no clock agreement across machines needed). A live holder is never taken over.
 
 The holder checks at each heartbeat that the file is still its own; one that finds it taken
 (it stalled for longer than ``ttl_s``) marks itself ``lost`` and the launcher stops it at its
