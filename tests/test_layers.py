@@ -9,8 +9,6 @@ from import_graph import circles, graph, upward
 KNOWN_UPWARD = {("rmjax.train.host_loop", "rmjax.sweep.runner"),
                 ("rmjax.train.host_loop", "rmjax.sweep.store")}
 KNOWN_CIRCLES = [["rmjax.agents.hrm", "rmjax.agents.hrm_deep"],
-                 ["rmjax.report.markdown", "rmjax.sweep.experiment", "rmjax.sweep.ray_launcher",
-                  "rmjax.sweep.slurm_launcher", "rmjax.sweep.sweep"],
                  ["rmjax.sweep.runner", "rmjax.train.host_loop"]]
 
 

@@ -22,7 +22,8 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
                stop_after_chunks: int | None = None,
                processes: int | None = None,
                watchdog_s: float = seed_processes.DEFAULT_WATCHDOG_S,
-               tensorboard: bool = True, lock_wait_s: float = 0.0) -> TrainResult:
+               tensorboard: bool = True, lock_wait_s: float = 0.0,
+               lock_options: dict | None = None) -> TrainResult:
     """Train ``config`` writing config/metrics/summary/checkpoint under ``run_dir``.
 
     Metrics, the learner's diagnostics (``learner.csv``) and a partial summary (``"complete":
@@ -36,22 +37,42 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     Host tasks (:mod:`rmjax.hostenv`) run :func:`rmjax.train.host_loop.run_to_dir` (one process
     with its environment worker pool; ``processes`` does not apply).
 
-    The run's lock (:class:`rmjax.sweep.store.RunLock`) is held throughout: a run already
+    The run's lock (:class:`rmjax.sweep.store.RunLock`, built with ``lock_options``: its
+    ``info``, ``owner_dead``, ``stale_s``, ``heartbeat_s``) is held throughout: a run already
     being trained elsewhere raises :class:`rmjax.sweep.store.RunLocked` (after waiting up to
-    ``lock_wait_s`` for that holder to finish or go stale). A remote
-    ``run_dir`` (an fsspec URL, :mod:`rmjax.storage`) trains in a local staging copy,
-    downloaded first and uploaded after every chunk (:class:`rmjax.sweep.store.StagedRun`).
+    ``lock_wait_s`` for that holder to finish or die). A run found complete once the lock
+    is held (another process finished it meanwhile) is returned as stored, nothing
+    rewritten (:func:`stored_result`). A lock taken over from a dead holder is recorded in
+    config.json as ``took_over_from`` (in ``extra_record``'s ``launcher`` object when it has
+    one); a holder whose lock is taken over stops after its chunk with
+    :class:`rmjax.sweep.store.LockLost`. A remote ``run_dir`` (an fsspec URL,
+    :mod:`rmjax.storage`) trains in a local staging copy, downloaded first and uploaded after
+    every chunk (:class:`rmjax.sweep.store.StagedRun`).
     """
-    kwargs = dict(extra_record=extra_record, stop_after_chunks=stop_after_chunks,
-                  processes=processes, watchdog_s=watchdog_s, tensorboard=tensorboard)
-    if not storage.is_remote(run_dir):
-        with store.run_lock(run_dir, wait_s=lock_wait_s):
-            return _run_here(config, pathlib.Path(run_dir), progress_fn, **kwargs)
-    import tempfile
+    kwargs = dict(stop_after_chunks=stop_after_chunks, processes=processes,
+                  watchdog_s=watchdog_s, tensorboard=tensorboard)
+    lock = store.RunLock(run_dir, wait_s=lock_wait_s, **(lock_options or {}))
+    with contextlib.ExitStack() as held:
+        held.callback(lock.release)
+        lock.acquire()
+        if store.is_complete(run_dir):
+            return stored_result(config, run_dir)
+        extra_record = _with_took_over(extra_record, lock.took_over)
 
-    remote = storage.path(run_dir)
-    with store.run_lock(remote, wait_s=lock_wait_s), \
-            tempfile.TemporaryDirectory(prefix="rmjax-stage-") as tmp:
+        def checked(report: Callable[[dict], None] | None) -> Callable[[dict], None]:
+            def on_chunk(info: dict) -> None:
+                lock.check()  # taken over while we stalled: stop before writing more
+                if report is not None:
+                    report(info)
+            return on_chunk
+
+        if not storage.is_remote(run_dir):
+            return _run_here(config, pathlib.Path(run_dir), checked(progress_fn),
+                             extra_record=extra_record, **kwargs)
+        import tempfile
+
+        remote = storage.path(run_dir)
+        tmp = held.enter_context(tempfile.TemporaryDirectory(prefix="rmjax-stage-"))
         staged = store.StagedRun(remote, pathlib.Path(tmp) / remote.name)
         staged.download()
 
@@ -61,13 +82,40 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
                 progress_fn(info)
 
         try:
-            result = _run_here(config, staged.local, push_then_report, **kwargs)
+            result = _run_here(config, staged.local, checked(push_then_report),
+                               extra_record=extra_record, **kwargs)
+        except store.LockLost:
+            raise  # the bucket is the new holder's now
         except BaseException:
             with contextlib.suppress(Exception):  # keep what it did; the error matters more
                 staged.push()
             raise
+        lock.check()
         staged.push()  # the final results
         return result
+
+
+def stored_result(config: TrainConfig, run_dir) -> TrainResult:
+    """A finished run as its directory holds it (``carry`` None, ``resumed_from_chunk`` its
+    number of chunks: nothing trained)."""
+    summary = store.read_summary(run_dir) or {}
+    df = store.read_metrics(run_dir)
+    rows = [{k: v for k, v in r.items() if v == v} for r in df.to_dict("records")]
+    return TrainResult(config=config, rows=rows, summary=summary, carry=None,
+                       resumed_from_chunk=int(summary.get("num_chunks") or 0))
+
+
+def _with_took_over(extra_record: dict | None, took_over: dict | None) -> dict | None:
+    """``extra_record`` naming the dead holder whose lock this run took over."""
+    if took_over is None:
+        return extra_record
+    extra = dict(extra_record or {})
+    prev = {k: v for k, v in took_over.items() if k not in ("token", "heartbeat", "pid_start")}
+    if isinstance(extra.get("launcher"), dict):
+        extra["launcher"] = {**extra["launcher"], "took_over_from": prev}
+    else:
+        extra["took_over_from"] = prev
+    return extra
 
 
 def _run_here(config: TrainConfig, run_dir: pathlib.Path,

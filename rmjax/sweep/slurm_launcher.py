@@ -286,9 +286,8 @@ def run_with_slurm(runs, exp_dir: pathlib.Path, spec: SlurmSpec, *, states: dict
     running is not submitted again: this call waits for that job instead."""
     import contextlib
 
-    from rmjax.sweep.ray_launcher import _poll_progress
+    from rmjax.sweep.launch import RunOutcome, poll_progress
     from rmjax.sweep.slurm_job import SlurmRun
-    from rmjax.sweep.sweep import RunOutcome
     from rmjax.train.checkpoint import atomic_write_text
 
     if not runs:  # every run is finished: no cluster needed to report them
@@ -314,7 +313,7 @@ def run_with_slurm(runs, exp_dir: pathlib.Path, spec: SlurmSpec, *, states: dict
         seen: dict = {}
         while pending:
             for name, (run, job, t0) in list(pending.items()):
-                _poll_progress(run, exp_dir / name, bars.get(name), seen)
+                poll_progress(run, exp_dir / name, bars.get(name), seen)
                 if not job.done():
                     continue
                 del pending[name]
@@ -324,7 +323,7 @@ def run_with_slurm(runs, exp_dir: pathlib.Path, spec: SlurmSpec, *, states: dict
                     on_outcome(RunOutcome(name, "failed", store.read_summary(exp_dir / name),
                                           time.perf_counter() - t0, _job_error(exc, job)))
                     continue
-                _poll_progress(run, exp_dir / name, bars.get(name), seen)
+                poll_progress(run, exp_dir / name, bars.get(name), seen)
                 on_outcome(RunOutcome(name, status, job.result(), time.perf_counter() - t0))
             if pending:
                 time.sleep(poll_s)

@@ -28,7 +28,7 @@ import subprocess
 import threading
 import time
 import uuid
-from typing import Any
+from typing import Any, Callable
 
 from rmjax import storage
 from rmjax.errors import UserError
@@ -182,41 +182,76 @@ class RunLocked(UserError):
     """Another live process trains this run."""
 
 
-def _pid_alive(pid: int) -> bool:
+class LockLost(RuntimeError):
+    """This process's run lock was taken over while it held it (it stalled past ``stale_s``)."""
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    """``/proc/<pid>/stat``'s fields after the command name (Linux; None elsewhere)."""
+    try:
+        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
+def pid_start(pid: int) -> str | None:
+    """The process's start time in clock ticks since boot: tells a reused pid apart."""
+    fields = _proc_stat(pid)
+    return fields[19] if fields else None
+
+
+def pid_alive(pid: int, start: str | None = None) -> bool:
+    """``pid`` runs and, given ``start`` (:func:`pid_start`), is the process that started
+    then; a killed process its parent has not reaped yet (a zombie) is dead."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    try:  # a killed process its parent has not reaped yet is dead too
-        return pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
+    fields = _proc_stat(pid)
+    if fields is None:
         return True
+    return fields[0] != "Z" and (start is None or fields[19] == start)
 
 
 class RunLock:
     """``<run>/run.lock``: at most one process trains a run at a time, across machines.
 
     Taken by exclusive creation (``O_EXCL`` locally, a conditional PUT on object storage)
-    and rewritten every ``heartbeat_s`` by a thread. A lock left by a dead holder (same host
-    and its process gone, or no heartbeat for ``stale_s``) is taken over. A live-looking
-    holder raises :class:`RunLocked` at once, or after ``wait_s`` seconds of waiting for it
-    to release or go stale (a retry after a machine was lost waits ``stale_s``).
+    and rewritten every ``heartbeat_s`` by a thread. The file names its holder (host, pid
+    and its start time, token, heartbeat time) plus ``info`` (the Ray launcher adds
+    ``ray_node_id``). A holder is dead, and its lock taken over, when: it is on this host
+    and its process is gone; it is on another host and ``owner_dead(record)`` says so (Ray:
+    its node is dead); or its lock went unrenewed for ``stale_s``, judged by its heartbeat
+    time or by this waiter's own clock while it waits (no clock agreement needed then). A
+    live-looking holder raises :class:`RunLocked` at once, or after ``wait_s`` seconds of
+    waiting for it to release or die. ``took_over`` is then the dead holder's record.
+    A holder whose lock was taken over (it stalled) notices at its next heartbeat:
+    ``lost`` turns true and :meth:`check` raises :class:`LockLost`.
     """
 
     def __init__(self, run_dir, *, heartbeat_s: float = HEARTBEAT_S, stale_s: float = STALE_S,
-                 wait_s: float = 0.0):
+                 wait_s: float = 0.0, info: dict | None = None,
+                 owner_dead: Callable[[dict], bool] | None = None,
+                 poll_s: float | None = None):
         self.run_dir = storage.path(run_dir)
         self.path = self.run_dir / LOCK_NAME
         self.heartbeat_s, self.stale_s, self.wait_s = heartbeat_s, stale_s, wait_s
+        self.poll_s = min(heartbeat_s, 1.0) if poll_s is None else poll_s
+        self.info, self.owner_dead = dict(info or {}), owner_dead
         self.token = uuid.uuid4().hex
+        self.took_over: dict | None = None
+        self.lost = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._seen: tuple[bytes, float] | None = None  # (lock seen, since: our monotonic clock)
 
     def _body(self) -> bytes:
-        return json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
-                           "token": self.token, "heartbeat": time.time()}).encode()
+        pid = os.getpid()
+        return json.dumps({**self.info, "host": socket.gethostname(), "pid": pid,
+                           "pid_start": pid_start(pid), "token": self.token,
+                           "heartbeat": time.time()}).encode()
 
     def _create(self) -> bool:
         if isinstance(self.path, storage.RemotePath):
@@ -240,10 +275,23 @@ class RunLock:
         except ValueError:  # torn by a crash mid-write (local): nobody holds it
             return raw, {}
 
-    def _stale(self, held: dict) -> bool:
+    def _unchanged_s(self, raw: bytes) -> float:
+        """How long this waiter has seen the lock file unchanged (each heartbeat changes it)."""
+        now = time.monotonic()
+        if self._seen is None or self._seen[0] != raw:
+            self._seen = (raw, now)
+        return now - self._seen[1]
+
+    def _dead(self, raw: bytes, held: dict) -> bool:
+        if self._unchanged_s(raw) > self.stale_s:
+            return True
         if time.time() - float(held.get("heartbeat", 0)) > self.stale_s:
             return True
-        return held.get("host") == socket.gethostname() and not _pid_alive(int(held["pid"]))
+        if held.get("host") == socket.gethostname():
+            # Same host: only the process says (even when its Ray node is reported dead, wait
+            # for the process to be gone, so that the two never train at once).
+            return not pid_alive(int(held["pid"]), held.get("pid_start"))
+        return self.owner_dead is not None and bool(self.owner_dead(held))
 
     def acquire(self) -> "RunLock":
         deadline = time.monotonic() + self.wait_s
@@ -253,7 +301,7 @@ class RunLock:
             except RunLocked:
                 if time.monotonic() >= deadline:
                     raise
-                time.sleep(min(self.heartbeat_s, max(0.1, deadline - time.monotonic())))
+                time.sleep(min(self.poll_s, max(0.01, deadline - time.monotonic())))
 
     def _try_acquire(self) -> "RunLock":
         for _ in range(3):
@@ -266,7 +314,7 @@ class RunLock:
             if found is None:
                 continue  # released meanwhile
             raw, held = found
-            if not self._stale(held):
+            if not self._dead(raw, held):
                 since = time.strftime("%Y-%m-%d %H:%M:%S",
                                       time.localtime(float(held.get("heartbeat", 0))))
                 raise RunLocked(f"{self.run_dir}: this run is being trained by process "
@@ -276,6 +324,7 @@ class RunLock:
             again = self._read()  # remove the dead holder's lock unless it changed meanwhile
             if again is not None and again[0] == raw:
                 self.path.unlink(missing_ok=True)
+                self.took_over = held or None
         raise RunLocked(f"{self.run_dir}: could not take the run's lock {self.path} (another "
                         "process keeps taking it)")
 
@@ -287,10 +336,17 @@ class RunLock:
         while not self._stop.wait(self.heartbeat_s):
             try:
                 if not self._ours():
-                    return  # taken over (we were thought dead): leave it to the new holder
+                    self.lost = True  # taken over (we were thought dead): the new holder's
+                    return
                 atomic_write_text(self.path, self._body().decode())
             except Exception:  # noqa: BLE001 - a missed heartbeat is retried next time
                 continue
+
+    def check(self) -> None:
+        """Raise :class:`LockLost` if another process has taken this lock over."""
+        if self.lost:
+            raise LockLost(f"{self.path}: taken over by another process while this one "
+                           f"trained the run (no heartbeat for {self.stale_s:g} s)")
 
     def release(self) -> None:
         self._stop.set()

@@ -24,6 +24,7 @@ from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.sweep import store
 from rmjax.sweep.experiment import Experiment, Run
+from rmjax.sweep.launch import RunOutcome
 from rmjax.train import inputs
 from rmjax.train import processes as seed_processes
 from rmjax.train.config import config_differences
@@ -31,15 +32,6 @@ from rmjax.train.checkpoint import atomic_write_text
 
 EXPERIMENT_COPY = "experiment.toml"
 ERROR_FILE = "error.txt"
-
-
-@dataclasses.dataclass
-class RunOutcome:
-    name: str
-    status: str  # "skipped" (already complete), "done", "resumed", "failed"
-    summary: dict | None
-    seconds: float = 0.0
-    error: str | None = None
 
 
 @dataclasses.dataclass
