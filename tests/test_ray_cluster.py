@@ -1,8 +1,8 @@
 """Ray across real nodes: a head and a second node (``ray.cluster_utils.Cluster``, one CPU
 each, on this machine) running a sweep through ``rmjax sweep --launcher ray --address``;
 the second node removed mid-run (the run is retried on the head and resumes from its
-checkpoint); the driver killed with SIGKILL and started again (the run locks keep each run
-to one live task)."""
+checkpoint), with the results in a local directory and in moto's S3 server; the driver
+killed with SIGKILL and started again (the run locks keep each run to one live task)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ import time
 import pandas as pd
 import pytest
 
+from moto_s3 import moto_s3  # noqa: F401
+from rmjax import storage
 from rmjax.sweep import store
 from rmjax.train import processes as seed_processes
 
@@ -54,7 +56,7 @@ LOCK = "run.lock"  # <run>/run.lock, held by the task training the run
 
 def _read_lock(run_dir):
     try:
-        return json.loads((run_dir / LOCK).read_text())
+        return json.loads((run_dir / LOCK).read_bytes())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
 
@@ -83,7 +85,7 @@ def _env():
 
 
 @pytest.fixture(scope="module")
-def cluster():
+def cluster(moto_s3):  # noqa: F811 - started first: the nodes' workers inherit its AWS_*
     from ray.cluster_utils import Cluster
 
     saved = os.environ.get("PYTHONPATH")
@@ -127,7 +129,7 @@ def _finish(proc, log_path, timeout=TIMEOUT_S) -> str:
 
 def _launcher(run_dir):
     try:
-        return json.loads((run_dir / "config.json").read_text()).get("launcher")
+        return json.loads((run_dir / "config.json").read_bytes()).get("launcher")
     except (FileNotFoundError, json.JSONDecodeError):
         return None
 
@@ -158,8 +160,12 @@ def _wait_for(predicate, proc, timeout=TIMEOUT_S):
 
 
 def _stamps(run_dir):
-    return {f: (run_dir / f).stat().st_mtime_ns
-            for f in ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack")}
+    """What shows a file rewritten: its mtime (local), its content (object storage; every
+    rewrite by a retrained run changes the wall times in them)."""
+    files = ("config.json", "metrics.csv", "summary.json", "checkpoint.msgpack")
+    if storage.is_remote(run_dir):
+        return {f: (run_dir / f).read_bytes() for f in files}
+    return {f: (run_dir / f).stat().st_mtime_ns for f in files}
 
 
 def _finished(exp_dir):
@@ -167,7 +173,7 @@ def _finished(exp_dir):
 
 
 def _metrics(run_dir, wall_time=False):
-    df = pd.read_csv(run_dir / "metrics.csv")
+    df = store.read_metrics(run_dir)
     return df if wall_time else df.drop(columns=["wall_time_s"])
 
 
@@ -206,15 +212,18 @@ def test_sweep_runs_on_both_nodes(cluster, clean):
     assert set(nodes.values()) == {head, worker}, nodes
 
 
-def test_node_lost_mid_run(cluster, clean, tmp_path):
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_node_lost_mid_run(cluster, clean, tmp_path, moto_s3, where):  # noqa: F811
     worker = _second_node(cluster)
     head = cluster.head_node.node_id
     exp_file = tmp_path / "cluster.toml"
     exp_file.write_text(EXP)
-    exp_dir = tmp_path / "results" / "cluster"
+    results = tmp_path / "results" if where == "local" else \
+        f"s3://{moto_s3.bucket()}/results"
+    exp_dir = storage.path(results) / "cluster"
     log_path = tmp_path / "driver.log"
     with open(log_path, "w") as log:
-        proc = _start_driver(cluster, exp_file, tmp_path / "results", log)
+        proc = _start_driver(cluster, exp_file, results, log)
         try:
             victim = _wait_for(lambda: _in_flight(exp_dir, worker.node_id), proc)
             assert victim is not None, f"no run caught mid-way on the second node:\n" \

@@ -194,3 +194,33 @@ def test_reused_pid_is_a_dead_holder(tmp_path):
     lock = RunLock(tmp_path, stale_s=3600).acquire()
     assert lock.took_over["token"] == "t0"
     lock.release()
+
+
+def test_run_finished_meanwhile_is_returned_unchanged(tmp_path):
+    # run_to_dir waits for a live holder; the holder finishes the run and dies; the waiter,
+    # once it holds the lock, returns the finished run without rewriting any of its files.
+    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.config import resolve_config
+
+    config = resolve_config({"env": "office-t1", "algo": "crm", "steps": 1000, "seeds": 1})
+    run_dir = tmp_path / "run"
+    proc = _holder(run_dir)
+    try:
+        summary = {"complete": True, "chunks_done": 4, "num_chunks": 4, "steps": 1000}
+        (run_dir / "config.json").write_text(json.dumps({"config": {"steps": 1000}}))
+        (run_dir / "metrics.csv").write_text("seed,step,episode_return\n0,1000,0.5\n")
+        (run_dir / "summary.json").write_text(json.dumps(summary))
+        stamps = {f.name: f.stat().st_mtime_ns for f in run_dir.iterdir()
+                  if f.name != store.LOCK_NAME}
+        with pytest.raises(RunLocked):  # held, and no wait
+            run_to_dir(config, run_dir)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        result = run_to_dir(config, run_dir, lock_wait_s=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+    assert result.summary == summary and result.resumed_from_chunk == 4
+    assert result.rows == [{"seed": 0, "step": 1000, "episode_return": 0.5}]
+    assert {f.name: f.stat().st_mtime_ns for f in run_dir.iterdir()} == stamps  # no lock left
