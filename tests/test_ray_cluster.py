@@ -230,12 +230,15 @@ def test_node_lost_mid_run(cluster, clean, tmp_path, moto_s3, where):  # noqa: F
                                        f"{log_path.read_text()[-3000:]}"
             finished = _finished(exp_dir)
             cluster.remove_node(worker, allow_graceful=False)  # as a crash: SIGKILL
-            # Its rows so far (their wall times too): the resumed run must keep them.
+            # Its rows so far (their wall times too): the resumed run must keep those its
+            # checkpoint covers (in a bucket metrics.csv may be one upload ahead of the
+            # checkpoint; summary.json never is: it is uploaded after the checkpoint).
             before = _metrics(victim, wall_time=True)
+            kept = min(len(before), store.read_summary(victim)["chunks_done"])
         finally:
             out = _finish(proc, log_path)
     assert proc.returncode == 0, out[-3000:]
-    assert len(before) >= 1
+    assert kept >= 1
     _assert_same_results(exp_dir, clean[0])
     rec = _launcher(victim)
     assert rec["ray_node_id"] == head, rec  # retried on the surviving node
@@ -246,7 +249,7 @@ def test_node_lost_mid_run(cluster, clean, tmp_path, moto_s3, where):  # noqa: F
     assert len(after) > len(before)
     # Resumed from the checkpoint: the first attempt's rows, wall times included, are kept
     # (a run started over would have measured other wall times).
-    pd.testing.assert_frame_equal(after.iloc[:len(before)], before)
+    pd.testing.assert_frame_equal(after.iloc[:kept], before.iloc[:kept])
     for name, stamps in finished.items():  # nothing finished was redone
         assert _stamps(exp_dir / name) == stamps, name
 
