@@ -254,7 +254,7 @@ def test_conv_torso_export_of_a_host_run(tmp_path, capsys):
     checkpoint, the numpy convolutions give the JAX network's Q-values."""
     from rmjax.export_loader import load_actor
     from rmjax.train.host_greedy import load_host_policy
-    from rmjax.train.host_loop import run_to_dir as host_run_to_dir
+    from rmjax.sweep.runner import run_to_dir
 
     torso = {"kind": "nature", "frame_shape": [2, 2, 4], "convs": [[3, 2, 1]], "dense": 8}
     cfg = resolve_config(merge(task_defaults("host-corridor", "dqn"), {
@@ -264,7 +264,7 @@ def test_conv_torso_export_of_a_host_run(tmp_path, capsys):
         "dqn": {"hidden": [8], "dueling": True, "torso": torso, "batch_size": 8,
                 "learning_starts": 50, "lr": 1e-2}}))
     run_dir = tmp_path / "run"
-    host_run_to_dir(cfg, run_dir, tensorboard=False)
+    run_to_dir(cfg, run_dir, tensorboard=False)
     code, out, err = _cli(capsys, str(run_dir), "-o", str(tmp_path / "actor"), "--json")
     assert code == 0, err
     res = json.loads(out)

@@ -5,18 +5,13 @@ from __future__ import annotations
 
 from import_graph import circles, graph, upward
 
-# What issue 27 has not untangled yet; the list may only shrink.
-KNOWN_UPWARD = {("rmjax.train.host_loop", "rmjax.sweep.runner"),
-                ("rmjax.train.host_loop", "rmjax.sweep.store")}
-KNOWN_CIRCLES = [["rmjax.sweep.runner", "rmjax.train.host_loop"]]
+
+def test_no_upward_imports():
+    assert upward(graph()) == []
 
 
-def test_no_new_upward_imports():
-    assert set(upward(graph())) <= KNOWN_UPWARD
-
-
-def test_no_new_import_circles():
-    assert all(c in KNOWN_CIRCLES for c in circles(graph()))
+def test_no_import_circles():
+    assert circles(graph()) == []
 
 
 def test_the_checker_sees_function_level_imports(tmp_path):
@@ -28,3 +23,11 @@ def test_the_checker_sees_function_level_imports(tmp_path):
     src.write_text("def f():\n    from rmjax.cli import main\n")
     ast.parse(src.read_text())
     assert imports(src, "rmjax.envs.m", {"rmjax.cli", "rmjax.envs.m"}) == {"rmjax.cli"}
+
+
+def test_the_checker_finds_circles_and_upward_imports():
+    g = {"rmjax.envs.a": {"rmjax.train.b"}, "rmjax.train.b": {"rmjax.envs.a"},
+         "rmjax.rm.c": set()}
+    assert circles(g) == [["rmjax.envs.a", "rmjax.train.b"]]
+    assert upward(g) == [("rmjax.envs.a", "rmjax.train.b")]
+

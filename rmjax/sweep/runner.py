@@ -34,8 +34,8 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     ``processes``: None trains every seed in this process; a number spreads the seeds over
     that many worker processes (:mod:`rmjax.train.processes`, with its no-progress watchdog).
     A run directory resumes with the layout it was started with, whatever ``processes`` says.
-    Host tasks (:mod:`rmjax.hostenv`) run :func:`rmjax.train.host_loop.run_to_dir` (one process
-    with its environment worker pool; ``processes`` does not apply).
+    Host tasks (:mod:`rmjax.hostenv`) train with :func:`rmjax.train.host_loop.train_host` (one
+    process with its environment worker pool; ``processes`` does not apply).
 
     The run's lock (:class:`rmjax.sweep.store.RunLock`, built with ``lock_options``: its
     ``info``, ``owner_dead``, ``stale_s``, ``heartbeat_s``) is held throughout: a run already
@@ -131,30 +131,38 @@ def _run_here(config: TrainConfig, run_dir: pathlib.Path,
     extra_record = {**(extra_record or {}), "inputs": files}
     from rmjax.hostenv import is_host_task
 
+    # The one protocol of both loops: a trainer (its learner and schedule for config.json)
+    # and a call that trains it, resuming from the run directory's checkpoint.
     if is_host_task(config.env):  # ViZDoom: environments in a worker pool (docs/host_envs.md)
         from rmjax.train import host_loop
 
-        return host_loop.run_to_dir(config, run_dir, progress_fn, extra_record=extra_record,
-                                    stop_after_chunks=stop_after_chunks,
-                                    tensorboard=tensorboard, stored_config=stored_config)
-    trainer = make_train(config)
+        trainer = host_loop.make_host_train(config)
+        host = {"host": {"num_envs": config.num_envs, "pool": dict(trainer.task.pool),
+                         "rm": list(trainer.task.rm_sources)}}
+
+        def run(on_chunk):
+            return host_loop.train_host(config, out_dir=str(run_dir), progress_fn=on_chunk,
+                                        trainer=trainer, stop_after_chunks=stop_after_chunks)
+    else:
+        trainer, host = make_train(config), {}
+        in_workers = seed_processes.uses_processes(run_dir) or (
+            processes is not None and not checkpoint.exists(run_dir))
+
+        def run(on_chunk):
+            if in_workers:
+                return seed_processes.train_in_processes(
+                    config, run_dir, processes=processes, progress_fn=on_chunk,
+                    watchdog_s=watchdog_s, stop_after_chunks=stop_after_chunks)
+            return train(config, out_dir=str(run_dir), progress_fn=on_chunk, trainer=trainer,
+                         stop_after_chunks=stop_after_chunks)
     # What the run really used: effective replay sizes (CRM's x U scaling), learner settings
     # and the chunk schedule, next to the config that produced them.
     record = {"learner": {"name": trainer.learner.name, **trainer.learner.info},
-              "schedule": dataclasses.asdict(trainer.schedule), **extra_record}
+              "schedule": dataclasses.asdict(trainer.schedule), **host, **extra_record}
     store.write_config(run_dir, stored_config, record)
     on_chunk, close = chunk_writer(run_dir, config, progress_fn, tensorboard)
-
-    in_workers = seed_processes.uses_processes(run_dir) or (
-        processes is not None and not checkpoint.exists(run_dir))
     try:
-        if in_workers:
-            result = seed_processes.train_in_processes(
-                config, run_dir, processes=processes, progress_fn=on_chunk,
-                watchdog_s=watchdog_s, stop_after_chunks=stop_after_chunks)
-        else:
-            result = train(config, out_dir=str(run_dir), progress_fn=on_chunk,
-                           trainer=trainer, stop_after_chunks=stop_after_chunks)
+        result = run(on_chunk)
     finally:
         close()
     store.write_results(run_dir, result.rows, result.summary)

@@ -36,7 +36,6 @@ episodes is the metric (seed 001 section 4.2).
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 import time
 from typing import Any, Callable, NamedTuple
 
@@ -290,30 +289,3 @@ def train_host(config: TrainConfig, *, out_dir: str | None = None,
     summary["complete"] = summary["chunks_done"] == schedule.num_chunks
     summary.update(counters)
     return TrainResult(config, rows, summary, carry, start_chunk, learner_rows)
-
-
-def run_to_dir(config: TrainConfig, run_dir, progress_fn=None, *, extra_record=None,
-               stop_after_chunks=None, tensorboard=True, stored_config=None) -> TrainResult:
-    """:func:`rmjax.sweep.runner.run_to_dir` for host tasks (config, metrics, learner
-    diagnostics, TensorBoard events, summary and checkpoint under ``run_dir``; rerunning
-    resumes)."""
-    from rmjax.sweep import store
-    from rmjax.sweep.runner import chunk_writer
-
-    run_dir = pathlib.Path(run_dir)
-    trainer = make_host_train(config)
-    record = {"learner": {"name": trainer.learner.name, **trainer.learner.info},
-              "schedule": dataclasses.asdict(trainer.schedule),
-              "host": {"num_envs": config.num_envs, "pool": dict(trainer.task.pool),
-                       "rm": list(trainer.task.rm_sources)},
-              **(extra_record or {})}
-    store.write_config(run_dir, stored_config or config, record)
-    on_chunk, close = chunk_writer(run_dir, config, progress_fn, tensorboard)
-    try:
-        result = train_host(config, out_dir=str(run_dir), progress_fn=on_chunk,
-                            trainer=trainer, stop_after_chunks=stop_after_chunks)
-    finally:
-        close()
-    store.write_results(run_dir, result.rows, result.summary)
-    store.write_learner(run_dir, result.learner_rows)
-    return result
