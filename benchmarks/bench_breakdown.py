@@ -51,7 +51,7 @@ def eval_and_host_seconds(env: str, algo: str, seeds: int,
                           repeats: int) -> tuple[float, float, int]:
     import jax
 
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
     from rmjax.train.loop import make_train
     from rmjax.train.run import seed_keys
 

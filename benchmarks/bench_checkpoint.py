@@ -10,10 +10,10 @@ and filled with random bytes. For each case:
 
 - ``single file``: the earlier format, every leaf in one msgpack file rewritten per chunk
   (``flax.serialization.msgpack_serialize`` + an atomic write), as rmjax did before.
-- ``blocks, first save``: :func:`rmjax.train.checkpoint.save` into an empty directory.
+- ``blocks, first save``: :func:`rmjax.store.checkpoint.save` into an empty directory.
 - ``blocks, after a chunk``: the same, after one chunk's writes: each seed's ring buffer gets
   ``steps_per_chunk`` new consecutive rows in every replay array, and every small leaf changes.
-- ``restore``: :func:`rmjax.train.checkpoint.restore` of that checkpoint.
+- ``restore``: :func:`rmjax.store.checkpoint.restore` of that checkpoint.
 
 Written bytes are the sizes of the files each save created. Every save ends with fsync, so
 the times include the disk (a shared virtual disk here: noisy).
@@ -97,7 +97,7 @@ def _single_file_save(directory: pathlib.Path, carry, progress: dict) -> None:
     import numpy as np
     from flax import serialization
 
-    from rmjax.train.checkpoint import atomic_write_bytes
+    from rmjax.store.checkpoint import atomic_write_bytes
 
     leaves = [np.asarray(x) for x in jax.tree.leaves(carry)]
     state = {"leaves": {str(i): leaf for i, leaf in enumerate(leaves)},
@@ -109,7 +109,7 @@ def case(opts: common.Options, env: str, seeds: int, capacity: int | None,
          scratch: pathlib.Path) -> list[dict]:
     import jax
 
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
 
     config, rows, carry = _carry(env, seeds, capacity)
     total = sum(x.nbytes for x in jax.tree.leaves(carry))
@@ -172,7 +172,7 @@ def main(argv=None) -> None:
     for env, seeds, capacity in cases(opts):
         with tempfile.TemporaryDirectory(prefix=".bench-checkpoint-", dir=base) as scratch:
             records += case(opts, env, seeds, capacity, pathlib.Path(scratch))
-    from rmjax.train.checkpoint import BLOCK_BYTES
+    from rmjax.store.checkpoint import BLOCK_BYTES
 
     common.finish(opts, records, started, notes={"block_bytes": BLOCK_BYTES})
 

@@ -13,7 +13,7 @@ never inside a timed call: the benchmarks lower and compile explicitly, then run
 warm-up call, then the timed ones (:func:`measure_chunk`).
 
 Records: one dict per measured case, ``{"benchmark", "case", "params", "metrics", "machine",
-"date", "mode"}``; ``machine`` is :func:`rmjax.sweep.store.environment_record` of the process
+"date", "mode"}``; ``machine`` is :func:`rmjax.store.environment_record` of the process
 that measured it (device count, CPU model, cores, versions, git commit).
 """
 
@@ -345,7 +345,7 @@ _MACHINE: dict | None = None
 def machine() -> dict:
     global _MACHINE
     if _MACHINE is None:
-        from rmjax.sweep.store import environment_record
+        from rmjax.store import environment_record
 
         _MACHINE = environment_record()
         _MACHINE["jax_devices"] = _device_count()

@@ -258,7 +258,7 @@ def checkpoint_section(doc: dict) -> str:
             "one chunk = one evaluation point's new rows per seed. `single file`: the earlier "
             "format, the whole carry rewritten per chunk; `blocks`: content-addressed blocks of "
             f"{size(doc.get('notes', {}).get('block_bytes'))}, only changed blocks written "
-            "(`rmjax/train/checkpoint.py`). Times include fsync.")
+            "(`rmjax/store/checkpoint.py`). Times include fsync.")
     return table(["task", "seeds", "carry", "save", "seconds", "written", "of carry"],
                  rows) + note
 

@@ -40,7 +40,7 @@ def run(env: str, *, algo: str | None = None, learner: str | None = None, seeds:
     seeds (``None``: this process, as ``--processes inline``)."""
     from rmjax import results
     from rmjax.envs import make_task, registry
-    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.runner import run_to_dir
     from rmjax.train.defaults import resolve_like_cli
 
     registry.check(env)

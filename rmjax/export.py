@@ -98,7 +98,7 @@ def policy_spec(policy) -> tuple[dict, dict]:
 
 
 def _write_npz(path: pathlib.Path, spec: dict, arrays: dict) -> None:
-    from rmjax.train.checkpoint import atomic_write_bytes
+    from rmjax.store.checkpoint import atomic_write_bytes
     import io
 
     buf = io.BytesIO()
@@ -111,7 +111,7 @@ def export_policy(policy, out: str | os.PathLike) -> dict:
     """Write ``policy``'s actor to ``out``: a directory (created; ``actor.npz``,
     ``actor.json``, ``load_actor.py``), or, when ``out`` ends in ``.npz``, that one file.
     Returns the spec."""
-    from rmjax.train.checkpoint import atomic_write_text
+    from rmjax.store.checkpoint import atomic_write_text
 
     out = pathlib.Path(out)
     spec, arrays = policy_spec(policy)

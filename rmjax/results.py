@@ -1,7 +1,7 @@
 """Results as data: every run of an experiment directory in one tidy pandas DataFrame.
 
 ``load(exp_dir)`` reads each run directory's ``config.json`` and ``metrics.csv`` (the layout of
-:mod:`rmjax.sweep.store`) and returns one row per run, seed and evaluation point, with the
+:mod:`rmjax.store`) and returns one row per run, seed and evaluation point, with the
 columns ``run, env, algo, learner, seed, step`` first, then what the run was trained on
 (``rm``: the RM files' names, or the built-ins' names; ``rm_hash``: their SHA-256;
 ``env_options``: the task options as JSON), then every metric. A single run directory
@@ -30,7 +30,7 @@ def load(exp_dir: str | pathlib.Path):
     import pandas as pd
 
     from rmjax.report.markdown import collect_runs
-    from rmjax.sweep import store
+    from rmjax import store
     from rmjax.train.defaults import default_learner
 
     from rmjax import storage

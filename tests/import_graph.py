@@ -21,7 +21,8 @@ LAYERS = {
     "envs": 1, "experience": 1,
     "hostenv": 2,
     "agents": 3,
-    "train": 4,
+    "store": 4,
+    "train": 5,
     "report": 6, "sweep": 6, "render": 6, "export": 6, "export_loader": 6, "gym": 6,
     "api": 7, "results": 7, "cli": 7, "__init__": 7, "__main__": 8,
 }

@@ -264,7 +264,7 @@ def test_short_office_t3_run_learns_the_abstract_mdp():
 def test_resume_gives_identical_rows(tmp_path):
     """The abstract MDP (counts, rewards, V, each env's last label, the iteration counter) is
     in the carry: a run stopped after a chunk and resumed equals the uninterrupted one."""
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
     from rmjax.train.loop import make_train
     from rmjax.train.run import train
 

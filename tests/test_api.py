@@ -10,7 +10,7 @@ import sys
 import pandas as pd
 
 import rmjax
-from rmjax.sweep import store
+from rmjax import store
 
 
 def test_run_gives_the_clis_config_and_metrics(tmp_path):

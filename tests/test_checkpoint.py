@@ -16,7 +16,7 @@ import pytest
 from flax import serialization
 
 from rmjax.errors import UserError
-from rmjax.train import checkpoint
+from rmjax.store import checkpoint
 
 ROWS, WIDTH = 40_000, 16  # a 2.4 MiB float32 "replay" leaf: three blocks of 1 MiB
 
@@ -117,7 +117,7 @@ def test_a_full_disk_fails_clearly_and_keeps_the_previous_checkpoint(tmp_path, m
 
 _SAVER = """
 import sys, numpy as np
-from rmjax.train import checkpoint
+from rmjax.store import checkpoint
 directory = sys.argv[1]
 rng = np.random.default_rng(0)
 replay = np.zeros((2, 400_000, 8), np.float32)  # 24 MiB

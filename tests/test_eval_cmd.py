@@ -9,7 +9,7 @@ import math
 import pytest
 
 from rmjax.cli import main
-from rmjax.sweep.runner import run_to_dir
+from rmjax.train.runner import run_to_dir
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rmjax.cli import main
-from rmjax.sweep.runner import run_to_dir
+from rmjax.train.runner import run_to_dir
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 
@@ -254,7 +254,7 @@ def test_conv_torso_export_of_a_host_run(tmp_path, capsys):
     checkpoint, the numpy convolutions give the JAX network's Q-values."""
     from rmjax.export_loader import load_actor
     from rmjax.train.host_greedy import load_host_policy
-    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.runner import run_to_dir
 
     torso = {"kind": "nature", "frame_shape": [2, 2, 4], "convs": [[3, 2, 1]], "dense": 8}
     cfg = resolve_config(merge(task_defaults("host-corridor", "dqn"), {

@@ -22,7 +22,7 @@ import pytest
 
 from rmjax.agents import registry
 from rmjax.agents.base import Learner, LearnerSpec, Sizes, Transition, all_finite
-from rmjax.train import checkpoint
+from rmjax.store import checkpoint
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 from rmjax.train.host_loop import make_host_train, train_host

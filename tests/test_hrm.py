@@ -234,7 +234,7 @@ def test_experiment_file_lists():
 def test_resume_equals_uninterrupted(tmp_path):
     """The options' and controller's tables and the per-env option state are in the carry:
     a run stopped after a chunk and resumed equals the uninterrupted one."""
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
     from rmjax.train.config import merge, resolve_config
     from rmjax.train.defaults import task_defaults
     from rmjax.train.loop import make_train

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from rmjax.cli.precision import slow_bfloat16_warning
-from rmjax.sweep.store import cpu_flags, cpu_model
+from rmjax.store import cpu_flags, cpu_model
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 

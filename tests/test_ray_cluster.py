@@ -19,7 +19,7 @@ import pytest
 
 from moto_s3 import moto_s3  # noqa: F401
 from rmjax import storage
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.train import processes as seed_processes
 
 ray = pytest.importorskip("ray")

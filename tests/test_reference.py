@@ -10,7 +10,7 @@ import pytest
 
 from rmjax.errors import UserError
 from rmjax.report import reference
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.sweep.experiment import ReportSpec, load_experiment, parse_experiment
 from rmjax.report.markdown import write_report
 

@@ -330,7 +330,7 @@ def test_a_baseline_naming_no_run_is_said_in_the_report(tmp_path):
 def _stored_run(exp_dir: pathlib.Path, env: str, algo: str, rows: list[dict],
                 stats_window: int) -> pathlib.Path:
     """A run directory written by the real store (its config resolved as a run's is)."""
-    from rmjax.sweep import store
+    from rmjax import store
     from rmjax.train.config import merge, resolve_config
     from rmjax.train.defaults import task_defaults
 

@@ -13,7 +13,7 @@ import pytest
 import rmjax.results
 from rmjax import rm as rm_lib
 from rmjax.errors import UserError
-from rmjax.sweep.runner import run_to_dir
+from rmjax.train.runner import run_to_dir
 from rmjax.train import inputs
 from rmjax.train.config import resolve_config
 

@@ -1,4 +1,4 @@
-"""The run lock (rmjax.sweep.store.RunLock) on a local directory: a live holder is never
+"""The run lock (rmjax.store.RunLock) on a local directory: a live holder is never
 taken over; a dead one (process gone, Ray node dead, or no heartbeat for the stale time) is,
 and a stalled holder that wakes up learns it lost the lock. (On object storage:
 tests/test_s3.py.)"""
@@ -17,15 +17,15 @@ import time
 
 import pytest
 
-from rmjax.sweep import store
-from rmjax.sweep.store import LockLost, RunLock, RunLocked
+from rmjax import store
+from rmjax.store import LockLost, RunLock, RunLocked
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # A holder in another process: takes the lock, says so, then checks it every 50 ms.
 HOLDER = """
 import json, socket, sys, time
-from rmjax.sweep.store import RunLock, LockLost
+from rmjax.store import RunLock, LockLost
 if sys.argv[3]:
     socket.gethostname = lambda: sys.argv[3]  # as if on another machine
 lock = RunLock(sys.argv[1], info=json.loads(sys.argv[2]), heartbeat_s=0.1)
@@ -199,7 +199,7 @@ def test_reused_pid_is_a_dead_holder(tmp_path):
 def test_run_finished_meanwhile_is_returned_unchanged(tmp_path):
     # run_to_dir waits for a live holder; the holder finishes the run and dies; the waiter,
     # once it holds the lock, returns the finished run without rewriting any of its files.
-    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.runner import run_to_dir
     from rmjax.train.config import resolve_config
 
     config = resolve_config({"env": "office-t1", "algo": "crm", "steps": 1000, "seeds": 1})

@@ -20,7 +20,7 @@ from moto_s3 import moto_s3  # noqa: F401  (the fixture)
 import rmjax.results
 from rmjax import storage
 from rmjax.errors import UserError
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.sweep.experiment import load_experiment
 from rmjax.sweep.sweep import run_sweep
 from rmjax.train import processes as seed_processes
@@ -220,7 +220,7 @@ def test_staged_upload_keeps_the_bucket_resumable(moto_s3, tmp_path):  # noqa: F
     manifest still names are never deleted."""
     import numpy as np
 
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
 
     remote = storage.path(f"s3://{moto_s3.bucket()}/e/run")
     local = tmp_path / "stage"

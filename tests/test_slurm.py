@@ -17,7 +17,8 @@ import pytest
 
 from rmjax.cli import main
 from rmjax.errors import UserError
-from rmjax.sweep import slurm_launcher, store
+from rmjax import store
+from rmjax.sweep import slurm_launcher
 from rmjax.sweep.experiment import load_experiment, parse_experiment
 from rmjax.train import processes as seed_processes
 

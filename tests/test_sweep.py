@@ -13,7 +13,7 @@ import time
 import pandas as pd
 import pytest
 
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.sweep.experiment import load_experiment
 from rmjax.sweep.sweep import run_sweep
 from rmjax.train import processes as seed_processes

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from golden_runs import CASES
-from rmjax.sweep import store
-from rmjax.sweep.runner import run_to_dir
-from rmjax.sweep.tracking import read_events, read_scalars, seed_dir
+from rmjax import store
+from rmjax.train.runner import run_to_dir
+from rmjax.store.tracking import read_events, read_scalars, seed_dir
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 from rmjax.train.drivers import chunk_diagnostics

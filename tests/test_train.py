@@ -11,8 +11,8 @@ import pandas as pd
 import pytest
 
 from rmjax.errors import UserError
-from rmjax.sweep.runner import run_to_dir
-from rmjax.train import checkpoint
+from rmjax.train.runner import run_to_dir
+from rmjax.store import checkpoint
 from rmjax.train.config import merge, resolve_config
 from rmjax.train.defaults import task_defaults
 from rmjax.train.loop import make_train

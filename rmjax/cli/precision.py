@@ -35,7 +35,7 @@ def slow_bfloat16_warning(configs, flags: set[str] | None = None,
     if platform != "cpu":
         return None
     if flags is None:
-        from rmjax.sweep.store import cpu_flags
+        from rmjax.store import cpu_flags
 
         flags = cpu_flags()
     if flags is None or flags & set(BFLOAT16_MATMUL_FLAGS):

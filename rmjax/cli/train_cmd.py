@@ -64,7 +64,7 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     ENV: a registered task (rmjax env list) or a user task's import path,
     package.module:function or path/to/file.py:function."""
     import rmjax.envs
-    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.runner import run_to_dir
     from rmjax.train.defaults import resolve_like_cli
 
     from rmjax.envs import registry

@@ -1,7 +1,7 @@
 """The report of an experiment: ``report.md`` and ``plots/`` from its stored runs.
 
 - :mod:`rmjax.report.markdown`: :func:`~rmjax.report.markdown.write_report`, the tables and
-  the page (reads the runs through :mod:`rmjax.sweep.store`);
+  the page (reads the runs through :mod:`rmjax.store`);
 - :mod:`rmjax.report.plots`: learning curves, the final comparison, a task's own plots;
 - :mod:`rmjax.report.aggregates`: rliable statistics over seeds (IQM with bootstrap
   intervals, probability of improvement, performance profiles) and their figures;

@@ -23,9 +23,9 @@ import numpy as np
 from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.report.aggregates import final_values
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.sweep.experiment import BEST_NORMALIZED_METRIC, ReportSpec
-from rmjax.train.checkpoint import atomic_write_text
+from rmjax.store.checkpoint import atomic_write_text
 
 PLOTS_DIR = "plots"
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from rmjax.sweep import store
+from rmjax import store
 
 
 @dataclasses.dataclass

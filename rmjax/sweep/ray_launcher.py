@@ -1,12 +1,12 @@
 """Run whole runs as Ray tasks writing into a shared result store.
 
-Each task calls :func:`rmjax.sweep.runner.run_to_dir` for one run (all its seeds in one
+Each task calls :func:`rmjax.train.runner.run_to_dir` for one run (all its seeds in one
 vmapped call), so a run resumes from its checkpoint wherever it is rescheduled, as long as
 the result directory is on a file system every node sees. The driver follows each run's
 progress by reading the run's ``summary.json`` (rewritten atomically after every chunk).
 
 A task whose worker or node dies is rerun by Ray on a live node and resumes from the
-checkpoint. ``run_to_dir`` holds the run's lock (:class:`rmjax.sweep.store.RunLock`, the
+checkpoint. ``run_to_dir`` holds the run's lock (:class:`rmjax.store.RunLock`, the
 same lock as every other way of training a run, on local paths and object storage alike)
 while the task trains, so a rerun, or the task of a driver started again after the first one
 died, waits for a live holder and takes over a dead one's run; the lock names the task's Ray
@@ -25,7 +25,7 @@ import time
 from typing import Callable
 
 from rmjax.errors import UserError
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.sweep.launch import RunOutcome, poll_progress
 
 
@@ -50,7 +50,7 @@ def _train_run(config_json: dict, run_dir: str, extra: dict, base_dir: str | Non
     import rmjax  # noqa: F401  (exposes the CPU devices before JAX starts)
     from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.envs import registry
-    from rmjax.sweep.runner import run_to_dir
+    from rmjax.train.runner import run_to_dir
     from rmjax.train.config import resolve_config
 
     if store.is_complete(run_dir):

@@ -1,7 +1,7 @@
 """The body of one run's Slurm job (``--launcher slurm``, :mod:`rmjax.sweep.slurm_launcher`).
 
 :class:`SlurmRun` is what submitit pickles into the job's folder and calls on the compute node:
-it trains one run into its directory with :func:`rmjax.sweep.runner.run_to_dir`, which resumes
+it trains one run into its directory with :func:`rmjax.train.runner.run_to_dir`, which resumes
 from the run's checkpoint when there is one, and returns the run's summary. It is a submitit
 ``Checkpointable``: when Slurm warns the job that its time limit is near (``--signal``) or that
 it is preempted, submitit's signal handler calls :meth:`SlurmRun.checkpoint`, stores the
@@ -19,7 +19,7 @@ import socket
 
 import submitit
 
-from rmjax.sweep import store
+from rmjax import store
 
 
 class SlurmRun(submitit.helpers.Checkpointable):
@@ -36,7 +36,7 @@ class SlurmRun(submitit.helpers.Checkpointable):
         import rmjax  # noqa: F401  (exposes the CPU devices before JAX starts)
         from rmjax.train.compile_cache import enable_compilation_cache
         from rmjax.envs import registry
-        from rmjax.sweep.runner import run_to_dir
+        from rmjax.train.runner import run_to_dir
         from rmjax.train.config import resolve_config
 
         if pathlib.Path(self.base_dir).is_dir():

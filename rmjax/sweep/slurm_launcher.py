@@ -2,7 +2,7 @@
 
 ``--launcher slurm`` submits one job per unfinished run (:func:`run_with_slurm`) and waits for
 them. The job body, :class:`rmjax.sweep.slurm_job.SlurmRun`, calls
-:func:`rmjax.sweep.runner.run_to_dir` for its run, so a job resumes from the run's checkpoint
+:func:`rmjax.train.runner.run_to_dir` for its run, so a job resumes from the run's checkpoint
 wherever and whenever it starts; when Slurm warns that the time limit is near (or preempts
 the job), submitit's checkpointing hook requeues it and the run continues from its last chunk.
 The ``[slurm]`` table (:class:`SlurmSpec`) and the ``--slurm-*`` flags give partition, time
@@ -26,7 +26,7 @@ from typing import Any, Callable
 import pydantic
 
 from rmjax.errors import UserError
-from rmjax.sweep import store
+from rmjax import store
 
 EXECUTOR_ENV = "RMJAX_SLURM_EXECUTOR"  # "local": submitit's local executor instead of sbatch
 LOGS_DIR = "slurm"  # <results>/<experiment>/slurm/<run>/: submitit's files for the run's jobs
@@ -288,7 +288,7 @@ def run_with_slurm(runs, exp_dir: pathlib.Path, spec: SlurmSpec, *, states: dict
 
     from rmjax.sweep.launch import RunOutcome, poll_progress
     from rmjax.sweep.slurm_job import SlurmRun
-    from rmjax.train.checkpoint import atomic_write_text
+    from rmjax.store.checkpoint import atomic_write_text
 
     if not runs:  # every run is finished: no cluster needed to report them
         return

@@ -1,11 +1,11 @@
 """Run every run of an experiment into the result store, resumably.
 
-Layout: ``<results>/<experiment>/<run>/`` (see :mod:`rmjax.sweep.store`), plus
+Layout: ``<results>/<experiment>/<run>/`` (see :mod:`rmjax.store`), plus
 ``<results>/<experiment>/experiment.toml`` (a copy of the file that made it),
 ``report.md`` and ``plots/``.
 
 Each run trains all its seeds in one vmapped, device-sharded call
-(:func:`rmjax.sweep.runner.run_to_dir`); runs execute one after the other (or as Ray tasks with
+(:func:`rmjax.train.runner.run_to_dir`); runs execute one after the other (or as Ray tasks with
 the Ray launcher). A finished run (``summary.json`` with ``"complete": true``) is skipped; an
 unfinished one resumes from its checkpoint, so killing a sweep at any moment loses at most the
 work since the last checkpoint of the run in progress and nothing that had finished.
@@ -22,13 +22,13 @@ from typing import Any, Callable, ContextManager
 
 from rmjax import storage
 from rmjax.errors import UserError
-from rmjax.sweep import store
+from rmjax import store
 from rmjax.sweep.experiment import Experiment, Run
 from rmjax.sweep.launch import RunOutcome
 from rmjax.train import inputs
 from rmjax.train import processes as seed_processes
 from rmjax.train.config import config_differences
-from rmjax.train.checkpoint import atomic_write_text
+from rmjax.store.checkpoint import atomic_write_text
 
 EXPERIMENT_COPY = "experiment.toml"
 ERROR_FILE = "error.txt"
@@ -118,7 +118,7 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
     None). ``launcher="ray"`` runs each run as a Ray task (``address``: ``"local"`` or a
     cluster address); otherwise runs execute here, one after the other, each with its seeds
     spread over ``processes`` worker processes (None: in this process; see
-    :func:`rmjax.sweep.runner.run_to_dir`); ``tensorboard=False`` writes no event files
+    :func:`rmjax.train.runner.run_to_dir`); ``tensorboard=False`` writes no event files
     (local runs; Ray tasks always write them). ``launcher="slurm"`` submits one Slurm job per
     run through submitit (:mod:`rmjax.sweep.slurm_launcher`), with the experiment's ``[slurm]``
     table overridden by ``slurm_options`` (its keys; None: not given).
@@ -158,7 +158,7 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
     elif launcher is not None:
         raise UserError(f"unknown launcher {launcher!r} (valid: ray, slurm)")
     else:
-        from rmjax.sweep.runner import run_to_dir
+        from rmjax.train.runner import run_to_dir
 
         for run in todo:
             status = "resumed" if states[run.name] == "partial" else "done"
@@ -193,7 +193,7 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
 def _output_failure(exc: BaseException, exp_dir: pathlib.Path) -> bool:
     """A write under the experiment directory failed (a full disk, a read-only directory)."""
     from rmjax.errors import output_error
-    from rmjax.train.checkpoint import CheckpointWriteError
+    from rmjax.store.checkpoint import CheckpointWriteError
 
     return isinstance(exc, CheckpointWriteError) or (
         isinstance(exc, OSError) and not storage.is_remote(exp_dir)

@@ -83,7 +83,7 @@ def load_policy(run_dir: str | pathlib.Path, seed_index: int = 0, config=None) -
     import jax
     import jax.numpy as jnp
 
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
     from rmjax.train import processes as seed_processes
     from rmjax.train.loop import make_train
     from rmjax.train.run import seed_keys

@@ -47,7 +47,7 @@ def load_host_policy(run_dir: str | pathlib.Path, config, seed_index: int = 0) -
     import jax
     import jax.numpy as jnp
 
-    from rmjax.train import checkpoint
+    from rmjax.store import checkpoint
     from rmjax.train.host_loop import make_host_train
 
     run_dir = pathlib.Path(run_dir)

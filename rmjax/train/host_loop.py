@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rmjax.errors import UserError
-from rmjax.train import checkpoint
+from rmjax.store import checkpoint
 from rmjax.train.config import TrainConfig
 from rmjax.train.drivers import LearnerAdapter, chunk_diagnostics, make_learner
 from rmjax.train.loop import Schedule, make_schedule

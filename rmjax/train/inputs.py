@@ -23,7 +23,7 @@ import shutil
 
 from rmjax import storage
 from rmjax.errors import UserError
-from rmjax.train.checkpoint import atomic_write_text
+from rmjax.store.checkpoint import atomic_write_text
 
 INPUTS_DIR = "inputs"
 MANIFEST = "inputs.json"

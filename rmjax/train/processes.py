@@ -41,8 +41,8 @@ from typing import Callable
 
 from rmjax import storage
 from rmjax.errors import UserError
-from rmjax.train import checkpoint
-from rmjax.train.checkpoint import atomic_write_text
+from rmjax.store import checkpoint
+from rmjax.store.checkpoint import atomic_write_text
 from rmjax.train.config import TrainConfig
 
 LAYOUT_NAME = "layout.json"

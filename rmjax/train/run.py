@@ -17,7 +17,7 @@ import numpy as np
 
 from rmjax.envs.grid_oracle import reference_rates
 from rmjax.errors import UserError
-from rmjax.train import checkpoint
+from rmjax.store import checkpoint
 from rmjax.train.config import TrainConfig
 from rmjax.train.loop import Trainer, make_train
 

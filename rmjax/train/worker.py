@@ -41,7 +41,7 @@ def main(spec_path: str) -> int:
     from rmjax.train.compile_cache import enable_compilation_cache
     from rmjax.errors import UserError
     from rmjax.train import processes
-    from rmjax.train.checkpoint import atomic_write_text
+    from rmjax.store.checkpoint import atomic_write_text
     from rmjax.train.config import TrainConfig
     from rmjax.train.run import train
 

@@ -9,8 +9,9 @@ import pathlib
 from typing import Callable
 
 from rmjax import storage
-from rmjax.sweep import store
-from rmjax.train import checkpoint, inputs, processes as seed_processes
+from rmjax import store
+from rmjax.store import checkpoint
+from rmjax.train import inputs, processes as seed_processes
 from rmjax.train.config import TrainConfig, config_differences
 from rmjax.train.loop import make_train
 from rmjax.train.run import TrainResult, summarize_rows, train
@@ -29,7 +30,7 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     Metrics, the learner's diagnostics (``learner.csv``) and a partial summary (``"complete":
     false``) are rewritten after every chunk, so an interrupted run shows what it had done;
     rerunning resumes from the checkpoint. With ``tensorboard`` both also go to TensorBoard
-    event files under ``run_dir/tb/`` (:mod:`rmjax.sweep.tracking`).
+    event files under ``run_dir/tb/`` (:mod:`rmjax.store.tracking`).
 
     ``processes``: None trains every seed in this process; a number spreads the seeds over
     that many worker processes (:mod:`rmjax.train.processes`, with its no-progress watchdog).
@@ -37,17 +38,17 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     Host tasks (:mod:`rmjax.hostenv`) train with :func:`rmjax.train.host_loop.train_host` (one
     process with its environment worker pool; ``processes`` does not apply).
 
-    The run's lock (:class:`rmjax.sweep.store.RunLock`, built with ``lock_options``: its
+    The run's lock (:class:`rmjax.store.RunLock`, built with ``lock_options``: its
     ``info``, ``owner_dead``, ``stale_s``, ``heartbeat_s``) is held throughout: a run already
-    being trained elsewhere raises :class:`rmjax.sweep.store.RunLocked` (after waiting up to
+    being trained elsewhere raises :class:`rmjax.store.RunLocked` (after waiting up to
     ``lock_wait_s`` for that holder to finish or die). A run found complete once the lock
     is held (another process finished it meanwhile) is returned as stored, nothing
     rewritten (:func:`stored_result`). A lock taken over from a dead holder is recorded in
     config.json as ``took_over_from`` (in ``extra_record``'s ``launcher`` object when it has
     one); a holder whose lock is taken over stops after its chunk with
-    :class:`rmjax.sweep.store.LockLost`. A remote ``run_dir`` (an fsspec URL,
+    :class:`rmjax.store.LockLost`. A remote ``run_dir`` (an fsspec URL,
     :mod:`rmjax.storage`) trains in a local staging copy, downloaded first and uploaded after
-    every chunk (:class:`rmjax.sweep.store.StagedRun`).
+    every chunk (:class:`rmjax.store.StagedRun`).
     """
     kwargs = dict(stop_after_chunks=stop_after_chunks, processes=processes,
                   watchdog_s=watchdog_s, tensorboard=tensorboard)
@@ -175,7 +176,7 @@ def chunk_writer(run_dir: pathlib.Path, config: TrainConfig,
     """``(on_chunk, close)``: the ``progress_fn`` that writes a run's results after every
     chunk (metrics, partial summary, ``learner.csv``, TensorBoard events), then calls
     ``progress_fn``; ``close()`` ends the event files."""
-    from rmjax.sweep.tracking import TensorBoardLog
+    from rmjax.store.tracking import TensorBoardLog
 
     events = TensorBoardLog(run_dir) if tensorboard else None
 

@@ -3,15 +3,17 @@
 ``<run>/config.json``   the full resolved config, library versions, git commit, machine
 ``<run>/metrics.csv``   long format, one row per seed and evaluation point
 ``<run>/learner.csv``   the learner's diagnostics, one row per seed and chunk (docs/tracking.md)
-``<run>/tb/seed_<s>/``  TensorBoard event files of both (rmjax.sweep.tracking)
+``<run>/tb/seed_<s>/``  TensorBoard event files of both (rmjax.store.tracking)
 ``<run>/summary.json``  final-point statistics over seeds; ``"complete": true`` once done
-``<run>/checkpoint.msgpack``  the training carry (see rmjax.train.checkpoint)
+``<run>/checkpoint.msgpack``  the training carry (see rmjax.store.checkpoint)
 ``<run>/run.lock``      who trains the run now (:class:`RunLock`; removed when it stops)
 
 The root may be a local directory or an fsspec URL (:mod:`rmjax.storage`). A run in a
 remote store trains in a local staging copy (:class:`StagedRun`): downloaded when it starts
 or resumes, uploaded after every chunk, so a machine with an empty disk resumes from the
-bucket alone.
+bucket alone. The checkpoint format is :mod:`rmjax.store.checkpoint`; TensorBoard event
+files are :mod:`rmjax.store.tracking`. The runner (:mod:`rmjax.train.runner`) writes runs
+here; sweeps, the report and ``rmjax.results.load`` read them.
 """
 
 from __future__ import annotations
@@ -32,9 +34,8 @@ from typing import Any, Callable
 
 from rmjax import storage
 from rmjax.errors import UserError
-from rmjax.train import checkpoint
-from rmjax.train.checkpoint import atomic_write_text
-from rmjax.train.config import TrainConfig
+from rmjax.store import checkpoint
+from rmjax.store.checkpoint import atomic_write_text
 
 LEARNER_CSV = "learner.csv"
 FIRST_COLUMNS = ["seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
@@ -135,7 +136,9 @@ def write_learner(run_dir: str | os.PathLike, rows: list[dict]) -> None:
         atomic_write_text(storage.path(run_dir) / LEARNER_CSV, learner_csv(rows))
 
 
-def write_config(run_dir: str | os.PathLike, config: TrainConfig, extra: dict | None = None):
+def write_config(run_dir: str | os.PathLike, config, extra: dict | None = None):
+    """``config.json``: the run's config (a ``TrainConfig``, any pydantic model), the machine
+    and library versions, and ``extra``."""
     record = {"config": config.model_dump(mode="json"), **environment_record(), **(extra or {})}
     atomic_write_text(storage.path(run_dir) / "config.json",
                       json.dumps(record, indent=2, default=str) + "\n")

@@ -1,6 +1,6 @@
 """TensorBoard event files of a run: ``<run>/tb/seed_<seed>/events.out.tfevents.*``.
 
-Written by the host side (:func:`rmjax.sweep.runner.run_to_dir`, the host-task loop) from
+Written by the host side (:func:`rmjax.train.runner.run_to_dir`, the host-task loop) from
 the rows it already has after every chunk: the metric rows (``metrics.csv``, tags
 ``metrics/<column>``) and the learner's diagnostics (``learner.csv``, tags
 ``learner/<column>``), at step = environment steps per seed. NaN values (no evaluation, no
