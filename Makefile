@@ -50,7 +50,7 @@ test: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) --dist worksteal -q
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -n $(JOBS) --dist worksteal -q -m slow
 
 sweep: $(STAMP)
 	$(VENV)/bin/rmjax sweep experiments/$(EXPERIMENT).toml
