@@ -185,11 +185,11 @@ def test_online_and_on_policy_learners_survive_a_killed_worker(tmp_path, learner
     cfg = corridor_config(**over)
     trainer = make_host_train(cfg)
     steps = {"transition": {"crm_valid": jnp.array([[[True, True]], [[False, False]]])}}
+    from rmjax import experience
     from rmjax.train import drivers
 
-    weights = drivers._row_weights(types.SimpleNamespace(
-        row_weights=lambda tr: jnp.any(tr["crm_valid"], -1).astype(jnp.float32)),
-        trainer.product)
+    exp = experience.make("cpb", trainer.product.rm, obs_kind="vector", gamma=0.9)
+    weights = drivers._row_weights(exp, trainer.product)
     np.testing.assert_array_equal(weights(steps["transition"]), [[1.0], [0.0]])
 
     def kill_one(pool):

@@ -254,7 +254,7 @@ def test_online_rows_of_dropped_steps_have_weight_zero(algo):
 
     rm = tiny_rm()
     t, c, a, r = _with_dropped(synthetic_steps(rm, 0), [1, 2])
-    exp = experience.make(algo, rm, obs_kind="index", gamma=0.9, gamma_rs=0.9)
+    exp = experience.make(algo, experience.run_rm(rm, 0.9), obs_kind="index", gamma=0.9)
     w = np.asarray(exp.row_weights(t))
     lead = np.asarray(t["crm_valid"]).shape[:-1]
     real = np.ones(int(np.prod(lead)))

@@ -17,7 +17,8 @@ to build counterfactual experiences (``obs_env``, ``next_obs_env`` before the au
 ``transition["crm_valid"]`` (bool[U]) marks the counterfactual rows the original code keeps
 (reward_machines' ``RewardMachineWrapper``): the row for state ``u`` only if some RM state
 moves to ``u`` under the *previous* step's label, so that ``u`` could be the RM state now;
-every state on an episode's first step. The real row is always valid.
+every state on an episode's first step (:func:`rmjax.experience.rows.reachable`). The real
+row is always valid.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from brax.envs.base import Env, State
 
 from rmjax.envs.base import Task
 from rmjax.errors import UserError
+from rmjax.experience.rows import reachable
 
 
 class RMProductEnv(Env):
@@ -178,7 +180,7 @@ class RMProductEnv(Env):
         crm = self.rm.step_all(label, features)._asdict()
         crm.pop("fell_off")
         # info["label"] is the previous step's label; steps == 0 on an episode's first step.
-        crm_valid = (info["steps"] == 0) | self.rm.reachable(info["label"])
+        crm_valid = reachable(self.rm, info["label"], info["steps"] == 0)
 
         env_terminated = nxt.done > 0
         terminated = rm_step.done | env_terminated

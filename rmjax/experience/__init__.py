@@ -13,16 +13,18 @@ knows the algorithms.
   reward by the online driver as they are learnt and by the off-policy driver when they are
   sampled (each stored row keeps its abstract states and category as replay row tags, so the
   replay is shaped with the potential of sample time).
-- this module: the algorithm names, the RS potential (computed once, with the run's
+- :mod:`rmjax.experience.algorithms`: the algorithm names and their rules (which drivers
+  accept which algorithm).
+- this module: the RS potential of a run (:func:`run_rm`, computed once, with the run's
   ``gamma_rs``), the learner's view of an observation (the network input
   ``obs_env ++ one_hot(rm_state)``, or a product-state index for tabular learners), and
   :class:`Experience`, which the drivers (:mod:`rmjax.train.drivers`) use to turn what the
   product wrapper recorded into learner batches.
 
-Algorithms: ``cpb`` trains on the real row; ``crm`` on every counterfactual row (the reachable
-ones by default, for replay learners); ``rs`` and ``crm-rs`` the same with the reward shaped by
-the RM potential, ``r + gamma * Phi(u') - Phi(u)``, where ``gamma`` is the learner's discount
-and ``Phi = V`` of the RM under ``gamma_rs`` (SPEC 1.2).
+Algorithms (:mod:`rmjax.experience.algorithms`): ``cpb`` trains on the real row; ``crm`` on
+every counterfactual row (the reachable ones by default); ``rs`` and ``crm-rs`` the same with
+the reward shaped by the RM potential, ``r + gamma * Phi(u') - Phi(u)``, where ``gamma`` is the
+learner's discount and ``Phi = V`` of the RM under the run's ``gamma_rs`` (SPEC 1.2).
 """
 
 from __future__ import annotations
@@ -34,29 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rmjax.experience import prioritized, replay
+from rmjax.experience import algorithms, prioritized, replay, rows
 from rmjax.experience.rows import (Batch, Transition, counterfactual_rows, real_row,
                                    shape_rewards)
 from rmjax.rm.compile import RMTables, value_iteration
 from rmjax.rm.compiled import CompiledRM
-
-ALGORITHMS = ("cpb", "crm", "rs", "crm-rs")
-
-
-def check_algorithm(algo: str) -> None:
-    if algo not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm '{algo}': expected one of {list(ALGORITHMS)}")
-
-
-def base_algorithm(algo: str) -> str:
-    """``crm`` for the counterfactual algorithms (``crm``, ``crm-rs``), else ``cpb``."""
-    check_algorithm(algo)
-    return "crm" if algo in ("crm", "crm-rs") else "cpb"
-
-
-def uses_shaping(algo: str) -> bool:
-    check_algorithm(algo)
-    return algo in ("rs", "crm-rs")
 
 
 def rs_potential(rm: CompiledRM, gamma_rs: float) -> jax.Array:
@@ -66,6 +50,13 @@ def rs_potential(rm: CompiledRM, gamma_rs: float) -> jax.Array:
                       np.asarray(rm.is_terminal), np.asarray(rm.initial_states), rm.props,
                       rm.state_names, rm.feature_names)
     return jnp.asarray(value_iteration(tables, gamma_rs), jnp.float32)
+
+
+def run_rm(rm: CompiledRM, gamma_rs: float) -> CompiledRM:
+    """``rm`` with the run's RS potential (``gamma_rs``: the run's, ``TrainConfig.gamma_rs``).
+    A task compiles its RM with the potential of its own ``gamma_rs`` option; a run replaces
+    it with this one, computed once, which the experience rows and the learner both read."""
+    return rm.replace(potential=rs_potential(rm, gamma_rs))
 
 
 def network_input(rm_states: jax.Array, obs_env: jax.Array, num_rm_states: int) -> jax.Array:
@@ -107,9 +98,10 @@ def step_rows(algo: str, transition: dict, crm: dict, action: jax.Array, reward:
               rm: CompiledRM, gamma: float | jax.Array = 0.9) -> Batch:
     """The rows one environment step contributes under ``algo`` (online learners): ``cpb`` and
     ``rs`` one row, ``crm`` and ``crm-rs`` a ``[U]`` batch (all U counterfactual rows)."""
-    rows = (counterfactual_rows(transition, crm, action) if base_algorithm(algo) == "crm"
-            else real_row(transition, action, reward))
-    return shape_rewards(rows, rm.potential, gamma) if uses_shaping(algo) else rows
+    a = algorithms.get(algo)
+    batch = (counterfactual_rows(transition, crm, action) if a.counterfactual
+             else real_row(transition, action, reward))
+    return shape_rewards(batch, rm.potential, gamma) if a.shaped else batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +109,7 @@ class Experience:
     """The experience path of one run: algorithm, RM (with the run's RS potential), the
     learner's observation kind and discount, and (off-policy learners) the replay settings.
 
-    ``rm.potential`` is the run's potential (see :func:`make`); ``gamma`` the learner's
+    ``rm.potential`` is the run's potential (:func:`run_rm`); ``gamma`` the learner's
     discount, used by the shaping term.
     """
 
@@ -132,8 +124,12 @@ class Experience:
         return self.rm.num_states
 
     @property
+    def algorithm(self) -> algorithms.Algorithm:
+        return algorithms.get(self.algo)
+
+    @property
     def base(self) -> str:
-        return base_algorithm(self.algo)
+        return self.algorithm.base
 
     @property
     def reachable_only(self) -> bool:
@@ -164,18 +160,15 @@ class Experience:
     def step_rows(self, transition: dict, crm: dict, action, reward) -> Batch:
         return step_rows(self.algo, transition, crm, action, reward, self.rm, self.gamma)
 
-    def row_weights(self, transition: dict) -> jax.Array | None:
+    def row_weights(self, transition: dict, *, reachable_only: bool = False,
+                    drops_steps: bool = True) -> jax.Array | None:
         """f32 weights of the rows :meth:`step_rows` builds from ``transition`` (leading axes
-        as its, ``[..., U]`` under CRM): 1 for a real step's rows, 0 for a host environment's
-        dropped step (its worker failed: no transition exists), which an online or on-policy
-        learner must not apply; ``None`` when every step is real (no ``crm_valid`` recorded)."""
-        real = replay.real_steps(transition)
-        if real is None:
-            return None
-        w = real.astype(jnp.float32)
-        if self.base == "crm":
-            w = jnp.broadcast_to(w[..., None], w.shape + (self.num_rm_states,))
-        return w
+        as its, ``[..., U]`` under CRM), :func:`rmjax.experience.rows.row_weights`: by default
+        1 for a real step's rows, 0 for a host environment's dropped step (its worker failed:
+        no transition exists), which an online or on-policy learner must not apply; ``None``
+        when every step is real (no ``crm_valid`` recorded)."""
+        return rows.row_weights(transition, counterfactual=self.algorithm.counterfactual,
+                                reachable_only=reachable_only, drops_steps=drops_steps)
 
     # -- off-policy learners: the replay ----------------------------------------------------
     def sizes(self) -> dict[str, int]:
@@ -200,7 +193,7 @@ class Experience:
         (``None``: all); what an input normaliser is fed (Baselines: every stored row)."""
         U = self.num_rm_states
         tr = transition
-        real = replay.real_steps(tr)  # a host env's dropped steps are not stored
+        real = rows.real_steps(tr)  # a host env's dropped steps are not stored
         if self.base == "cpb":
             return self.learner_obs(tr["obs_env"], tr["rm_state"]), real
         lead = tr["obs_env"].shape[:-1]
@@ -225,15 +218,15 @@ class Experience:
 
     def sample_rows(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None,
                     *, shaped: bool = True) -> Batch:
-        gamma = self.gamma if (shaped and uses_shaping(self.algo)) else None
+        gamma = self.gamma if (shaped and self.algorithm.shaped) else None
         return replay.sample(buf, key, n, self.rm, self.base, shaping_gamma=gamma, index=index)
 
     def sample(self, buf: replay.ReplayBuffer, key: jax.Array, n: int, index=None, *,
                shape=None) -> Transition:
         """``n`` rows as the learner trains on them (shaped under RS; ``shape(rows) -> rows``
         applied before the learner's view when given: abstract-MDP shaping at sample time)."""
-        rows = self.sample_rows(buf, key, n, index)
-        return self.transition(rows if shape is None else shape(rows))
+        batch = self.sample_rows(buf, key, n, index)
+        return self.transition(batch if shape is None else shape(batch))
 
     # -- prioritized replay (rmjax.experience.prioritized) -----------------------------------
     def init_priorities(self, buf: replay.ReplayBuffer) -> prioritized.Priorities:
@@ -251,20 +244,19 @@ class Experience:
         """``n`` rows drawn by priority as the learner trains on them (shaped under RS, and by
         ``shape`` as :meth:`sample`), with their importance-sampling weights in
         ``Transition.weight``; and their leaves."""
-        gamma = self.gamma if uses_shaping(self.algo) else None
-        rows, weights, leaves = prioritized.sample(pri, buf, key, n, self.rm, self.base, beta,
-                                                   shaping_gamma=gamma)
-        rows = rows if shape is None else shape(rows)
-        return self.transition(rows)._replace(weight=weights), leaves
+        gamma = self.gamma if self.algorithm.shaped else None
+        batch, weights, leaves = prioritized.sample(pri, buf, key, n, self.rm, self.base, beta,
+                                                    shaping_gamma=gamma)
+        batch = batch if shape is None else shape(batch)
+        return self.transition(batch)._replace(weight=weights), leaves
 
     def num_rows(self, buf: replay.ReplayBuffer, index=None) -> jax.Array:
         """Rows held, as the rows layout counts them (Baselines' ``memory.nb_entries``)."""
         return replay.num_rows(buf, self.rm, self.base, index=index)
 
 
-def make(algo: str, rm: CompiledRM, *, obs_kind: str, gamma, gamma_rs: float,
+def make(algo: str, rm: CompiledRM, *, obs_kind: str, gamma,
          replay_config: replay.ReplayConfig | None = None) -> Experience:
-    """The experience path of a run; installs the run's RS potential (``gamma_rs``) in ``rm``."""
-    check_algorithm(algo)
-    return Experience(algo, rm.replace(potential=rs_potential(rm, gamma_rs)), obs_kind, gamma,
-                      replay_config)
+    """The experience path of a run; ``rm`` carries the run's RS potential (:func:`run_rm`)."""
+    algorithms.get(algo)  # ValueError for an unknown name
+    return Experience(algo, rm, obs_kind, gamma, replay_config)

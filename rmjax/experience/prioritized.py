@@ -49,7 +49,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rmjax.experience import replay, schedules
-from rmjax.experience.rows import Batch, shape_rewards
+from rmjax.experience.rows import Batch, ground_rows, shape_rewards
 
 _INF = float("inf")
 
@@ -236,7 +236,7 @@ def rows_at(buffer: replay.ReplayBuffer, leaves: jax.Array, per_slot: int, rm, a
     else:
         g = jax.tree.map(lambda d: d[slot], buffer.data)
         u = g["rm_state"] if algo == "cpb" else (leaves % per_slot).astype(jnp.int32)
-        batch = replay.ground_rows(buffer, rm, u, g)
+        batch = ground_rows(rm, u, g, counterfactual=buffer.algo == "crm")
     if shaping_gamma is not None:
         batch = shape_rewards(batch, rm.potential, shaping_gamma)
     return batch

@@ -8,7 +8,7 @@ Two storage modes give the same sampling distribution:
 - ``ground``: each ground transition is stored once (``obs_env``, ``action``,
   ``next_obs_env``, ``label``, ``features``, ``env_terminated`` and the visited ``rm_state``).
   At sample time CRM draws an RM state per sample uniformly in ``0..U-1`` and rebuilds the row
-  with :func:`~rmjax.experience.rows.expand_ground` (one gather); CPB uses the stored visited
+  with :func:`~rmjax.experience.rows.ground_rows` (one gather); CPB uses the stored visited
   state, which rebuilds the real row exactly (the product wrapper's reward *is*
   ``rm.step(rm_state, label, features).reward``). 1/U of the memory of ``rows``.
 
@@ -63,16 +63,17 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from rmjax.experience.rows import Batch, counterfactual_rows, expand_ground, real_row, \
-    shape_rewards
+from rmjax.experience.algorithms import BASES
+from rmjax.experience.rows import (TAGS, VALID, Batch, counterfactual_rows, crm_rows_kept,
+                                   ground_rows, real_row, real_steps, shape_rewards)
 from rmjax.rm.compiled import CompiledRM
 
 MODES = ("rows", "ground")
-ALGOS = ("cpb", "crm")
+ALGOS = BASES  # the rows layouts: the real row (cpb) or every RM state's (crm)
 GROUND_FIELDS = ("obs_env", "action", "next_obs_env", "label", "features", "env_terminated",
                  "rm_state")
-VALID = "crm_valid"  # ground field with crm_reachable_only: bool[U] valid counterfactual rows
-TAGS = "tags"  # ground field with row tags (see the module doc)
+# ground fields: VALID (with crm_reachable_only: bool[U] valid counterfactual rows) and TAGS
+# (row tags, see the module doc), both named in rmjax.experience.rows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,29 +258,6 @@ def add_steps(buffer: ReplayBuffer, transitions: dict, crm: dict, actions: jax.A
     return add(buffer, real_row(t, a, reward)._replace(tags=g), real)
 
 
-def real_steps(transitions: dict) -> jax.Array | None:
-    """bool[n]: the flattened steps that are real transitions, ``None`` when all are (no
-    ``crm_valid`` recorded). A real step always has a valid counterfactual row (its own RM
-    state is reached by the previous one's); a host environment's dropped step (its worker
-    failed, ``rmjax.hostenv.task``) has none, and no algorithm stores it."""
-    if VALID not in transitions:
-        return None
-    return jnp.any(transitions[VALID], axis=-1)
-
-
-def crm_rows_kept(transitions: dict, real: jax.Array | None,
-                  reachable_only: bool) -> jax.Array | None:
-    """bool[n * U]: which of the flattened steps' U counterfactual rows the rows mode stores
-    (``None``: all): the reachable ones (``crm_valid``) with the filter, else every row of a
-    real step."""
-    if reachable_only:
-        return jnp.reshape(transitions[VALID], (-1,))
-    if real is None:
-        return None
-    U = transitions[VALID].shape[-1]
-    return jnp.repeat(real, U)
-
-
 def uses_row_index(buffer: ReplayBuffer, algo: str) -> bool:
     """Whether ``sample(buffer, ..., algo)`` draws through :func:`row_index`."""
     return buffer.mode == "ground" and algo == "crm" and buffer.crm_reachable_only
@@ -316,19 +294,6 @@ def _valid_pairs(buffer: ReplayBuffer, key: jax.Array, n: int, index: jax.Array)
     return slot, u.astype(jnp.int32)
 
 
-def ground_rows(buffer: ReplayBuffer, rm: CompiledRM, u: jax.Array, g: dict) -> Batch:
-    """The rows for RM states ``u`` of the gathered ground slots ``g`` (with their tags: the
-    drawn state's under CRM)."""
-    batch = expand_ground(rm, u, g["obs_env"], g["action"], g["next_obs_env"], g["label"],
-                          g["features"], g["env_terminated"])
-    if TAGS not in g:
-        return batch
-    tags = g[TAGS]
-    if buffer.algo == "crm":  # [n, U, ...]: the drawn RM state's
-        tags = jax.tree.map(lambda x: jax.vmap(lambda row, i: row[i])(x, u), tags)
-    return batch._replace(tags=tags)
-
-
 def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: str, *,
            shaping_gamma: float | jax.Array | None = None,
            index: jax.Array | None = None) -> Batch:
@@ -352,7 +317,7 @@ def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: s
             u = g["rm_state"]
         elif u is None:
             u = jax.random.randint(k_u, (n,), 0, rm.num_states, dtype=jnp.int32)
-        batch = ground_rows(buffer, rm, u, g)
+        batch = ground_rows(rm, u, g, counterfactual=buffer.algo == "crm")
     if shaping_gamma is not None:
         batch = shape_rewards(batch, rm.potential, shaping_gamma)
     return batch

@@ -6,7 +6,11 @@ reached its terminal (goal or fall-off) or the environment terminated. A time-li
 truncation is *not* terminal.
 
 Counterfactual rows come from one gather over all RM states (``CompiledRM.step_all``, already
-computed by the product wrapper as ``info["crm"]``), never a Python loop over states.
+computed by the product wrapper as ``info["crm"]``), never a Python loop over states. This
+module builds them all: a step's U rows (:func:`counterfactual_rows`), the rows of sampled
+(step, RM state) pairs rebuilt from a stored ground transition (:func:`ground_rows`), and the
+reachable filter (:func:`reachable`, recorded by the product wrapper as ``crm_valid``;
+:func:`crm_rows_kept` for a replay, :func:`row_weights` for an online learner).
 """
 
 from __future__ import annotations
@@ -18,6 +22,9 @@ import jax
 import jax.numpy as jnp
 
 from rmjax.rm.compiled import CompiledRM
+
+VALID = "crm_valid"  # transition field: bool[U], the reachable counterfactual rows (reachable)
+TAGS = "tags"  # ground replay field: the stored rows' tags (rmjax.experience.replay)
 
 
 class Transition(NamedTuple):
@@ -96,6 +103,73 @@ def expand_ground(rm: CompiledRM, rm_state: jax.Array, obs_env, action, next_obs
         next_rm_state=step.next_state,
         terminal=step.done | env_terminated,
     )
+
+
+def ground_rows(rm: CompiledRM, u: jax.Array, g: dict, counterfactual: bool) -> Batch:
+    """The rows for RM states ``u`` of gathered ground replay slots ``g`` (with their tags:
+    under CRM ``g`` holds one per RM state, and the drawn state's is returned)."""
+    batch = expand_ground(rm, u, g["obs_env"], g["action"], g["next_obs_env"], g["label"],
+                          g["features"], g["env_terminated"])
+    if TAGS not in g:
+        return batch
+    tags = g[TAGS]
+    if counterfactual:  # [n, U, ...]: the drawn RM state's
+        tags = jax.tree.map(lambda x: jax.vmap(lambda row, i: row[i])(x, u), tags)
+    return batch._replace(tags=tags)
+
+
+# -- the reachable filter (the original's RewardMachineWrapper) ----------------------------------
+def reachable(rm: CompiledRM, prev_label: jax.Array, first_step: jax.Array) -> jax.Array:
+    """bool[U]: the counterfactual rows of a step that the original code keeps, recorded as
+    ``transition["crm_valid"]``: the row for state ``u`` only if some RM state moves to ``u``
+    under the *previous* step's label (so that ``u`` could be the RM state now); every state
+    on an episode's first step. The real row is always among them."""
+    return first_step | rm.reachable(prev_label)
+
+
+def real_steps(transitions: dict) -> jax.Array | None:
+    """bool[...]: the steps that are real transitions, ``None`` when all are (no
+    ``crm_valid`` recorded). A real step always has a valid counterfactual row (its own RM
+    state is reached by the previous one's); a host environment's dropped step (its worker
+    failed, ``rmjax.hostenv.task``) has none, and no algorithm learns from it."""
+    if VALID not in transitions:
+        return None
+    return jnp.any(transitions[VALID], axis=-1)
+
+
+def crm_rows_kept(transitions: dict, real: jax.Array | None,
+                  reachable_only: bool) -> jax.Array | None:
+    """bool[n * U]: which of the flattened steps' U counterfactual rows a replay stores
+    (``None``: all): the reachable ones (``crm_valid``) with the filter, else every row of a
+    real step."""
+    if reachable_only:
+        return jnp.reshape(transitions[VALID], (-1,))
+    if real is None:
+        return None
+    U = transitions[VALID].shape[-1]
+    return jnp.repeat(real, U)
+
+
+def row_weights(transition: dict, *, counterfactual: bool, reachable_only: bool,
+                drops_steps: bool) -> jax.Array | None:
+    """f32 weights of the rows an online or on-policy learner is given from ``transition``
+    (leading axes as its, ``[..., U]`` when ``counterfactual``; weight 0: not applied), or
+    ``None`` (every row counts, the learner's arithmetic unchanged):
+
+    - counterfactual rows with ``reachable_only``: the reachable filter (``crm_valid``: every
+      state on an episode's first step, none on a dropped step);
+    - ``drops_steps`` (a host env): 1 on a real step's rows, 0 on a dropped step's (its
+      worker failed: no transition exists);
+    - otherwise ``None``, as where no ``crm_valid`` is recorded."""
+    if counterfactual and reachable_only:
+        return None if VALID not in transition else transition[VALID].astype(jnp.float32)
+    real = real_steps(transition) if drops_steps else None
+    if real is None:
+        return None
+    w = real.astype(jnp.float32)
+    if counterfactual:
+        w = jnp.broadcast_to(w[..., None], w.shape + (transition[VALID].shape[-1],))
+    return w
 
 
 def shape_rewards(batch: Batch, potential: jax.Array, gamma: float | jax.Array) -> Batch:

@@ -13,7 +13,7 @@ the caller then resets those environments in the pool.
 A dropped step (the pool's worker failed: no real transition exists) is recorded as a
 truncated self-transition ``obs -> obs`` with label 0, zero features and reward, and no valid
 counterfactual row (``crm_valid`` all false), which is how the replay knows not to store it
-under any algorithm (:func:`rmjax.experience.replay.real_steps`); it ends the episode, which is
+under any algorithm (:func:`rmjax.experience.rows.real_steps`); it ends the episode, which is
 not counted among the finished episodes (docs/host_envs.md).
 
 :class:`HostProduct` also has the attributes the learner drivers read from an environment
@@ -36,6 +36,7 @@ from brax.envs.base import State
 
 from rmjax.envs.base import Task
 from rmjax.errors import UserError
+from rmjax.experience.rows import reachable
 from rmjax.rm.compiled import CompiledRM
 
 
@@ -102,7 +103,7 @@ class HostProduct:
     """The JAX side of a host task; see the module doc."""
 
     # Its steps can be dropped (a failed worker): the online and on-policy drivers then give
-    # those rows weight 0 (rmjax.experience.Experience.row_weights). JAX envs never drop.
+    # those rows weight 0 (rmjax.experience.rows.row_weights). JAX envs never drop.
     drops_steps = True
 
     def __init__(self, task: HostTask):
@@ -193,7 +194,7 @@ class HostProduct:
         rm_step = rm.step(s.rm_state, label, features)
         crm = rm.step_all(label, features)._asdict()
         crm.pop("fell_off")
-        crm_valid = ((s.steps == 0) | rm.reachable(s.label)) & ~dropped
+        crm_valid = reachable(rm, s.label, s.steps == 0) & ~dropped
         env_terminated = env_terminated & ~dropped
         terminated = (rm_step.done | env_terminated) & ~dropped
         fell_off = rm_step.fell_off & ~dropped

@@ -22,8 +22,9 @@ from rmjax.agents.base import LAYER_KEYS as _LAYER_KEYS
 from rmjax.agents.base import RANGES as LEARNER_RANGES
 from rmjax.agents.base import Range  # noqa: F401 (part of this module's interface)
 from rmjax.errors import UserError, did_you_mean
+from rmjax.experience import algorithms
 
-ALGOS = ("cpb", "crm", "rs", "crm-rs")
+ALGOS = algorithms.NAMES
 
 
 def learner_tables() -> tuple[str, ...]:
@@ -40,7 +41,7 @@ class TrainConfig(pydantic.BaseModel):
     model_config = pydantic.ConfigDict(extra="allow", frozen=True)
 
     env: str
-    algo: Literal["cpb", "crm", "rs", "crm-rs"] = "crm"
+    algo: Literal[algorithms.NAMES] = algorithms.DEFAULT
     learner: str | None = pydantic.Field(
         None, description="learner name (rmjax.agents.registry; default: the task's own)")
     seeds: int = pydantic.Field(1, ge=1)
@@ -295,9 +296,7 @@ def check_abstract_mdp(cfg: TrainConfig, source: str = "config"):
             raise UserError(f"{source}: abstract_mdp.* settings are given but shaping is "
                             f"'{cfg.shaping}' (set shaping = \"abstract-mdp\")")
         return None
-    if cfg.algo not in ("cpb", "crm"):
-        raise UserError(f"{source}: shaping = \"abstract-mdp\" combines with --algo cpb or crm "
-                        f"only (got '{cfg.algo}'; RS already shapes with the RM's own potential)")
+    algorithms.get(cfg.algo).check(shaping=cfg.shaping, source=source)
     try:
         return AbstractMDPConfig.from_dict(cfg.abstract_mdp)
     except ValueError as exc:

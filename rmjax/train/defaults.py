@@ -74,14 +74,15 @@ def task_defaults(env_name: str, learner: str | None = None) -> dict[str, Any]:
 def default_algo(env_name: str, learner: str | None = None) -> str:
     """The algorithm a run gets when it names none: ``crm``, or ``cpb`` when its learner
     (``learner``, else the task's own) is one that CRM does not combine with: an on-policy
-    (PPO) or hierarchical (HRM) learner."""
+    (PPO) or hierarchical (HRM) learner (:func:`rmjax.experience.algorithms.default_for`)."""
     from rmjax.agents import registry
+    from rmjax.experience import algorithms
 
     try:
         driver = registry.get(learner or default_learner(env_name)).driver
     except KeyError:  # an unknown learner: resolve_config reports it
-        return "crm"
-    return "cpb" if driver in ("on-policy", "hierarchical") else "crm"
+        driver = None
+    return algorithms.default_for(driver)
 
 
 

@@ -82,7 +82,7 @@ from rmjax.agents import registry
 from rmjax.agents.base import TD_ABS_KEY, Learner, LearnerSpec, Sizes
 from rmjax.envs import registry as env_registry
 from rmjax.errors import UserError
-from rmjax.experience import abstract, prioritized, replay
+from rmjax.experience import abstract, algorithms, prioritized, replay
 from rmjax.train.config import TrainConfig, check_abstract_mdp, check_learner_table
 from rmjax.train.defaults import learner_name, task_learner
 
@@ -236,21 +236,58 @@ def _acting(exp: experience.Experience, learner: Learner, learner_of: Callable):
     return act, init_actor_state, end_episodes
 
 
-def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
-                env) -> LearnerAdapter:
-    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
-                          gamma_rs=config.gamma_rs)
-    K = config.steps_per_iteration or spec.schedule[0]
-    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
-    if M != 1:
-        raise UserError(f"updates_per_iteration: {spec.name} learns online from every step "
-                        f"(expected 1, got {M})")
+_OWN = object()  # DriverSetup.adapter: the learner's own diagnostics
 
-    shaper = _abstract_shaping(config, env, learner, spec)
+
+@dataclasses.dataclass(frozen=True)
+class DriverSetup:
+    """What every driver starts from (:func:`driver_setup`): the learner, its spec and its
+    experience path (the run's algorithm, RM with the run's RS potential, replay settings),
+    the schedule (``K`` environment steps, ``M`` updates per iteration) and abstract-MDP
+    shaping (``None``: none)."""
+
+    spec: LearnerSpec
+    learner: Learner
+    exp: experience.Experience
+    K: int
+    M: int
+    shaper: Any
+    num_envs: int
+
+    def shaped_state(self):
+        """``(init, learner_of, info)`` of a driver whose state is the learner's, or with
+        abstract-MDP shaping a :class:`ShapedState` (the learner's and the abstract MDP's)."""
+        learner, shaper = self.learner, self.shaper
+        if shaper is None:
+            return learner.init, (lambda s: s), dict(learner.info)
+
+        def init(key):
+            return ShapedState(learner.init(key), shaper.init(self.num_envs))
+
+        return init, (lambda s: s.learner), dict(learner.info, abstract_mdp=shaper.info())
+
+    def adapter(self, learn, *, learner_of: Callable, init=None, info=None,
+                state_diagnostics=_OWN, **extra) -> LearnerAdapter:
+        """The loop's :class:`LearnerAdapter` of a driver whose state holds the learner's
+        (``learner_of(state)``): acting through the experience path's view of an observation."""
+        learner = self.learner
+        act, init_actor_state, end_episodes = _acting(self.exp, learner, learner_of)
+        if state_diagnostics is _OWN:
+            state_diagnostics = _learner_diagnostics(learner, learner_of)
+        return LearnerAdapter(self.spec.name, learner.init if init is None else init, act,
+                              learn, lambda s: learner.is_finite(learner_of(s)), self.K, self.M,
+                              init_actor_state, end_episodes,
+                              info=dict(learner.info) if info is None else info,
+                              state_diagnostics=state_diagnostics, **extra)
+
+
+def make_online(setup: DriverSetup, config: TrainConfig, env) -> LearnerAdapter:
+    learner, exp, shaper = setup.learner, setup.exp, setup.shaper
     row_weights = _row_weights(exp, env, reachable_only=config.crm_reachable_only)
+    init, learner_of, info = setup.shaped_state()
 
     def learn(state, steps, key):
-        lstate = state.learner if shaper is not None else state
+        lstate = learner_of(state)
         if learner.count_steps is not None:
             lstate = learner.count_steps(lstate, math.prod(jnp.shape(steps["reward"])))
         # [K, N] steps -> rows in time order (env-major within a step), applied sequentially.
@@ -265,43 +302,16 @@ def make_online(spec: LearnerSpec, learner: Learner, config: TrainConfig,
                                          key)
         return ShapedState(lstate, astate), metrics
 
-    if shaper is None:
-        act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
-        return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
-                              init_actor_state, end_episodes, info=dict(learner.info),
-                              state_diagnostics=_learner_diagnostics(learner, lambda s: s))
-    N = config.num_envs
-
-    def init(key):
-        return ShapedState(learner.init(key), shaper.init(N))
-
-    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
-    return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
-                          K, M, init_actor_state, end_episodes,
-                          info=dict(learner.info, abstract_mdp=shaper.info()),
-                          state_diagnostics=_learner_diagnostics(learner, lambda s: s.learner))
+    return setup.adapter(learn, learner_of=learner_of, init=init, info=info)
 
 
 def _row_weights(exp: experience.Experience, env,
                  reachable_only: bool = False) -> Callable[[dict], jax.Array | None]:
-    """``transition -> weights`` of the rows an online or on-policy learner is given (weight
-    0: not applied), or ``None`` (every row counts, the learner's arithmetic unchanged):
-
-    - CRM with ``reachable_only`` (online driver): the original's reachable-state filter, the
-      row of RM state u only if some RM state reaches u under the previous step's label
-      (``crm_valid``: every state on an episode's first step, none on a dropped step);
-    - a host env (``env.drops_steps``): 0 on its dropped steps (no real transition);
-    - otherwise (JAX envs, CPB/RS) ``None``."""
-    if reachable_only and exp.base == "crm":
-        def reachable(transition):
-            if replay.VALID not in transition:
-                return None
-            return transition[replay.VALID].astype(jnp.float32)
-
-        return reachable
-    if getattr(env.unwrapped, "drops_steps", False):
-        return exp.row_weights
-    return lambda transition: None
+    """``transition -> weights`` of the rows an online or on-policy learner is given
+    (:func:`rmjax.experience.rows.row_weights`: the reachable filter under CRM with
+    ``reachable_only``, 0 on a host env's dropped steps, else ``None``)."""
+    return functools.partial(exp.row_weights, reachable_only=reachable_only,
+                             drops_steps=bool(getattr(env.unwrapped, "drops_steps", False)))
 
 
 class ShapedState(NamedTuple):
@@ -342,18 +352,11 @@ def scan_or_call(f, carry, xs):
     return carry, jax.tree.map(lambda y: jnp.asarray(y)[None], out)
 
 
-def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
-                    env) -> LearnerAdapter:
-    rcfg = replay.ReplayConfig(mode=config.replay_mode, capacity=config.replay_capacity,
-                               batch_size=learner.batch_size,
-                               scale_with_rm_states=config.scale_with_rm_states,
-                               crm_reachable_only=config.crm_reachable_only)
-    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
-                          gamma_rs=config.gamma_rs, replay_config=rcfg)
+def make_off_policy(setup: DriverSetup, config: TrainConfig, env) -> LearnerAdapter:
+    spec, learner, exp, shaper, M = setup.spec, setup.learner, setup.exp, setup.shaper, setup.M
+    rcfg = exp.replay
     sizes = exp.sizes()
     batch_size = sizes["batch_size"]
-    K = config.steps_per_iteration or spec.schedule[0]
-    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
     interval = learner.adapt_interval
 
     example = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info["transition"]
@@ -368,8 +371,7 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         beta_steps=int(config.steps)))
     starts = int(learner.learning_starts)
     counts_steps = starts > 0 or pcfg is not None
-    shaper = _abstract_shaping(config, env, learner, spec)
-    N = config.num_envs
+    N = setup.num_envs
 
     def init(key):
         buf = exp.init_replay(example, example_action,
@@ -469,7 +471,6 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
             (state, pri), metrics = run_updates((state, pri), key)
         return OffPolicyState(state, buf, stored, pri, astate), metrics
 
-    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s.learner)
     replay_info = dict(sizes, mode=rcfg.mode, crm_reachable_only=exp.reachable_only)
     if starts:
         replay_info["learning_starts"] = starts
@@ -486,34 +487,21 @@ def make_off_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
             out.update(prioritized.spread(state.priorities, pcfg.alpha))
         return out
 
-    return LearnerAdapter(spec.name, init, act, learn, lambda s: learner.is_finite(s.learner),
-                          K, M, init_actor_state, end_episodes, info=info,
-                          learning_starts=starts,
-                          state_diagnostics=(diagnostics if own is not None or pcfg is not None
-                                             else None))
+    return setup.adapter(learn, learner_of=lambda s: s.learner, init=init, info=info,
+                         learning_starts=starts,
+                         state_diagnostics=(diagnostics if own is not None or pcfg is not None
+                                            else None))
 
 
-def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAdapter:
-    """A hierarchical learner (HRM): it knows the RM, so it is built with it (``rm`` carries
-    the run's RS potential; ``shaping`` under ``--algo rs``), learns from the loop's raw
-    record of every step (``Learner.learn_record``) and keeps its per-environment state (the
-    current option) in the actor state, which the loop hands it after each iteration, and
-    which the loop's ``end_episodes`` passes through the learner's own (deep HRM's DDPG
+def make_hierarchical(setup: DriverSetup, config: TrainConfig, env) -> LearnerAdapter:
+    """A hierarchical learner (HRM): it knows the RM, so it is built with it by
+    :func:`driver_setup` (``rm`` carries the run's RS potential; ``shaping`` under ``--algo
+    rs``), learns from the loop's raw record of every step (``Learner.learn_record``) and
+    keeps its per-environment state (the current option) in the actor state, which the loop
+    hands it after each iteration, and which the loop's ``end_episodes`` passes through the learner's own (deep HRM's DDPG
     options: a new perturbed actor for an environment whose episode ended). One step per
     iteration, so the actor state it is handed is the one the step was taken with."""
-    if experience.base_algorithm(config.algo) == "crm":
-        raise UserError(f"--algo {config.algo} does not combine with learner '{spec.name}', "
-                        "which already learns every option off-policy from every step (use "
-                        "--algo cpb for HRM or --algo rs for HRM with RM shaping)")
-    K = config.steps_per_iteration or spec.schedule[0]
-    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
-    if K != 1 or M != 1:
-        raise UserError(f"steps_per_iteration / updates_per_iteration: {spec.name} learns from "
-                        f"every step as it is taken (expected 1 and 1, got {K} and {M})")
-    rm = env.rm.replace(potential=experience.rs_potential(env.rm, config.gamma_rs))
-    learner = _build(spec, config, env, rm=rm, shaping=experience.uses_shaping(config.algo))
-    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
-                          gamma_rs=config.gamma_rs)
+    spec, learner = setup.spec, setup.learner
 
     def learn(state, steps, key):
         raise TypeError(f"{spec.name} is a hierarchical learner: the loop drives it through "
@@ -522,16 +510,11 @@ def make_hierarchical(spec: LearnerSpec, config: TrainConfig, env) -> LearnerAda
     def learn_acting(state, actor_state, steps, key):
         return learner.learn_record(state, actor_state, steps, key)
 
-    act, init_actor_state, end_episodes = _acting(exp, learner, lambda s: s)
-    return LearnerAdapter(spec.name, learner.init, act, learn, learner.is_finite, K, M,
-                          init_actor_state, end_episodes, info=dict(learner.info),
-                          learn_acting=learn_acting,
-                          greedy_state=lambda st, n: init_actor_state(st, None, n),
-                          state_diagnostics=_learner_diagnostics(learner, lambda s: s))
+    return setup.adapter(learn, learner_of=lambda s: s, learn_acting=learn_acting,
+                         greedy_state=lambda st, n: learner.init_actor_state(st, None, n))
 
 
-def make_on_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
-                   env) -> LearnerAdapter:
+def make_on_policy(setup: DriverSetup, config: TrainConfig, env) -> LearnerAdapter:
     """An on-policy learner (PPO): each iteration's rollout (``steps_per_iteration`` steps of
     ``num_envs`` environments, collected with the current policy) goes to ``update`` once, as
     one :class:`~rmjax.agents.base.Transition` with leading axes ``[K, N]`` in time order and
@@ -539,20 +522,9 @@ def make_on_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
     algorithm's: the RM's (``cpb``) or RM-potential shaped (``rs``), plus abstract-MDP shaping
     (``shaping = "abstract-mdp"``, counted and re-solved from the rollout as the online driver
     does; the state is a :class:`ShapedState`). CRM does not apply: its counterfactual rows
-    are not experience of the policy being improved."""
-    if experience.base_algorithm(config.algo) == "crm":
-        raise UserError(f"--algo {config.algo}: CRM needs an off-policy learner (its "
-                        f"counterfactual rows are not the current policy's experience); "
-                        f"learner '{spec.name}' is on-policy: use --algo cpb or rs")
-    exp = experience.make(config.algo, env.rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
-                          gamma_rs=config.gamma_rs)
-    K = config.steps_per_iteration or spec.schedule[0]
-    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
-    if M != 1:
-        raise UserError(f"updates_per_iteration: {spec.name} learns once per rollout (its own "
-                        f"table sets the epochs and minibatches; expected 1, got {M})")
-    shaper = _abstract_shaping(config, env, learner, spec)
-    learner_of = (lambda s: s) if shaper is None else (lambda s: s.learner)
+    are not experience of the policy being improved (:mod:`rmjax.experience.algorithms`)."""
+    learner, exp, shaper = setup.learner, setup.exp, setup.shaper
+    init, learner_of, info = setup.shaped_state()
     row_weights = _row_weights(exp, env)
 
     def learn(state, steps, key):
@@ -569,30 +541,57 @@ def make_on_policy(spec: LearnerSpec, learner: Learner, config: TrainConfig,
         lstate, metrics = learner.update(lstate, rollout, key)
         return (lstate if shaper is None else ShapedState(lstate, astate)), metrics
 
-    init, info = learner.init, dict(learner.info)
-    if shaper is not None:
-        N = config.num_envs
+    return setup.adapter(learn, learner_of=learner_of, init=init, info=info)
 
-        def init(key):
-            return ShapedState(learner.init(key), shaper.init(N))
 
-        info["abstract_mdp"] = shaper.info()
-    act, init_actor_state, end_episodes = _acting(exp, learner, learner_of)
-    return LearnerAdapter(spec.name, init, act, learn,
-                          lambda s: learner.is_finite(learner_of(s)), K, M, init_actor_state,
-                          end_episodes, info=info,
-                          state_diagnostics=_learner_diagnostics(learner, learner_of))
+def _schedule(spec: LearnerSpec, config: TrainConfig) -> tuple[int, int]:
+    """``K`` environment steps and ``M`` updates per iteration, checked against the driver."""
+    K = config.steps_per_iteration or spec.schedule[0]
+    M = spec.schedule[1] if config.updates_per_iteration is None else config.updates_per_iteration
+    if spec.driver == "online" and M != 1:
+        raise UserError(f"updates_per_iteration: {spec.name} learns online from every step "
+                        f"(expected 1, got {M})")
+    if spec.driver == "hierarchical" and (K != 1 or M != 1):
+        raise UserError(f"steps_per_iteration / updates_per_iteration: {spec.name} learns from "
+                        f"every step as it is taken (expected 1 and 1, got {K} and {M})")
+    if spec.driver == "on-policy" and M != 1:
+        raise UserError(f"updates_per_iteration: {spec.name} learns once per rollout (its own "
+                        f"table sets the epochs and minibatches; expected 1, got {M})")
+    return K, M
+
+
+def driver_setup(config: TrainConfig, env) -> DriverSetup:
+    """The run's learner and experience path, checked (the algorithm against the learner's
+    driver, the schedule, abstract-MDP shaping), with the run's RS potential computed once."""
+    spec = learner_spec(config, env)
+    algo = algorithms.get(config.algo)
+    if spec.driver not in SHAPING_DRIVERS:
+        _no_abstract_shaping(config, spec)
+    algo.check(spec.driver, spec.name)
+    K, M = _schedule(spec, config)
+    rm = experience.run_rm(env.rm, config.gamma_rs)
+    if spec.driver == "hierarchical":  # HRM knows the RM (and shapes with it under RS)
+        learner = _build(spec, config, env, rm=rm, shaping=algo.shaped)
+    else:
+        learner = _build(spec, config, env)
+    rcfg = None
+    if spec.driver == "off-policy":
+        rcfg = replay.ReplayConfig(mode=config.replay_mode, capacity=config.replay_capacity,
+                                   batch_size=learner.batch_size,
+                                   scale_with_rm_states=config.scale_with_rm_states,
+                                   crm_reachable_only=config.crm_reachable_only)
+    exp = experience.make(config.algo, rm, obs_kind=spec.obs_kind, gamma=learner.gamma,
+                          replay_config=rcfg)
+    shaper = (_abstract_shaping(config, env, learner, spec) if spec.driver in SHAPING_DRIVERS
+              else None)
+    return DriverSetup(spec, learner, exp, K, M, shaper, config.num_envs)
+
+
+DRIVERS = {"online": make_online, "off-policy": make_off_policy,
+           "hierarchical": make_hierarchical, "on-policy": make_on_policy}
 
 
 def make_learner(config: TrainConfig, env) -> LearnerAdapter:
     """The run's learner behind its driver."""
-    spec = learner_spec(config, env)
-    if spec.driver == "on-policy":
-        return make_on_policy(spec, _build(spec, config, env), config, env)
-    if spec.driver not in SHAPING_DRIVERS:
-        _no_abstract_shaping(config, spec)
-    if spec.driver == "hierarchical":
-        return make_hierarchical(spec, config, env)
-    learner = _build(spec, config, env)
-    driver = make_online if spec.driver == "online" else make_off_policy
-    return driver(spec, learner, config, env)
+    setup = driver_setup(config, env)
+    return DRIVERS[setup.spec.driver](setup, config, env)
