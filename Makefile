@@ -47,7 +47,7 @@ venv test test-slow sweep bench bench-quick: $(GPU_STAMP)
 endif
 
 test: $(STAMP)
-	$(PY) -m pytest -n $(JOBS) --dist worksteal -q
+	$(PY) -m pytest -n $(JOBS) --dist worksteal -q --durations=25
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) --dist worksteal -q -m slow
