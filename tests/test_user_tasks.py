@@ -294,8 +294,8 @@ def test_ray_task_body_resolves_relative_paths_against_the_driver(tmp_path, monk
     monkeypatch.setattr(registry, "_IMPORTED", {})
     with pytest.raises(UserError, match="no such task file"):
         rmjax.envs.make_task(LINE)
-    summary = _train_run(cfg.model_dump(mode="json"), str(tmp_path / "run"), {}, str(ROOT))
-    assert summary["complete"] and summary["steps"] == 200
+    out = _train_run(cfg.model_dump(mode="json"), str(tmp_path / "run"), {}, str(ROOT))
+    assert out["trained"] and out["summary"]["complete"] and out["summary"]["steps"] == 200
 
 
 # -- the registry carries what task-name rules decided ------------------------------------------
