@@ -1,85 +1,13 @@
-"""The DQN family in pure JAX: DQN (Mnih et al. 2015) with a target network, Double DQN
-(van Hasselt et al. 2016), dueling heads (Wang et al. 2016) and prioritized replay (Schaul et
-al. 2016), each a switch of :class:`DQNConfig` (``double``, ``dueling``, ``prioritized``),
-independent and combinable. Registered as ``dqn`` and ``ddqn`` (the same module and ``dqn``
-config table, ``double=True`` by default).
+"""The DQN family in pure JAX: DQN with a target network, Double DQN, dueling heads and
+prioritized replay, each a switch of :class:`DQNConfig` (``double``, ``dueling``,
+``prioritized``), independent and combinable. Registered as ``dqn`` and ``ddqn`` (the same
+module and ``dqn`` table, ``double=True`` by default).
 
 Everything is a pure function of a :class:`DQNState` pytree (jit, scan and vmap over seeds).
-The learner knows nothing of reward machines: it acts on and learns from the network input
-``obs_env ++ one_hot(rm_state)`` the experience layer builds, whatever the algorithm (CPB,
-CRM, RS, CRM-RS).
-
-What follows OpenAI Baselines' ``deepq`` (the code the reward-machine paper ran, through the
-RM code's ``rl_agents/deepq``):
-
-- the network: an MLP trunk (Baselines' ``mlp``: ``hidden`` dense layers, orthogonal init of
-  gain ``sqrt(2)``, zero biases, optional layer norm, ``activation``), then the Q head
-  (Baselines' ``build_q_func``): ``head_hidden`` dense ReLU layers and a linear layer of one
-  output per action, Glorot-uniform init (tf ``fully_connected``'s default), zero biases. With
-  ``dueling``, a second head of the same shape with one output ``V(s)``, combined as
-  ``Q(s, a) = V(s) + A(s, a) - mean_b A(s, b)``;
-- the target ``y = reward_scale * r + gamma * (1 - terminal) * Q'(s', a*)`` with ``a* = argmax_a Q'(s', a)``
-  (DQN) or ``a* = argmax_a Q(s', a)`` (``double``: the online network picks, the target network
-  evaluates; ties to the first maximal action, as ``tf.argmax``); ``reward_scale`` (1, as
-  Baselines) is ours: games with rewards in the hundreds (ViZDoom's basic pays +100 a kill,
-  -1 a tic) otherwise start Q at 0 against targets of -100 and, at Adam's step of about ``lr``
-  per weight, take far longer to fit them than to learn the policy (Nature DQN clips Atari
-  rewards to [-1, 1] for the same reason); the Doom tasks default to 0.01;
-- the loss ``mean_i w_i * l(Q(s_i, a_i) - y_i)`` with ``l`` the Huber loss of threshold
-  ``huber_delta`` (Baselines' ``huber_loss``: ``0.5 x^2`` below it, ``delta (|x| - delta/2)``
-  above) or ``loss="mse"``: ``x^2``; ``w_i`` the importance-sampling weights of prioritized
-  replay (``Transition.weight``; 1 without it);
-- every gradient tensor clipped to norm ``grad_norm_clip`` (10: Baselines' ``learn`` passes
-  ``grad_norm_clipping=10`` and clips each variable's gradient separately,
-  ``tf.clip_by_norm``); ``None`` disables it. Adam (``b1=0.9, b2=0.999, eps=1e-8``; optax's,
-  which adds eps to the bias-corrected ``sqrt(v)``, tf's before the correction: negligible);
-- the target network starts equal to the online one and is overwritten by it after every
-  ``target_update_every``-th update (Baselines: every ``target_network_update_freq`` steps
-  with one update per step, the schedule ``steps_per_iteration=1, updates_per_iteration=1``
-  this learner defaults to, so updates and steps agree);
-- no updates until ``learning_starts`` environment steps are stored (the driver's
-  ``Learner.learning_starts``; Baselines updates from step ``learning_starts + 1``, the
-  driver once the replay holds ``learning_starts`` steps: one or two steps earlier);
-- exploration (:mod:`rmjax.agents.exploration`): by default epsilon-greedy with epsilon
-  linear from ``exploration_initial_eps`` (1.0) to ``exploration_final_eps`` over the first
-  ``exploration_fraction`` of the run's environment steps, then constant (Baselines'
-  ``LinearSchedule(int(fraction * total_timesteps), 1.0, final_eps)``); the step is the
-  learner state's ``env_steps``, which the driver advances by the steps it collected before
-  each learning phase (``count_steps``), so the action at environment step ``t`` uses
-  ``epsilon(t)`` exactly when ``steps_per_iteration=1`` and one environment runs (with ``K``
-  steps per iteration and ``N`` environments epsilon moves once per ``K * N`` steps). An
-  ``exploration`` table picks another policy or schedule: ``{name = "softmax", temperature =
-  0.5}``, ``{name = "shifted-multinomial"}`` (its running average of the minimum Q is kept
-  per environment as the acting state), or ``{epsilon = {kind = "exponential", ...}}``;
-  epsilon-greedy without a schedule keeps the linear default above. Greedy acting (evaluation)
-  breaks ties uniformly at random;
-- prioritized replay: ``alpha`` (0.6), ``beta0`` (0.4, annealed linearly to 1 over the run),
-  ``eps`` (1e-6, added to ``|TD|``), Baselines' defaults; the driver does the replay side
-  (:mod:`rmjax.experience.prioritized`) and this learner returns ``|TD|`` per row under
-  :data:`~rmjax.agents.base.TD_ABS_KEY`.
-
-Defaults (:class:`DQNConfig`, and the ``dqn`` table of ``LEARNER.task_defaults``): the RM
-code's ``water_environment()`` for deepq, the only DQN setting of the paper: 3 x 1024 ReLU,
-lr 1e-5, replay 50k steps, epsilon linear to 0.01 over the first 10% of the steps, one update
-per step, batch 32, learning starts at 1000 steps, target update every 100 steps, gamma 0.9,
-no prioritized replay. Under CRM the replay and the batch are multiplied by U as the RM code
-does (``buffer_size = U * buffer_size``, ``batch_size = U * batch_size``: the replay's
-``scale_with_rm_states``). (The RM repository's stored ``defaults.py`` at one commit has
-``num_hidden=256``; the issue names 1024, which we follow. Change it with ``dqn.hidden``.)
-
-Deviations and readings, documented:
-
-- Baselines' ``deepq`` defaults to Double DQN (``build_train(double_q=True)``) and to dueling
-  heads with one 256-unit hidden layer (``build_q_func(hiddens=[256], dueling=True)``), which
-  ``water_environment()`` does not override: the paper's "DQN" on the water world was a
-  dueling Double DQN. Here ``dqn`` is plain DQN (``double=False, dueling=False,
-  head_hidden=()``) so that the names mean what they say; ``ddqn`` turns on double Q; the
-  original's network is ``ddqn`` with ``dueling=true, head_hidden=[256]``, the water tasks'
-  default learner (their registry entry adds the heads; docs/learners.md).
-- ``loss="mse"`` is ``x^2`` (not ``x^2 / 2``): the mean squared TD error.
-- Parameter-space noise (Baselines' ``param_noise``) is not implemented (off in the RM code).
-- Baselines' checkpoint-the-best-model-and-restore-it at the end is not done: the learner's
-  final parameters are the last ones.
+The learner acts on and learns from the network input the experience layer builds and knows
+nothing of reward machines. It follows OpenAI Baselines' ``deepq``, the code the RM paper
+ran; its defaults are the RM code's ``water_environment()``. The network, target, loss,
+schedules, defaults and every deviation from Baselines: docs/learners.md, "Module notes: dqn".
 """
 
 from __future__ import annotations

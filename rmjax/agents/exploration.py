@@ -1,74 +1,12 @@
 """Exploration policies over Q-values: epsilon-greedy, softmax and shifted multinomial.
 
-Small pure functions in the style of optax (seed 001 section 3.2; SPEC section 3), shared by
-tabular Q-learning and the DQN family. Every function is jittable and vmappable, takes Q-values
-``q`` of shape ``[..., A]`` (any leading batch dims, ``A`` actions on the last axis) and
-treats the rows independently; nothing loops over actions in Python.
-
-Distributions (``*_probs(q, param) -> f32[..., A]``) and samplers (``policy(q, key, param) ->
-int32[...]``) come in pairs; each sampler draws from exactly the distribution its ``*_probs``
-returns, so the distribution is what the tests check. A parameter (``epsilon``,
-``temperature``, ``baseline``) may be a scalar or an array broadcastable to ``q.shape[:-1]``
-(one value per row), and may be traced.
-
-- :func:`epsilon_greedy` / :func:`epsilon_greedy_probs`: with probability ``epsilon`` an
-  action uniformly at random among all ``A``, otherwise a greedy action, ties among the maximal
-  actions broken uniformly at random::
-
-      P(a) = epsilon / A + (1 - epsilon) * [Q(a) = max Q] / #{b : Q(b) = max Q}
-
-  The sampler uses its key exactly as ``rmjax.agents.qlearning.act`` does (split in three:
-  tie-break noise, the explore coin, the random action), so for the same key it picks the
-  same action.
-- :func:`softmax` / :func:`softmax_probs` (Boltzmann), temperature ``T > 0``::
-
-      P(a) = exp(Q(a) / T) / sum_b exp(Q(b) / T)
-
-  computed as ``exp((Q(a) - max Q) / T)`` normalised, which never overflows (the seed's
-  ``e^Q / sum e^Q`` is ``T = 1``; the original code divides by a temperature, default 10).
-- :func:`shifted_multinomial` / :func:`shifted_multinomial_probs`, seed 001 equations 6-7.
-  The seed prints::
-
-      Q_shifted(a) = Q(a) - min(avg(min(Q(a)), min(Q(a)))        (6)
-      P(a) = Q_shifted(a) / sum(Q_shifted(a))                     (7)
-
-  (one closing parenthesis is missing as printed: ``min(avg(min(Q)), min(Q))``). Our
-  reading: ``min(Q(a))`` is the smallest Q-value of the current state, ``min_a Q(a)``, and
-  ``avg(min(Q(a)))`` its *average over the states visited so far*, a running average
-  ``m_bar`` that we call the ``baseline`` (read literally, the average of one scalar is
-  itself and the outer ``min`` would be a no-op). A public ViZDoom agent with these three
-  policies under these names keeps exactly this: ``m_bar <- 0.95 m_bar + 0.05 min_a Q``,
-  from 0, updated before each choice (see :func:`update_average_minimum`). The shift
-  ``m = min(m_bar, min_a Q)`` is at most every ``Q(a)``, so ``Q_shifted >= 0`` and equation
-  7 is a distribution proportional to how far each Q-value lies above the shift. With no
-  history (``baseline=None``) the average of one minimum is that minimum, ``m = min_a Q``:
-  the worst action then has probability 0. Two cases the printed formula leaves undefined
-  are made total here, so the result is a valid distribution for every finite Q
-  (all-equal, negative or of magnitude up to the float32 maximum):
-
-  * ``sum_a Q_shifted(a) = 0`` (every Q-value equals the shift, e.g. all-equal Q with no
-    baseline below them): the uniform distribution, the limit of equation 7 with every
-    ``Q_shifted`` increased by the same ``delta -> 0``.
-  * Overflow: ``Q(a) - m`` can exceed the float32 range when Q spans it, so when
-    ``max(max_a |Q(a)|, |m|) > 2**64`` both are multiplied by ``2**-64`` first (exact, and
-    equation 7 is invariant to a common positive scale; tiny values are scaled up by
-    ``2**64`` the same way).
-
-Greedy acting: :func:`argmax_random_ties` (uniform among the maximal actions).
-
-Schedules map a (possibly traced) integer step to a float32 parameter value:
-:func:`constant`, :func:`linear`, :func:`exponential`; :class:`ScheduleConfig` and
-:func:`make_schedule` build one from a config (a TOML table or CLI flags).
-
-One entry point, :func:`make_policy` (from an :class:`ExplorationConfig`, a config mapping, or
-a name and parameters), returns ``select(q, key, step, explore=True, baseline=None) ->
-int32[...]``; :func:`select_action` is the same as a function of the config, for vmapping
-over config leaves (sweeps). Invalid names, kinds or parameter values raise ``ValueError``
-naming the valid choices (the caller turns it into a one-line user error).
-
-Q-values must be finite: with NaN or infinite Q the probabilities are unspecified (NaN
-propagates, so a diverged network stays visible). Subnormal values (``|Q| < 1.2e-38``) may
-count as 0: XLA on CPU flushes them.
+Small pure functions in the style of optax, shared by tabular Q-learning and the DQN family;
+each takes Q-values ``[..., A]`` and treats the rows independently. Distributions
+(``*_probs``) and samplers come in pairs, each sampler drawing from exactly its distribution
+(what the tests check). Schedules are :mod:`rmjax.experience.schedules` (re-exported here);
+:class:`ScheduleConfig` and :class:`ExplorationConfig` read them from config tables, and
+:func:`make_policy` is the one entry point. Every policy and parameter, and the original's
+readings: docs/learners.md, "Module notes: exploration" (and docs/exploration.md).
 """
 
 from __future__ import annotations

@@ -1,80 +1,12 @@
-"""PPO (Schulman et al. 2017, "Proximal Policy Optimization Algorithms"), the clipped-surrogate
-actor-critic, in pure JAX in the PureJaxRL style: one rollout per iteration, GAE, then several
-epochs of shuffled minibatches, all inside the jitted loop and vmapped over seeds.
+"""PPO, the clipped-surrogate actor-critic, in pure JAX in the PureJaxRL style: one rollout
+per iteration, GAE, then several epochs of shuffled minibatches, all inside the jitted loop
+and vmapped over seeds.
 
-Everything is a pure function of a :class:`PPOState` pytree (jit, scan and vmap it over seeds
-and over the array-valued hyperparameters of :class:`PPOConfig`). It runs on the
-``on-policy`` driver (:func:`rmjax.train.drivers.make_on_policy`), which hands :func:`update`
-the whole rollout of one iteration: a :class:`~rmjax.agents.base.Transition` with leading axes
-``[K, N]`` (time, environment) in time order, whose ``ended`` marks the steps after which an
-episode ended (terminated or truncated by the time limit) and ``terminal`` those that must
-not bootstrap (the RM's terminal, a fall-off, the environment's termination).
-
-**The update** (:func:`update`), on the rollout collected with the current parameters:
-
-1. the old policy's log-probabilities ``log pi_old(a|s)``, values ``V(s)`` and the values of
-   the true next states ``V(s')`` (``next_obs`` is the state before the auto-reset), all
-   recomputed from the rollout with the parameters and normaliser the actions were taken
-   with (nothing changes them during collection), so the loop's record needs no extra fields;
-2. optionally (``normalize_reward``) the rewards divided by the running stddev of each
-   environment's discounted return (gymnasium's ``NormalizeReward``, as CleanRL runs it:
-   the return ``g <- gamma g + r`` restarts after an episode ends; the statistics absorb the
-   rollout's returns, then every reward of the rollout is divided by
-   ``sqrt(var + 1e-8)``), clipped to ``[-reward_clip, reward_clip]``;
-3. GAE(lambda) (:func:`gae`)::
-
-       delta_t = r_t + gamma * (1 - terminal_t) * V(s'_t) - V(s_t)
-       A_t     = delta_t + gamma * lambda * (1 - ended_t) * A_{t+1}      (A_K = 0)
-       R_t     = A_t + V(s_t)                                            (value targets)
-
-   A time-limit truncation bootstraps from ``V(s'_t)`` of the state it stopped in and cuts the
-   advantage's sum there (the next row is a new episode); the last step of a rollout
-   bootstraps the same way, so no separate "last value" is needed;
-4. ``epochs`` passes, each over a fresh random permutation of the ``K * N`` rows cut into
-   ``minibatches`` minibatches of ``K * N // minibatches`` rows (at least 1; the remainder of
-   each permutation is left out of that epoch), one Adam step per minibatch
-   (:func:`loss`): the clipped surrogate
-   ``-mean(min(rho A, clip(rho, 1 - clip_eps, 1 + clip_eps) A))`` with ``rho = pi/pi_old``
-   and ``A`` normalised per minibatch (``normalize_advantages``), plus ``vf_coef`` times the
-   value loss ``0.5 mean(max((V - R)^2, (V_clip - R)^2))`` with
-   ``V_clip = V_old + clip(V - V_old, -clip_eps, clip_eps)`` (``clip_value_loss``; else the
-   plain squared error), minus ``ent_coef`` times the entropy; the gradient is clipped to
-   global norm ``max_grad_norm``; Adam (eps 1e-5) at ``lr``, annealed linearly to 0 over the
-   run's environment steps (``anneal_lr``; the fraction left when the update starts);
-5. the observation normaliser (``normalize_obs``: running mean and variance of the network
-   input, DDPG's code, inputs clipped to ``[-obs_clip, obs_clip]``) absorbs the rollout's
-   inputs *after* the update, so the next rollout acts with, and its update recomputes the old
-   log-probabilities with, the same statistics.
-
-**Policies.** Continuous actions (a Box ``[-1, 1]^A``): a Gaussian with mean ``MLP(s)`` and a
-state-independent log-std (a parameter vector, ``init_log_std``), no tanh. The action sent to
-the environment (and recorded) is the sample clipped to the bounds; its log-likelihood is that
-of the *clipped* distribution (Fujita and Maeda 2018, "Clipped Action Policy Gradient"):
-the Gaussian density inside the bounds and the tail mass ``P(x >= 1)`` / ``P(x <= -1)`` at a
-bound (:func:`gaussian_log_prob`), so the recorded action's probability ratio is exact. The
-entropy bonus uses the unclipped Gaussian's entropy. Greedy acting: the mean, clipped.
-Discrete actions: a categorical over ``MLP(s)``'s logits; greedy acting: the argmax.
-
-**Networks**: separate actor and critic MLPs (``hidden``, default 64 x 64 tanh) with the
-orthogonal initialisation of CleanRL / PureJaxRL (hidden layers gain ``sqrt 2``, the policy
-output 0.01, the value output 1, zero biases; rmjax's LAPACK-free
-:func:`~rmjax.agents.networks.orthogonal`); with ``torso`` (the Nature conv torso of
-:mod:`rmjax.agents.conv`, for frames: the Doom tasks) it is shared by both heads, as CleanRL's
-Atari PPO.
-
-**Defaults** are CleanRL's ``ppo_continuous_action.py`` (its MuJoCo settings, whose losses and
-coefficients PureJaxRL's brax ``ppo_continuous_action.py`` shares, with thousands of
-environments x 10 steps and 4 epochs instead):
-a rollout of 2048 steps per environment (``steps_per_iteration``, the schedule below; with
-``num_envs = 1``, as rmjax's default, that is CleanRL's batch of 2048), 10 epochs of 32
-minibatches (64 rows each), lr 3e-4 annealed to 0, gamma 0.99, lambda 0.95, clip 0.2 (the
-value clipped too), value coefficient 0.5, entropy coefficient 0, gradient norm 0.5,
-observation and reward normalisation with clips at 10, log-std initialised at 0. With more
-environments, keep ``steps_per_iteration x num_envs`` near 2048 (e.g. 16 envs x 128 steps) or
-raise ``minibatches`` to keep the minibatch size. For discrete tasks CleanRL's ``ppo.py``
-(CartPole) uses 4 envs x 128 steps, 4 epochs of 4 minibatches, lr 2.5e-4, entropy 0.01 and no
-normalisation; its Atari PPO (the Doom tasks' table, :mod:`rmjax.hostenv.tasks`) the same with
-clip 0.1 and the conv torso.
+Everything is a pure function of a :class:`PPOState` pytree. It runs on the ``on-policy``
+driver (:func:`rmjax.train.drivers.make_on_policy`), which hands :func:`update` the whole
+rollout of one iteration (``[K, N]``, time-ordered, with ``ended`` and ``terminal``). The
+update, the policies (Gaussian or categorical), the defaults (CleanRL's MuJoCo ones) and the
+choices made: docs/learners.md, "Module notes: ppo" and "PPO: the on-policy driver".
 """
 
 from __future__ import annotations

@@ -1,69 +1,12 @@
 """Drivers: how a learner learns from what the loop collected. One interface for the loop,
 whatever the learner (:class:`LearnerAdapter`), built by :func:`make_learner` from the run's
-config through the learner registry.
+config through the learner registry; :func:`driver_setup` checks the run's algorithm and
+builds the learner and its experience path once for all four drivers.
 
-- ``online`` (tabular Q-learning): every collected step's rows, applied in time order
-  (env-major within a step), as the original code loops over its experiences. With
-  ``shaping = "abstract-mdp"`` (:mod:`rmjax.experience.abstract`) the driver's state is a
-  :class:`ShapedState` (the learner's and the abstract MDP's): each iteration's real steps are
-  counted into the abstract MDP, its value iteration re-run when due, and ``F`` added to the
-  rows before the update.
-- ``off-policy`` (DDPG, DQN, ...): store the iteration's steps in the replay (feeding the
-  learner's input normaliser with the stored rows first), then ``updates_per_iteration``
-  updates on sampled batches; with an ``adapt`` hook (DDPG's parameter noise) an adjustment
-  before every ``adapt_interval``-th update, once the replay holds a batch. With the learner's
-  ``learning_starts > 0`` no update (nor adaption) happens until the replay has stored that
-  many environment steps (the whole update phase is skipped: ``lax.cond``, a select under the
-  seeds' vmap, so the skipped results are computed and dropped; the metrics are NaN).
-  With ``shaping = "abstract-mdp"`` the abstract MDP (``OffPolicyState.shaping``) counts the
-  iteration's real steps and re-solves when due before the replay add; every stored row keeps
-  its abstract states and category (replay row tags), and each sampled batch is shaped with
-  the potential of that moment (a reward shaped when stored would go stale as the potential
-  is re-estimated).
-
-Prioritized replay (the learner's ``priorities``, :mod:`rmjax.experience.prioritized`): the
-driver keeps a priority per stored (step, RM state) pair beside the replay. Per iteration:
-new rows get the max priority (before the replay add, which fixes where they go); each update
-samples by priority (stratified) and gets a :class:`~rmjax.agents.base.Transition` whose
-``weight`` holds the importance-sampling weights for ``beta`` at the steps stored before this
-iteration (beta annealed from ``beta0`` to 1 over ``config.steps``); the learner returns the
-rows' ``|TD|`` under ``metrics[TD_ABS_KEY]``, which the driver pops and turns into the rows'
-priorities ``|TD| + eps`` before the next update. Without prioritized replay that path is
-never built (the uniform path is unchanged, bit for bit).
-
-- ``hierarchical`` (HRM, :mod:`rmjax.agents.hrm`): the learner knows the RM and learns from
-  the loop's raw record (labels, every RM state's step) itself, one step per iteration; the
-  loop hands it the actor state too (its current option per environment) and takes back the
-  updated one (:meth:`LearnerAdapter.learn_step`).
-- ``on-policy`` (PPO, :mod:`rmjax.agents.ppo`): the iteration's rollout (``steps_per_iteration``
-  steps of ``num_envs`` environments, collected with the current policy) goes to the
-  learner's ``update`` once, as a ``Transition`` with leading axes ``[K, N]`` in time order and
-  ``ended`` marking episode ends (terminated or truncated); ``cpb`` and ``rs`` rewards, plus
-  abstract-MDP shaping as the online driver applies it; ``crm`` / ``crm-rs`` are refused (the
-  counterfactual rows are not the policy's own experience). :func:`make_on_policy`.
-
-Every learner with a ``count_steps`` hook (a DQN's epsilon schedule) is told, once per
-iteration and before learning, how many environment steps were just collected.
-
-The adapter the loop drives:
-
-- ``init(key) -> state``
-- ``init_actor_state(state, key, N) -> actor_state``
-- ``act(state, obs_env [N, ...], rm_state [N], actor_state, key, explore)
-  -> (actions [N, ...], actor_state)``; greedy acting (``explore=False``) needs no actor
-  state (pass ``None``).
-- ``end_episodes(state, actor_state, ended bool[N]) -> actor_state``
-- ``learn_step(state, actor_state, steps, key) -> (state, actor_state, metrics)``: what the
-  loop calls; ``learn`` for the online and off-policy drivers (actor state unchanged).
-- ``learn(state, steps, key) -> (state, metrics)`` where ``steps`` holds what the product
-  wrapper recorded over one iteration (``transition``, ``crm``, ``action``, ``reward``; leading
-  axes ``[K, N]``).
-- ``is_finite(state) -> bool``: no NaN/inf in the parameters.
-- ``diagnostics(state, actor_state) -> dict``: scalars of the state read once per chunk for
-  the learner's tracking (``learner.csv``): the learner's own (``Learner.diagnostics``) and,
-  with prioritized replay, the spread of the priorities
-  (:func:`rmjax.experience.prioritized.spread`). :func:`chunk_diagnostics` adds the chunk's
-  mean of ``learn``'s metrics.
+``online`` (tabular Q-learning: every row in time order), ``off-policy`` (replay and sampled
+updates: DDPG, DQN, ...), ``hierarchical`` (HRM: options and a controller) and ``on-policy``
+(PPO, A2C: the iteration's whole rollout). What each does step by step, shaping included:
+docs/learners.md, "Module notes: drivers" (the learner interface is :mod:`rmjax.agents.base`).
 """
 
 from __future__ import annotations
