@@ -1,50 +1,11 @@
-"""DDPG (Lillicrap et al. 2016) in pure JAX, following OpenAI Baselines' ``ddpg_learner``.
+"""DDPG (Lillicrap et al. 2016) in pure JAX, following OpenAI Baselines' ``ddpg_learner``, the
+code the RM paper ran.
 
 Everything is a pure function of a :class:`DDPGState` pytree, so it can be jitted, scanned
-and vmapped over seeds and over the array-valued hyperparameters of :class:`DDPGConfig`.
-
-What follows Baselines (the code the RM paper ran, ``baselines.ddpg``):
-- actor ``tanh(MLP(s))``, critic ``MLP(concat(s, a))`` (action at the input, as the current
-  Baselines ``Critic``), orthogonal hidden init, ``U(-3e-3, 3e-3)`` output kernels;
-- target ``y = r * reward_scale + gamma * (1 - terminal) * Q'(s', mu'(s'))``, optionally
-  clipped to ``[return_min, return_max]`` (Baselines' ``return_range``; off by default);
-- critic loss ``mean((Q(s,a) - y)^2) + critic_l2 * sum_w ||w||^2 / 2`` over the critic's
-  hidden-layer kernels (Baselines: variables named ``.../w`` outside ``output``; biases, layer
-  norm and the output layer are not penalised);
-- actor loss ``-mean(Q(s, mu(s)))``; both gradients are taken at the parameters *before*
-  the step (Baselines computes them in one ``sess.run``), then Adam steps on both, then the
-  soft target update ``target <- (1 - tau) * target + tau * online`` (``update_target_net``
-  after every ``train()``);
-- Adam ``b1=0.9, b2=0.999, eps=1e-8`` (optax's, which adds eps to the bias-corrected
-  ``sqrt(v)``; Baselines' MpiAdam adds it before the correction: a negligible difference);
-- observation normalisation: running mean/std (count initialised at 1e-2, std floored at
-  0.1 as ``mpi_running_mean_std``), normalised inputs clipped to ``[-5, 5]``, applied to the
-  network input (environment observation ++ one-hot RM state) of actor, critic and targets;
-- exploration: ``"normal"`` Gaussian action noise of stddev ``noise_stddev``, or
-  ``"adaptive-param"`` (Plappert et al. 2018): a perturbed actor copy (Gaussian noise of
-  stddev ``param_noise_stddev`` added to every actor parameter except layer norms), one per
-  environment (:class:`PerturbedActors`); the stddev is adapted by measuring
-  ``sqrt(mean((mu(s) - mu~(s))^2))`` on a batch of observations and dividing by
-  ``param_noise_adoption`` (1.01) when it exceeds ``param_noise_desired_stddev``, multiplying
-  otherwise; actions are clipped to ``[-1, 1]``.
-
-Choices, documented:
-- Default exploration is ``noise_type="normal"``, stddev 0.2 (Baselines' ``normal_0.2``)
-  because it has no schedule for the loop to get right; the RM code's default is
-  ``adaptive-param_0.2`` (``DDPGConfig.from_noise_string("adaptive-param_0.2")``).
-- ``layer_norm=False`` by default: Baselines' ``mlp`` network default, which the RM code's
-  DDPG ran (the seed names 2 x 256 ReLU and no layer norm). The 2017 Baselines DDPG used
-  layer norm by default; set ``layer_norm=True`` to get it (recommended with param noise).
-- ``normalize_obs=True`` by default, as the RM code's ``learn(normalize_observations=True)``.
-- Return normalisation / PopArt are not implemented (off in the RM code).
-
-Schedule the training loop owns (Baselines): per cycle of 100 environment steps, 50
-``update`` calls; with ``adaptive-param``, ``adapt_param_noise`` every 50 updates (once a
-cycle, once the buffer holds a batch) on a sampled batch of network inputs, and a fresh
-perturbed actor for an environment whenever its episode ends (Baselines' ``agent.reset()``
-with one env; :func:`redraw_perturbed_actors`). ``update_obs_normaliser`` is called with
-what is stored: Baselines updates the statistics in ``store_transition``, i.e. with every
-stored row's observation (all stored counterfactual inputs under CRM).
+and vmapped over seeds and over the array-valued hyperparameters of :class:`DDPGConfig`:
+actor and critic networks, targets, Adam, observation normalisation and parameter-space
+noise (adapted by the driver's ``adapt`` hook). What follows Baselines, the defaults the RM
+code used and every deviation: docs/learners.md, "Module notes: ddpg".
 """
 
 from __future__ import annotations

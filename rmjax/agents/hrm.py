@@ -1,57 +1,13 @@
 """Tabular hierarchical RL over reward machines (HRM; the original code's
-``HierarchicalRMWrapper`` and tabular ``hrm`` agent), on the learner seam's ``hierarchical``
-driver (:func:`rmjax.train.drivers.make_hierarchical`).
+``HierarchicalRMWrapper`` and tabular ``hrm`` agent), on the ``hierarchical`` driver
+(:func:`rmjax.train.drivers.make_hierarchical`).
 
-**Options.** One option per RM edge ``(u1 -> u2)``, ``u1 != u2`` (self-loops too with
-``use_self_loops``), in the order of ``u1`` then ``u2`` (:func:`rm_options`). The edges are the
-non-fall-off entries of ``CompiledRM.next_state``; every terminal state of the source RM is the
-one terminal index ``U``, so edges into different terminal states are one option here (a
-fall-off, a label matching no edge, never counts as taking an edge into ``U``). An RM state
-without an option is a build error. Option ``o``'s policy is a Q-table over ``(cell, o)``
-(index ``cell * O + o``), so an option's observation is the env observation plus the option.
-
-**Option experience.** Every step, every option whose start state ``u1`` is valid (the step's
-``crm_valid``: the CRM reachable-state filter, all states on an episode's first step) gets an
-off-policy Q-learning row, applied in option order for each environment in turn:
-``reward = R(u1, label) + r_max`` if the edge was taken (``u1 != u2 == next(u1, label)``), else
-``+ r_min`` if the option ended some other way; ``done`` when the environment terminated or the
-RM left ``u1``. Under ``--algo rs`` the RM reward ``R`` is shaped by the RM potential, as the
-original's wrapper does with ``add_rs``: ``+ gamma * Phi(u') - Phi(u1)`` with ``Phi(u') = 0``
-when the RM reached its terminal or the environment terminated.
-
-**Controller.** A tabular Q over ``(cell, RM state)`` (index ``cell * U + u``, the product-state
-index of the other tabular learners) with one column per option; only the options starting at
-``u`` are valid there (masked out of every max and choice). It learns semi-MDP:
-``Qc[s, o] += controller_lr * (R + gamma^k * max_o' Qc[s', o'] - Qc[s, o])`` with ``R`` the
-discounted sum of the real (under RS, shaped) RM rewards over the option's ``k`` steps, no
-bootstrap when the episode terminated.
-
-**Where the bookkeeping lives.** The per-environment option state (:class:`ActingState`: the
-current option, the controller state it started in, the discounted reward so far, the steps
-so far) is the actor state. ``act`` picks a new option (epsilon-greedy among the valid ones,
-random ties) for each environment without one, then the option's epsilon-greedy action.
-``learn_record`` (one step per iteration; the loop hands it the actor state the step was taken
-with) updates the option tables, adds the step's reward to each environment's option, and
-when the option ends (the RM state changed, or the episode ended: terminated or truncated, a
-truncation bootstraps) makes the controller's SMDP update and clears the option, so the next
-``act`` chooses again. The original keeps an option running into the next episode when an
-episode ends without the RM state changing (a time limit); here an episode's end always ends
-the option.
-
-**Greedy evaluation** (``explore=False``) commits to options too: the loop's evaluation
-starts from a fresh actor state (``LearnerAdapter.init_greedy_state``) and ``act`` chooses
-the controller's greedy option (ties: the first) where none runs or the RM state left the
-running option's start state. Called without an actor state (``None``, e.g. the sweep's
-plots), it re-chooses the greedy option at every step.
-
-**Tabular or deep.** ``--learner hrm`` stands for both: :func:`variant` (the spec's
-``LearnerSpec.variant``) picks this tabular learner or deep HRM (:mod:`rmjax.agents.hrm_deep`)
-by ``hrm.kind`` (``auto``: :func:`kind_for`, from the task's own learner, which the driver
-passes); both share :mod:`rmjax.agents.hrm_options`.
-
-Defaults are the original's tabular ``hrm`` defaults for the grid worlds (``lr`` 0.5,
-``epsilon`` 0.1, ``q_init`` 2.0, ``hrl_lr`` 0.5) with ``gamma`` 0.9 and ``r_min`` 0,
-``r_max`` 1 (its command-line defaults).
+One option per RM edge, each a Q-table learnt off-policy from every step with the RM's
+pseudo-reward; a semi-MDP controller chooses among the current RM state's options. The
+shared parts (options, targets, the epsilon-greedy option choice) are
+:mod:`rmjax.agents.hrm_options`; the deep variant is :mod:`rmjax.agents.hrm_deep`. The options,
+rewards, controller, defaults and the original's readings: docs/learners.md, "HRM" and
+"Module notes: hrm".
 """
 
 from __future__ import annotations

@@ -1,53 +1,11 @@
-"""TD3 (Fujimoto, van Hoof and Meger 2018, "Addressing Function Approximation Error in
-Actor-Critic Methods") in pure JAX, following the authors' reference code (``sfujim/TD3``,
-``TD3.py``).
+"""TD3 (Fujimoto, van Hoof and Meger 2018) in pure JAX, following the authors' reference code
+(``sfujim/TD3``, ``TD3.py``): twin critics, target policy smoothing, delayed policy updates.
 
 Everything is a pure function of a :class:`TD3State` pytree (jit, scan and vmap it over seeds
-and over the array-valued hyperparameters of :class:`TD3Config`).
-
-The algorithm, as the reference ``train()``:
-
-- twin critics ``Q1, Q2`` (:func:`twin_q`: two ``Critic`` parameter sets stacked on a leading
-  axis of 2 and applied with ``vmap``) and a deterministic actor ``mu(s) = tanh(MLP(s))``,
-  each with a target copy;
-- target policy smoothing and clipped double Q (:func:`td_target`)::
-
-      eps = clip(policy_noise * N(0, 1), -noise_clip, noise_clip)   # N drawn from the key
-      a'  = clip(mu'(s') + eps, -1, 1)
-      y   = r + gamma * (1 - terminal) * min(Q1'(s', a'), Q2'(s', a'))
-
-- critic loss ``mean((Q1 - y)^2) + mean((Q2 - y)^2)`` (plus an optional L2 penalty on the
-  hidden kernels, DDPG's ``critic_l2``; 0 by default, as TD3), one Adam step;
-- delayed policy updates: on every ``policy_delay``-th update (the 2nd, 4th, ... with the
-  default 2: the reference increments ``total_it`` first), the actor takes an Adam step on
-  ``-mean(Q1(s, mu(s)))`` with the critic *just updated*, then both targets move by the soft
-  update ``target <- (1 - tau) * target + tau * online``; on the other updates the actor, its
-  Adam state and both targets are unchanged (a ``lax.cond``: under ``vmap`` over seeds it
-  becomes a select, so the actor's gradient is then computed every update and discarded on
-  the others);
-- exploration: Gaussian action noise of stddev ``exploration_noise`` (max action 1), clipped
-  to ``[-1, 1]``.
-
-Defaults are the paper's (Table 3): Adam at 1e-3 for actor and critic, batch 100, tau 0.005,
-gamma 0.99, exploration noise 0.1, policy noise 0.2 clipped at 0.5, delay 2; the networks are
-DDPG's here (2 x 256 ReLU, Baselines' initialisation; the paper used 400-300) so the learners
-differ only in the algorithm. The reference starts with 25k steps of uniform random actions
-and no training; here ``learning_starts`` (the driver's: no update until that many environment
-steps are stored) gives the second half, 0 by default as DDPG here; the uniform actions are not
-implemented (the policy's own noisy actions fill the replay from the start).
-
-Observation normalisation (``normalize_obs``, off by default as in the reference) reuses
-DDPG's running mean/std (:func:`rmjax.agents.ddpg.update_obs_normaliser` and
-:func:`~rmjax.agents.ddpg.normalize_obs`, which read ``state.config.normalize_obs``,
-``state.config.obs_clip``, ``state.obs_rms`` and ``state.obs_size``, fields this state has too).
-
-Schedule: Baselines' DDPG cycle of 100 environment steps and 50 updates per iteration (one
-update per two steps), not the reference's one update after every step. The driver stores and
-samples in blocks (replay add, normaliser, the update scan), a block of 100 amortises that
-work as for DDPG, and the same blocks and update ratio as DDPG make a DDPG -> TD3 swap change
-only the learner (same steps, updates, chunks and evaluation points; under CRM each update
-already trains on U times the batch). The paper's ratio is ``updates_per_iteration = 100``
-(or ``steps_per_iteration = 1``, ``updates_per_iteration = 1``).
+and over the array-valued hyperparameters of :class:`TD3Config`). The shared pieces (Adam,
+target updates, the continuous learner's build) are :mod:`rmjax.agents.common`. The algorithm
+step by step, the defaults and the choices made: docs/learners.md, "Module notes: td3" (TD3 is
+also the worked example of "Adding a learner").
 """
 
 from __future__ import annotations

@@ -1,64 +1,12 @@
-"""Abstract-MDP shaping (seed 000, SPEC 3; issue 12): a potential learned online from an
-abstraction of the state, added to the learner's reward as ``F = gamma * Phi(s') - Phi(s)``.
+"""Abstract-MDP shaping (seed 000, SPEC 3): a potential learned online from an abstraction of
+the state, added to the learner's reward as ``F = gamma * Phi(s') - Phi(s)``.
 
-**The abstraction** ``f`` maps a state to one of ``Z`` abstract states. It sees the state's
-environment observation, its RM state and the *label of the step that entered it* (``0`` on an
-episode's first state, as the product wrapper's reset records). Built in
-(:data:`ABSTRACTIONS`):
-
-- ``rm_state``: ``z = u`` (``Z = U``): the RM state is the abstraction;
-- ``labels``: ``z`` = the label bits (``Z = 2^P`` over the RM's ``P`` propositions): a
-  product of label predicates;
-- ``rm_state_labels``: their product (``Z = U * 2^P``).
-
-A user's abstraction is registered with :func:`register_abstraction` (``name -> factory``) or
-named by import path ``"package.module:factory"``: ``factory(env) -> Abstraction`` where
-``env`` is the product env and ``Abstraction(num_states, fn)`` holds ``fn(obs_env, rm_state,
-label) -> int32`` (one state, pure JAX; it is vmapped).
-
-**Learning the abstract MDP**, inside the jitted loop (the driver carries
-:class:`AbstractState`, so checkpoints and resume carry it too). Every real step from ``z`` to
-``z'`` with an action of category ``c`` adds one to ``N[z, c, z']`` and its reward (the RM's
-reward, unshaped) to ``reward_sum[z, c]``; a terminal step goes to the absorbing end state
-``z' = Z`` (value 0). With ``self_loops = false`` (the default) only steps that change the
-abstract state (or end the episode) are counted, so one abstract step is one abstract
-transition; their rewards on self-loop steps are then not counted (the office tasks reward
-only the step that completes a task, which always changes the RM state). The estimated MDP is
-``P(z'|z,c) = N[z,c,z'] / n[z,c]`` and ``R[z,c] = reward_sum[z,c] / n[z,c]`` (the running mean
-of the observed rewards), with ``n[z,c] = sum_z' N[z,c,z']``. Every ``update_every``
-iterations (``lax.cond`` on the iteration counter) value iteration is re-run over it:
-``V(z) = max_{c: n[z,c] > 0} R[z,c] + gamma * sum_z' P(z'|z,c) V(z')`` (``V = 0`` where no
-category was seen, and at the end state), ``vi_iterations`` sweeps from zero.
-
-**The shaping term** uses ``Phi(s) = V(f(s))`` and the learner's discount ``gamma_l``:
-``F = gamma_l * Phi(s') - Phi(s)``, with ``Phi(s') = 0`` on terminal steps
-(:func:`potential_shaping`, :meth:`AbstractShaping.shaping_term`). Only real steps are
-counted; the rows shaped are the algorithm's: under ``cpb`` the real row, under ``crm`` every
-counterfactual row with its own abstract states (row ``u`` is the state ``(obs, u, label)``,
-so ``f`` of it is defined whatever ``f`` is: :meth:`AbstractShaping.row_tags`).
-
-- Online learners (tabular): F is computed after this iteration's counts and (when due) value
-  iteration, and added to the rows before the update (:meth:`AbstractShaping.shape`).
-- Replay learners: the potential changes while rows wait in the replay, so a reward shaped
-  when stored would go stale (shaped with a potential that has since been re-estimated, the
-  oldest rows with a ``Phi`` of nearly 0). Each stored row keeps its :class:`RowTags` (``z``,
-  ``z'``, category) instead, and F is computed when the row is *sampled*, with the current V
-  (:meth:`AbstractShaping.shape_rows`). Every row of a batch is then shaped by one potential,
-  which is what makes the shaping potential-based for the update that uses it.
-- An on-policy driver: :meth:`AbstractShaping.update` on the collected steps, then
-  :meth:`AbstractShaping.shaping_term` with the returned tags.
-
-**Action categories** (seed 000's attack/defense ablation): ``categories`` maps each env
-action to a category: a list (discrete actions: one category per action) or the import path
-``"package.module:factory"`` of ``factory(env) -> ActionCategories(num_categories, fn)`` with
-``fn(action) -> int32`` for one action (pure JAX; the only way to split continuous actions;
-values are clipped to ``0 .. num_categories - 1``). Default: one category, ``0``, for every
-action, discrete or continuous. ``shape_categories`` keeps ``F`` only on rows whose action
-is in one of the listed categories (default: all).
-
-Scope: ``--algo cpb`` or ``crm`` with an online (tabular) or off-policy (replay) learner;
-other combinations give one-line errors (:mod:`rmjax.train.config`,
-:mod:`rmjax.train.drivers`).
+An abstraction maps a state (its observation, RM state and entering label) to one of ``Z``
+abstract states (:data:`ABSTRACTIONS`); counts of abstract transitions per action category
+give an abstract MDP whose value iteration, re-run every few iterations inside jit, is the
+potential. The online driver adds ``F`` to the rows as they are learnt; the off-policy driver
+when they are sampled. The abstractions, the counts, the schedule and the seed's readings:
+docs/learners.md, "Module notes: abstract".
 """
 
 from __future__ import annotations
