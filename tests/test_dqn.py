@@ -353,8 +353,6 @@ def test_every_algorithm_runs_with_prioritized_replay(algo):
     assert result.summary["complete"]
 
 
-# slow tier (CI runs it): keeps the default suite within 7 minutes on 2 cores
-@pytest.mark.slow
 def test_cli_trains_water_with_dqn(tmp_path):
     from rmjax.cli import cli
 

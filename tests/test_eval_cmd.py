@@ -129,8 +129,6 @@ def test_eval_no_checkpoint(office_run, tmp_path, capsys):
     assert code == 2 and "no checkpoint" in err and len(err.strip().splitlines()) == 1
 
 
-# slow tier (CI runs it): keeps the default suite within 7 minutes on 2 cores
-@pytest.mark.slow
 def test_eval_round_robin_covers_every_task(tmp_path, capsys):
     run_to_dir(_config("office", seeds=2, steps=2000), tmp_path)
     code, out, err = _eval(capsys, str(tmp_path), "--seed", "1", "--episodes", "5", "--json")

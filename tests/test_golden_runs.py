@@ -11,9 +11,9 @@ import pytest
 from golden_runs import CASES, GOLDEN, assert_matches, run_case
 
 RECORDED = json.loads(GOLDEN.read_text())
-# swimmer/rs and swimmer/crm: MJX programs (30 s cold; the slow tier, which CI runs, has
-# them); toy/crm-rs-rows: toy/crm-ground keeps the toy path in the default run.
-SLOW = {"swimmer/rs", "toy/crm-rs-rows", "swimmer/crm"}
+# swimmer/rs: a second MJX program (swimmer/crm shares test_train_swimmer's); toy/crm-rs-rows:
+# toy/crm-ground keeps the toy path in the default run.
+SLOW = {"swimmer/rs", "toy/crm-rs-rows"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n

@@ -199,8 +199,6 @@ def test_hrm_learns_office_t3():
         "learner_finite", True)).all())
 
 
-# slow tier (CI runs it): keeps the default suite within 7 minutes on 2 cores
-@pytest.mark.slow
 def test_cli_hrm_and_crm_error(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(

@@ -112,8 +112,6 @@ def _run_with_a_frozen_worker(run_dir, max_restarts):
         watcher.join(timeout=1)
 
 
-# slow tier (CI runs it): keeps the default suite within 7 minutes on 2 cores
-@pytest.mark.slow
 def test_watchdog_restarts_a_stalled_worker(tmp_path):
     config, frozen, result = _run_with_a_frozen_worker(tmp_path, max_restarts=2)
     assert frozen, "the worker was never frozen"

@@ -63,8 +63,6 @@ def _workers_in(results) -> list:
     return found
 
 
-# slow tier (CI runs it): keeps the default suite within 7 minutes on 2 cores
-@pytest.mark.slow
 def test_resume_after_kill(tmp_path):
     exp_file = tmp_path / "resume.toml"
     exp_file.write_text(RESUME_EXP)
