@@ -68,12 +68,7 @@ def learning_curves(curves: list[tuple[str, Any]], metric: str, path: str | path
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return style.save(fig, path)
 
 
 # -- IQM and stratified bootstrap ----------------------------------------------------------------
@@ -116,12 +111,7 @@ def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Pa
         ax.set_title(panel["title"], fontsize=9)
         ax.set_xlabel(f"IQM {panel['metric'].replace('_', ' ')}", fontsize=8)
         ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return style.save(fig, path)
 
 
 # -- swimmer: the head's path of a trained policy ----------------------------------------------
@@ -185,9 +175,4 @@ def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
     ax.set_ylabel("head y")
     ax.set_title(f"{title}\n{len(reward)} steps, return {reward.sum():.4g}", fontsize=9)
     ax.legend(fontsize=8, loc="lower center")
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return style.save(fig, path)
