@@ -133,7 +133,7 @@ def export_policy(policy, out: str | os.PathLike) -> dict:
 def sample_inputs(spec: dict, arrays: dict, n: int, seed: int = 0):
     """``n`` observations and RM states to compare the two policies on: one-hot cells for a
     Q-table, else Gaussian observations (around the normaliser's mean, at its scale, when the
-    learner normalised); RM states ``0 .. U`` (the terminal ``U`` too)."""
+    learner normalised; of stddev ``input_clip`` when it clips raw inputs); RM states ``0 .. U`` (the terminal ``U`` too)."""
     rng = np.random.default_rng(seed)
     D, U = spec["observation"]["env_size"], spec["observation"]["rm_states"]
     u = rng.integers(0, U + 1, size=n)
@@ -147,6 +147,8 @@ def sample_inputs(spec: dict, arrays: dict, n: int, seed: int = 0):
     elif spec.get("normaliser"):
         obs = (arrays["obs_mean"][:D] + arrays["obs_std"][:D]
                * rng.standard_normal((n, D))).astype(np.float32)
+    elif "input_clip" in spec:  # wide enough that the input clip acts on part of the values
+        obs = (spec["input_clip"] * rng.standard_normal((n, D))).astype(np.float32)
     else:
         obs = rng.standard_normal((n, D)).astype(np.float32)
     return obs, u.astype(np.int32)

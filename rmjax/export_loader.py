@@ -127,6 +127,8 @@ class Policy:
         if norm:
             x = np.clip((x - self.arrays["obs_mean"]) / self.arrays["obs_std"],
                         -norm["clip"], norm["clip"]).astype(np.float32)
+        elif "input_clip" in self.spec:  # DDPG without a normaliser still clips its inputs
+            x = np.clip(x, -self.spec["input_clip"], self.spec["input_clip"])
         return x
 
     def product_index(self, obs_env, rm_state) -> np.ndarray:

@@ -158,6 +158,19 @@ def test_obs_normaliser_matches_baselines_sums():
     assert float(jnp.max(jnp.abs(z))) <= 5.0
 
 
+def test_unnormalised_inputs_are_clipped_as_baselines_observation_range():
+    # Baselines clips the network input to observation_range (-5, 5) with or without the
+    # normaliser; the half-cheetah's root x runs to 10, so this changes what the cheetah sees.
+    s = _init(jax.random.PRNGKey(0), ddpg.DDPGConfig(hidden=(4,), normalize_obs=False), 3, 2)
+    big = jnp.array([[9.0, -7.5, 0.3], [4.9, 100.0, -5.2]])
+    clipped = jnp.array([[5.0, -5.0, 0.3], [4.9, 5.0, -5.0]])
+    np.testing.assert_array_equal(ddpg.network_input(s, big), clipped)
+    np.testing.assert_array_equal(ddpg.policy(s, big), ddpg.policy(s, clipped))
+    a = jnp.array([[0.5, -0.5], [0.1, 0.2]])
+    np.testing.assert_array_equal(ddpg.q_value(s, big, a), ddpg.q_value(s, clipped, a))
+    assert not np.allclose(ddpg.policy(s, big), ddpg.policy(s, big / 20))  # inputs matter
+
+
 def test_act_noise_and_clipping():
     obs = jnp.zeros((1000, 3))
     s = _init(jax.random.PRNGKey(0), ddpg.DDPGConfig(hidden=(4,), noise_stddev=0.5), 3, 2)

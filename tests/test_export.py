@@ -25,9 +25,12 @@ LINE = f"{ROOT / 'examples' / 'line_task.py'}:make_task"
 # Tiny off-policy runs: a few hundred steps, small networks (compiles in seconds).
 TINY = {"seeds": 1, "eval_points": 1, "eval_episodes": 0, "replay_capacity": 400}
 RUNS = {
-    # DDPG's defaults here: adaptive parameter noise, observation normalisation.
+    # DDPG as on the cheetah: adaptive parameter noise, no normaliser, raw inputs clipped
+    # (at 0.5 here, so that the clip acts on the slider's observations; TD3 and SAC, in the
+    # slow tier, export a normaliser).
     "ddpg": (SLIDER, {"steps": 400, "steps_per_iteration": 20, "updates_per_iteration": 4,
-                      "ddpg": {"hidden": [16, 16], "batch_size": 8}}),
+                      "ddpg": {"hidden": [16, 16], "batch_size": 8, "normalize_obs": False,
+                               "obs_clip": 0.5}}),
     "td3": (SLIDER, {"steps": 400, "steps_per_iteration": 20, "updates_per_iteration": 4,
                      "td3": {"hidden": [16], "batch_size": 8, "normalize_obs": True,
                              "layer_norm": True, "activation": "tanh"}}),
@@ -139,8 +142,10 @@ def test_export_writes_the_files_and_checks_itself(exported):
         assert "differ by at most" in stdout
     else:
         assert "on 100% of" in stdout
-    if learner in ("ddpg", "td3", "sac"):
-        assert spec["normaliser"] is not None  # every run here normalises its inputs
+    if learner == "ddpg":  # unnormalised, its raw inputs clipped at the run's obs_clip
+        assert spec["normaliser"] is None and spec["input_clip"] == 0.5
+    if learner in ("td3", "sac"):
+        assert spec["normaliser"] is not None and "input_clip" not in spec
         assert spec["network"]["output"] == ("tanh-mean" if learner == "sac" else "tanh")
     if learner.startswith("ppo"):
         assert spec["normaliser"] is not None  # PPO's default

@@ -163,16 +163,26 @@ def update_obs_normaliser(state: DDPGState, obs: jax.Array,
     return state.replace(obs_rms=RunningMeanStd(mean=mean, var=m2 / total, count=total))
 
 
+def network_input(state: DDPGState, obs: jax.Array) -> jax.Array:
+    """What DDPG's networks see: ``obs`` normalised (with ``normalize_obs``), then clipped to
+    ``[-obs_clip, obs_clip]`` in either case, as Baselines' ``observation_range`` clips even
+    the unnormalised inputs (the half-cheetah's root x and fast joint velocities saturate)."""
+    cfg = state.config
+    if cfg.normalize_obs:
+        return normalize_obs(state, obs)
+    return jnp.clip(obs, -cfg.obs_clip, cfg.obs_clip)
+
+
 # -- acting -----------------------------------------------------------------------------------
 def policy(state: DDPGState, obs: jax.Array, params=None) -> jax.Array:
-    """``mu(s)`` for network inputs ``obs`` (normalised inside), no noise."""
+    """``mu(s)`` for network inputs ``obs`` (normalised and clipped inside), no noise."""
     params = state.actor_params if params is None else params
-    return _actor(state.config, state.action_size).apply(params, normalize_obs(state, obs))
+    return _actor(state.config, state.action_size).apply(params, network_input(state, obs))
 
 
 def q_value(state: DDPGState, obs: jax.Array, action: jax.Array, params=None) -> jax.Array:
     params = state.critic_params if params is None else params
-    return _critic(state.config).apply(params, normalize_obs(state, obs), action)
+    return _critic(state.config).apply(params, network_input(state, obs), action)
 
 
 def act(state: DDPGState, obs: jax.Array, key: jax.Array, explore: bool | jax.Array,
@@ -410,7 +420,10 @@ def export(state, info: dict, num_actions, action_size: int):
     """``rmjax export``: the actor ``tanh``."""
     from rmjax.agents.export_ops import continuous_actor
 
-    return continuous_actor(state, "tanh", action_size)
+    spec, arrays = continuous_actor(state, "tanh", action_size)
+    if not state.config.normalize_obs:  # network_input clips the raw inputs too
+        spec["input_clip"] = float(jnp.asarray(state.config.obs_clip))
+    return spec, arrays
 
 
 LEARNER = LearnerSpec(
