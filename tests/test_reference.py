@@ -131,6 +131,29 @@ def test_per_seed_table_against_the_shipped_cheetah_seeds(cheetah_dir):
     assert bonus["cpb"]["ours seeds"] == "1/3" and bonus["cpb"]["ours median"] == "250,000"
 
 
+def test_an_unfinished_run_is_compared_where_it_has_got_to(tmp_path):
+    # CRM has reached 100k of its 500k while CPB is complete: CRM's rows stop at 100k and
+    # its final comparison is at 100k, not at CPB's 500k.
+    exp_dir = tmp_path / "cheetah"
+    _store_run(exp_dir, "cheetah-rm2", "cpb",
+               {"reward_per_step": [[-0.6, 1.0, 2.0, 3.0]] * 3, "bonus": [[0, 1, 2, 3]] * 3},
+               stats_window=100)
+    _store_run(exp_dir, "cheetah-rm2", "crm",
+               {"reward_per_step": [[-0.6, 2.0]] * 3, "bonus": [[0, 4]] * 3},
+               steps=[50_000, 100_000], stats_window=100)
+    report = write_report(exp_dir, ReportSpec(reference="original", bootstrap_reps=20,
+                                              reference_steps=[100_000, 500_000],
+                                              swimmer_path=False)).read_text()
+    sec = _section(report, "cheetah-rm2")
+    final = {r["ours"]: r for r in _table(sec, "ref. median")}
+    assert final["crm"]["step"] == "100,000" and final["cpb"]["step"] == "500,000"
+    assert final["crm"]["ours median"] == "2" and final["cpb"]["ours median"] == "3"
+    learned = sorted((r["ours"], r["step"]) for r in _table(sec, "Fisher p"))
+    assert learned == [("cpb", "100,000"), ("cpb", "500,000"), ("crm", "100,000")]
+    bonus = {r["ours"]: r for r in _table(sec, "ours seeds")}
+    assert bonus["crm"]["by step"] == "100,000" and bonus["cpb"]["by step"] == "500,000"
+
+
 def test_the_plot_gets_the_reference_bands(cheetah_dir, monkeypatch):
     from rmjax.report import plots
 

@@ -225,6 +225,13 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
         ["| " + " | ".join(r) + " |" for r in rows]
 
 
+def _last_step(run) -> int:
+    """The last step every seed of ``run`` has reached (0: no metrics yet)."""
+    if run.metrics is None or not len(run.metrics):
+        return 0
+    return int(run.metrics.groupby("seed")["step"].max().min())
+
+
 def _value_at(df, metric: str, step: int) -> np.ndarray:
     """Each seed's ``metric`` at its last point at or before ``step`` (NaN: none yet)."""
     out = []
@@ -333,14 +340,16 @@ def task_overlay(setting: Any, env: str, runs: list, labels: list[str], metric: 
     rows = []
     for b in bands:
         lab, r = ours_of[b.algo]
-        vals = _value_at(r.metrics, metric, last) if metric in r.metrics.columns else np.array([])
+        r_last = _last_step(r)  # an unfinished run is compared where it has got to
+        vals = _value_at(r.metrics, metric, r_last) if metric in r.metrics.columns \
+            else np.array([])
         vals = vals[np.isfinite(vals)]
-        i = int(np.searchsorted(b.steps, last, side="right")) - 1
+        i = int(np.searchsorted(b.steps, r_last, side="right")) - 1
         ref = [f"{int(b.steps[i]):,}", _fmt(b.q50[i]), f"{_fmt(b.q25[i])} to {_fmt(b.q75[i])}"] \
             if i >= 0 else ["-", "-", "-"]
         ours = [_fmt(float(np.median(vals))), f"{_fmt(np.percentile(vals, 25))} to "
                 f"{_fmt(np.percentile(vals, 75))}"] if vals.size else ["-", "-"]
-        rows.append([lab, b.algo, f"{last:,}", *ours, *ref])
+        rows.append([lab, b.algo, f"{r_last:,}", *ours, *ref])
     lines += [f"At our last step, our median over seeds of `{metric}` against the reference "
               "at its last point not after it:", "",
               *_table(["ours", "reference algo", "step", "ours median", "ours q25 to q75",
@@ -364,7 +373,8 @@ def _per_seed_lines(seeds, ours_of: dict, last: int, steps: list[int] | None,
         if theirs.empty or "reward_per_step" not in r.metrics.columns:
             continue
         windows.add(r.config.get("stats_window"))
-        for s in chosen:
+        r_last = _last_step(r)
+        for s in (s for s in chosen if s <= r_last):
             row = learned_row(_value_at(r.metrics, "reward_per_step", s),
                               theirs[f"rps_{s // 1000}k"].to_numpy(dtype=float))
             rows.append([lab, algo, f"{s:,}", f"{row['k']}/{row['n']}",
@@ -374,7 +384,8 @@ def _per_seed_lines(seeds, ours_of: dict, last: int, steps: list[int] | None,
             ours_first = first_event_steps(r.metrics, "bonus")
             theirs_first = theirs["first_bonus_step"].to_numpy(dtype=float)
             theirs_first[~np.isfinite(theirs_first)] = math.inf
-            bonus_rows.append([lab, algo, *_dist(ours_first, last), *_dist(theirs_first, last)])
+            bonus_rows.append([lab, algo, f"{r_last:,}", *_dist(ours_first, r_last),
+                               *_dist(theirs_first, r_last)])
     out = []
     if rows:
         win = ", ".join(str(w) for w in sorted(windows, key=str))
@@ -385,15 +396,17 @@ def _per_seed_lines(seeds, ours_of: dict, last: int, steps: list[int] | None,
                 "last metric point not after the step; the reference: the last 100 episodes "
                 "ended by it) is above 0. Fisher's exact test (two-sided) of ours k/n against "
                 "the reference's; the ranges are the learned seeds' reward per step."
+                + " An unfinished run is compared up to the step all its seeds have reached."
                 + (f" Step counts past our runs or not in the reference left out: "
                    f"{', '.join(f'{s:,}' for s in skipped)}." if skipped else ""), "",
                 *_table(["ours", "reference algo", "step", "ours learned", "ref. learned",
                          "Fisher p", "ours learned range", "ref. learned range"], rows), ""]
     if bonus_rows:
-        out += [f"First bonus by step {last:,} (our runs' length): ours, the first metric "
-                "point at which the seed's cumulative `bonus` count is above 0 (so at the "
-                "resolution of the metric points); the reference, the end of the first "
-                "episode with a positive return.", "",
-                *_table(["ours", "reference algo", "ours seeds", "ours median", "ours range",
-                         "ref. seeds", "ref. median", "ref. range"], bonus_rows), ""]
+        out += ["First bonus by the step each run has reached (its length when complete): "
+                "ours, the first metric point at which the seed's cumulative `bonus` count is "
+                "above 0 (so at the resolution of the metric points); the reference, the end "
+                "of the first episode with a positive return.", "",
+                *_table(["ours", "reference algo", "by step", "ours seeds", "ours median",
+                         "ours range", "ref. seeds", "ref. median", "ref. range"],
+                        bonus_rows), ""]
     return out
