@@ -5,7 +5,7 @@ so the environment, labels and learner are unchanged and only the RM grows. For 
 64 (4 to 256 states) and both CRM replay modes (``rows``: U counterfactual rows stored per
 step; ``ground``: one ground transition per step, expanded at sample time) this measures:
 
-- replay memory per environment step (``replay.bytes_per_env_step``) and in total, from the
+- replay memory per environment step (:func:`bytes_per_env_step`) and in total, from the
   buffer's shapes (``jax.eval_shape``, nothing allocated), for every case;
 - whole-loop environment steps/s (one seed, one device; timed as in ``bench_training``).
 
@@ -19,6 +19,7 @@ learner benchmark for its cost per row. ``--quick`` times k = 1, 4 in ground mod
 
 from __future__ import annotations
 
+import math
 import pathlib
 import sys
 import time
@@ -36,6 +37,26 @@ def plan(opts: common.Options) -> dict:
     return {"timed": opts.pick({(k, "ground") for k in (1, 4)},
                                {(k, m) for k in LAPS for m in MODES}),
             "repeats": opts.pick(3, 5)}
+
+
+def bytes_per_env_step(buffer) -> int:
+    """Bytes of storage one environment step occupies in a replay buffer (works on
+    ``jax.eval_shape`` output)."""
+    import jax
+    import jax.numpy as jnp
+
+    per_slot = sum(math.prod(x.shape[1:]) * jnp.dtype(x.dtype).itemsize
+                   for x in jax.tree.leaves(buffer.data))
+    return int(per_slot * buffer.rows_per_step)
+
+
+def total_bytes(buffer) -> int:
+    """Bytes of the whole replay buffer's storage."""
+    import jax
+    import jax.numpy as jnp
+
+    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
+                   for x in jax.tree.leaves(buffer.data)))
 
 
 def make_env(laps: int):
@@ -57,7 +78,6 @@ def make_env(laps: int):
 def case(opts: common.Options, env, laps: int, mode: str, timed: bool, repeats: int) -> dict:
     import jax
 
-    from rmjax.experience import replay
     from rmjax.train.loop import make_train
 
     U = env.rm.num_states
@@ -66,8 +86,8 @@ def case(opts: common.Options, env, laps: int, mode: str, timed: bool, repeats: 
                                  replay_capacity=KEEP_STEPS * U)
     trainer = make_train(config, env=env)
     buf = jax.eval_shape(trainer.init, jax.random.PRNGKey(0)).learner.replay
-    metrics = {"replay_bytes_per_env_step": replay.bytes_per_env_step(buf),
-               "replay_total_bytes": replay.total_bytes(buf),
+    metrics = {"replay_bytes_per_env_step": bytes_per_env_step(buf),
+               "replay_total_bytes": total_bytes(buf),
                "replay_rows_per_env_step": buf.rows_per_step}
     if timed:
         metrics.update(common.measure_chunk(trainer, repeats))

@@ -115,12 +115,6 @@ class RemotePath:
     def __truediv__(self, other) -> "RemotePath":
         return RemotePath(self.fs, posixpath.join(self.path, str(other)), self.protocol)
 
-    def joinpath(self, *parts) -> "RemotePath":
-        out = self
-        for p in parts:
-            out = out / p
-        return out
-
     @property
     def name(self) -> str:
         return posixpath.basename(self.path)

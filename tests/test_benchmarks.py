@@ -55,6 +55,26 @@ def _bench_module(name: str):
         sys.path.pop(0)
 
 
+def test_crm_scaling_replay_bytes():
+    """bench_crm_scaling's replay memory per environment step, from the buffers' shapes."""
+    import jax
+
+    from rmjax.experience import replay
+    from test_replay import U, _example, tiny_rm
+
+    bench = _bench_module("bench_crm_scaling")
+    rm = tiny_rm()
+    ex_t, ex_a = _example(rm)
+    shapes = {m: jax.eval_shape(lambda m=m: replay.init(m, 1000, ex_t, rm, example_action=ex_a,
+                                                        algo="crm")) for m in replay.MODES}
+    # rows: obs, next obs (2 f32 each), action (2 f32), reward, rm states, terminal: U rows
+    assert bench.bytes_per_env_step(shapes["rows"]) == U * (4 * (2 + 2 + 2 + 1) + 4 + 4 + 1)
+    # ground: obs, next obs, action, features (f32), label, rm_state (i32), env_terminated,
+    # and the U reachability flags
+    assert bench.bytes_per_env_step(shapes["ground"]) == 4 * (2 + 2 + 2 + 1) + 4 + 4 + 1 + U
+    assert bench.total_bytes(shapes["rows"]) == 1000 * bench.bytes_per_env_step(shapes["rows"])
+
+
 def test_ddpg_flop_count():
     bench_learner = _bench_module("bench_learner")
     # 2 x 256 actor (14 -> 2) and critic (16 -> 1) at 64 rows: 4 A - A1 + 6 C - C1.

@@ -246,7 +246,7 @@ def test_rows_buffer_refuses_other_algo_and_shaping_flag():
     np.testing.assert_allclose(shaped.reward, want, rtol=1e-6)
 
 
-def test_effective_sizes_and_bytes():
+def test_effective_sizes():
     cfg = replay.ReplayConfig(mode="rows", capacity=1000, batch_size=64)
     assert replay.effective_sizes(cfg, 4, "crm") == {
         "capacity_steps": 1000, "slots": 4000, "batch_size": 256, "rows_per_step": 4}
@@ -257,12 +257,5 @@ def test_effective_sizes_and_bytes():
         "capacity_steps": 250, "slots": 250, "batch_size": 64, "rows_per_step": 1}
     rm = tiny_rm()
     ex_t, ex_a = _example(rm)
-    shapes = {m: jax.eval_shape(lambda m=m: replay.init(m, 1000, ex_t, rm, example_action=ex_a,
-                                                        algo="crm")) for m in replay.MODES}
-    # rows: obs, next obs (2 f32 each), action (2 f32), reward, rm states, terminal: U rows
-    assert replay.bytes_per_env_step(shapes["rows"]) == U * (4 * (2 + 2 + 2 + 1) + 4 + 4 + 1)
-    # ground: obs, next obs, action, features (f32), label, rm_state (i32), env_terminated,
-    # and the U reachability flags
-    assert replay.bytes_per_env_step(shapes["ground"]) == 4 * (2 + 2 + 2 + 1) + 4 + 4 + 1 + U
     buf, batch = replay.from_config(cfg, "crm", ex_t, ex_a, rm)
     assert buf.slots == 1000 * U and batch == 64 * U

@@ -55,7 +55,6 @@ loop's warm-up).
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import jax
@@ -321,15 +320,3 @@ def sample(buffer: ReplayBuffer, key: jax.Array, n: int, rm: CompiledRM, algo: s
     if shaping_gamma is not None:
         batch = shape_rewards(batch, rm.potential, shaping_gamma)
     return batch
-
-
-def bytes_per_env_step(buffer: ReplayBuffer) -> int:
-    """Bytes of storage one environment step occupies (works on ``jax.eval_shape`` output)."""
-    per_slot = sum(math.prod(x.shape[1:]) * jnp.dtype(x.dtype).itemsize
-                   for x in jax.tree.leaves(buffer.data))
-    return int(per_slot * buffer.rows_per_step)
-
-
-def total_bytes(buffer: ReplayBuffer) -> int:
-    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
-                   for x in jax.tree.leaves(buffer.data)))

@@ -59,10 +59,6 @@ class RewardTerm:
     def __hash__(self) -> int:
         return hash((self.constant, tuple(self.weights.items())))
 
-    @property
-    def is_constant(self) -> bool:
-        return not self.weights
-
     def feature_text(self) -> str | None:
         """The environment-dependent part, readable (``"2*forward + control"``), or None."""
         if self.function is not None:
