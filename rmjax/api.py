@@ -38,8 +38,8 @@ def run(env: str, *, algo: str | None = None, learner: str | None = None, seeds:
     KEY=VALUE ... [--out OUT]`` would (the same defaults, the same metrics for the same
     settings) and return a :class:`RunResult`. ``processes``: worker processes for the
     seeds (``None``: this process, as ``--processes inline``)."""
-    from rmjax import results
     from rmjax.envs import make_task, registry
+    from rmjax.report.results import load
     from rmjax.train.runner import run_to_dir
     from rmjax.train.defaults import resolve_like_cli
 
@@ -51,7 +51,7 @@ def run(env: str, *, algo: str | None = None, learner: str | None = None, seeds:
     def go(directory: pathlib.Path) -> RunResult:
         result = run_to_dir(config, directory, progress_fn, processes=processes,
                             tensorboard=out is not None)
-        return RunResult(config, result.summary, results.load(directory), directory)
+        return RunResult(config, result.summary, load(directory), directory)
 
     if out is not None:
         return go(pathlib.Path(out))

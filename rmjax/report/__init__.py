@@ -1,5 +1,7 @@
 """The report of an experiment: ``report.md`` and ``plots/`` from its stored runs.
 
+- :mod:`rmjax.report.results`: :func:`~rmjax.report.results.load` (public as
+  ``rmjax.results.load``), every run's metrics as one pandas DataFrame;
 - :mod:`rmjax.report.markdown`: :func:`~rmjax.report.markdown.write_report`, the tables and
   the page (reads the runs through :mod:`rmjax.store`);
 - :mod:`rmjax.report.plots`: learning curves, the final comparison, a task's own plots;
