@@ -1,46 +1,14 @@
-"""SAC (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications", the second
-version: twin Q, no value network, automatic entropy tuning) in pure JAX.
+"""SAC (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications": twin Q, no value
+network, automatic entropy tuning) in pure JAX.
 
 Everything is a pure function of a :class:`SACState` pytree (jit, scan and vmap it over seeds
-and over the array-valued hyperparameters of :class:`SACConfig`).
-
-The algorithm (the paper's Algorithm 1, one gradient step on each part in its order):
-
-- policy: a tanh-squashed Gaussian, ``u ~ N(mean(s), exp(log_std(s)))``, ``a = tanh(u)``; one
-  MLP outputs ``[mean, log_std]`` (``log_std`` clipped to ``[-20, 2]``, as the authors'
-  code); the log-density of ``a`` carries the change-of-variables correction
-  (:func:`squashed_gaussian_log_prob`)::
-
-      log pi(a|s) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)]
-
-  with ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` (stable for large ``|u|``);
-- twin critics ``Q1, Q2`` (stacked, as :mod:`rmjax.agents.td3`'s) with target copies; the soft
-  target (:func:`soft_target`), ``a' ~ pi(.|s')`` from the current policy::
-
-      y = r + gamma * (1 - terminal) * (min_i Q_i'(s', a') - alpha * log pi(a'|s'))
-
-- critic loss ``sum_i 0.5 * mean((Q_i(s, a) - y)^2)``, one Adam step;
-- actor loss ``mean(alpha * log pi(a|s) - min_i Q_i(s, a))``, ``a`` reparameterised, against
-  the critics just updated;
-- temperature: ``alpha = exp(log_alpha)``, learned with the loss
-  ``-mean(log_alpha * (log pi(a|s) + target_entropy))`` (the form of the authors' later code
-  and of Stable-Baselines3: the gradient in ``log_alpha`` has the paper's sign, so ``alpha``
-  grows when the policy's entropy is below the target and shrinks above it) on the log-probs
-  of the actor step's sample; ``target_entropy`` defaults to ``-action_dim``
-  (``auto_alpha = false`` keeps ``alpha = init_alpha``);
-- soft target update ``target <- (1 - tau) * target + tau * online`` of the critics after
-  every update (target update interval 1; SAC has no target actor).
-
-Acting: a sample of the policy when exploring, ``tanh(mean(s))`` greedily.
-
-Defaults are the paper's (Table 1): Adam at 3e-4 for all three, batch 256, 2 x 256 ReLU,
-tau 0.005, gamma 0.99, target entropy ``-dim(A)``. The networks use DDPG's initialisation
-(orthogonal hidden kernels, ``U(-3e-3, 3e-3)`` output kernels: the policy starts near
-``mean 0, std 1``). Observation normalisation (off by default) is DDPG's, as in TD3.
-
-Schedule: 100 environment steps and 50 updates per iteration, as DDPG and TD3 here (see
-:mod:`rmjax.agents.td3` for why); the paper's one update per step is
-``updates_per_iteration = 100``.
+and over the array-valued hyperparameters of :class:`SACConfig`): a tanh-squashed Gaussian
+policy (:func:`squashed_gaussian_log_prob`), twin critics with target copies
+(:func:`soft_target`), a learned temperature, one Adam step on each per update in the
+paper's order. Defaults are the paper's (Table 1), with DDPG's initialisation and
+observation normalisation, and DDPG's and TD3's schedule here (100 steps, 50 updates per
+iteration). The losses, the temperature's sign convention and the defaults:
+docs/learners.md, "Module notes: sac".
 """
 
 from __future__ import annotations

@@ -1,45 +1,13 @@
 """The 2D Swimmer circling task (SPEC 2.1): the standard MuJoCo Swimmer on MJX + an RM.
 
-Base environment :class:`SwimmerEnv` (a plain brax ``Env`` driving ``mujoco.mjx`` directly):
-
-- Model: ``assets/swimmer.xml``, the standard Gymnasium Swimmer (capsules of radius 0.1,
-  viscosity 0.1, density 4000, RK4, timestep 0.01, collisions off), frame skip 4, actions
-  clipped to ``[-1, 1]^2``. ``State.pipeline_state`` is the ``mjx.Data``.
-- Observation (10): ``qpos[2]`` (head angle), ``qpos[3:5]`` (joint angles), ``qvel[0:2]``
-  (head velocity), ``qvel[2]`` (head angular velocity), ``qvel[3:5]`` (joint velocities),
-  ``qpos[0:2]`` (head x, y).
-- Start: ``qpos[0:2] = (-0.5, 0.5)`` plus Gymnasium's reset noise, uniform in
-  ``[-0.1, 0.1]`` on every ``qpos`` and ``qvel`` entry.
-- ``reset`` does not run ``mjx.forward`` (it would add ~10 s to the compile time of every
-  product step, whose auto-reset computes a fresh state): the reset ``Data`` holds
-  ``qpos``/``qvel`` and zeros for derived quantities (``xpos``, ...), which the first
-  ``mjx.step`` computes from them before use, so trajectories are unaffected. Use
-  ``SwimmerEnv(reset_forward=True)`` or ``mjx.forward(env.sys, d)`` when you need them.
-- Its own reward (ignored by the RM product) is Gymnasium's: forward x velocity minus
-  ``1e-4 * sum(a^2)``; ``done`` is set only when the physics state holds a NaN
-  (:class:`rmjax.envs.cheetah.NanGuard`, metric ``nan_resets``).
-
-Task ``swimmer-circle``: labels on the head position after the step, ``quad_a`` (x<0, y>=0),
-``quad_b`` (x<0, y<0), ``quad_c`` (x>=0, y<0), ``quad_d`` (x>=0, y>=0) and ``kill_zone``
-(``|head| < 0.25``, a disc of diameter 0.5); reward feature ``control = -1e-4 * sum(a^2)``;
-RM ``rmjax.rm.builtin("swimmer_circle")``; events ``laps`` (the RM moved wait_a -> wait_b)
-and ``killed``; 1000-step episodes.
-
-Step. With RK4, ``mjx.step`` puts four copies of the forward dynamics into the XLA program
-(one, then an unrolled three-stage scan), so the swimmer's step took ~22 s to compile on CPU;
-:func:`rk4_step` computes the same step with one rolled copy (~7 s, and ~30 % faster to run
-on CPU). It matches ``mjx.step`` to float rounding (1e-15 in float64) and MuJoCo C as below;
-``SwimmerEnv(rolled_rk4=False)`` uses ``mjx.step``.
-
-Solver settings. The only constraints of this model are the two joint limits. MJX's
-default solver settings copy MuJoCo's (Newton, 100 iterations, 50 line-search steps, tolerance
-1e-8); the while loops stop at convergence, but under ``vmap`` a batch runs until its slowest
-member converges. This module uses ``opt.iterations = 2`` and ``opt.ls_iterations = 6``
-(:data:`SOLVER_ITERATIONS`, :data:`SOLVER_LS_ITERATIONS`), after checking against MuJoCo C at
-its default settings (``tests/test_env_swimmer.py``, 200 env steps = 800 physics steps of
-random bang-bang actions that drive the joints into their limits): see
-:data:`MEASURED_AGREEMENT` for the numbers. ``SwimmerEnv(iterations=None,
-ls_iterations=None)`` keeps MuJoCo's defaults.
+:class:`SwimmerEnv` is a plain brax ``Env`` driving ``mujoco.mjx`` on ``assets/swimmer.xml``
+(Gymnasium's Swimmer, frame skip 4) with Gymnasium's observation, start noise and reward.
+Its step is :func:`rk4_step` (the RK4 step with one rolled copy of the dynamics: a third of
+``mjx.step``'s compile time) with fewer solver iterations than MuJoCo's defaults
+(:data:`SOLVER_ITERATIONS`, :data:`SOLVER_LS_ITERATIONS`; their agreement with MuJoCo C:
+:data:`MEASURED_AGREEMENT`). The task ``swimmer-circle`` labels the head's quadrant and the
+kill zone and counts laps and kills. The observation layout, the reset without
+``mjx.forward`` and the solver measurements: docs/worlds.md, "Module notes: swimmer".
 """
 
 from __future__ import annotations

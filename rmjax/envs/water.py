@@ -1,58 +1,14 @@
 """The water world of Toro Icarte et al. (SPEC 2.4) as a pure-JAX brax ``Env``.
 
-A 400 x 400 box holds the agent and 12 balls (2 each of a red, b green, c blue, d yellow,
-e cyan, f magenta), all of radius 15. Maps are the original code's saved worlds, as JSON
-(``assets/water/world_0.json`` .. ``world_10.json``, or a user's file in the same format:
-``[agent, [ball, ...]]``, each an object with ``pos`` and ``vel`` (two numbers each), balls
-also with ``color``, one lower-case letter; other keys are ignored). Every episode starts from
-exactly the map's state (the agent at rest, the balls moving at speed 30).
-
-Dynamics (the original ``WaterWorld.execute_action`` with ``elapsedTime = 0.1``, one
-simulation step per environment step, ``ball_disappear = False`` as its RM tasks use):
-
-1. compute the events: the balls the agent touches now (centre distance ``<= 15 + 15``)
-   and did not touch at the previous event computation (at reset: the contacts at the
-   start, so contacts present at reset never count);
-2. apply the action to the agent's velocity: ``vel += 30 * direction``, then clip each
-   component to ``[-90, 90]``;
-3. move every body: ``pos += 0.1 * vel``;
-4. bounce every body off the walls, axis by axis: if ``pos - 15 < 0`` or ``pos + 15 > 400``,
-   place it against that wall (``pos = 15`` or ``385``) and reverse that velocity component.
-
-Balls never collide with each other or with the agent physically: contact only produces
-events.
-
-Conventions:
-
-- **Actions**: discrete int32 ``0..4`` as the original's ``Actions`` enum: 0 none, 1 up
-  (``+y``), 2 right (``+x``), 3 down (``-y``), 4 left (``-x``). ``num_actions = 5``,
-  ``action_size = 1``, ``discrete_actions = True``; a shape-``[1]`` action is accepted;
-  out-of-range values are clipped. (The saved agents' ``actions`` field, ``[0, 3, 1, 2, 4]``,
-  is a leftover of an older enum that the original code never reads.)
-- **Labels** (``label_fn``): the colours of the balls in step 1's events, ``bool[6]`` over
-  :data:`PROP_NAMES` ``a .. f`` (the colours of the map, sorted). Events are computed at the
-  *start* of the step, before the move, as the original does, so the label of step ``t``
-  reflects the position reached at step ``t - 1`` (a one-step lag); the first step of an
-  episode is never labelled. Several colours can hold at once.
-- **Observation**: ``float32[52]`` (``4 + 4 * balls``), the original ``get_features`` after the
-  move: ``[0:2]`` the agent's position / 400, ``[2:4]`` its velocity / 90, then for ball
-  ``i`` (file order) at ``4 + 4 i``: its position minus the agent's / 400 (2 values), its
-  velocity minus the agent's / 120 (2 values; 120 = ball speed 30 + the agent's maximum 90).
-  The product wrapper appends the RM one-hot.
-- **State**: ``State.pipeline_state`` is a :class:`WaterState` (float32 positions and
-  velocities, the previous contacts and this step's events).
-- The environment's own reward is 0 and it never terminates: the RM decides.
-
-A known quirk of the original code that is *not* reproduced: its ``reset`` restores the
-agent's saved velocity array, which the first-ever step mutates in place (``self.vel +=``),
-so in the original every episode after the first starts with the agent moving at 30 in the
-direction of the first action of the first episode. Here every episode starts at rest, as
-SPEC 2.4 says.
-
-Tasks (:func:`make_water_task`): ``water-m1`` runs the ten water RMs t1..t10 in turn (the
-next at every reset) on map 1, ``water-single-m1`` runs t10 alone on map 1: the original's
-``Water-M1-v0`` and ``Water-single-M1-v0``. Options: ``map`` (0..10 or a map file), ``rm``
-(an RM file or a list of files, either format), ``episode_length`` (600), ``gamma_rs`` (0.9).
+A 400 x 400 box holds the agent and 12 balls of six colours, loaded from the original code's
+saved maps (``assets/water/world_0.json`` .. ``world_10.json``) or a user's file in that
+format. :class:`WaterEnv` follows the original's ``WaterWorld.execute_action`` step by step
+(events, then the action, the move and the wall bounces); labels are the colours the agent
+touched, observations the original's ``get_features``. :func:`make_water_task` builds
+``water-m1`` (t1..t10 in turn on map 1) and ``water-single-m1`` (t10 alone), the original's
+``Water-M1-v0`` and ``Water-single-M1-v0``. The dynamics, the conventions (actions, the
+one-step label lag, observation layout), the quirk of the original not reproduced and the
+options: docs/worlds.md, "Water" and "Module notes: water".
 """
 
 from __future__ import annotations

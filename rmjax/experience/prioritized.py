@@ -1,42 +1,14 @@
 """Prioritized experience replay (Schaul et al. 2016, the proportional variant) in pure JAX,
 for CPB and CRM in both replay modes.
 
-What follows OpenAI Baselines' ``PrioritizedReplayBuffer`` (the code the RM paper's DQN ran):
-
-- a stored row ``i`` has a priority ``p_i`` and is drawn with probability
-  ``P(i) = p_i^alpha / sum_k p_k^alpha``; the tree holds ``p_i^alpha``;
-- a new row gets the largest priority seen so far (``max_priority``, starting at 1), so every
-  row is likely to be trained on at least once;
-- a batch of ``n`` is drawn *stratified*: the total mass is cut into ``n`` equal ranges and
-  one draw is made uniformly in each (Baselines' ``_sample_proportional``);
-- importance-sampling weights ``w_i = (N P(i))^-beta / max_k (N P(k))^-beta``, the maximum
-  taken over every stored row (Baselines' min-tree), which is ``(p_i^alpha / min_k
-  p_k^alpha)^-beta``: ``N`` cancels, so no count of stored rows is needed;
-- after an update the sampled rows get ``p_i = |TD_i| + eps``; ``max_priority`` is the largest
-  priority ever set;
-- ``beta`` is annealed linearly from ``beta0`` to 1 over the run (Baselines:
-  ``prioritized_replay_beta_iters = total_timesteps``), as a function of the environment
-  steps taken (:meth:`PriorityConfig.beta`).
-
-One priority per stored (step, RM state) pair, so CRM's counterfactual rows are prioritized
-individually, as in the original code (which stores each of them as a row):
-
-- ``rows`` mode: one leaf per stored row (the ring's slots; under CRM the valid
-  counterfactual rows of each step, contiguously, exactly where :func:`replay.add` writes them);
-- ``ground`` mode, CRM: a ``[slots, U]`` priority array laid out as leaves ``slot * U + u``;
-  a step's invalid pairs (``crm_valid`` false, with the reachable-row filter) have priority 0,
-  so only valid pairs can be drawn; an overwritten slot's U leaves are all rewritten;
-- ``ground`` mode, CPB: one leaf per slot (the row rebuilt with the stored visited state).
-
-Unfilled slots have priority 0 and are never drawn. Sampling an empty tree returns leaf 0 with
-weight 0 (the driver does not update before the buffer holds rows).
-
-The sum tree (:class:`SumTree`) is an array heap of ``2 C`` nodes (``C`` the number of leaves
-rounded up to a power of two; node 1 the root, node ``i``'s children ``2i`` and ``2i + 1``,
-leaves at ``C .. 2C - 1``), with a min-tree beside it. A batch update sets the leaves and
-recomputes their ancestors level by level from the children (never by adding deltas, so the
-sums never drift); lookups descend from the root, ``log2 C`` gathers per batch. All of it is
-jittable and vmappable (the state is a pytree).
+It follows OpenAI Baselines' ``PrioritizedReplayBuffer`` (the code the RM paper's DQN ran):
+new rows get the largest priority seen, batches are drawn stratified, importance weights
+are normalised by the smallest priority, ``beta`` is annealed to 1 over the run
+(:meth:`PriorityConfig.beta`). There is one priority per stored (step, RM state) pair, so
+CRM's counterfactual rows are prioritized one by one, as in the original. The storage is a
+:class:`SumTree` (an array heap with a min-tree beside it), jittable and vmappable. The
+formulas, the layout per replay mode and the tree: docs/learners.md, "Module notes:
+prioritized".
 """
 
 from __future__ import annotations

@@ -1,55 +1,15 @@
 """Replay buffers for CPB and CRM: a ring buffer pytree sampled uniformly inside jit.
 
-Two storage modes give the same sampling distribution:
-
-- ``rows``: the rows a learner trains on are stored as :class:`~rmjax.experience.rows.Batch`
-  rows. Under CRM each environment step stores its U counterfactual rows (what the original
-  code does: ``info["crm-experience"]``); under CPB the real row only.
-- ``ground``: each ground transition is stored once (``obs_env``, ``action``,
-  ``next_obs_env``, ``label``, ``features``, ``env_terminated`` and the visited ``rm_state``).
-  At sample time CRM draws an RM state per sample uniformly in ``0..U-1`` and rebuilds the row
-  with :func:`~rmjax.experience.rows.ground_rows` (one gather); CPB uses the stored visited
-  state, which rebuilds the real row exactly (the product wrapper's reward *is*
-  ``rm.step(rm_state, label, features).reward``). 1/U of the memory of ``rows``.
-
-Why the distributions agree: in ``rows`` mode every add writes U rows per step into a ring of
-``U * capacity_steps`` slots, so the ring always holds whole steps and a uniform slot is a
-uniform step times a uniform RM state, which is what ``ground`` draws.
-
-Reachable rows only (``crm_reachable_only=True``, the default: the original code). A step's
-counterfactual row for state ``u`` is kept only where ``transition["crm_valid"][u]`` (some RM
-state reaches ``u`` under the previous step's label; all states on an episode's first step).
-``rows`` stores just those rows, contiguously, in the ring of ``U * capacity_steps`` rows (the
-original's ``Memory(limit=U * 1e6)``), so it may hold more than ``capacity_steps`` steps.
-``ground`` stores the bool[U] mask with each step and draws uniformly over the valid
-``(step, state)`` pairs: a uniform integer below the number of valid pairs, located with a
-binary search in the running count of valid states over the slots (:func:`row_index`,
-computed once per buffer state), then the valid state of that rank within its step. Until the
-ring wraps both modes hold the same rows and draw from the same distribution; after it wraps
-``ground`` holds the last ``capacity_steps`` steps and ``rows`` the last ``U * capacity_steps``
-valid rows.
-
-Sizes. The original code multiplies the replay capacity and the batch size by U under CRM
-(``limit = U * 1e6``, ``batch_size = U * 64``), so a CRM batch holds as many distinct real
-transitions as a CPB batch. :class:`ReplayConfig` gives both sizes *per real transition*;
-with ``scale_with_rm_states=True`` (the default, for reproductions) CRM keeps
-``capacity`` environment steps and samples ``U * batch_size`` rows; with ``False`` the
-sizes are counted in rows (CRM keeps ``capacity // U`` steps and samples ``batch_size``
-rows). :func:`effective_sizes` computes them; report which one a result used.
-
-RS shaping is not applied here unless asked: ``sample(..., shaping_gamma=g)`` returns
-``experience.shape_rewards(batch, rm.potential, g)`` (the potential is fixed, so shaping at
-sample time equals shaping at insertion).
-
-Row tags (``tags_example`` / ``tags``): per-row values stored beside the rows and returned in
-the sampled :class:`~rmjax.experience.rows.Batch`'s ``tags`` (abstract-MDP shaping stores each
-row's abstract states and action category, to shape it with the potential of *sample* time).
-``rows`` mode stores one per stored row; ``ground`` mode one per step under CPB and ``[U]``
-per step under CRM (one per RM state; the drawn state's is returned). Without them the buffer
-is exactly as before (no extra leaves).
-
-Sampling an empty buffer returns garbage rows; start updating once ``buffer.size > 0`` (the
-loop's warm-up).
+Two storage modes draw from the same distribution: ``rows`` stores the rows a learner trains
+on (under CRM a step's U counterfactual rows, as the original code), ``ground`` stores each
+ground transition once and rebuilds a row at sample time for a uniformly drawn RM state
+(:func:`~rmjax.experience.rows.ground_rows`; 1/U of the memory). Under CRM only reachable
+counterfactual rows are kept by default, as the original. :class:`ReplayConfig` counts sizes
+per real transition (the original's ``U * capacity`` and ``U * batch``) unless
+``scale_with_rm_states=False``; :func:`effective_sizes` gives them. ``sample`` can apply RS
+shaping and returns stored row tags. Prioritized replay: :mod:`rmjax.experience.prioritized`.
+Why the modes agree, the reachable-row sampling and the size rules: docs/learners.md,
+"Module notes: replay".
 """
 
 from __future__ import annotations

@@ -1,59 +1,15 @@
 """ViZDoom scenarios as host environments, with labelling from game variables.
 
-Needs the ``doom`` extra (``vizdoom==1.3.2``: ``make venv-doom``); this module imports
-``vizdoom`` only when a game starts, so the tasks can be listed and their RMs compiled without
-it. The scenarios are the ones the wheel ships (``vizdoom.scenarios_path``): ``basic``,
-``defend_the_center``, ``health_gathering``, ``deathmatch``, ``my_way_home``.
-
-:class:`DoomEnv` (Gymnasium's ``reset``/``step`` signatures) preprocesses as seed 001 section
-4.1: the screen is rendered in grey (``GRAY8``) at 160 x 120, averaged down to 80 x 60, each
-action is repeated for 4 tics (``make_action(action, 4)``, the reward summed), and the
-observation is the stack of the 4 most recent frames (all 4 the first frame after a reset).
-The observation is one flat ``uint8`` vector: the frames, row-major ``[60, 80, 4]``, then
-optionally game variables clipped to 0..255 (``obs_variables``, seed 001's augmented
-network). An episode *terminates* when the player dies or the scenario ends it (basic: the
-monster is killed) and is *truncated* at the scenario's timeout (``episode_timeout`` tics);
-the next observation of an ended episode repeats its last frames (the engine shows no
-screen then).
-
-Actions are a discrete list of button combinations per scenario (:data:`SCENARIOS`): the
-three buttons of basic, defend_the_center and health_gathering one at a time (as seed 001
-and ViZDoom's examples); my_way_home turn left, turn right and forward one at a time (its
-cfg also has the two strafes); deathmatch a list of 10 moves, turns, fire and their
-combinations over the scenario's buttons.
-
-:class:`DoomLabeller` turns the game variables before and after a step (``info["vars"]``)
-into the propositions of seed 000's predicates that game variables can decide:
-
-========================  ===================================================================
-``hurt``                  health went down (or ``DAMAGE_TAKEN`` up): seed 000's hurt(agent)
-``kill``                  ``KILLCOUNT`` went up
-``picked_health``         health went up (a medikit or health bonus)
-``picked_ammo``           the ammunition summed over weapon slots went up
-``picked_item``           ``ITEMCOUNT`` went up
-``low_health``            health below ``low_health`` (40) and alive
-``low_ammo``              the selected weapon's ammunition below ``low_ammo`` (5)
-``shoot``                 the ammunition went down (a shot was fired)
-``dead``                  the player is dead
-``moved``                 the position moved more than ``move_eps`` (1 map unit): move(agent)
-========================  ===================================================================
-
-Reward features (for RM rewards): ``game_reward`` (the scenario's own reward of the step,
-what the RMs pay), ``kills`` (kill count gained), ``health_gain`` and ``damage`` (health
-gained or lost, >= 0). Events (summed into the run's metrics): ``kills``, ``deaths``,
-``suicides`` (``FRAGCOUNT`` going down: the engine counts a death by the level itself,
-health_gathering's acid floor, as one), ``frags`` (kills minus suicides, seed 000 eq. 9),
-``items`` (``ITEMCOUNT`` gained: 0 on health_gathering, whose medikits the engine does not
-count as items), ``health_pickups`` (steps whose health went up while alive, not counting a
-respawn: health_gathering's medikits), ``damage_taken``, ``shots``, ``game_reward`` (the
-scenario's own reward, which an RM paying a subgoal bonus adds to: the return to compare
-across RMs).
-
-:class:`WayhomeLabeller` (my_way_home) adds the map's rooms: ``room_a`` .. ``room_j``, the
-player's position (``POSITION_X``/``POSITION_Y``) inside the room's box (:data:`WAYHOME_ROOMS`,
-the map's sectors; corridors label none), ``picked_armor`` (``ARMOR`` went up: the green
-armour, the scenario's "vest", whose pickup pays +1 and ends the episode) and the event
-``vests`` (episodes that reached it).
+Needs the ``doom`` extra (``make venv-doom``); ``vizdoom`` is imported only when a game starts,
+so the tasks can be listed and their RMs compiled without it. :class:`DoomEnv` plays one of
+the wheel's scenarios (:data:`SCENARIOS`: basic, defend_the_center, health_gathering,
+deathmatch, my_way_home) with seed 001's preprocessing (grey 80 x 60 frames, 4-tic action
+repeat, 4 stacked frames, optional game variables) behind Gymnasium's ``reset``/``step``.
+:class:`DoomLabeller` turns the game variables before and after a step into propositions,
+reward features and events; :class:`WayhomeLabeller` adds my_way_home's rooms and its vest.
+The pool that runs them is :mod:`rmjax.hostenv.pool`, their tasks :mod:`rmjax.hostenv.tasks`.
+The preprocessing, every proposition, feature and event: docs/host_envs.md, "ViZDoom" and
+"Module notes: doom".
 """
 
 from __future__ import annotations
