@@ -10,30 +10,8 @@ wherever numpy does::
     u = policy.initial_rm_state()          # the RM state an episode starts in (task 0)
     a = policy(obs_env, u)                 # obs_env [..., D], u int [...] -> action
 
-The policy's input is what the product wrapper showed the learner: the environment
-observation ``obs_env`` and the reward machine's state ``u`` (an integer in ``0 .. U-1``; the
-caller steps the RM, see ``policy.spec["rm"]``). Network learners see
-``obs_env ++ one_hot(u, U)`` (all zeros for the terminal state ``U``), normalised by the
-stored running mean/std when the learner normalised its inputs; the tabular Q-learner sees the
-product state ``cell * U + min(u, U - 1)`` (``cell`` the observation itself when it is an
-integer, else the argmax of its one-hot).
-
-What comes out (``policy.spec["kind"]``):
-
-- ``"continuous"`` (DDPG, TD3, SAC, PPO): the greedy action in ``[-1, 1]^A``, float32
-  ``[..., A]``: ``tanh`` of the network's output (SAC: ``tanh`` of the Gaussian's mean, its
-  first ``A`` outputs; PPO: the Gaussian's mean clipped to ``[-1, 1]``). The MuJoCo tasks apply it as it is (the actuators' range is ``[-1, 1]``).
-- ``"discrete"`` (DQN, Q-learning, PPO): the greedy action, int64 ``[...]``: the first maximal
-  ``Q(s, .)`` (PPO: of the policy's logits). rmjax's own greedy acting breaks Q ties
-  uniformly at random; pass ``rng`` (a ``numpy.random.Generator``) to do the same.
-  ``policy.q_values(obs_env, u)`` gives ``Q`` (PPO: the logits).
-
-Networks over frames (ViZDoom) start with a ``{"torso": "nature", ...}`` op: the Nature DQN
-convolutions over the observation's first ``H*W*C`` bytes, in numpy.
-
-The export itself (``rmjax export RUN_DIR -o DIR``) is one ``actor.npz``: the arrays, and
-under ``"spec.json"`` the JSON description (architecture, layer names, observation layout, RM
-states) that ``actor.json`` holds in readable form. The layout is described in docs/eval.md.
+The policy's inputs, its outputs per learner kind and the export's layout: docs/eval.md,
+"Exporting the actor" and "Module notes: export_loader".
 """
 
 from __future__ import annotations

@@ -6,32 +6,10 @@
 >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
 So that Stable-Baselines3 (or any Gymnasium user) can train on rmjax's tasks and reward
-machines. One environment, one episode at a time; reset and step are jitted.
-
-- **Observation**: the product's, ``float32[obs_env + U]``: the environment's observation
-  with the one-hot RM state appended (all zeros once the RM reached its terminal). A ``Box``,
-  ``[0, 1]`` on the one-hot parts (the office and craft cells, the RM state), unbounded
-  elsewhere unless the base env declares ``observation_bounds = (low, high)``.
-- **Action**: ``Discrete(num_actions)`` for the grid worlds (office, craft, water; their
-  base env exposes ``num_actions``), else ``Box(-1, 1, (action_size,))`` (MuJoCo tasks).
-- **Reward**: the reward machine's.
-- **terminated**: the RM reached its terminal state or the environment terminated;
-  **truncated**: the task's time limit (``episode_length``; the product wrapper's
-  ``info["truncation"]``). After either, call ``reset()``: this class does not auto-reset
-  (the wrapped product env does, internally; stepping on without a reset continues into a
-  fresh episode, which Gymnasium leaves undefined).
-- **info**: ``rm_state`` (the RM state after the step, ``U`` = terminal), ``label`` (the
-  step's label, an int bitmask over ``props``), ``props`` (the propositions true in it),
-  ``task_index`` (which task of a round robin), ``env_terminated``; ``reset`` returns
-  ``rm_state``, ``label`` (0), ``props`` (empty) and ``task_index``.
-- **Round robins** (``office``, ``craft-m1``, ``water-m1``, several RM files): each
-  ``reset()`` moves to the next task, as the product wrapper does at every episode end;
-  ``reset(seed=...)`` restarts the cycle at task 0 and ``reset(options={"task_index": i})``
-  picks task ``i``.
-- **Seeding**: ``reset(seed=s)`` seeds ``np_random``, from which each reset draws its JAX key;
-  the same seed gives the same episode.
-
+machines: :class:`RMJaxEnv`, one environment, one episode at a time, reset and step jitted;
 :func:`register_envs` registers every task as ``rmjax/<task>-v0`` for ``gymnasium.make``.
+The observation, action, reward, termination, info, round robins and seeding: docs/gym.md
+and its "Module notes: gym".
 """
 
 from __future__ import annotations

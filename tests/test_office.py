@@ -166,7 +166,7 @@ def test_oracle_numbers():
         assert o.epsilon_renewal_reward_per_step < o.optimal_reward_per_step
         assert o.policy.shape == (NUM_CELLS, make_office_task(name).rm.num_states)
     assert ratios["office-t3"] == pytest.approx(0.646, abs=0.005)  # SPEC: "about 0.65"
-    # Regression values (exact computation, see rmjax.envs.grid_oracle's docstring).
+    # Regression values (exact computation, see docs/worlds.md, "Module notes: grid_oracle").
     assert office_oracle("office-t1").epsilon_reward_per_step == pytest.approx(0.0525282, rel=1e-5)
     assert office_oracle("office-t3").epsilon_reward_per_step == pytest.approx(0.0222817, rel=1e-5)
     rr = office_oracle("office")

@@ -1,40 +1,14 @@
 """The craft world of Toro Icarte et al. (SPEC 2.4) as a pure-JAX brax ``Env``.
 
 Maps are the original code's text files (``assets/craft/map_0.txt`` .. ``map_10.txt``, or a
-user's file in the same format): one character per cell, ``X`` an obstacle, ``A`` the agent's
-start, a lower-case letter an item (a wood, b toolshed, c workbench, d grass, e factory,
-f iron, g bridge, h axe in the built-in maps), a space an empty cell. Empty lines are skipped,
-as the original code does. The built-in maps are 41 x 41 characters with a border of ``X``,
-so the playable area is 39 x 39, and the agent starts at row 20, column 20 of the file.
-
-Conventions (as the office world's, :mod:`rmjax.envs.office`):
-
-- **Coordinates**: ``(row, col)`` count the file's lines and characters from 0, the border
-  included, as the original code's ``(i, j)`` (its features, and its ``get_model`` states
-  ``(x, y)`` for ``x, y`` in ``1..39``). The start is the ``A`` cell: ``(20, 20)`` in every
-  built-in map, the centre of the playable area.
-- **Cells**: the playable area inside the border, row-major:
-  ``cell = (row - 1) * (width - 2) + (col - 1)``; ``num_cells = 39 * 39 = 1521`` for the
-  built-in maps. A map must have a full border of ``X`` (moves never leave the grid).
-- **State**: ``State.pipeline_state`` is the int32 cell index (a scalar).
-- **Observation**: ``float32`` one-hot of the cell, ``[num_cells]``: the product wrapper
-  appends the RM one-hot; tabular Q-learning recovers the cell with ``argmax``. (The original
-  observes ``(row, col)``, the same information.)
-- **Actions**: discrete int32 ``0..3``: 0 up (row - 1), 1 right (col + 1), 2 down (row + 1),
-  3 left (col - 1); deterministic; a move into ``X`` leaves the agent where it is.
-  ``num_actions = 4``, ``action_size = 1``, ``discrete_actions = True``; a shape-``[1]``
-  action is accepted; out-of-range values are clipped.
-- **Labels**: the item letter on the agent's cell after the move (none on an empty cell;
-  standing still on an item, e.g. after bumping into a wall, labels it again), as
-  ``bool[len(prop_names)]``; ``prop_names`` are the item letters of the map, sorted.
-- The environment's own reward is 0 and it never terminates: the RM decides.
-
-Tasks (:func:`make_craft_task`): ``craft-m1`` runs the original's ten craft RMs t1..t10 in
-turn, the next one at every reset (the disjoint union ``compile_rm([t1, ..., t10])``, as the
-office round robin), on map 1; ``craft-single-m1`` runs t10 alone on map 1. These are the
-original code's ``Craft-M1-v0`` and ``Craft-single-M1-v0`` (``M<i>`` is the map; the
-experiments use maps 1..10). Options: ``map`` (0..10 or a map file), ``rm`` (an RM file or a
-list of files, either format), ``episode_length`` (1000), ``gamma_rs`` (0.9).
+user's file in the same format: ``X`` obstacles, ``A`` the start, lower-case letters items).
+:class:`CraftEnv` follows the office world's conventions (:mod:`rmjax.envs.office`: the cell
+index as state, its one-hot as observation, four deterministic moves, the item under the
+agent as label) on the 39 x 39 playable area inside the border. :func:`make_craft_task`
+builds ``craft-m1`` (t1..t10 in turn on map 1) and ``craft-single-m1`` (t10 alone), the
+original's ``Craft-M1-v0`` and ``Craft-single-M1-v0``; its exact oracle is
+:mod:`rmjax.envs.grid_oracle`. The coordinates, cells and options: docs/worlds.md, "Craft"
+and "Module notes: craft".
 """
 
 from __future__ import annotations

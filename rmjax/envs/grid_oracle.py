@@ -1,40 +1,14 @@
 """Exact oracle for the grid tasks (office, craft): value iteration on the product MDP.
 
-Everything here is host-side numpy in float64 (108 cells x at most a dozen RM states).
-
-The same oracle serves any deterministic grid task whose environment offers the grid
-protocol ``transition_table() -> int32[C, 4]``, ``label_bits_table(props) -> int32[C]`` and
-``start_cell`` (the craft world, :mod:`rmjax.envs.craft`: 1521 cells); :func:`grid_oracle`
-caches it per task content (map, RMs, episode length), so that a user's own RM on a grid gets
-its oracle once per process. The exact epsilon statistics of a round robin propagate each
-task's state distribution only over the RM states that task can reach.
-
-The product MDP: state ``(cell, u)`` with ``u`` a non-terminal RM state; action ``a`` moves
-to ``cell' = T[cell, a]``, the RM reads the label of ``cell'`` and moves to
-``u' = delta_u(u, L(cell'))`` paying ``delta_r``; ``u' == U`` (goal or fall-off) is absorbing
-and ends the episode. Value iteration with ``gamma = 0.9`` gives ``Q*``.
-
-Numbers reported by :func:`office_oracle` (SPEC 2.3, normalisations (a) and (b)):
-
-- ``optimal_steps``: length of the shortest successful episode from the start (breadth-first
-  search on the product graph to a terminal transition paying > 0). For the round robin
-  ``office`` it is the length of one cycle t1, t2, t3, t4 (the sum of the four).
-- ``optimal_reward_per_step`` = ``num_tasks / optimal_steps`` (``1 / steps`` for one task):
-  normalisation (a), the greedy optimum.
-- ``epsilon_reward_per_step``: normalisation (b), the expected reward per step of a training
-  episode of the optimal policy run epsilon-greedy (``epsilon = 0.1`` as in the original
-  code: with probability epsilon a uniformly random action among all four, otherwise an
-  optimal action, ties between optimal actions split uniformly as the tabular learner's
-  random tie-breaking does), episodes restarting at the start after a goal, a fall-off or
-  the 1000-step time limit. It is the exact per-episode mean ``E[R / L]`` (R the episode's
-  reward, L its length, the 1000-step cap included), computed by propagating the state
-  distribution step by step, so the matching training curve is the running mean over the
-  last 100 episodes of each episode's reward / length. For the round robin it is the mean of
-  the four tasks' values (each task is one episode in four; window 400 episodes). On t3 it
-  is 0.646 of the greedy optimum (SPEC 2.3: "about 0.65").
-- ``epsilon_renewal_reward_per_step``: the other reading, the renewal-reward rate
-  ``E[R] / E[L]`` (long-run total reward over total steps; over the cycle of four episodes
-  for the round robin), 0.736 of the optimum on t3.
+Everything here is host-side numpy in float64. Any deterministic grid task whose environment
+offers ``transition_table()``, ``label_bits_table(props)`` and ``start_cell`` gets it;
+:func:`grid_oracle` caches it per task content (map, RMs, episode length), :func:`office_oracle`
+looks it up by name. It gives ``Q*`` and the numbers the metrics are normalised by (SPEC 2.3):
+``optimal_steps`` and ``optimal_reward_per_step`` (normalisation (a), the greedy optimum),
+``epsilon_reward_per_step`` (normalisation (b), the optimal policy run epsilon-greedy, exact)
+and ``epsilon_renewal_reward_per_step`` (the renewal-reward reading of (b)). What each number
+means and how it is computed: docs/worlds.md, "Normalisation (the exact oracle)" and "Module
+notes: grid_oracle".
 """
 
 from __future__ import annotations

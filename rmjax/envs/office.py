@@ -1,33 +1,13 @@
 """The office world of Toro Icarte et al. (SPEC 2.3) as a pure-JAX brax ``Env``.
 
-Layout: a 12 x 9 grid (``x`` in 0..11, ``y`` in 0..8) of 4 x 3 rooms of 3 x 3 cells, walls
-on every room border and on the outer boundary. Doors: between horizontally adjacent rooms
-at ``y = 1`` and ``y = 7``; between the middle and top room rows at ``x = 1, 4, 7, 10``;
-between the bottom and middle rows at ``x = 1`` and ``x = 10`` only. The agent starts at
-``(2, 1)``; moves are deterministic and a move into a wall leaves the agent where it is.
-
-Conventions (the rest of the code base relies on them):
-
-- **Cells**: ``cell = y * WIDTH + x`` (row-major, ``WIDTH = 12``), ``NUM_CELLS = 108``.
-  :func:`cell_of` / :func:`xy_of` convert.
-- **State**: ``State.pipeline_state`` is the int32 cell index (a scalar).
-- **Observation**: ``obs`` is ``float32`` one-hot of the cell, shape ``[108]``, so that the
-  product wrapper can append the RM one-hot and network learners can use it as-is. Tabular
-  learners recover the cell with ``argmax`` (see :func:`cell_from_obs`, which also accepts an
-  integer cell index).
-- **Actions**: discrete, an int32 scalar in ``0..3`` (0 up ``y+1``, 1 right ``x+1``, 2 down,
-  3 left). ``num_actions = 4``; ``action_size = 1`` (one integer component, brax's size
-  attribute); ``discrete_actions = True``. ``step`` also accepts a shape-``[1]`` action.
-  Out-of-range values are clipped.
-- **Labels**: the letter of the object on the agent's *new* cell (``label_fn`` returns
-  ``bool[8]`` over :data:`PROP_NAMES` = ``a b c d e f g n``); no object -> all false.
-- The environment's own reward is 0 and it never terminates: the RM decides (product wrapper).
-
-Tasks: ``office-t1`` .. ``office-t4`` (builtin RMs ``office_t1`` .. ``office_t4``) and
-``office``, the round robin: the disjoint union ``compile_rm([t1, t2, t3, t4])``, the product
-wrapper moving to the next task at every reset. Episodes last at most 1000 steps. Options
-(:func:`make_office_task`): ``rm`` (a user's RM file or files in place of the built-ins),
-``episode_length``, ``gamma_rs``.
+A 12 x 9 grid of 4 x 3 rooms of 3 x 3 cells with walls and doors as the original's map; the
+agent starts at ``(2, 1)`` and moves deterministically. Conventions the rest of the code
+relies on (the craft world shares them): the state is the int32 cell ``y * WIDTH + x``
+(:func:`cell_of`, :func:`xy_of`), the observation its ``float32`` one-hot (:func:`cell_from_obs`
+recovers the cell), actions are int32 ``0..3`` (up, right, down, left), the label is the
+object on the new cell, and the RM alone rewards and ends episodes. :func:`make_office_task`
+builds ``office-t1`` .. ``office-t4`` and ``office``, their round robin. The doors, every
+convention in full and the options: docs/worlds.md, "Module notes: office".
 """
 
 from __future__ import annotations

@@ -3,34 +3,13 @@
 ``make_task(name, **overrides)`` builds the task (environment, labels, features, compiled RM,
 episode length); ``make(name, **overrides)`` wraps it in :class:`RMProductEnv`; ``names()``
 lists the registered names. Factories are imported lazily, so listing names (or building an
-office task) never imports MJX. ``overrides`` (a config's ``env_options``) go to the task's
-factory: every built-in task takes ``rm`` (an RM file in either format, or a list of files
-for a round robin, see :mod:`rmjax.envs.task_options`), ``episode_length`` and ``gamma_rs``;
-the swimmer also ``iterations=None`` to keep MuJoCo's solver defaults; the cheetah any brax
-``halfcheetah`` keyword; the craft and water worlds ``map`` (see :mod:`rmjax.envs.craft` and
-:mod:`rmjax.envs.water`).
-
-Each name has a :class:`TaskEntry`: its factory plus what the rest of the code needs to know
-about the task (its default learner, the run settings it adds over the learner's defaults, the
-report's metric and plots). Nothing else in the code looks at task names.
-
-**User tasks by import path.** Besides a registered name, ``name`` may be an import path to a
-function returning a :class:`Task`: ``"package.module:function"`` (the module is imported
-as usual; the current directory is searched too, as ``python -m`` does) or
-``"path/to/file.py:function"`` (the file is loaded; a relative path is relative to the
-current directory, or to :func:`add_search_dir`'s directory; the file's directory is put on
-``sys.path`` so it can import its neighbours). The function is called with the
-``env_options`` as keywords. It may declare, as attributes of the function:
-
-- ``default_learner``: the learner a run uses unless the config names one (else the
-  learner registry's ``default_for`` its :func:`action_space`: tabular ``qlearning`` for
-  discrete actions, ``ddpg`` for continuous ones);
-- ``run_defaults``: run settings over the learner's defaults (``{"steps": 20000}``);
-- ``learner_defaults``: learner table -> settings, applied when the run's learner uses that
-  table (``{"ddpg": {"batch_size": 100}}``);
-- ``report_metric``: the report's ``auto`` metric (default ``reward_per_step``).
-
-Other tasks can also be added under a name with :func:`register`.
+office task) never imports MJX; ``overrides`` are a config's ``env_options``. Each name has
+a :class:`TaskEntry`: its factory plus what the rest of the code needs to know about the
+task (default learner, run defaults, the report's metric and plots); nothing else looks at
+task names. A name may also be an import path to a function returning a :class:`Task`
+(``package.module:function`` or ``path/to/file.py:function``); :func:`register` adds one
+under a name. The options each task takes and the attributes a user task may declare:
+docs/tasks.md, "Module notes: registry".
 """
 
 from __future__ import annotations

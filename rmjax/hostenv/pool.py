@@ -1,39 +1,14 @@
 """A vectorised pool of host environments stepped in parallel worker processes.
 
-:class:`HostEnvPool` runs ``num_envs`` Gymnasium-style environments (``reset(seed=) -> (obs,
-info)``, ``step(action) -> (obs, reward, terminated, truncated, info)``) spread over
-``num_workers`` processes (:mod:`rmjax.hostenv.worker`), each environment with a *labeller*
-that turns its step into propositions, reward features and event counts::
-
-    labeller(info_before, action, reward, info_after) -> (props bool[P], features f32[F],
-                                                          events f32[E])
-
-with ``labeller.prop_names``, ``labeller.feature_names`` and ``labeller.event_names``. The
-environment factory and the labeller are pickled to the workers (module-level classes or
-functions, ``functools.partial`` of them).
-
-Data path. Parent and workers map one shared memory block (a Linux ``memfd``) holding every
-array of the pool, one row per environment: actions in; observations, rewards, termination
-and truncation flags, props, features and events out. The parent writes the actions, sends
-each worker a one-word command over a socket and waits for the answers; each worker steps
-its environments in order and writes their rows. Nothing big is pickled.
-
-Episodes. The pool never resets an environment on its own: an episode may also end because
-of the reward machine, which the caller steps in JAX (:mod:`rmjax.hostenv.task`), so the
-caller resets the environments whose episodes ended with :meth:`HostEnvPool.reset`. Every
-episode of every environment has its own seed, ``episode_seed(seed, row, episode)``, so
-environment ``row`` of a pool behaves as one environment reset with those seeds in turn (the
-pool-equals-single-env test).
-
-Failures. A worker runs in its own process group with whatever its environments start (a
-ViZDoom game is an engine process); the group is killed with it. A worker that dies (its
-socket closes), raises (its traceback comes back) or does
-not answer within ``step_timeout_s`` (hung) is killed and restarted with fresh environments;
-the episodes it was running are *dropped*: :meth:`step` marks those rows ``dropped`` (their
-outputs are zeros, their observation is the first one of a new episode) and
-``dropped_episodes`` counts them; ``restarts`` counts the restarts and ``failures`` keeps
-why. ``max_consecutive_failures`` failures of one worker without a good step in between
-raise :class:`HostEnvError` with the last traceback (a bug, not a flaky engine).
+:class:`HostEnvPool` runs ``num_envs`` Gymnasium-style environments over ``num_workers``
+processes (:mod:`rmjax.hostenv.worker`), each with a *labeller* ``labeller(info_before,
+action, reward, info_after) -> (props, features, events)``. Parent and workers share one
+memory block of every array, one row per environment; a step is a one-word command per worker
+over a socket. The pool never resets an environment on its own (the caller's reward machine
+may end an episode too); every episode has its own seed (:func:`episode_seed`). A worker that
+dies, raises or hangs is restarted and its episodes are dropped; repeated failures raise
+:class:`HostEnvError`. The data path, the seeding and the failure rules: docs/host_envs.md,
+"The pool" and "Module notes: pool".
 """
 
 from __future__ import annotations

@@ -1,36 +1,14 @@
 """The training loop of host tasks (:mod:`rmjax.hostenv`: ViZDoom): environments in a worker
 pool, the reward machine, the learner and its replay in jitted JAX.
 
-One iteration, as in the jitted loop (:mod:`rmjax.train.loop`): ``steps_per_iteration`` steps
-of ``num_envs`` environments, then the learner's driver learns from them
-(:func:`rmjax.train.drivers.make_learner`: any registered learner, its replay and CPB/CRM/RS
-through :class:`rmjax.experience.Experience`). What differs is where a step runs:
-
-1. ``act`` (jitted): the learner's actions for the current observations and RM states;
-2. the pool steps every environment in its worker process (:class:`HostEnvPool`) and returns
-   observations, the environment's flags and the labeller's props, features and events;
-3. ``post`` (jitted): :meth:`HostProduct.step` packs the labels, steps the RM (``step`` and the
-   CRM rows of ``step_all``), records the step as the product wrapper does, and folds it into
-   the episode statistics;
-4. the environments whose episodes ended (RM terminal, termination, truncation) are reset in
-   the pool; their RM states were reset in ``post``.
-
-After ``steps_per_iteration`` steps, ``learn`` (jitted, the learner state donated) stores the
-iteration's steps and runs the driver's updates (the hierarchical driver, HRM, also updates
-the acting state: the running options). A chunk is ``iterations_per_chunk``
-iterations (:func:`rmjax.train.loop.make_schedule`); after each one the metric row and the
-learner's diagnostics (:func:`rmjax.train.drivers.chunk_diagnostics`, from the iterations'
-``learn`` metrics) are recorded, the checkpoint written and ``progress_fn`` called, as
-:func:`rmjax.train.run.train`.
-
-Checkpoints hold the learner (with its replay), the RNG key, the statistics and the acting
-state, plus the pool's episode counters; environment states are not checkpointed (a ViZDoom
-game is not a pytree): a resumed run starts new episodes (seeded by the saved counters) and
-counts the interrupted ones (``interrupted_episodes``). So a resumed run continues the same
-learner and replay but is not bit-identical to an uninterrupted one. One seed per run (a pool
-per seed: run seeds as separate runs, e.g. a sweep). Greedy evaluation is not done on host
-tasks (``eval_*`` columns are NaN): the training curve over the last ``stats_window``
-episodes is the metric (seed 001 section 4.2).
+One iteration is the jitted loop's (:mod:`rmjax.train.loop`) with the environment step on the
+host: ``act`` (jitted) picks the actions, the :class:`HostEnvPool` steps the environments,
+``post`` (jitted, :meth:`HostProduct.step`) steps the RM and records the step, ended episodes
+are reset in the pool; then ``learn`` (jitted) stores the steps and runs the driver's
+updates. Chunks, metric rows, diagnostics and checkpoints are as :func:`rmjax.train.run.train`;
+environment states are not checkpointed, so a resumed run starts new episodes. One seed per
+run; no greedy evaluation. The steps in order and what resuming keeps: docs/host_envs.md, "How
+the training loop differs from the JAX-env loop" and "Module notes: host_loop".
 """
 
 from __future__ import annotations
