@@ -1,28 +1,13 @@
 """Tabular Q-learning, pure JAX and vmappable.
 
-The Q-table is ``f32[num_states, num_actions]``. The learner knows nothing of reward machines:
-under an RM its states are the product states ``cell * U + rm_state`` that the experience
-layer (:mod:`rmjax.experience`) builds, so the table is the original code's ``Q[cell][u][a]``
-laid out flat.
-
-API (SPEC 2.3 defaults: optimistic init 2.0, lr 0.5, epsilon 0.1, gamma 0.9):
-
-- ``init(key, spec, config=None) -> QState``; ``spec`` (:class:`TabularSpec`) holds the static
-  sizes, ``config`` (:class:`QConfig`) the scalar hyperparameters as array leaves (so seeds
-  or sweeps can vmap over them).
-- ``act(state, obs, key, explore) -> int32 action``: epsilon-greedy when ``explore`` (a bool,
-  may be traced), greedy otherwise; ties between maximal actions broken uniformly at random.
-  ``obs`` is an integer state (any leading shape).
-- ``update(state, batch, key) -> (state, metrics)``: the Q-learning update
-  ``Q[s,a] += lr * (r + gamma * (1 - terminal) * max_a' Q[s',a'] - Q[s,a])`` for every row of
-  ``batch`` (a :class:`~rmjax.agents.base.Transition`, any leading shape, flattened in C
-  order). Rows are applied *sequentially* (a ``lax.scan``), exactly as the original code loops
-  over its experiences, so rows hitting the same entry, or a row reading an entry an earlier
-  row wrote (a CRM step into a wall with an RM self-loop), are handled exactly.
-  ``TabularSpec(sequential=False)`` instead applies all rows at once (targets from the old
-  table, one scatter-add); that is exact when the rows' entries are distinct and no row
-  bootstraps from another row's entry.
-- ``greedy_policy(state) -> int32[num_states]``: the first maximal action of each state.
+The Q-table is ``f32[num_states, num_actions]``; under an RM its states are the product
+states ``cell * U + rm_state`` the experience layer builds (the original's ``Q[cell][u][a]``
+laid out flat). ``init(key, spec, config)``, ``act`` (epsilon-greedy, ties broken uniformly
+at random) and ``update`` (the Q-learning update for every row of a batch, applied in order
+as the original loops over its experiences; ``TabularSpec(sequential=False)`` applies them at
+once) with SPEC 2.3's defaults (optimistic init 2.0, lr 0.5, epsilon 0.1, gamma 0.9). The
+API in full and when the parallel update is exact: docs/learners.md, "Module notes:
+qlearning".
 """
 
 from __future__ import annotations

@@ -1,24 +1,13 @@
 """The RM product wrapper: environment x reward machine as one brax-style environment.
 
-The wrapped environment's observation gets ``one_hot(rm_state, U)`` appended, its reward is
-replaced by the RM's, and episodes end when the RM reaches its terminal, when the
-environment terminates, or at the time limit (a *truncation*, recorded separately in
-``info["truncation"]`` because the learner must still bootstrap through it). The wrapper
-auto-resets both the environment and the RM state.
-
-A round robin (an RM compiled from several, ``rm.initial_states[t]`` task t's start) moves to
-the next task at every reset; ``reset`` starts task 0 and ``reset_task(rng, t)`` task ``t``.
-
-Every step also records, under ``info["transition"]``, the ground transition a learner needs
-to build counterfactual experiences (``obs_env``, ``next_obs_env`` before the auto-reset,
-``label``, ``features``, ``env_terminated``, ``truncated``) and, under ``info["crm"]``, the RM's
-``step_all`` for this step's label: next state, reward and done of every RM state at once.
-
-``transition["crm_valid"]`` (bool[U]) marks the counterfactual rows the original code keeps
-(reward_machines' ``RewardMachineWrapper``): the row for state ``u`` only if some RM state
-moves to ``u`` under the *previous* step's label, so that ``u`` could be the RM state now;
-every state on an episode's first step (:func:`rmjax.experience.rows.reachable`). The real
-row is always valid.
+:class:`RMProductEnv` appends ``one_hot(rm_state, U)`` to the observation, replaces the
+reward by the RM's and ends episodes at the RM's terminal, the environment's termination or
+the time limit (a truncation, kept separate in ``info["truncation"]``); it auto-resets the
+environment and the RM state, moving a round robin to its next task. Every step records the
+ground transition (``info["transition"]``, with the reachable counterfactual rows
+``crm_valid``, as the original's ``RewardMachineWrapper``) and the RM's ``step_all``
+(``info["crm"]``) for the experience layer. The recorded fields in full:
+docs/architecture.md, "rmjax/envs" and "Module notes: product".
 """
 
 from __future__ import annotations

@@ -1,30 +1,15 @@
-"""Experience: what a learner trains on under CPB, CRM, RS and CRM-RS. The one place that
-knows the algorithms.
+"""Experience: what a learner trains on under CPB, CRM, RS and CRM-RS; the one place that
+knows the algorithms (:mod:`rmjax.experience.algorithms`: their names and rules).
 
-- :mod:`rmjax.experience.rows`: the rows of one step (the real row, the U counterfactual rows
-  in one gather, a row rebuilt from a stored ground transition, RS shaping).
-- :mod:`rmjax.experience.replay`: storing and sampling them (``rows`` and ``ground`` modes,
-  the reachable-state filter).
-- :mod:`rmjax.experience.prioritized`: prioritized replay over either mode (a sum tree, one
-  priority per stored (step, RM state) pair).
-- :mod:`rmjax.experience.abstract`: abstract-MDP shaping (``shaping = "abstract-mdp"``): a
-  potential learned online from an abstraction of the state (counts of abstract transitions
-  per action category, value iteration every K iterations, inside jit), added to the rows'
-  reward by the online driver as they are learnt and by the off-policy driver when they are
-  sampled (each stored row keeps its abstract states and category as replay row tags, so the
-  replay is shaped with the potential of sample time).
-- :mod:`rmjax.experience.algorithms`: the algorithm names and their rules (which drivers
-  accept which algorithm).
-- this module: the RS potential of a run (:func:`run_rm`, computed once, with the run's
-  ``gamma_rs``), the learner's view of an observation (the network input
-  ``obs_env ++ one_hot(rm_state)``, or a product-state index for tabular learners), and
-  :class:`Experience`, which the drivers (:mod:`rmjax.train.drivers`) use to turn what the
-  product wrapper recorded into learner batches.
-
-Algorithms (:mod:`rmjax.experience.algorithms`): ``cpb`` trains on the real row; ``crm`` on
-every counterfactual row (the reachable ones by default); ``rs`` and ``crm-rs`` the same with
-the reward shaped by the RM potential, ``r + gamma * Phi(u') - Phi(u)``, where ``gamma`` is the
-learner's discount and ``Phi = V`` of the RM under the run's ``gamma_rs`` (SPEC 1.2).
+- :mod:`rmjax.experience.rows`: the rows of one step (real, counterfactual, rebuilt, shaped);
+- :mod:`rmjax.experience.replay` and :mod:`rmjax.experience.prioritized`: storing and
+  sampling them;
+- :mod:`rmjax.experience.abstract`: abstract-MDP shaping, a potential learned online;
+- this module: the RS potential of a run (:func:`run_rm`), the learner's view of an
+  observation (:func:`network_input`, :func:`product_index`) and :class:`Experience`, which
+  the drivers (:mod:`rmjax.train.drivers`) use to turn what the product wrapper recorded into
+  learner batches. What each algorithm trains on: docs/learners.md, "How CPB, CRM and RS
+  reach a learner" and "Module notes: experience".
 """
 
 from __future__ import annotations

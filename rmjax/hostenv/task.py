@@ -1,25 +1,12 @@
 """Host tasks: a host environment (a factory the pool's workers call), its labeller and a
 compiled reward machine; and :class:`HostProduct`, the RM product of the JAX side.
 
-The host returns, per step and environment, the propositions, reward features and events its
-labeller computed; :meth:`HostProduct.step` (jitted, vmapped over the environments) packs
-the propositions into the RM's label, steps the RM with :class:`~rmjax.rm.CompiledRM`
-(``step`` and ``step_all``: the CRM rows) and records the same ``transition`` and ``crm``
-dicts as the JAX product wrapper (:mod:`rmjax.envs.product`), so the experience layer and the
-learners' drivers consume them unchanged. Episodes end where the RM reaches its terminal, the
-environment terminates or truncates (its time limit), or at ``episode_length`` agent steps;
-the caller then resets those environments in the pool.
-
-A dropped step (the pool's worker failed: no real transition exists) is recorded as a
-truncated self-transition ``obs -> obs`` with label 0, zero features and reward, and no valid
-counterfactual row (``crm_valid`` all false), which is how the replay knows not to store it
-under any algorithm (:func:`rmjax.experience.rows.real_steps`); it ends the episode, which is
-not counted among the finished episodes (docs/host_envs.md).
-
-:class:`HostProduct` also has the attributes the learner drivers read from an environment
-(``rm``, ``observation_size``, ``env_observation_size``, ``num_rm_states``, ``action_size``,
-``unwrapped.num_actions``, ``reset`` for the shapes of a transition), so
-:func:`rmjax.train.drivers.make_learner` builds any registered learner for a host task.
+:meth:`HostProduct.step` (jitted, vmapped over the environments) packs the labeller's
+propositions into the RM's label, steps the RM (``step`` and the CRM rows of ``step_all``) and
+records the same ``transition`` and ``crm`` dicts as the JAX product wrapper
+(:mod:`rmjax.envs.product`), so the experience layer and the drivers consume them unchanged;
+it also has the attributes the drivers read from an environment. Episode ends, how a dropped
+step is recorded, and the attributes: docs/host_envs.md, "Module notes: task".
 """
 
 from __future__ import annotations

@@ -1,25 +1,13 @@
 """rliable's aggregate statistics for the report (Agarwal et al., NeurIPS 2021).
 
-Every interval here is a stratified-bootstrap percentile 95% CI computed by
-``rliable.library`` (runs resampled within each task; two algorithms resampled
-independently for the probability of improvement):
-
-- :func:`interval_estimates`: IQM of final scores per algorithm.
-- :func:`probability_of_improvement`: P(X > Y), the probability that a run of algorithm X
-  scores higher than a run of Y on a task, averaged over tasks (rliable's
-  Mann-Whitney-U form).
-- :func:`performance_profiles`: the fraction of runs whose score exceeds tau, over a range of
-  thresholds tau.
-- :func:`iqm_over_steps`: the IQM at every evaluation point (sample-efficiency curves).
-
-:func:`report_sections` turns a report's runs into the markdown and figures
-(``plots/prob_improvement.png``, ``plots/performance_profiles.png``,
-``plots/iqm_over_steps.png``). rliable's bootstrap draws from NumPy's global generator;
-:func:`seeded` seeds it for one computation and restores it after.
-
-There is no fallback: when ``rliable.library`` cannot be imported (its dependency ``arch``
-fails to import with some pandas versions) :func:`rliable_library` raises a
-:class:`~rmjax.errors.UserError` that says how to fix the environment.
+Stratified-bootstrap 95% intervals from ``rliable.library``: the IQM of final scores
+(:func:`interval_estimates`), the probability of improvement
+(:func:`probability_of_improvement`), performance profiles (:func:`performance_profiles`) and
+the IQM at every evaluation point (:func:`iqm_over_steps`). :func:`report_sections` turns a
+report's runs into the markdown and figures under ``plots/``; :func:`seeded` seeds rliable's
+global generator for one computation. There is no fallback: without ``rliable.library``,
+:func:`rliable_library` raises a one-line :class:`~rmjax.errors.UserError`. Details:
+docs/experiments.md, "The report" and "Module notes: aggregates".
 """
 
 from __future__ import annotations

@@ -1,30 +1,15 @@
 """Checkpoints of the whole training carry, written atomically and incrementally.
 
-A checkpoint holds the carry of every seed (learner, replay buffer, environment states, RNG
-keys, statistics) plus host-side progress (chunks done, metric rows so far). Only the leaves
-are stored, in ``jax.tree.leaves`` order; the structure comes back from the template given to
-:func:`restore` (the same config builds the same structure).
-
-Layout in the run directory:
-
-- ``checkpoint.msgpack``: the manifest (``flax.serialization`` msgpack): progress, every small
-  leaf inline, and for each large leaf (the replay buffer's arrays) its dtype, shape and the
-  names of its blocks.
-- ``checkpoint.blocks/<hash>``: the large leaves' bytes in fixed-size blocks, named by their
-  content hash.
-
-Why blocks: the replay buffer is most of a checkpoint (about 100 MB per swimmer seed at
-capacity 1e6), and a chunk changes only the rows it wrote (a ring buffer), plus nothing at all
-of the part not yet filled. A save writes only the blocks whose content is not already on
-disk, so after the first save a chunk costs a few MB instead of the whole buffer.
-
-Atomicity: new blocks are written first (each to a temporary file, then renamed), then the
-manifest is replaced with ``os.replace``; blocks no longer referenced are deleted only after
-that. A process killed at any moment leaves the previous manifest and all of its blocks, or the
-new ones. A full disk raises :class:`CheckpointWriteError` (one line) and also leaves the
-previous checkpoint intact.
-
-Checkpoints of the earlier single-file format (every leaf inline) still restore.
+A checkpoint (:func:`save`, :func:`restore`) holds the leaves of every seed's carry (learner,
+replay, environment states, keys, statistics) plus host-side progress; the structure comes
+back from the template given to :func:`restore`. ``checkpoint.msgpack`` is the manifest
+(progress, small leaves inline); large leaves (the replay's arrays) are stored as
+content-named blocks under ``checkpoint.blocks/``, so a save writes only the blocks that
+changed. New blocks are written first, then the manifest is replaced; a kill at any moment
+leaves the previous checkpoint or the new one, and a full disk raises
+:class:`CheckpointWriteError`. Also the atomic file writes the store uses
+(:func:`atomic_write_bytes`, :func:`atomic_write_text`). The layout and why blocks:
+docs/architecture.md, "Module notes: checkpoint".
 """
 
 from __future__ import annotations

@@ -1,30 +1,12 @@
 """Experiment files: a TOML description of a set of runs, validated on load.
 
-Format (see ``docs/experiments.md``)::
-
-    name = "office"                       # results go to <results>/<name>/ (default: file stem)
-    description = "..."
-
-    [defaults]                            # any TrainConfig keys; lists here are plain values
-    seeds = 60
-    steps = 100_000
-
-    [[grid]]                              # one or more; list-valued keys expand as a product
-    env = ["office", "office-t3"]
-    algo = ["cpb", "crm", "rs", "crm-rs"]
-    # tag = "lr"                          # optional: appended to the run names of this table
-
-    [report]
-    metric = "auto"                       # or a metric column, or a table env -> column
-    threshold = 0.9                       # or a table env -> value; "steps to reach threshold"
-    window = 100                          # or a table env -> episodes: every run's stats_window
-    normalise = "best"                    # or "none": reward per step over the best reached
-
-Every run's settings are ``task_defaults(env)`` <- ``[report] window`` (as ``stats_window``)
-<- ``[defaults]`` <- the grid point, validated through
-:func:`rmjax.train.config.resolve_config`. Run names are derived deterministically:
-``<env>__<algo>`` plus ``__<key>=<value>`` for every other key that takes several values in its
-``[[grid]]`` table, plus ``__<tag>``.
+:func:`load_experiment` (a file) and :func:`parse_experiment` (its parsed table) give an
+:class:`Experiment`: its ``[defaults]``, every ``[[grid]]`` table expanded as a product
+(:func:`expand_grid`) into named :class:`Run` s (:func:`run_name`: ``<env>__<algo>`` plus the
+grid's varying keys and tag), and the ``[report]`` table (:class:`ReportSpec`). Every run's
+settings are ``task_defaults(env)`` <- ``[report] window`` <- ``[defaults]`` <- the grid point,
+validated through :func:`rmjax.train.config.resolve_config`. The format: docs/experiments.md,
+"File format" (and "Module notes: experiment", the annotated example).
 """
 
 from __future__ import annotations

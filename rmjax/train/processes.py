@@ -1,28 +1,13 @@
 """Seeds over processes: one JAX process per CPU core, each training its share of the seeds.
 
-Why processes. On a multi-core CPU, XLA offers two ways to use every core from one process:
-several CPU devices (``jax_num_cpu_devices``) with the seed axis sharded over them, or one
-device with XLA's intra-op threads. The second leaves most of the work (MJX's many small
-ops, the learner's 256-wide layers) on one core. The first hung at random under jaxlib
-0.10.2 until the cause was found (LAPACK QR calls of the orthogonal init deadlocking XLA's
-intra-op pool; ``rmjax.agents.networks.orthogonal`` avoids them). Separate processes share
-no thread pool at all, pin each worker to its core, and let a watchdog restart a worker that
-stops making progress, which one process cannot do for itself; ``benchmarks/
-bench_seed_scaling.py`` measures both layouts (``docs/performance.md``).
-
-Layout. ``plan_groups(S, P)`` gives each process the same number of seeds (so they all run one
-compiled program: the persistent compilation cache compiles it once); a seed count that does
-not divide evenly is padded with extra seeds whose results are dropped. Process ``g`` trains
-seeds ``config.seed + first .. + first + count - 1`` in ``<out_dir>/workers/<g>`` (its own
-checkpoint, so it resumes on its own) and is pinned to core ``g``. Seed ``i``'s keys are the
-ones a single-process run gives it (``PRNGKey(config.seed + i)``).
-
-Watchdog. The parent polls each worker's ``rows.json`` (rewritten atomically after every
-chunk). A worker with no new chunk for ``max(watchdog_s, 4 x its slowest chunk so far)`` is
-killed and restarted from its last checkpoint (before its first chunk, which includes start-up
-and compilation, the limit is at least ``startup_s``); after ``max_restarts`` restarts the run stops
-with :class:`TrainingStalled` (a one-line message, non-zero exit in the CLI). A worker that
-fails reports its error in ``error.json``; the parent stops the others and raises it.
+:func:`train_in_processes` splits the seeds evenly (:func:`plan_groups`; padding seeds whose
+results are dropped), trains each group in its own process pinned to its core, in
+``<out_dir>/workers/<g>`` with its own checkpoint, seed ``i`` keyed as in a single-process run,
+and merges their metric rows. A watchdog restarts a worker that stops making progress from its
+last checkpoint and raises :class:`TrainingStalled` after ``max_restarts``; a worker's error is
+raised in the parent. Why processes rather than several devices or threads in one, the layout
+and the watchdog's limits: docs/architecture.md, "Module notes: processes", and
+docs/performance.md.
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """Running episode statistics kept inside the jitted carry (one set per seed).
 
-How an episode ends, counted per step of the real transition:
-
-- ``rm_goal_terminals`` / ``rm_failure_terminals``: the RM reached its terminal through an
-  edge (not a fall-off, and not on a step where the environment terminated too). The edge is
-  a *failure* when its RM reward is negative (e.g. the swimmer's kill zone, -1000), a *goal*
-  otherwise (the office's +1, the cheetah's +1000; an RM whose goal edge pays only a control
-  cost would count as failures).
-- ``fall_offs``: no RM edge matched the label; ``env_terminations``: the environment ended
-  the episode itself (e.g. NaN physics). Time-limit truncations are not counted.
-
-Round robins (``num_tasks > 1``: office, craft-m1, several RM files) also keep each recent
-episode's task (``recent_tasks``), so that :func:`summarize` can split the window's mean
-reward per step into each task's share (``reward_per_step_parts``) and the host normalise
-every episode by its own task's optimum (:func:`rmjax.envs.grid_oracle.reference_rates`). A single
-task keeps no such field (``None``: no leaf, so its carry and checkpoints are unchanged).
-
-Every run also keeps the best reward per step of any completed episode so far, per task
-(``best_per_step``), for the report's ``normalise = "best"`` (the original's water export
-divides by the best episode of any agent on each task).
+:class:`EpisodeStats` (:func:`init_stats`, :func:`update_stats`) counts how episodes end
+(``rm_goal_terminals``, ``rm_failure_terminals``, ``fall_offs``, ``env_terminations``), keeps
+a window of recent episodes' returns and lengths, for a round robin each one's task (so a
+window's reward per step splits per task and normalises by each task's optimum), and the
+best reward per step per task for ``normalise = "best"``; :func:`summarize` gives the metric
+row's values. What each counter counts: docs/architecture.md, "Module notes: stats".
 """
 
 from __future__ import annotations
