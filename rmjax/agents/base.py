@@ -72,33 +72,12 @@ def _keep_actor_state(state, actor_state, ended):
 class Learner:
     """The functions of one built learner (all pure; jit/vmap/scan them freely).
 
-    - ``init(key) -> state``
-    - ``act(state, obs [N, ...], actor_state, key, explore) -> (actions [N, ...], actor_state)``;
-      greedy acting (``explore=False``) needs no actor state (pass ``None``).
-    - ``update(state, batch: Transition, key) -> (state, metrics)``: one learning step.
-    - ``init_actor_state(state, key, N)`` / ``end_episodes(state, actor_state, ended[N])``: what
-      acting keeps per environment (DDPG's per-episode perturbed actors); ``()`` by default.
-    - ``observe(state, obs [..., D], mask | None) -> state``: the inputs stored in the replay
-      (DDPG's observation normaliser); ``None`` when the learner keeps no statistics.
-    - ``adapt(state, obs [B, D], key) -> state``: a periodic adjustment from a sampled batch of
-      inputs every ``adapt_interval`` updates, once the replay holds a batch (DDPG's parameter
-      noise); ``None`` when there is none.
-    - ``is_finite(state) -> bool``: no NaN/inf in the parameters.
-    - ``count_steps(state, n) -> state``: called by the driver once per iteration, before
-      learning, with the number ``n`` of environment steps just collected (all environments);
-      a learner whose acting depends on the step (a DQN's epsilon schedule) keeps its own
-      counter this way. ``None``: not called.
-    - ``learning_starts``: off-policy driver, no updates until this many environment steps
-      were stored (Baselines' ``learning_starts``); 0 updates from the first iteration.
-    - ``priorities``: off-policy driver, a :class:`PrioritySpec` for prioritized replay
-      (``update`` then returns ``metrics[TD_ABS_KEY]``); ``None``: uniform replay.
-    - ``learn_record``: hierarchical driver (HRM), ``learn_record(state, actor_state, steps,
-      key) -> (state, actor_state, metrics)``: learns from the loop's record of one iteration
-      itself (labels, every RM state's step) and keeps its per-environment bookkeeping (the
-      current option) in the actor state; ``update`` is then unused.
-    - ``diagnostics(state, actor_state) -> dict name -> f32 scalar``: values of the state worth
-      tracking (the Q-table's mean, the exploration parameter now), read once per chunk for
-      ``learner.csv`` beside the chunk's mean of ``update``'s metrics; ``None``: none.
+    ``init``, ``act``, ``update`` and ``is_finite`` are required; the optional hooks
+    (``observe``, ``adapt``, ``count_steps``, ``learn_record``, ``diagnostics``, per-environment
+    actor state) and settings (``batch_size``, ``gamma``, ``learning_starts``, ``priorities``)
+    are what the drivers (:mod:`rmjax.train.drivers`) call or read. Every field, its signature
+    and when a driver uses it: docs/learners.md, "3. `build` and the `Learner` it returns" and
+    "Module notes: base.Learner".
     """
 
     init: Callable[[jax.Array], Any]
