@@ -60,8 +60,8 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
     assert ("**Fewer than 5 seeds** in `office-t3__cpb` (2), `office-t3__crm` (2)" in report
             or "**Fewer than 5 seeds** in `office-t3__crm` (2), `office-t3__cpb` (2)" in report)
     pngs = sorted(p.name for p in (exp_dir / "plots").glob("*.png"))
-    assert pngs == ["curves_office-t3.png", "final_iqm.png", "iqm_over_steps.png",
-                    "performance_profiles.png", "prob_improvement.png"]
+    assert pngs == ["curves_office-t3.png", "final_iqm.png", "greedy_curves_office-t3.png",
+                    "iqm_over_steps.png", "performance_profiles.png", "prob_improvement.png"]
     assert "## Probability of improvement" in report and "| office-t3 | crm | cpb |" in report
     for name in pngs:
         assert f"(plots/{name})" in report
@@ -97,7 +97,9 @@ def test_report_from_tiny_sweep(tmp_path, capsys):
         main(["sweep", str(ROOT / "experiments" / "smoke.toml"), "--results", str(tmp_path),
               "--no-progress"])
     assert info.value.code == 0
-    assert capsys.readouterr().err.count("already complete, skipped") == 2
+    out = capsys.readouterr()
+    assert out.err.count("already complete, skipped") == 2
+    assert "report.md (up to date: these results made it)" in out.out  # not regenerated
 
 
 def _fake_run(exp_dir: pathlib.Path, env: str, algo: str, finals, *, steps=(100, 200, 300),
@@ -453,3 +455,138 @@ def test_report_window_is_every_runs_stats_window():
         assert exp.report.normalise == "best", name
         assert {exp.report.metric_for(e) for e in exp.envs} == \
             {"normalized_by_best_reward_per_step"}, name
+
+
+# -- issue 28: greedy curves, default threshold, the IQM plot's limits, unchanged reports --------
+def _with_greedy(run_dir: pathlib.Path, scale: float = 1.0) -> None:
+    """Add the greedy columns a training run records beside its exploring ones."""
+    df = pd.read_csv(run_dir / "metrics.csv")
+    df["normalized_eval_reward_per_step"] = (df["normalized_reward_per_step"] * scale).clip(0, 1)
+    df.to_csv(run_dir / "metrics.csv", index=False)
+
+
+def test_greedy_curves_are_drawn_beside_the_training_curves(tmp_path, monkeypatch):
+    from rmjax.report import plots
+    from rmjax.report.markdown import greedy_metric, write_report
+    from rmjax.sweep.experiment import ReportSpec
+
+    drawn = []
+    real = plots.learning_curves
+    monkeypatch.setattr(plots, "learning_curves", lambda curves, metric, path, **k:
+                        drawn.append((metric, pathlib.Path(path).name, k.get("reference")))
+                        or real(curves, metric, path, **k))
+    exp_dir = tmp_path / "greedy"
+    rng = np.random.default_rng(0)
+    for algo in ("cpb", "crm"):
+        _with_greedy(_fake_run(exp_dir, "office", algo, rng.uniform(0.2, 0.9, 3)), 1.2)
+    _fake_run(exp_dir, "office-t3", "crm", rng.uniform(0.2, 0.9, 3))  # no greedy columns
+    report = write_report(exp_dir, ReportSpec(bootstrap_reps=20, swimmer_path=False,
+                                              reference="original")).read_text()
+    assert ("![learning curves for office](plots/curves_office.png) ![greedy evaluation curves "
+            "for office](plots/greedy_curves_office.png)") in report
+    assert (exp_dir / "plots" / "greedy_curves_office.png").read_bytes()[:4] == b"\x89PNG"
+    assert "greedy_curves_office-t3" not in report
+    assert not (exp_dir / "plots" / "greedy_curves_office-t3.png").exists()
+    # the original's curves are training curves: the overlay goes on the training figure only
+    by_file = {name: (metric, ref) for metric, name, ref in drawn}
+    assert by_file["curves_office.png"][0] == "normalized_reward_per_step"
+    assert by_file["curves_office.png"][1]  # the reference bands
+    assert by_file["greedy_curves_office.png"] == ("normalized_eval_reward_per_step", None)
+    frame = pd.DataFrame({"reward_per_step": [1.0], "eval_reward_per_step": [math.nan]})
+    assert greedy_metric("reward_per_step", [frame]) is None  # never evaluated
+    frame["eval_reward_per_step"] = [0.5]
+    assert greedy_metric("reward_per_step", [None, frame]) == "eval_reward_per_step"
+    assert greedy_metric("eval_reward_per_step", [frame]) is None  # already greedy
+
+
+def test_a_normalised_metric_has_a_default_threshold(tmp_path):
+    from rmjax.report.markdown import write_report
+    from rmjax.sweep.experiment import DEFAULT_NORMALIZED_THRESHOLD, ReportSpec
+
+    assert DEFAULT_NORMALIZED_THRESHOLD == 0.9
+    assert ReportSpec().threshold_for("office") == 0.9  # normalized_reward_per_step
+    assert ReportSpec().threshold_for("swimmer-circle") is None  # reward_per_step
+    assert ReportSpec(threshold=0.5).threshold_for("office") == 0.5  # set: it wins
+    spec = ReportSpec(threshold={"office": 0.7, "swimmer-circle": 1.0})
+    assert [spec.threshold_for(e) for e in ("office", "office-t3", "swimmer-circle")] == \
+        [0.7, 0.9, 1.0]
+    assert ReportSpec(metric="reward_per_step").threshold_for("office") is None
+
+    exp_dir = tmp_path / "thr"
+    _fake_run(exp_dir, "office", "cpb", [0.95, 1.0, 0.5])  # seeds reach 0.9 at 300, 300, never
+    report = write_report(exp_dir, ReportSpec(bootstrap_reps=20, swimmer_path=False)).read_text()
+    assert "Metric: `normalized_reward_per_step`; threshold 0.9." in report
+    row = next(line for line in report.splitlines() if line.startswith("| cpb"))
+    assert "| steps to 0.9 | seeds reaching |" in report and "| 300 | 2/3 |" in row
+    assert "*steps to threshold*" in report
+    # a metric that is not normalised and no threshold: neither the column nor its description
+    plain = tmp_path / "plain"
+    _fake_run(plain, "office", "cpb", [0.5, 0.6], metric="reward_per_step")
+    report = write_report(plain, ReportSpec(metric="reward_per_step", bootstrap_reps=20,
+                                            swimmer_path=False)).read_text()
+    assert "steps to" not in report and "threshold" not in report
+
+
+def test_every_algorithm_is_inside_the_final_iqm_axes():
+    """Office's RS scored 0 with the interval [0, 0]: its bar's left end is a sticky edge,
+    which margins do not pass, and it sat on the axes' left edge."""
+    from rmjax.report.plots import comparison_xlim, final_comparison_figure
+
+    panels = [{"title": "office", "metric": "m", "estimates": {
+                  "cpb": (0.08, 0.07, 0.09), "crm": (1.0, 1.0, 1.0), "rs": (0.0, 0.0, 0.0)}},
+              {"title": "office-t3", "metric": "m", "estimates": {
+                  "cpb": (0.99, 0.973, 1.011), "crm": (1.006, 0.987, 1.027)}},
+              {"title": "one", "metric": "m", "estimates": {"cpb": (0.5, 0.5, 0.5)}}]
+    fig = final_comparison_figure(panels)
+    for ax, panel in zip(fig.axes, panels):
+        lo, hi = ax.get_xlim()
+        values = [v for e in panel["estimates"].values() for v in e]
+        assert lo < min(values) and max(values) < hi, (panel["title"], lo, hi)
+    assert comparison_xlim([(np.nan, np.nan, np.nan)]) == (0.0, 1.0)
+
+
+def test_an_unchanged_report_is_not_rewritten(tmp_path):
+    """update_report (what a sweep calls at its end) skips a report made from exactly these
+    inputs and rewrites it when a run's metrics, a report setting or one of its files changed."""
+    import os
+
+    from rmjax.report import fingerprint
+    from rmjax.report.markdown import report_is_current, update_report, write_report
+    from rmjax.sweep.experiment import ReportSpec
+
+    exp_dir = tmp_path / "same"
+    rng = np.random.default_rng(0)
+    runs = [_fake_run(exp_dir, "office", a, rng.uniform(0.2, 0.9, 3)) for a in ("cpb", "crm")]
+    spec = ReportSpec(bootstrap_reps=20, swimmer_path=False)
+    report = exp_dir / "report.md"
+    assert not report_is_current(exp_dir, spec)
+    path, written = update_report(exp_dir, spec)
+    assert path == report and written and (exp_dir / fingerprint.FILE).is_file()
+
+    def age():  # an old mtime, so that any rewrite shows
+        os.utime(report, ns=(10**9, 10**9))
+
+    def rewritten(**kw) -> bool:
+        age()
+        _, was = update_report(exp_dir, kw.get("spec", spec))
+        assert was == (report.stat().st_mtime_ns != 10**9)
+        return was
+
+    assert not rewritten()  # unchanged
+    assert not rewritten(spec=ReportSpec(bootstrap_reps=20, swimmer_path=False))  # equal spec
+    assert rewritten(spec=ReportSpec(bootstrap_reps=30, swimmer_path=False))  # a setting
+    assert rewritten()  # back to 20 resamples: changed again
+    assert not rewritten()
+    metrics = runs[1] / "metrics.csv"
+    df = pd.read_csv(metrics)
+    df.loc[df.index[-1], "normalized_reward_per_step"] = 0.123  # a run's results changed
+    df.to_csv(metrics, index=False)
+    assert rewritten() and not rewritten()
+    (exp_dir / "plots" / "final_iqm.png").unlink()  # a file of the report is gone
+    assert rewritten() and (exp_dir / "plots" / "final_iqm.png").is_file()
+    _fake_run(exp_dir, "office", "rs", [0.1, 0.2, 0.3])  # a new run
+    assert rewritten() and "`office__rs`" in report.read_text()
+    # `rmjax plot` (write_report) always writes, and leaves the fingerprint current
+    age()
+    write_report(exp_dir, spec)
+    assert report.stat().st_mtime_ns != 10**9 and report_is_current(exp_dir, spec)

@@ -143,7 +143,8 @@ def sweep_command(experiment_file, results, only, launcher, address, ray_cpus_pe
                            watchdog_s=watchdog, tensorboard=not no_tensorboard)
     _final_table(result, console)
     if not no_report:
-        click.echo(f"report: {result.directory / 'report.md'}")
+        click.echo(f"report: {result.directory / 'report.md'}" + (
+            "" if result.report_written else " (up to date: these results made it)"))
     if result.failed:
         raise SystemExit(1)
 

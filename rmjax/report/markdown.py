@@ -22,9 +22,11 @@ import numpy as np
 
 from rmjax import storage
 from rmjax.errors import UserError
+from rmjax.report import fingerprint
 from rmjax.report.aggregates import final_values
 from rmjax import store
-from rmjax.sweep.experiment import BEST_NORMALIZED_METRIC, ReportSpec
+from rmjax.sweep.experiment import (BEST_NORMALIZED_METRIC, DEFAULT_NORMALIZED_THRESHOLD,
+                                    ReportSpec)
 from rmjax.store.checkpoint import atomic_write_text
 
 PLOTS_DIR = "plots"
@@ -274,6 +276,24 @@ def baseline_as_label(baseline: str | None, stat_tasks: list[tuple]) -> str | No
     return baseline
 
 
+GREEDY_COUNTERPART = {"reward_per_step": "eval_reward_per_step",
+                      "normalized_reward_per_step": "normalized_eval_reward_per_step",
+                      "episode_return": "eval_return"}
+
+
+def greedy_metric(metric: str, frames) -> str | None:
+    """The greedy-evaluation column that matches the training ``metric`` (``eval_*``), when
+    one of ``frames`` (metrics DataFrames) has a value in it; None otherwise (the metric is
+    already a greedy one, has no greedy counterpart, or the runs did not evaluate)."""
+    col = GREEDY_COUNTERPART.get(metric)
+    if col is None:
+        return None
+    for df in frames:
+        if df is not None and col in df.columns and df[col].notna().any():
+            return col
+    return None
+
+
 def _markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -382,6 +402,7 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         raise UserError(f"{exp_dir}: no runs with results (expected <run>/config.json and "
                         "<run>/metrics.csv)")
     do_path = spec.swimmer_path if swimmer_path is None else swimmer_path
+    inputs = fingerprint.inputs_fingerprint(exp_dir, spec, _report_options(do_path, location))
     plot_dir = exp_dir / PLOTS_DIR
     plot_dir.mkdir(exist_ok=True)
 
@@ -402,14 +423,20 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         out += [description.strip(), ""]
     devices = sorted({r.record.get("device", "?") for r in runs})
     commits = sorted({str(r.record.get("git_commit")) for r in runs})
+    any_threshold = any(spec.threshold_for(env) is not None for env in envs)
     out += [f"Generated {datetime.datetime.now().isoformat(timespec='seconds')} from "
             f"`{location or exp_dir}` ({len(runs)} runs; device: {', '.join(devices)}; "
             f"git commit: {', '.join(c[:12] for c in commits)}).", "",
             "Each run trains all its seeds in one vmapped call; runs execute one after the "
             "other (or as Ray tasks). Final values are each seed's metric at its last "
-            "evaluation point; *steps to threshold* is the median over seeds of the first "
-            "evaluation point whose metric reaches the threshold (*never* when the median "
-            "seed does not reach it).", ""]
+            "evaluation point" + (
+                "; *steps to threshold* is the median over seeds of the first evaluation "
+                "point whose metric reaches the threshold (*never* when the median seed does "
+                "not reach it; a normalised metric's threshold is "
+                f"{DEFAULT_NORMALIZED_THRESHOLD:g} unless `[report] threshold` sets one)"
+                if any_threshold else "") + ". *Greedy* curves show the greedy policy's "
+            "evaluation episodes at each evaluation point (`eval_*` columns), beside the "
+            "training curves (the exploring policy's episodes).", ""]
 
     comparison_panels = []
     by_metric: dict[str, list[tuple[str, dict[str, np.ndarray]]]] = {}
@@ -460,9 +487,21 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         overlay = reference.task_overlay(spec.reference, env, env_runs, labels, metric,
                                          steps=spec.reference_steps)
         plots.learning_curves([(lab, r.metrics) for lab, r in zip(labels, env_runs)], metric,
-                              curve_path, title=f"{env}: {metric.replace('_', ' ')}",
+                              curve_path, title=f"{env}: {metric.replace('_', ' ')} (training)",
                               threshold=threshold, reference=overlay and overlay.bands)
-        out += [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})", ""]
+        images = [f"![learning curves for {env}]({PLOTS_DIR}/{curve_path.name})"]
+        greedy = greedy_metric(metric, [r.metrics for r in env_runs])
+        if greedy is not None:
+            # The reference overlay stays on the training figure: the original's curves are
+            # training curves.
+            greedy_path = plot_dir / f"greedy_curves_{_file_slug(env)}.png"
+            plots.learning_curves([(lab, r.metrics) for lab, r in zip(labels, env_runs)],
+                                  greedy, greedy_path,
+                                  title=f"{env}: {greedy.replace('_', ' ')} (greedy)",
+                                  threshold=threshold)
+            images.append(f"![greedy evaluation curves for {env}]"
+                          f"({PLOTS_DIR}/{greedy_path.name})")
+        out += [" ".join(images), ""]
         if overlay is not None:
             out += overlay.lines
             notes += overlay.notes
@@ -563,7 +602,37 @@ def write_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
         out += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     path = exp_dir / "report.md"
     atomic_write_text(path, "\n".join(out))
+    fingerprint.write(exp_dir, inputs, path, plot_dir)
     return path
+
+
+def _report_options(swimmer_path: bool, location: str | None) -> dict:
+    return {"swimmer_path": bool(swimmer_path), "location": location}
+
+
+def report_is_current(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
+                      swimmer_path: bool | None = None) -> bool:
+    """Whether ``exp_dir``'s report was made from exactly its present inputs (runs, settings,
+    rmjax source; :mod:`rmjax.report.fingerprint`) and all its files are still there. Always
+    False for a remote ``exp_dir``."""
+    if storage.is_remote(exp_dir):
+        return False
+    exp_dir = pathlib.Path(exp_dir)
+    if not exp_dir.is_dir():
+        return False
+    spec = spec or load_report_spec(exp_dir)
+    do_path = spec.swimmer_path if swimmer_path is None else swimmer_path
+    inputs = fingerprint.inputs_fingerprint(exp_dir, spec, _report_options(do_path, None))
+    return fingerprint.is_current(exp_dir, inputs)
+
+
+def update_report(exp_dir: str | pathlib.Path, spec: ReportSpec | None = None, *,
+                  swimmer_path: bool | None = None) -> tuple[pathlib.Path, bool]:
+    """``(report path, written)``: :func:`write_report` unless the report is current
+    (:func:`report_is_current`), as a rerun of a finished, unchanged sweep finds it."""
+    if report_is_current(exp_dir, spec, swimmer_path=swimmer_path):
+        return storage.path(exp_dir) / "report.md", False
+    return write_report(exp_dir, spec, swimmer_path=swimmer_path), True
 
 
 def _write_remote_report(exp_dir, spec: ReportSpec | None, swimmer_path: bool | None):

@@ -92,8 +92,26 @@ def interval_estimates(score_dict: dict[str, np.ndarray], reps: int = 2000,
     return aggregates.interval_estimates(score_dict, reps, seed), aggregates.METHOD
 
 
+def comparison_xlim(estimates, pad: float = 0.08) -> tuple[float, float]:
+    """x limits that hold every ``(iqm, lo, hi)`` with ``pad`` of the span either side. Set
+    by hand because a bar's left end is a sticky edge that margins do not pass, which cut
+    the lowest algorithm off at the left."""
+    vals = np.array([v for e in estimates for v in e], dtype=float)
+    vals = vals[np.isfinite(vals)]
+    if not vals.size:
+        return 0.0, 1.0
+    lo, hi = float(vals.min()), float(vals.max())
+    span = hi - lo if hi > lo else max(abs(hi), 1.0) * 0.1
+    return lo - pad * span, hi + pad * span
+
+
 def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Path:
     """One panel per entry ``{"title", "metric", "estimates": {algo: (iqm, lo, hi)}}``."""
+    return style.save(final_comparison_figure(panels), path)
+
+
+def final_comparison_figure(panels: list[dict]):
+    """The figure :func:`final_comparison` saves."""
     plt = style.pyplot()
     n = max(1, len(panels))
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 0.5 + 0.55 * max(
@@ -106,12 +124,12 @@ def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Pa
             ax.barh(i, hi - lo, left=lo, height=0.6, color=color, alpha=0.35)
             ax.plot([m, m], [i - 0.3, i + 0.3], color=color, lw=2.5)
         ax.set_yticks(range(len(algos)), algos)
-        ax.margins(x=0.15)
+        ax.set_xlim(*comparison_xlim(panel["estimates"].values()))
         ax.invert_yaxis()
         ax.set_title(panel["title"], fontsize=9)
         ax.set_xlabel(f"IQM {panel['metric'].replace('_', ' ')}", fontsize=8)
         ax.grid(axis="x", alpha=0.3)
-    return style.save(fig, path)
+    return fig
 
 
 # -- swimmer: the head's path of a trained policy ----------------------------------------------

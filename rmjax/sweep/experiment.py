@@ -47,8 +47,16 @@ GRID_META_KEYS = ("tag",)
 # The report's metric under normalise = "best" (rmjax.report.markdown.add_best_normalized).
 BEST_NORMALIZED_METRIC = "normalized_by_best_reward_per_step"
 NORMALISE = ("none", "best")
+# Steps to threshold without [report] threshold, for a metric normalised against the optimum
+# (or the best run): 0.9 of it.
+DEFAULT_NORMALIZED_THRESHOLD = 0.9
 Episodes = Annotated[int, pydantic.Field(ge=1)]
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+def is_normalized(metric: str) -> bool:
+    """A metric normalised against an optimum or the best run (1 = as good as that)."""
+    return metric.startswith("normalized_")
 
 
 class ReportSpec(pydantic.BaseModel):
@@ -60,7 +68,9 @@ class ReportSpec(pydantic.BaseModel):
         "auto", description="metric column for curves/report; 'auto': the task's own (its "
         "registry entry: normalised for office, reward_per_step otherwise)")
     threshold: float | dict[str, float] | None = pydantic.Field(
-        None, description="'steps to reach threshold' (a number or a table env -> number)")
+        None, description="'steps to reach threshold' (a number or a table env -> number); "
+        f"default: {DEFAULT_NORMALIZED_THRESHOLD:g} for a normalised metric (normalized_*), "
+        "none otherwise")
     bootstrap_reps: int = pydantic.Field(2000, ge=10, description="bootstrap resamples (IQM CIs)")
     swimmer_path: bool = pydantic.Field(True, description="roll out a trained swimmer policy")
     events: list[str] = pydantic.Field(
@@ -151,9 +161,12 @@ class ReportSpec(pydantic.BaseModel):
         return self.window
 
     def threshold_for(self, env: str) -> float | None:
-        if isinstance(self.threshold, dict):
-            return self.threshold.get(env)
-        return self.threshold
+        """The threshold set for ``env``, else :data:`DEFAULT_NORMALIZED_THRESHOLD` when its
+        metric is normalised (``normalized_*``), else None."""
+        given = self.threshold.get(env) if isinstance(self.threshold, dict) else self.threshold
+        if given is not None:
+            return given
+        return DEFAULT_NORMALIZED_THRESHOLD if is_normalized(self.metric_for(env)) else None
 
 
 class ExperimentFile(pydantic.BaseModel):

@@ -8,7 +8,8 @@ Each run trains all its seeds in one vmapped, device-sharded call
 (:func:`rmjax.train.runner.run_to_dir`); runs execute one after the other (or as Ray tasks with
 the Ray launcher). A finished run (``summary.json`` with ``"complete": true``) is skipped; an
 unfinished one resumes from its checkpoint, so killing a sweep at any moment loses at most the
-work since the last checkpoint of the run in progress and nothing that had finished.
+work since the last checkpoint of the run in progress and nothing that had finished. The
+report is rewritten only when its inputs changed (:func:`rmjax.report.markdown.update_report`).
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ class SweepResult:
     experiment: Experiment
     directory: pathlib.Path
     outcomes: list[RunOutcome]
+    # True: report.md written now; False: already up to date with these results (not
+    # rewritten); None: no report asked for.
+    report_written: bool | None = None
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -183,11 +187,12 @@ def run_sweep(experiment: Experiment, results: str | pathlib.Path = "results", *
 
     order = {r.name: i for i, r in enumerate(runs)}
     outcomes.sort(key=lambda o: order[o.name])
+    written = None
     if write_report:
-        from rmjax.report.markdown import write_report as _write
+        from rmjax.report.markdown import update_report
 
-        _write(exp_dir, experiment.report)
-    return SweepResult(experiment, exp_dir, outcomes)
+        _, written = update_report(exp_dir, experiment.report)
+    return SweepResult(experiment, exp_dir, outcomes, written)
 
 
 def _output_failure(exc: BaseException, exp_dir: pathlib.Path) -> bool:
