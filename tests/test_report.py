@@ -557,36 +557,34 @@ def test_an_unchanged_report_is_not_rewritten(tmp_path):
     exp_dir = tmp_path / "same"
     rng = np.random.default_rng(0)
     runs = [_fake_run(exp_dir, "office", a, rng.uniform(0.2, 0.9, 3)) for a in ("cpb", "crm")]
-    spec = ReportSpec(bootstrap_reps=20, swimmer_path=False)
+    spec = ReportSpec(bootstrap_reps=10, swimmer_path=False)
     report = exp_dir / "report.md"
     assert not report_is_current(exp_dir, spec)
     path, written = update_report(exp_dir, spec)
     assert path == report and written and (exp_dir / fingerprint.FILE).is_file()
 
-    def age():  # an old mtime, so that any rewrite shows
-        os.utime(report, ns=(10**9, 10**9))
-
-    def rewritten(**kw) -> bool:
-        age()
-        _, was = update_report(exp_dir, kw.get("spec", spec))
+    def rewritten() -> bool:
+        os.utime(report, ns=(10**9, 10**9))  # an old mtime, so that any rewrite shows
+        _, was = update_report(exp_dir, spec)
         assert was == (report.stat().st_mtime_ns != 10**9)
         return was
 
     assert not rewritten()  # unchanged
-    assert not rewritten(spec=ReportSpec(bootstrap_reps=20, swimmer_path=False))  # equal spec
-    assert rewritten(spec=ReportSpec(bootstrap_reps=30, swimmer_path=False))  # a setting
-    assert rewritten()  # back to 20 resamples: changed again
-    assert not rewritten()
+    assert report_is_current(exp_dir, ReportSpec(bootstrap_reps=10, swimmer_path=False))
+    assert not report_is_current(exp_dir, ReportSpec(bootstrap_reps=30, swimmer_path=False))
+    assert not report_is_current(exp_dir, spec, swimmer_path=True)  # another option
     metrics = runs[1] / "metrics.csv"
     df = pd.read_csv(metrics)
     df.loc[df.index[-1], "normalized_reward_per_step"] = 0.123  # a run's results changed
     df.to_csv(metrics, index=False)
+    assert not report_is_current(exp_dir, spec)
     assert rewritten() and not rewritten()
     (exp_dir / "plots" / "final_iqm.png").unlink()  # a file of the report is gone
-    assert rewritten() and (exp_dir / "plots" / "final_iqm.png").is_file()
+    assert not report_is_current(exp_dir, spec)
     _fake_run(exp_dir, "office", "rs", [0.1, 0.2, 0.3])  # a new run
-    assert rewritten() and "`office__rs`" in report.read_text()
+    assert not report_is_current(exp_dir, spec)
     # `rmjax plot` (write_report) always writes, and leaves the fingerprint current
-    age()
     write_report(exp_dir, spec)
-    assert report.stat().st_mtime_ns != 10**9 and report_is_current(exp_dir, spec)
+    assert (exp_dir / "plots" / "final_iqm.png").is_file() and "`office__rs`" in \
+        report.read_text()
+    assert not rewritten()

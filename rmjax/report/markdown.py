@@ -1,11 +1,13 @@
 """``<results>/<experiment>/report.md`` and ``plots/`` from the stored results alone.
 
 For every task: a table per algorithm (seeds, steps, final metric median and 25th/75th
-percentiles, steps to reach the threshold, wall time, device), the learning curves, and for
-tasks whose registry entry asks for it (the swimmer) the path of a trained policy; then the
-IQM comparison of the final point. ``[report] normalise = "best"`` first adds each run's
-reward per step over the best any run reached on the task (:func:`add_best_normalized`).
-``rmjax plot DIR`` calls :func:`write_report` without training.
+percentiles, steps to reach the threshold, wall time, device), the training curves with the
+greedy evaluation curves beside them, and for tasks whose registry entry asks for it (the
+swimmer) the path of a trained policy; then the IQM comparison of the final point.
+``[report] normalise = "best"`` first adds each run's reward per step over the best any run
+reached on the task (:func:`add_best_normalized`). ``rmjax plot DIR`` calls
+:func:`write_report` without training; a sweep calls :func:`update_report`, which leaves a
+report made from the same inputs as it is (:mod:`rmjax.report.fingerprint`).
 """
 
 from __future__ import annotations
