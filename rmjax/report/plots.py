@@ -1,13 +1,15 @@
 """Figures from stored results (matplotlib, Agg backend, PNG files).
 
 - :func:`learning_curves`: the metric (running average of reward per step, normalised for
-  office) against environment steps; mean over seeds with the 25th-75th percentile band, one
-  line per algorithm, one figure per task; with ``[report] reference``, the published
-  results' median and 25th-75th band beside each (:mod:`rmjax.report.reference`).
+  office; or its greedy evaluation counterpart) against environment steps; mean over seeds
+  with the 25th-75th percentile band, one line per algorithm, one figure per task; with
+  ``[report] reference``, the published results' median and 25th-75th band beside each
+  (:mod:`rmjax.report.reference`).
 - :func:`final_comparison`: IQM of the final-point metric with stratified-bootstrap 95%
   confidence intervals (rliable), one panel per task (plus an aggregate over tasks sharing a
-  normalised metric). The probability of improvement, performance profiles and IQM curves
-  over training are in :mod:`rmjax.report.aggregates`.
+  normalised metric), each panel's limits holding every interval. The probability of
+  improvement, performance profiles and IQM curves over training are in
+  :mod:`rmjax.report.aggregates`.
 - :func:`swimmer_path`: the head's path of a trained swimmer policy (one greedy episode from
   the run's checkpoint) over the quadrant map and the kill zone.
 """
@@ -112,6 +114,8 @@ def final_comparison(panels: list[dict], path: str | pathlib.Path) -> pathlib.Pa
 
 def final_comparison_figure(panels: list[dict]):
     """The figure :func:`final_comparison` saves."""
+    from matplotlib.ticker import MaxNLocator
+
     plt = style.pyplot()
     n = max(1, len(panels))
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 0.5 + 0.55 * max(
@@ -125,6 +129,9 @@ def final_comparison_figure(panels: list[dict]):
             ax.plot([m, m], [i - 0.3, i + 0.3], color=color, lw=2.5)
         ax.set_yticks(range(len(algos)), algos)
         ax.set_xlim(*comparison_xlim(panel["estimates"].values()))
+        # long tick labels (-0.00019) must not run into each other
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=4))
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
         ax.invert_yaxis()
         ax.set_title(panel["title"], fontsize=9)
         ax.set_xlabel(f"IQM {panel['metric'].replace('_', ' ')}", fontsize=8)
