@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import html
 import json
 import os
 import re
@@ -13,6 +14,7 @@ import sys
 import pytest
 
 from rmjax.cli import main
+from rmjax.cli.rm_cmd import load_rm_arg
 
 from conftest import ROOT, SHARED_ICARTE_RMS
 
@@ -102,11 +104,40 @@ def test_dot(capsys, tmp_path):
 def test_dot_image(capsys, tmp_path, monkeypatch):
     png = tmp_path / "rm.png"
     if shutil.which("dot"):
-        code, _, _ = run_main(capsys, "rm", "dot", "office_t3", "-o", str(png))
-        assert code == 0 and png.read_bytes()[:4] == b"\x89PNG"
+        code, _, err = run_main(capsys, "rm", "dot", "office_t3", "-o", str(png))
+        assert code == 0 and png.read_bytes()[:4] == b"\x89PNG" and "(graphviz)" in err
     monkeypatch.setattr(shutil, "which", lambda name: None)  # as without Graphviz
-    code, _, err = run_main(capsys, "rm", "dot", "office_t3", "-o", str(tmp_path / "y.svg"))
-    assert code == 2 and "Graphviz is not installed" in err and ".dot output works" in err
+    svg = tmp_path / "y.svg"
+    code, _, err = run_main(capsys, "rm", "dot", "swimmer_circle", "-o", str(svg))
+    assert code == 0 and "(matplotlib)" in err
+    text = svg.read_text()
+    assert text.lstrip().startswith(("<?xml", "<svg")) and "</svg>" in text
+    # Text stays text: every state name and every edge's guard and reward is in the drawing.
+    rm = load_rm_arg("swimmer_circle")
+    for u in [*rm.states, *rm.terminal]:
+        assert f">{u}<" in text, u
+    for e in rm.edges:
+        assert html.escape(e.formula_text, quote=False) in text, e.formula_text
+    assert "-1000" in text and "control" in text
+    for suffix, magic in ((".png", b"\x89PNG"), (".pdf", b"%PDF")):
+        out = tmp_path / f"z{suffix}"
+        code, _, _ = run_main(capsys, "rm", "dot", "office_t3", "-o", str(out))
+        assert code == 0 and out.read_bytes()[:4] == magic
+    code, _, err = run_main(capsys, "rm", "dot", "office_t3", "-o", str(tmp_path / "g.svg"),
+                            "--engine", "graphviz")
+    assert code == 2 and "Graphviz is not installed" in err and "--engine matplotlib" in err
+
+
+def test_draw_layout_puts_states_in_columns_by_distance():
+    from rmjax.rm.draw import layout
+
+    rm = load_rm_arg("office_t3")
+    pos = layout(rm)
+    assert set(pos) == {*rm.states, *rm.terminal}
+    x = {u: p[0] for u, p in pos.items()}
+    # 0 -> {2, 3} -> 4 -> terminal 1, left to right
+    assert x[0] < x[2] == x[3] < x[4] < x[1]
+    assert len(set(pos.values())) == len(pos)  # no two states drawn on top of each other
 
 
 def test_error_in_a_subprocess():

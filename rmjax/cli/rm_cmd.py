@@ -1,5 +1,5 @@
-"""``rmjax rm ...``: inspect reward machine files (show, transition table, Graphviz, check,
-convert to the native format).
+"""``rmjax rm ...``: inspect reward machine files (show, transition table, DOT text or a
+drawing, check, convert to the native format).
 
 ``FILE`` is a path to a ``.txt`` (original format) or ``.rm`` (native) file, or the name of
 a built-in RM (``office_t3``, ``swimmer_circle``, ... as listed by ``rmjax.rm.builtin_names``)
@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
-import subprocess
 
 import click
 from rich.console import Console
@@ -21,8 +19,8 @@ from rich.table import Table
 from rmjax.cli import cli
 from rmjax.errors import UserError
 from rmjax.rm import RewardMachine, builtin, builtin_names, load, potentials, transition_rows
+from rmjax.rm.draw import ENGINES, IMAGE_FORMATS, draw, to_dot
 
-IMAGE_FORMATS = ("png", "svg", "pdf")
 DOT_SUFFIXES = (".dot", ".gv")
 
 
@@ -125,55 +123,29 @@ def table(file: str, as_json: bool) -> None:
     Console(soft_wrap=False).print(out)
 
 
-def dot_source(rm: RewardMachine) -> str:
-    """Graphviz DOT of the RM: one node per state (terminal: double circle), labelled edges."""
-    import graphviz
-
-    g = graphviz.Digraph(rm.name, graph_attr={"rankdir": "LR"}, node_attr={"shape": "circle"})
-    g.node("__start__", label="", shape="point")
-    for u in rm.states:
-        g.node(f"s_{u}", label=_state(u))
-    for u in rm.terminal:
-        g.node(f"s_{u}", label=_state(u), shape="doublecircle")
-    g.edge("__start__", f"s_{rm.initial}")
-    for e in rm.edges:
-        reward = e.reward.function or e.reward.to_text()
-        g.edge(f"s_{e.source}", f"s_{e.target}", label=f"{e.formula_text} / {reward}")
-    return g.source
-
-
 @rm_group.command("dot")
 @click.argument("file")
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
-              help="Write to this file: .dot/.gv (DOT) or .png/.svg/.pdf (needs Graphviz's "
-                   "`dot` program). Without it, DOT goes to stdout.")
-def dot(file: str, output: str | None) -> None:
-    """Graphviz rendering of the RM."""
+              help="Write to this file: .dot/.gv (DOT text) or a .png/.svg/.pdf drawing. "
+                   "Without it, DOT goes to stdout.")
+@click.option("--engine", type=click.Choice(ENGINES), default="auto", show_default=True,
+              help="Who draws an image: Graphviz's `dot` program, or matplotlib (no system "
+                   "program needed); auto: Graphviz where `dot` is on PATH, else matplotlib.")
+def dot(file: str, output: str | None, engine: str) -> None:
+    """The RM as Graphviz DOT text, or drawn as an image (no Graphviz needed)."""
     rm = load_rm_arg(file)
-    source = dot_source(rm)
     if output is None:
-        click.echo(source, nl=False)
+        click.echo(to_dot(rm), nl=False)
         return
     suffix = pathlib.Path(output).suffix.lower()
     if suffix in DOT_SUFFIXES:
-        _write(output, source)
+        _write(output, to_dot(rm))
         return
     if suffix.lstrip(".") not in IMAGE_FORMATS:
         raise UserError(f"unknown output type {suffix or '(none)'!r}: expected .dot, .gv, "
                         + ", ".join("." + f for f in IMAGE_FORMATS), path=output)
-    dot_exe = shutil.which("dot")
-    if dot_exe is None:
-        raise UserError("Graphviz is not installed (no `dot` program on PATH), so no image "
-                        "can be rendered; .dot output works without it (-o out.dot, or no -o)",
-                        path=output)
-    try:
-        subprocess.run([dot_exe, f"-T{suffix[1:]}", "-o", output], input=source.encode(),
-                       check=True, capture_output=True, timeout=60)
-    except subprocess.CalledProcessError as exc:
-        msg = exc.stderr.decode(errors="replace").strip().splitlines()
-        raise UserError(f"Graphviz failed: {msg[0] if msg else exc}", path=output) from None
-    except subprocess.TimeoutExpired:
-        raise UserError("Graphviz took more than 60 s", path=output) from None
+    used = draw(rm, output, engine=engine)
+    click.echo(f"wrote {output} ({used})", err=True)
 
 
 def _write(path: str, text: str) -> None:

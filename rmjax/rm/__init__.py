@@ -8,6 +8,8 @@ Public API:
   :func:`potentials` (RS potentials, ``Phi = V``).
 - :func:`swimmer_laps_rm`, :func:`to_native_text`, :func:`transition_rows`,
   :func:`label_mask`, :func:`label_props`.
+- :func:`to_dot` (Graphviz DOT text), :func:`draw` (a PNG/SVG/PDF drawing; Graphviz or,
+  without it, matplotlib), what ``rmjax rm dot`` writes.
 - :func:`lint`: sizes and warnings (unreachable states, dead ends, unused propositions, edges
   never taken), what ``rmjax rm check`` prints.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 from rmjax.rm.compile import (compile_rm, compile_tables, label_mask, label_props, potentials,
                               value_iteration)
 from rmjax.rm.compiled import MAX_PROPS, CompiledRM, RMStep
+from rmjax.rm.draw import draw, to_dot
 from rmjax.rm.formula import And, Const, Formula, Not, Or, Prop
 from rmjax.rm.library import (builtin, builtin_names, builtin_path, load, loads,
                               swimmer_laps_rm, to_native_text, transition_rows)
@@ -29,7 +32,7 @@ __all__ = [
     "MAX_PROPS", "And", "CompiledRM", "Const", "Edge", "Formula", "LintResult", "Not", "Or",
     "Prop",
     "RMStep", "RewardMachine", "RewardTerm", "Transition", "builtin", "builtin_names",
-    "builtin_path", "compile_rm", "compile_tables", "label_mask", "label_props", "lint", "load",
-    "loads", "parse_native", "parse_original", "potentials", "swimmer_laps_rm",
-    "to_native_text", "transition_rows", "value_iteration",
+    "builtin_path", "compile_rm", "compile_tables", "draw", "label_mask", "label_props", "lint",
+    "load", "loads", "parse_native", "parse_original", "potentials", "swimmer_laps_rm",
+    "to_dot", "to_native_text", "transition_rows", "value_iteration",
 ]
