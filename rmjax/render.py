@@ -10,7 +10,10 @@ and the GIF that ``rmjax eval --video`` writes.
   drawing of the bodies' positions (``xpos``, projected on x-y) with PIL.
 
 Every frame carries an overlay: the step, the reward of that step and the return so far, and
-the RM state's name (``u0``, ``wait_a`` ...).
+the RM state's name (``u0``, ``wait_a`` ...). The swimmer's frames also show its task's floor,
+as the seed's Figure 3 does: the quadrant boundaries (the axes x = 0 and y = 0, quadrants
+A..D) and the kill zone (a red disc of radius 0.25 at the origin), drawn into the MuJoCo scene
+or onto the 2-D drawing (:class:`FloorMarks`), and the caption names the head's quadrant.
 
 The path's suffix picks the format (:func:`write_video`): ``.gif`` is written with PIL,
 ``.mp4`` (H.264, ``yuv420p``, so that browsers and ordinary players show it) with the ffmpeg
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -168,8 +172,63 @@ def mujoco_backend() -> str:
     return os.environ["MUJOCO_GL"]
 
 
+@dataclass(frozen=True)
+class FloorMarks:
+    """What a task marks on the floor (x-y plane): a disc of ``kill_radius`` at the origin and
+    the quadrants, ``name -> (sign of x, sign of y)``, split by the axes."""
+
+    kill_radius: float
+    quadrants: dict
+
+    def quadrant_of(self, x: float, y: float) -> str:
+        """The name of the quadrant holding (x, y) (x >= 0 and y >= 0 count as positive),
+        with ``, kill zone`` inside the disc."""
+        sx, sy = (1 if x >= 0 else -1), (1 if y >= 0 else -1)
+        name = next((n for n, s in self.quadrants.items() if s == (sx, sy)), "?")
+        return name + (", kill zone" if x * x + y * y < self.kill_radius ** 2 else "")
+
+
+KILL_RGBA = (0.85, 0.1, 0.1, 0.6)  # the MuJoCo scene's kill disc
+AXIS_RGBA = (0.15, 0.15, 0.15, 1.0)
+KILL_FILL = (245, 175, 175)  # the 2-D drawing's kill disc, and its outline
+KILL_EDGE = (200, 30, 30)
+AXIS_COLOR = (110, 110, 110)
+FLOOR_HALF = 3.0  # the axes are drawn from -3 to 3 m
+
+
+def swimmer_marks() -> FloorMarks:
+    from rmjax.envs import swimmer
+
+    return FloorMarks(swimmer.KILL_RADIUS, dict(swimmer.QUADRANTS))
+
+
+def add_floor_marks(scene, marks: FloorMarks) -> int:
+    """Append the kill disc and the two axes to a ``mujoco.MjvScene`` (after
+    ``update_scene``), as flat geoms just above the floor; returns how many were added (fewer
+    where the scene is full)."""
+    import mujoco
+
+    eye = np.eye(3).flatten()
+    shapes = [
+        (mujoco.mjtGeom.mjGEOM_CYLINDER, [marks.kill_radius, 0.002, 0.0],  # radius, half height
+         [0.0, 0.0, 0.004], KILL_RGBA),
+        (mujoco.mjtGeom.mjGEOM_BOX, [FLOOR_HALF, 0.008, 0.002], [0.0, 0.0, 0.006], AXIS_RGBA),
+        (mujoco.mjtGeom.mjGEOM_BOX, [0.008, FLOOR_HALF, 0.002], [0.0, 0.0, 0.006], AXIS_RGBA),
+    ]
+    added = 0
+    for kind, size, pos, rgba in shapes:
+        if scene.ngeom >= scene.maxgeom:
+            break
+        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], kind, np.asarray(size, float),
+                            np.asarray(pos, float), eye, np.asarray(rgba, np.float32))
+        scene.ngeom += 1
+        added += 1
+    return added
+
+
 class _MujocoDrawer:
-    def __init__(self, mj_model, width: int = 480, height: int = 360, side_view: bool = False):
+    def __init__(self, mj_model, width: int = 480, height: int = 360, side_view: bool = False,
+                 marks: FloorMarks | None = None):
         mujoco_backend()
         import mujoco
 
@@ -180,6 +239,7 @@ class _MujocoDrawer:
         self.backend = "2-D fallback"
         self.size = (width, height)
         self.side_view = side_view
+        self.marks = marks
         import warnings
 
         try:
@@ -207,6 +267,8 @@ class _MujocoDrawer:
         if self.renderer is not None:
             self.camera.lookat[:] = self.data.subtree_com[0] if self.model.nbody > 1 else 0
             self.renderer.update_scene(self.data, camera=self.camera)
+            if self.marks is not None:
+                add_floor_marks(self.renderer.scene, self.marks)
             return Image.fromarray(self.renderer.render())
         return self._fallback()
 
@@ -214,7 +276,10 @@ class _MujocoDrawer:
         """Where the body is: the root's x, y (the camera follows it)."""
         q = np.asarray(qpos)
         second = "z" if self.side_view else "y"  # the cheetah's root joints: x, z, angle
-        return f"root x {q[0]:+.2f}  {second} {q[1]:+.2f}" if len(q) > 1 else ""
+        if len(q) <= 1:
+            return ""
+        where = f" (quadrant {self.marks.quadrant_of(q[0], q[1])})" if self.marks else ""
+        return f"root x {q[0]:+.2f}  {second} {q[1]:+.2f}{where}"
 
     def _fallback(self):
         from PIL import Image, ImageDraw
@@ -227,6 +292,8 @@ class _MujocoDrawer:
         scale = min(w, h) / 4.0  # 4 m across, centred on the bodies
         px = lambda p: (w / 2 + (p[0] - centre[0]) * scale,  # noqa: E731
                         h / 2 - (p[1] - centre[1]) * scale)
+        if self.marks is not None:
+            self._draw_marks(draw, px, scale)
         pts = [px(p) for p in pos]
         if len(pts) > 1:
             draw.line(pts, fill=(30, 90, 200), width=6)
@@ -235,6 +302,19 @@ class _MujocoDrawer:
         draw.text((4, h - 16), f"centre ({centre[0]:.2f}, {centre[1]:.2f})", fill=(0, 0, 0),
                   font=_font(12))
         return img
+
+    def _draw_marks(self, draw, px, scale: float) -> None:
+        """The axes (quadrant boundaries), the quadrant letters and the kill disc."""
+        (x0, y0), (x1, y1) = px((-FLOOR_HALF, 0.0)), px((FLOOR_HALF, 0.0))
+        draw.line([x0, y0, x1, y1], fill=AXIS_COLOR, width=1)
+        (x0, y0), (x1, y1) = px((0.0, -FLOOR_HALF)), px((0.0, FLOOR_HALF))
+        draw.line([x0, y0, x1, y1], fill=AXIS_COLOR, width=1)
+        font = _font(18)
+        for name, (sx, sy) in self.marks.quadrants.items():
+            cx, cy = px((1.2 * sx, 1.2 * sy))
+            draw.text((cx - 6, cy - 10), name, fill=AXIS_COLOR, font=font)
+        (cx, cy), r = px((0.0, 0.0)), self.marks.kill_radius * scale
+        draw.ellipse([cx - r, cy - r, cx + r, cy + r], fill=KILL_FILL, outline=KILL_EDGE, width=2)
 
     def close(self) -> None:
         if self.renderer is not None:
@@ -269,8 +349,11 @@ def drawer_for(env):
     if frame_shape is not None:  # a host task that sees frames (ViZDoom)
         return _HostFrameDrawer(frame_shape)
     if hasattr(inner, "mj_model"):
+        from rmjax.envs.swimmer import SwimmerEnv
+
         return _MujocoDrawer(inner.mj_model,
-                             side_view=getattr(inner, "camera_view", "top") == "side")
+                             side_view=getattr(inner, "camera_view", "top") == "side",
+                             marks=swimmer_marks() if isinstance(inner, SwimmerEnv) else None)
     if isinstance(inner, GridEnv) or hasattr(inner, "grid"):  # office, craft, a user grid
         return _GridDrawer(inner)
     raise UserError(f"no renderer for task '{env.task.name}' ({type(inner).__name__}); "

@@ -173,3 +173,55 @@ def test_eval_swimmer_video(tmp_path):
     n, size, _ = mp4_frames(mp4)
     assert n == json.loads(proc.stdout)["video"]["frames"] and 2 <= n <= 9
     assert size == (480, 400)  # 396 padded to the macroblock
+
+
+def _has_colour(img, rgb) -> bool:
+    import numpy as np
+
+    return bool((np.asarray(img.convert("RGB")) == np.asarray(rgb, np.uint8)).all(-1).any())
+
+
+def test_swimmer_frames_show_the_quadrants_and_the_kill_zone():
+    """The swimmer's frames mark its floor (the seed's Figure 3): the kill disc and the axes,
+    on the 2-D drawing and as geoms in the MuJoCo scene; the office's frames do not."""
+    import mujoco
+    import numpy as np
+
+    import rmjax.envs
+    from rmjax import render
+
+    env = rmjax.envs.make("swimmer-circle")
+    drawer = render.drawer_for(env)
+    try:
+        drawer.renderer, gl = None, drawer.renderer  # the 2-D drawing, with or without GL
+        qpos = np.zeros(env.unwrapped.mj_model.nq)
+        qpos[:2] = (0.3, -0.4)
+        img = drawer.frame(qpos)
+        assert _has_colour(img, render.KILL_FILL) and _has_colour(img, render.KILL_EDGE)
+        assert _has_colour(img, render.AXIS_COLOR)
+        assert "quadrant C" in drawer.caption(qpos)
+        qpos[:2] = (-0.1, 0.1)
+        assert "quadrant A, kill zone" in drawer.caption(qpos)
+        drawer.renderer = gl
+    finally:
+        drawer.close()
+    # The MuJoCo scene (what mujoco.Renderer draws): a disc of the kill radius at the origin,
+    # and the two axes.
+    model = env.unwrapped.mj_model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    scene = mujoco.MjvScene(model, maxgeom=100)
+    mujoco.mjv_updateScene(model, data, mujoco.MjvOption(), None, mujoco.MjvCamera(),
+                           mujoco.mjtCatBit.mjCAT_ALL, scene)
+    n0 = scene.ngeom
+    assert render.add_floor_marks(scene, render.swimmer_marks()) == 3 and scene.ngeom == n0 + 3
+    disc, *axes = [scene.geoms[i] for i in range(n0, n0 + 3)]
+    assert disc.type == mujoco.mjtGeom.mjGEOM_CYLINDER
+    np.testing.assert_allclose(disc.size[:2], [0.25, 0.25])
+    np.testing.assert_allclose(disc.pos[:2], [0, 0])
+    assert sorted(int(np.argmax(g.size)) for g in axes) == [0, 1]  # along x and along y
+
+    office = rmjax.envs.make("office-t3")
+    grid = render.drawer_for(office)
+    frame = grid.frame(0)  # the agent in cell 0
+    assert not _has_colour(frame, render.KILL_FILL) and not _has_colour(frame, render.KILL_EDGE)
