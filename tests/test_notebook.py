@@ -1,4 +1,5 @@
-"""notebooks/explore.ipynb runs headless top to bottom (small budgets) and is stored clean."""
+"""notebooks/explore.ipynb runs headless top to bottom (small budgets) and is stored with the
+outputs of a run at its default budgets (``python notebooks/make_explore.py --execute``)."""
 
 from __future__ import annotations
 
@@ -13,10 +14,19 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 
-def test_notebook_is_stored_without_outputs():
+def test_notebook_is_stored_with_its_outputs():
     nb = nbformat.read(NOTEBOOK, as_version=4)
     code = [c for c in nb.cells if c.cell_type == "code"]
-    assert code and all(not c.outputs and c.execution_count is None for c in code)
+    # Run top to bottom in one kernel, every cell, none failed.
+    assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), \
+        "store it executed: python notebooks/make_explore.py --execute"
+    outputs = [o for c in code for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs)
+    assert "shortest episode: 29 steps" in text and "the same tables as the built-in office_t2: True" in text
+    assert "cpb:" in text and "crm:" in text and "RM deliver_mail.rm" in text
+    kinds = {k for o in outputs for k in o.get("data", {})}
+    assert "image/svg+xml" in kinds and "image/png" in kinds  # the RM drawing, the curves
 
 
 def test_notebook_matches_its_generator():
@@ -45,3 +55,4 @@ def test_notebook_executes(monkeypatch, tmp_path):
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
                    for o in c.outputs)
     assert "shortest episode: 29 steps" in text and "crm:" in text and "cpb:" in text
+    assert "the same tables as the built-in office_t2: True" in text

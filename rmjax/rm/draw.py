@@ -131,10 +131,9 @@ def _unit(dx: float, dy: float) -> tuple[float, float]:
 
 
 def _draw_matplotlib(rm: RewardMachine, path, fmt: str) -> None:
+    # A Figure without pyplot: no backend is chosen or changed (a notebook keeps its own).
     import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
     from matplotlib.patches import Circle, FancyArrowPatch
     from matplotlib.path import Path
 
@@ -149,7 +148,8 @@ def _draw_matplotlib(rm: RewardMachine, path, fmt: str) -> None:
     width = (max(xs) - min(xs)) + 2 * _DX
     height = (max(ys) - min(ys)) + 3 * _DY
     with matplotlib.rc_context({"svg.fonttype": "none"}):
-        fig, ax = plt.subplots(figsize=(max(4.0, width * 0.9), max(2.5, height * 0.9)))
+        fig = Figure(figsize=(max(4.0, width * 0.9), max(2.5, height * 0.9)))
+        ax = fig.add_subplot()
         ax.set_aspect("equal")
         ax.axis("off")
         label_box = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.85}
@@ -198,5 +198,3 @@ def _draw_matplotlib(rm: RewardMachine, path, fmt: str) -> None:
             fig.savefig(path, format=fmt, bbox_inches="tight", dpi=150)
         except OSError as exc:
             raise UserError(f"cannot write: {exc.strerror or exc}", path=str(path)) from None
-        finally:
-            plt.close(fig)
