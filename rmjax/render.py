@@ -188,7 +188,7 @@ class FloorMarks:
         return name + (", kill zone" if x * x + y * y < self.kill_radius ** 2 else "")
 
 
-KILL_RGBA = (0.85, 0.1, 0.1, 0.6)  # the MuJoCo scene's kill disc
+KILL_RGBA = (0.95, 0.15, 0.15, 0.7)  # the MuJoCo scene's kill disc
 AXIS_RGBA = (0.15, 0.15, 0.15, 1.0)
 KILL_FILL = (245, 175, 175)  # the 2-D drawing's kill disc, and its outline
 KILL_EDGE = (200, 30, 30)
@@ -203,24 +203,29 @@ def swimmer_marks() -> FloorMarks:
 
 
 def add_floor_marks(scene, marks: FloorMarks) -> int:
-    """Append the kill disc and the two axes to a ``mujoco.MjvScene`` (after
-    ``update_scene``), as flat geoms just above the floor; returns how many were added (fewer
-    where the scene is full)."""
+    """Append the kill disc, the two axes and the quadrants' letters (labels of small dots)
+    to a ``mujoco.MjvScene`` after ``update_scene``, just above the floor; returns how many
+    geoms were added (fewer where the scene is full)."""
     import mujoco
 
     eye = np.eye(3).flatten()
     shapes = [
         (mujoco.mjtGeom.mjGEOM_CYLINDER, [marks.kill_radius, 0.002, 0.0],  # radius, half height
-         [0.0, 0.0, 0.004], KILL_RGBA),
-        (mujoco.mjtGeom.mjGEOM_BOX, [FLOOR_HALF, 0.008, 0.002], [0.0, 0.0, 0.006], AXIS_RGBA),
-        (mujoco.mjtGeom.mjGEOM_BOX, [0.008, FLOOR_HALF, 0.002], [0.0, 0.0, 0.006], AXIS_RGBA),
-    ]
+         [0.0, 0.0, 0.004], KILL_RGBA, ""),
+        (mujoco.mjtGeom.mjGEOM_BOX, [FLOOR_HALF, 0.008, 0.002], [0.0, 0.0, 0.006], AXIS_RGBA, ""),
+        (mujoco.mjtGeom.mjGEOM_BOX, [0.008, FLOOR_HALF, 0.002], [0.0, 0.0, 0.006], AXIS_RGBA, ""),
+    ] + [(mujoco.mjtGeom.mjGEOM_SPHERE, [0.02, 0.0, 0.0], [1.2 * sx, 1.2 * sy, 0.01], AXIS_RGBA,
+          name) for name, (sx, sy) in marks.quadrants.items()]
     added = 0
-    for kind, size, pos, rgba in shapes:
+    for kind, size, pos, rgba, label in shapes:
         if scene.ngeom >= scene.maxgeom:
             break
-        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], kind, np.asarray(size, float),
-                            np.asarray(pos, float), eye, np.asarray(rgba, np.float32))
+        geom = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(geom, kind, np.asarray(size, float), np.asarray(pos, float), eye,
+                            np.asarray(rgba, np.float32))
+        geom.label = label
+        if rgba == KILL_RGBA:
+            geom.emission = 0.6  # lit from above, a translucent red reads as near black
         scene.ngeom += 1
         added += 1
     return added

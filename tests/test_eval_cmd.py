@@ -214,14 +214,51 @@ def test_swimmer_frames_show_the_quadrants_and_the_kill_zone():
     mujoco.mjv_updateScene(model, data, mujoco.MjvOption(), None, mujoco.MjvCamera(),
                            mujoco.mjtCatBit.mjCAT_ALL, scene)
     n0 = scene.ngeom
-    assert render.add_floor_marks(scene, render.swimmer_marks()) == 3 and scene.ngeom == n0 + 3
-    disc, *axes = [scene.geoms[i] for i in range(n0, n0 + 3)]
+    assert render.add_floor_marks(scene, render.swimmer_marks()) == 7 and scene.ngeom == n0 + 7
+    disc, ax1, ax2, *letters = [scene.geoms[i] for i in range(n0, n0 + 7)]
     assert disc.type == mujoco.mjtGeom.mjGEOM_CYLINDER
     np.testing.assert_allclose(disc.size[:2], [0.25, 0.25])
     np.testing.assert_allclose(disc.pos[:2], [0, 0])
-    assert sorted(int(np.argmax(g.size)) for g in axes) == [0, 1]  # along x and along y
+    assert sorted(int(np.argmax(g.size)) for g in (ax1, ax2)) == [0, 1]  # along x and along y
+    assert {g.label: tuple(np.sign(g.pos[:2])) for g in letters} == {
+        "A": (-1, 1), "B": (-1, -1), "C": (1, -1), "D": (1, 1)}
 
     office = rmjax.envs.make("office-t3")
     grid = render.drawer_for(office)
     frame = grid.frame(0)  # the agent in cell 0
     assert not _has_colour(frame, render.KILL_FILL) and not _has_colour(frame, render.KILL_EDGE)
+
+
+_RENDER_SWIMMER = """
+import numpy as np
+from rmjax import render
+import rmjax.envs
+env = rmjax.envs.make("swimmer-circle")
+for marks in (render.swimmer_marks(), None):
+    d = render._MujocoDrawer(env.unwrapped.mj_model, marks=marks)
+    qpos = np.zeros(env.unwrapped.mj_model.nq)
+    qpos[:2] = (0.5, 0.5)
+    a = np.asarray(d.frame(qpos).convert("RGB")).astype(int)
+    print(d.backend, int(((a[..., 0] > 2 * a[..., 1]) & (a[..., 0] > 2 * a[..., 2])).sum()))
+    d.close()
+"""
+
+
+@pytest.mark.slow
+def test_swimmer_render_shows_the_kill_zone_through_egl():
+    """Through mujoco.Renderer (EGL, set before mujoco is imported): the kill disc's red is
+    in the frame with the floor marks and not without them."""
+    import ctypes.util
+    import os
+    import subprocess
+    import sys
+
+    if not ctypes.util.find_library("EGL"):
+        pytest.skip("no libEGL: the frames are the 2-D drawing (tested above)")
+    proc = subprocess.run([sys.executable, "-c", _RENDER_SWIMMER], capture_output=True,
+                          text=True, timeout=600, env=dict(os.environ, MUJOCO_GL="egl"))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (b1, red_with), (b2, red_without) = [line.rsplit(" ", 1)
+                                         for line in proc.stdout.strip().splitlines()]
+    assert b1 == b2 == "mujoco.Renderer (egl)"
+    assert int(red_with) > 500 and int(red_without) == 0
