@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 EXPERIMENT ?= cpu
 JOBS   ?= 2
 
-.PHONY: venv venv-doom venv-gpu test test-slow sweep bench bench-quick clean
+.PHONY: venv venv-doom venv-gpu test test-slow sweep bench bench-quick lab clean
 
 venv: $(STAMP)
 
@@ -63,6 +63,10 @@ bench: $(STAMP)
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/run_all.py --quick $(BENCH_FLAGS)
+
+# JupyterLab (pinned in requirements.lock) on notebooks/explore.ipynb.
+lab: $(STAMP)
+	$(VENV)/bin/jupyter lab notebooks/explore.ipynb
 
 clean:
 	rm -rf $(VENV) .pytest_cache .jax_cache
