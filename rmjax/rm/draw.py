@@ -143,56 +143,63 @@ def _draw_matplotlib(rm: RewardMachine, path, fmt: str) -> None:
     for e in rm.edges:
         groups.setdefault((e.source, e.target), []).append(
             f"{e.formula_text} / {_reward_text(e)}")
-    xs = [p[0] for p in pos.values()]
-    ys = [p[1] for p in pos.values()]
-    width = (max(xs) - min(xs)) + 2 * _DX
-    height = (max(ys) - min(ys)) + 3 * _DY
+    # Geometry first (arrows as paths, labels as anchor points), so that the figure can be
+    # sized to what is drawn: about an inch per layout unit.
+    arrows, labels = [], []  # Path; (x, y, text, vertical alignment)
+    pts = [(x + sx * _R, y + sy * _R) for x, y in pos.values() for sx in (-1, 1) for sy in (-1, 1)]
+    for (u, v), lines in groups.items():
+        text = "\n".join(lines)
+        (x0, y0), (x1, y1) = pos[u], pos[v]
+        if u == v:  # a loop over the top of the node
+            a = (x0 + _R * math.cos(2.2), y0 + _R * math.sin(2.2))
+            b = (x0 + _R * math.cos(0.94), y0 + _R * math.sin(0.94))
+            arrows.append(Path([a, (x0 - 1.3 * _R, y0 + 3.0 * _R), (x0 + 1.3 * _R, y0 + 3.0 * _R),
+                                b], [Path.MOVETO, Path.CURVE4, Path.CURVE4, Path.CURVE4]))
+            labels.append((x0, y0 + 2.35 * _R, text, "bottom"))
+            pts.append((x0, y0 + 2.35 * _R + 0.3 * len(lines)))
+            continue
+        dx, dy = x1 - x0, y1 - y0
+        # Curve an edge that has a reverse twin, or that would cross nodes of its row.
+        bend = 0.0
+        if (v, u) in groups:
+            bend = 0.18
+        elif v in rm.terminal:  # below the row, clear of the nodes between
+            bend = 0.06 if dx > 0 else -0.06
+        elif abs(dy) < 1e-9 and abs(dx) > 1.5 * _DX:
+            bend = 0.22 if dx < 0 else -0.22
+        c = ((x0 + x1) / 2 + bend * dy * 2, (y0 + y1) / 2 - bend * dx * 2)
+        ua, ub = _unit(c[0] - x0, c[1] - y0), _unit(c[0] - x1, c[1] - y1)
+        a = (x0 + _R * ua[0], y0 + _R * ua[1])
+        b = (x1 + _R * ub[0], y1 + _R * ub[1])
+        arrows.append(Path([a, c, b], [Path.MOVETO, Path.CURVE3, Path.CURVE3]))
+        mid = (0.25 * a[0] + 0.5 * c[0] + 0.25 * b[0], 0.25 * a[1] + 0.5 * c[1] + 0.25 * b[1])
+        labels.append((mid[0], mid[1], text, "center"))
+        pts += [(mid[0], mid[1] + 0.2 * len(lines)), (mid[0], mid[1] - 0.2 * len(lines))]
+    x, y = pos[rm.initial]
+    arrows.append(Path([(x - 2.2 * _R, y), (x - _R, y)], [Path.MOVETO, Path.LINETO]))
+    pts.append((x - 2.4 * _R, y))
+    x_lo, x_hi = min(p[0] for p in pts) - 0.3, max(p[0] for p in pts) + 0.3
+    y_lo, y_hi = min(p[1] for p in pts) - 0.2, max(p[1] for p in pts) + 0.2
     with matplotlib.rc_context({"svg.fonttype": "none"}):
-        fig = Figure(figsize=(max(4.0, width * 0.9), max(2.5, height * 0.9)))
-        ax = fig.add_subplot()
+        fig = Figure(figsize=(max(2.0, x_hi - x_lo), max(1.5, y_hi - y_lo)))
+        ax = fig.add_axes((0, 0, 1, 1))
         ax.set_aspect("equal")
         ax.axis("off")
         label_box = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.85}
         arrow = {"arrowstyle": "-|>", "mutation_scale": 12, "lw": 1.0, "color": "0.2"}
-        for (u, v), lines in groups.items():
-            text = "\n".join(lines)
-            (x0, y0), (x1, y1) = pos[u], pos[v]
-            if u == v:  # a loop over the top of the node
-                a = (x0 + _R * math.cos(2.2), y0 + _R * math.sin(2.2))
-                b = (x0 + _R * math.cos(0.94), y0 + _R * math.sin(0.94))
-                loop = Path([a, (x0 - 1.3 * _R, y0 + 3.0 * _R), (x0 + 1.3 * _R, y0 + 3.0 * _R), b],
-                            [Path.MOVETO, Path.CURVE4, Path.CURVE4, Path.CURVE4])
-                ax.add_patch(FancyArrowPatch(path=loop, **arrow))
-                ax.text(x0, y0 + 2.35 * _R, text, ha="center", va="bottom", fontsize=7,
-                        bbox=label_box)
-                continue
-            dx, dy = x1 - x0, y1 - y0
-            # Curve an edge that has a reverse twin, or that would cross nodes of its row.
-            bend = 0.0
-            if (v, u) in groups:
-                bend = 0.18
-            elif v in rm.terminal:  # below the row, clear of the nodes between
-                bend = 0.06 if dx > 0 else -0.06
-            elif abs(dy) < 1e-9 and abs(dx) > 1.5 * _DX:
-                bend = 0.22 if dx < 0 else -0.22
-            c = ((x0 + x1) / 2 + bend * dy * 2, (y0 + y1) / 2 - bend * dx * 2)
-            ua, ub = _unit(c[0] - x0, c[1] - y0), _unit(c[0] - x1, c[1] - y1)
-            a = (x0 + _R * ua[0], y0 + _R * ua[1])
-            b = (x1 + _R * ub[0], y1 + _R * ub[1])
-            curve = Path([a, c, b], [Path.MOVETO, Path.CURVE3, Path.CURVE3])
+        for curve in arrows:
             ax.add_patch(FancyArrowPatch(path=curve, **arrow))
-            mid = (0.25 * a[0] + 0.5 * c[0] + 0.25 * b[0], 0.25 * a[1] + 0.5 * c[1] + 0.25 * b[1])
-            ax.text(mid[0], mid[1], text, ha="center", va="center", fontsize=7, bbox=label_box)
+        for lx, ly, text, va in labels:
+            ax.text(lx, ly, text, ha="center", va=va, fontsize=7, bbox=label_box)
         for u, (x, y) in pos.items():
             ax.add_patch(Circle((x, y), _R, fc="white", ec="0.1", lw=1.2, zorder=3))
             if u in rm.terminal:
                 ax.add_patch(Circle((x, y), _R * 0.82, fc="none", ec="0.1", lw=1.0, zorder=3))
             ax.text(x, y, str(u), ha="center", va="center", fontsize=8, zorder=4)
-        x, y = pos[rm.initial]
-        ax.add_patch(FancyArrowPatch((x - 2.2 * _R, y), (x - _R, y), **arrow))
-        ax.set_xlim(min(xs) - 1.2 * _DX / 2, max(xs) + _DX / 2)
-        ax.set_ylim(min(ys) - _DY, max(ys) + 1.6 * _DY)
-        ax.set_title(rm.name, fontsize=9)
+        ax.set_xlim(x_lo, x_hi)
+        ax.set_ylim(y_lo, y_hi)
+        ax.text(x_lo + 0.1, y_hi - 0.1, rm.name, ha="left", va="top", fontsize=9,
+                fontweight="bold")
         pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
         try:
             fig.savefig(path, format=fmt, bbox_inches="tight", dpi=150)
