@@ -40,6 +40,16 @@ import rmjax  # noqa: E402,F401  (sets jax_num_cpu_devices before any backend st
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
+if os.environ.get("RMJAX_COMPILE_REPORT"):  # per-test compile counts (tests/compile_report.py)
+    import compile_report  # noqa: E402
+
+    # absolute, because the CLI processes some tests start run in other directories
+    os.environ["RMJAX_COMPILE_REPORT"] = os.path.abspath(os.environ["RMJAX_COMPILE_REPORT"])
+    compile_report.install()
+    _site = str(ROOT / "tests" / "compile_report_site")
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        p for p in (_site, os.environ.get("PYTHONPATH")) if p)
+
 import pytest  # noqa: E402
 
 SHARED = ROOT.parent / "shared"
