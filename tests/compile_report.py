@@ -8,7 +8,7 @@ the pytest workers, and the CLI or seed-worker processes the tests start (confte
 same listeners once JAX is imported). Compiles are charged to the test named by
 ``PYTEST_CURRENT_TEST``, which child processes inherit.
 
-    python tests/compile_report.py PREFIX [--top 25]   # merged table, biggest compile totals first
+    python tests/compile_report.py PREFIX [--top 25]   # merged table, most compile CPU first
 
 Trace and lowering times are recorded too (``trace_s``, ``lower_s``): they are Python work
 that a shared jitted function also saves.
@@ -23,6 +23,7 @@ import json
 import os
 import sys
 import threading
+import time
 
 _BACKEND = "/jax/core/compile/backend_compile_duration"
 _TRACE = "/jax/core/compile/jaxpr_trace_duration"
@@ -39,10 +40,22 @@ def _test() -> str:
     return name.rsplit(" (", 1)[0]
 
 
+KEYS = ("compiles", "compile_s", "compile_cpu_s", "hits", "hit_s", "trace_s", "lower_s")
+
+
+def _blank() -> dict:
+    return {**{k: 0 if k in ("compiles", "hits") else 0.0 for k in KEYS}, "programs": {}}
+
+
 def _entry() -> dict:
-    return _stats.setdefault(_test(), {"compiles": 0, "compile_s": 0.0, "hits": 0,
-                                       "hit_s": 0.0, "trace_s": 0.0, "lower_s": 0.0,
-                                       "programs": {}})
+    return _stats.setdefault(_test(), _blank())
+
+
+def _on_scalar(event: str, value: float, **kwargs) -> None:
+    # JAX records the start of each timed phase as a scalar: note the CPU time there, so
+    # that compile seconds can also be read as CPU seconds (wall time grows with the load)
+    if event == _BACKEND:
+        _local.cpu0 = time.process_time()
 
 
 def _on_event(event: str, **kwargs) -> None:
@@ -53,6 +66,9 @@ def _on_event(event: str, **kwargs) -> None:
 def _on_duration(event: str, secs: float, **kwargs) -> None:
     if event == _BACKEND:
         entry = _entry()
+        cpu0 = getattr(_local, "cpu0", None)
+        cpu = time.process_time() - cpu0 if cpu0 is not None else 0.0
+        _local.cpu0 = None
         if getattr(_local, "hit", False):
             # the duration wraps the cache look-up too, so a hit is a read, not a compile
             _local.hit = False
@@ -61,6 +77,7 @@ def _on_duration(event: str, secs: float, **kwargs) -> None:
         else:
             entry["compiles"] += 1
             entry["compile_s"] += secs
+            entry["compile_cpu_s"] += cpu
             name = str(kwargs.get("fun_name", "?"))
             programs = entry["programs"]
             count, total = programs.get(name, (0, 0.0))
@@ -88,6 +105,7 @@ def install() -> None:
     _installed = True
     from jax import monitoring
 
+    monitoring.register_scalar_listener(_on_scalar)
     monitoring.register_event_listener(_on_event)
     monitoring.register_event_duration_secs_listener(_on_duration)
     atexit.register(_write)
@@ -95,15 +113,13 @@ def install() -> None:
 
 def merge(prefix: str) -> tuple[dict, int]:
     """The per-test totals over every process's file, and how many files there were."""
-    totals: dict = collections.defaultdict(lambda: {"compiles": 0, "compile_s": 0.0,
-                                                    "hits": 0, "hit_s": 0.0, "trace_s": 0.0,
-                                                    "lower_s": 0.0, "programs": {}})
+    totals: dict = collections.defaultdict(_blank)
     files = sorted(glob.glob(f"{prefix}.*.json"))
     for path in files:
         with open(path) as f:
             for test, entry in json.load(f)["tests"].items():
                 total = totals[test]
-                for key in ("compiles", "compile_s", "hits", "hit_s", "trace_s", "lower_s"):
+                for key in KEYS:
                     total[key] += entry[key]
                 for name, (count, secs) in entry["programs"].items():
                     c, s = total["programs"].get(name, (0, 0.0))
@@ -124,17 +140,16 @@ def main(argv: list[str]) -> int:
     if not totals:
         print(f"{args.prefix}: no report files ({args.prefix}.<pid>.json)", file=sys.stderr)
         return 1
-    rows = sorted(totals.items(), key=lambda kv: -kv[1]["compile_s"])
-    keys = ("compiles", "compile_s", "hits", "hit_s", "trace_s", "lower_s")
-    sums = {k: sum(e[k] for _, e in rows) for k in keys}
+    rows = sorted(totals.items(), key=lambda kv: -kv[1]["compile_cpu_s"])
+    sums = {k: sum(e[k] for _, e in rows) for k in KEYS}
     print(f"{n_files} process files, {len(rows)} tests; compiles {sums['compiles']}, "
-          f"compile {sums['compile_s']:.1f} s, cache hits {sums['hits']} "
-          f"({sums['hit_s']:.1f} s), trace {sums['trace_s']:.1f} s, "
+          f"compile {sums['compile_s']:.1f} s ({sums['compile_cpu_s']:.1f} s CPU), "
+          f"cache hits {sums['hits']} ({sums['hit_s']:.1f} s), trace {sums['trace_s']:.1f} s, "
           f"lower {sums['lower_s']:.1f} s")
-    print(f"{'compiles':>8} {'comp_s':>7} {'hits':>5} {'trace_s':>7}  test")
+    print(f"{'compiles':>8} {'comp_s':>7} {'cpu_s':>7} {'hits':>5} {'trace_s':>7}  test")
     for test, e in rows[:args.top]:
-        print(f"{e['compiles']:8d} {e['compile_s']:7.1f} {e['hits']:5d} {e['trace_s']:7.1f}  "
-              f"{test}")
+        print(f"{e['compiles']:8d} {e['compile_s']:7.1f} {e['compile_cpu_s']:7.1f} "
+              f"{e['hits']:5d} {e['trace_s']:7.1f}  {test}")
     if args.programs:
         progs: dict = collections.defaultdict(lambda: [0, 0.0, 0])
         for _, e in rows:
