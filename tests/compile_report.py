@@ -88,13 +88,16 @@ def _on_duration(event: str, secs: float, **kwargs) -> None:
         _entry()["lower_s"] += secs
 
 
-def _write() -> None:
+def write() -> None:
+    """Writes this process's file (atexit does it too; the pytest processes after each test)."""
     if not _stats:
         return
     prefix = os.environ["RMJAX_COMPILE_REPORT"]
     os.makedirs(os.path.dirname(os.path.abspath(prefix)), exist_ok=True)
-    with open(f"{prefix}.{os.getpid()}.json", "w") as f:
+    path = f"{prefix}.{os.getpid()}.json"
+    with open(path + ".tmp", "w") as f:
         json.dump({"pid": os.getpid(), "argv": sys.argv[:4], "tests": _stats}, f)
+    os.replace(path + ".tmp", path)
 
 
 def install() -> None:
@@ -108,7 +111,7 @@ def install() -> None:
     monitoring.register_scalar_listener(_on_scalar)
     monitoring.register_event_listener(_on_event)
     monitoring.register_event_duration_secs_listener(_on_duration)
-    atexit.register(_write)
+    atexit.register(write)
 
 
 def merge(prefix: str) -> tuple[dict, int]:

@@ -50,6 +50,9 @@ if os.environ.get("RMJAX_COMPILE_REPORT"):  # per-test compile counts (tests/com
     os.environ["PYTHONPATH"] = os.pathsep.join(
         p for p in (_site, os.environ.get("PYTHONPATH")) if p)
 
+    def pytest_runtest_logfinish(nodeid, location):
+        compile_report.write()  # after every test too, so a run still going can be read
+
 import pytest  # noqa: E402
 
 SHARED = ROOT.parent / "shared"
