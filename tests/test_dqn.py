@@ -359,16 +359,21 @@ def test_cli_trains_water_with_dqn(tmp_path):
     res = CliRunner().invoke(cli, ["train", "--help"])
     assert res.exit_code == 0 and "ddqn" in res.output and "dqn" in res.output
     out = tmp_path / "run"
+    # water_config's run exactly, in this process's layout (inline: both seeds vmapped, as
+    # `auto` does with a GPU), so its compiled programs come from the persistent cache
+    sets = ["seeds=2", "eval_points=3", "eval_episodes=1", "replay_capacity=100",
+            "replay_mode=ground", "env_options.episode_length=40", "dqn.hidden=[8]",
+            "dqn.batch_size=4", "dqn.learning_starts=20", "dqn.target_update_every=10"]
     proc = subprocess.run(
         [sys.executable, "-m", "rmjax", "train", "water-single-m1", "--algo", "crm",
-         "--learner", "dqn", "--steps", "60", "--out", str(out), "--no-progress",
-         "--set", "dqn.hidden=[16]", "--set", "dqn.learning_starts=10",
-         "--set", "dqn.batch_size=2", "--set", "replay_capacity=50", "--set", "eval_points=1",
-         "--set", "env_options.episode_length=30"],
+         "--learner", "dqn", "--steps", "120", "--out", str(out), "--no-progress",
+         "--processes", "inline",
+         *(arg for s in sets for arg in ("--set", s))],
         capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     record = json.loads((out / "config.json").read_text())
-    assert record["learner"]["name"] == "dqn" and record["config"]["dqn"]["hidden"] == [16]
+    assert record["learner"]["name"] == "dqn" and record["config"]["dqn"]["hidden"] == [8]
+    assert record["config"] == water_config().model_dump(mode="json")  # the same run
     assert json.loads((out / "summary.json").read_text())["complete"] is True
     bad = subprocess.run(
         [sys.executable, "-m", "rmjax", "train", "water-single-m1", "--learner", "ddqn",
