@@ -138,8 +138,10 @@ def test_cli_rejects_a_bad_process_count(tmp_path):
 
 
 def test_cli_trains_in_processes(tmp_path):
+    # Two seeds per worker in chunks of 1,000 steps: the programs of test_api's run and of
+    # the watchdog tests, which the persistent cache then holds.
     out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--seeds", "3",
-                          "--steps", "4000", "--processes", "2", "--no-progress", "--out",
+                          "--steps", "2000", "--processes", "2", "--no-progress", "--out",
                           str(tmp_path / "run"), "--set", "eval_points=2"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
