@@ -70,7 +70,8 @@ def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
 
 @pytest.fixture(scope="module")
 def small_office_trainer():
-    cfg = office_config(algo="crm", seeds=2, steps=2_000, eval_points=4)
+    # chunks of 1,000 steps over 2 seeds: the office programs of test_api and test_processes
+    cfg = office_config(algo="crm", seeds=2, steps=4_000, eval_points=4)
     return cfg, make_train(cfg)
 
 
@@ -101,7 +102,7 @@ def test_resume_equals_uninterrupted(tmp_path, small_office_trainer):
 def test_divergence_stops_and_keeps_the_last_good_checkpoint(tmp_path, small_office_trainer):
     cfg, trainer = small_office_trainer
     # A fresh run that diverges in its first chunk stops with a clear message, writing nothing.
-    bad = office_config(algo="crm", seeds=2, steps=2_000, eval_points=4,
+    bad = office_config(algo="crm", seeds=2, steps=4_000, eval_points=4,
                         qlearning={"init_value": float("inf")})
     with pytest.raises(TrainingDiverged, match=r"NaN/inf.*seed\(s\) \[0, 1\].*no checkpoint"):
         train(bad, out_dir=str(tmp_path / "fresh"))
@@ -125,7 +126,7 @@ def test_divergence_stops_and_keeps_the_last_good_checkpoint(tmp_path, small_off
 def test_checkpoint_from_another_config_is_refused(tmp_path, small_office_trainer):
     cfg, trainer = small_office_trainer
     train(cfg, trainer=trainer, out_dir=str(tmp_path), stop_after_chunks=1)
-    other = office_config(env="office-t1", algo="crm", seeds=2, steps=2_000, eval_points=4)
+    other = office_config(env="office-t1", algo="crm", seeds=2, steps=4_000, eval_points=4)
     with pytest.raises(UserError, match="another config"):
         train(other, out_dir=str(tmp_path))
 
@@ -197,8 +198,8 @@ def test_train_cli_unknown_env(tmp_path):
 def test_run_dir_with_another_config_is_refused(tmp_path, small_office_trainer):
     cfg, _ = small_office_trainer
     run_to_dir(cfg, tmp_path, stop_after_chunks=1)
-    other = office_config(algo="crm", seeds=2, steps=4_000, eval_points=4)
-    with pytest.raises(UserError, match="another configuration \\(steps: 2000 there, 4000 now"):
+    other = office_config(algo="crm", seeds=2, steps=8_000, eval_points=4)
+    with pytest.raises(UserError, match="another configuration \\(steps: 4000 there, 8000 now"):
         run_to_dir(other, tmp_path)
     # The same config resumes and completes.
     assert run_to_dir(cfg, tmp_path).summary["complete"]
