@@ -13,6 +13,8 @@
   seen). Worker processes the tests start inherit it through
   ``XLA_FLAGS``.
   ``RMJAX_TEST_XLA_OPT=1`` keeps XLA's default optimisation instead.
+- ``RMJAX_COMPILE_REPORT=PREFIX`` records each test's XLA compiles, in the test processes and
+  the processes they start (``tests/compile_report.py``, which also prints the table).
 """
 
 from __future__ import annotations
