@@ -13,6 +13,8 @@
   seen). Worker processes the tests start inherit it through
   ``XLA_FLAGS``.
   ``RMJAX_TEST_XLA_OPT=1`` keeps XLA's default optimisation instead.
+- ``RMJAX_COMPILE_REPORT=PREFIX`` records each test's XLA compiles, in the test processes and
+  the processes they start (``tests/compile_report.py``, which also prints the table).
 """
 
 from __future__ import annotations
@@ -39,6 +41,19 @@ import jax  # noqa: E402
 import rmjax  # noqa: E402,F401  (sets jax_num_cpu_devices before any backend starts)
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+
+if os.environ.get("RMJAX_COMPILE_REPORT"):  # per-test compile counts (tests/compile_report.py)
+    import compile_report  # noqa: E402
+
+    # absolute, because the CLI processes some tests start run in other directories
+    os.environ["RMJAX_COMPILE_REPORT"] = os.path.abspath(os.environ["RMJAX_COMPILE_REPORT"])
+    compile_report.install()
+    _site = str(ROOT / "tests" / "compile_report_site")
+    os.environ["PYTHONPATH"] = os.pathsep.join(
+        p for p in (_site, os.environ.get("PYTHONPATH")) if p)
+
+    def pytest_runtest_logfinish(nodeid, location):
+        compile_report.write()  # after every test too, so a run still going can be read
 
 import pytest  # noqa: E402
 
