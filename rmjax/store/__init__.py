@@ -27,6 +27,7 @@ import pathlib
 import platform
 import socket
 import subprocess
+import tempfile
 import threading
 import time
 import uuid
@@ -338,12 +339,39 @@ class RunLock:
     def _beat(self) -> None:
         while not self._stop.wait(self.heartbeat_s):
             try:
-                if not self._ours():
-                    self.lost = True  # taken over (we were thought dead): the new holder's
-                    return
-                atomic_write_text(self.path, self._body().decode())
+                self._renew()
             except Exception:  # noqa: BLE001 - a missed heartbeat is retried next time
                 continue
+            if self.lost:
+                return
+
+    def _renew(self) -> None:
+        """One heartbeat: rewrite the lock if it is still ours, else mark it lost."""
+        if isinstance(self.path, storage.RemotePath):
+            if not self._ours():
+                self.lost = True  # taken over (we were thought dead): the new holder's
+                return
+            self.path.write_bytes(self._body())
+            return
+        # Write (and fsync) the new body first, so that only a read and a rename separate
+        # the check from the replace: a holder stopped (SIGSTOP, a VM pause) between the two
+        # would overwrite a new holder's lock when it wakes; the file write and fsync were
+        # most of that window under load. Not a compare-and-swap: see docs/experiments.md.
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
+                                   suffix=".tmp")
+        try:
+            os.fchmod(fd, 0o666 & ~checkpoint._UMASK)  # as the lock's first write (O_CREAT)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(self._body())
+                fh.flush()
+                os.fsync(fh.fileno())
+            if not self._ours():
+                self.lost = True
+                return
+            os.replace(tmp, self.path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
 
     def check(self) -> None:
         """Raise :class:`LockLost` if another process has taken this lock over."""
