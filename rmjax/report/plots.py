@@ -156,26 +156,33 @@ def rollout_greedy(run_dir: str | pathlib.Path, seed_index: int = 0, key: int = 
     return {k: ep[k] for k in ("obs_env", "rm_state", "reward", "done", "events")}
 
 
-def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
-                 title: str) -> pathlib.Path:
-    """Head path (obs_env[..., 8:10]) over the quadrant map A..D and the kill zone E, with the
-    steps where the task's events counted a lap or the kill zone (:mod:`rmjax.envs.swimmer`)."""
-    from matplotlib.collections import LineCollection
+def swimmer_arena(ax, lim: float) -> None:
+    """The swimmer task's map on ``ax`` (axes ``[-lim, lim]``): the quadrant lines, the
+    letters A..D and the kill zone's disc (:mod:`rmjax.envs.swimmer`)."""
     from matplotlib.patches import Circle
 
     from rmjax.envs.swimmer import KILL_RADIUS, QUADRANTS
 
-    plt = style.pyplot()
-    xy = np.asarray(rollout["obs_env"])[:, 8:10]
-    reward = np.asarray(rollout["reward"])
-    lim = max(1.5, float(np.abs(xy).max()) * 1.1)
-    fig, ax = plt.subplots(figsize=(5.0, 5.0), dpi=110)
     ax.axhline(0, color="0.5", lw=0.8)
     ax.axvline(0, color="0.5", lw=0.8)
     for label, (qx, qy) in QUADRANTS.items():
         ax.text(qx * lim * 0.85, qy * lim * 0.85, label, fontsize=16, color="0.5",
                 ha="center", va="center")
     ax.add_patch(Circle((0, 0), KILL_RADIUS, color="tab:red", alpha=0.3, lw=0))
+
+
+def swimmer_path(rollout: dict[str, np.ndarray], path: str | pathlib.Path, *,
+                 title: str) -> pathlib.Path:
+    """Head path (obs_env[..., 8:10]) over the quadrant map A..D and the kill zone E, with the
+    steps where the task's events counted a lap or the kill zone (:mod:`rmjax.envs.swimmer`)."""
+    from matplotlib.collections import LineCollection
+
+    plt = style.pyplot()
+    xy = np.asarray(rollout["obs_env"])[:, 8:10]
+    reward = np.asarray(rollout["reward"])
+    lim = max(1.5, float(np.abs(xy).max()) * 1.1)
+    fig, ax = plt.subplots(figsize=(5.0, 5.0), dpi=110)
+    swimmer_arena(ax, lim)
     ax.text(0, 0, "E", color="tab:red", ha="center", va="center", fontsize=12)
     if len(xy) > 1:
         segs = np.stack([xy[:-1], xy[1:]], axis=1)

@@ -79,18 +79,12 @@ def plot(head, com, nose, path, title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle
 
-    from rmjax.envs.swimmer import KILL_RADIUS, QUADRANTS
+    from rmjax.report.plots import swimmer_arena
 
     lim = max(1.5, float(np.abs(np.concatenate([head, nose])).max()) * 1.1)
     fig, ax = plt.subplots(figsize=(5.0, 5.0), dpi=110)
-    ax.axhline(0, color="0.5", lw=0.8)
-    ax.axvline(0, color="0.5", lw=0.8)
-    for name, (qx, qy) in QUADRANTS.items():
-        ax.text(qx * lim * 0.85, qy * lim * 0.85, name, fontsize=16, color="0.5",
-                ha="center", va="center")
-    ax.add_patch(Circle((0, 0), KILL_RADIUS, color="tab:red", alpha=0.3, lw=0))
+    swimmer_arena(ax, lim)
     ax.plot(nose[:, 0], nose[:, 1], lw=0.6, color="tab:orange", alpha=0.7,
             label="nose (torso capsule's front)")
     ax.plot(head[:, 0], head[:, 1], lw=0.8, color="tab:blue", label="head (qpos[0:2], labelled)")
