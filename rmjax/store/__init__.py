@@ -27,7 +27,6 @@ import pathlib
 import platform
 import socket
 import subprocess
-import tempfile
 import threading
 import time
 import uuid
@@ -36,7 +35,7 @@ from typing import Any, Callable
 from rmjax import storage
 from rmjax.errors import UserError
 from rmjax.store import checkpoint
-from rmjax.store.checkpoint import atomic_write_text
+from rmjax.store.checkpoint import atomic_write_bytes, atomic_write_text
 
 LEARNER_CSV = "learner.csv"
 FIRST_COLUMNS = ["seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
@@ -346,32 +345,13 @@ class RunLock:
                 return
 
     def _renew(self) -> None:
-        """One heartbeat: rewrite the lock if it is still ours, else mark it lost."""
-        if isinstance(self.path, storage.RemotePath):
-            if not self._ours():
-                self.lost = True  # taken over (we were thought dead): the new holder's
-                return
-            self.path.write_bytes(self._body())
-            return
-        # Write (and fsync) the new body first, so that only a read and a rename separate
-        # the check from the replace: a holder stopped (SIGSTOP, a VM pause) between the two
-        # would overwrite a new holder's lock when it wakes; the file write and fsync were
-        # most of that window under load. Not a compare-and-swap: see docs/experiments.md.
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
-                                   suffix=".tmp")
-        try:
-            os.fchmod(fd, 0o666 & ~checkpoint._UMASK)  # as the lock's first write (O_CREAT)
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(self._body())
-                fh.flush()
-                os.fsync(fh.fileno())
-            if not self._ours():
-                self.lost = True
-                return
-            os.replace(tmp, self.path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        """One heartbeat: rewrite the lock if it is still ours, else mark it lost. The check
+        comes after the new body is written and synced (``only_if``): a holder stopped (SIGSTOP,
+        a VM pause) between check and replace would overwrite a new holder's lock when it
+        wakes, and the write and sync were most of that window under load. Not a
+        compare-and-swap: see docs/experiments.md."""
+        if not atomic_write_bytes(self.path, self._body(), only_if=self._ours):
+            self.lost = True  # taken over (we were thought dead): the lock is another's now
 
     def check(self) -> None:
         """Raise :class:`LockLost` if another process has taken this lock over."""

@@ -20,7 +20,7 @@ import json
 import os
 import pathlib
 import tempfile
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -49,12 +49,17 @@ def _no_space(path: pathlib.Path, exc: OSError) -> CheckpointWriteError:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview, *,
-                       sync_dir: bool = False) -> None:
+                       sync_dir: bool = False,
+                       only_if: Callable[[], bool] | None = None) -> bool:
     """Write ``data`` to ``path`` via a temporary file and ``os.replace`` (never torn); a
-    remote ``path`` (:mod:`rmjax.storage`) is one PUT of the whole object."""
+    remote ``path`` (:mod:`rmjax.storage`) is one PUT of the whole object. With ``only_if``,
+    the replace happens only if it returns true, asked after the data is written and synced
+    so that little time separates the check from the replace; returns whether it wrote."""
     if storage.is_remote(path):
+        if only_if is not None and not only_if():
+            return False
         storage.path(path).write_bytes(data)
-        return
+        return True
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -64,9 +69,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes | memoryview, *,
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        if only_if is not None and not only_if():
+            os.unlink(tmp)
+            return False
         os.replace(tmp, path)
         if sync_dir:
             _fsync_dir(path.parent)
+        return True
     except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
