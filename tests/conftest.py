@@ -1,7 +1,9 @@
 """Test configuration shared by the whole suite.
 
 - JAX's persistent compilation cache lives in ``.jax_cache`` at the repository root, so a
-  second run of the suite skips most XLA compilation (MJX functions take 10-40 s each).
+  second run of the suite skips most XLA compilation (MJX functions take 10-40 s each). It
+  keeps every program, however quick to compile: tests and the CLI processes they start
+  build many identical small programs, and a cold suite ran about 30 s faster that way.
 - One CPU device per process, as the library uses (several devices in one process hang
   under jaxlib 0.10.2; the seeds use every core through worker processes instead).
 - XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``,
@@ -25,7 +27,7 @@ import pathlib
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 os.environ.setdefault("RMJAX_CPU_DEVICES", "1")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
 if os.environ.get("RMJAX_TEST_XLA_OPT", "0") != "1":
