@@ -10,11 +10,21 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "notebooks" / "explore.ipynb"
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
 
 
-def test_notebook_is_stored_with_its_outputs():
+@pytest.fixture(scope="module")
+def nbformat():
+    # imported here, not at module level: importing them takes seconds, and collection
+    # imports every test module in every xdist worker
+    return pytest.importorskip("nbformat")
+
+
+@pytest.fixture(scope="module")
+def nbclient():
+    return pytest.importorskip("nbclient")
+
+
+def test_notebook_is_stored_with_its_outputs(nbformat):
     nb = nbformat.read(NOTEBOOK, as_version=4)
     code = [c for c in nb.cells if c.cell_type == "code"]
     # Run top to bottom in one kernel, every cell, none failed.
@@ -29,7 +39,7 @@ def test_notebook_is_stored_with_its_outputs():
     assert "image/svg+xml" in kinds and "image/png" in kinds  # the RM drawing, the curves
 
 
-def test_notebook_matches_its_generator():
+def test_notebook_matches_its_generator(nbformat):
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("make_explore",
@@ -41,7 +51,7 @@ def test_notebook_matches_its_generator():
         "regenerate with: python notebooks/make_explore.py"
 
 
-def test_notebook_executes(monkeypatch, tmp_path):
+def test_notebook_executes(monkeypatch, tmp_path, nbformat, nbclient):
     monkeypatch.setenv("RMJAX_NOTEBOOK_STEPS", "2000")
     monkeypatch.setenv("RMJAX_NOTEBOOK_SEEDS", "2")
     monkeypatch.setenv("MPLBACKEND", "Agg")
