@@ -15,6 +15,15 @@ from rmjax.experience.rows import Batch
 _init = jax.jit(ddpg.init, static_argnums=(2, 3))
 _adapt = jax.jit(ddpg.adapt_param_noise)
 _act = jax.jit(ddpg.act, static_argnums=3)
+_perturbed_actor = jax.jit(ddpg.perturbed_actor)
+_init_perturbed = jax.jit(ddpg.init_perturbed_actors, static_argnums=2)
+
+
+@jax.jit
+def _row_policy(s, obs, params, i):
+    """Row ``i``'s action from its own actor (``params`` stacked over rows), clipped."""
+    row_actor = jax.tree.map(lambda x: x[i], params)
+    return jnp.clip(ddpg.policy(s, obs[i][None], row_actor)[0], -1, 1)
 
 
 def _batch(key, n, obs_env_size, num_rm_states, action_size, terminal=None):
@@ -52,26 +61,31 @@ def _norm(mean, var, x):
     return np.clip((x - mean) / np.sqrt(np.maximum(var, 1e-2)), -5, 5)
 
 
+@jax.jit  # one program for both steps (op by op it compiled ~80 small ones)
+def _hand_grads(p, x0, x1, a, r, terminal, gamma, l2):
+    q1 = _hand_critic(p["tc"], x1, _hand_actor(p["ta"], x1))
+    y = r + gamma * (1 - terminal) * q1
+
+    def critic_loss(cp):
+        q = _hand_critic(cp, x0, a)
+        w = cp["params"]["mlp"]["hidden_0"]["kernel"]
+        return jnp.mean((q - y) ** 2) + l2 * 0.5 * jnp.sum(w ** 2)
+
+    def actor_loss(ap):
+        return -jnp.mean(_hand_critic(p["c"], x0, _hand_actor(ap, x0)))
+
+    lc, gc = jax.value_and_grad(critic_loss)(p["c"])
+    return lc, gc, jax.grad(actor_loss)(p["a"])
+
+
 def _hand_update(p, opt, batch, U, rms, hp, t):
     """One DDPG step written out: returns new (actor, critic, target actor, target critic),
     the Adam moments and the critic loss."""
     oh = lambda u: np.eye(U, dtype=np.float32)[np.asarray(u)]  # noqa: E731
     x0 = _norm(*rms, np.concatenate([np.asarray(batch.obs_env), oh(batch.rm_state)], -1))
     x1 = _norm(*rms, np.concatenate([np.asarray(batch.next_obs_env), oh(batch.next_rm_state)], -1))
-    a = np.asarray(batch.action)
-    q1 = _hand_critic(p["tc"], x1, _hand_actor(p["ta"], x1))
-    y = np.asarray(batch.reward) + hp["gamma"] * (1 - np.asarray(batch.terminal, np.float32)) * q1
-
-    def critic_loss(cp):
-        q = _hand_critic(cp, x0, a)
-        w = cp["params"]["mlp"]["hidden_0"]["kernel"]
-        return jnp.mean((q - y) ** 2) + hp["l2"] * 0.5 * jnp.sum(w ** 2)
-
-    def actor_loss(ap):
-        return -jnp.mean(_hand_critic(p["c"], x0, _hand_actor(ap, x0)))
-
-    lc, gc = jax.value_and_grad(critic_loss)(p["c"])
-    ga = jax.grad(actor_loss)(p["a"])
+    lc, gc, ga = _hand_grads(p, x0, x1, np.asarray(batch.action), np.asarray(batch.reward),
+                             np.asarray(batch.terminal, np.float32), hp["gamma"], hp["l2"])
     out, new_opt = {}, {}
     for name, g, lr in (("c", gc, hp["clr"]), ("a", ga, hp["alr"])):
         m0, v0 = opt[name]
@@ -198,21 +212,20 @@ def test_param_noise_adapts_in_right_direction_and_skips_layer_norm():
     assert float(dist) < 0.2
     np.testing.assert_allclose(float(small.param_noise_stddev), 1e-4 * 1.01, rtol=1e-6)
     # A perturbed actor differs from the actor everywhere but in the layer norms.
-    perturbed = ddpg.perturbed_actor(s, jax.random.PRNGKey(4))
+    perturbed = _perturbed_actor(s, jax.random.PRNGKey(4))
     p, q = s.actor_params["params"]["mlp"], perturbed["params"]["mlp"]
     assert not np.allclose(p["hidden_0"]["kernel"], q["hidden_0"]["kernel"])
     assert not np.allclose(p["output"]["bias"], q["output"]["bias"])
     np.testing.assert_array_equal(p["layer_norm_0"]["scale"], q["layer_norm_0"]["scale"])
     # Exploring acts with each row's own perturbed actor.
-    actors = ddpg.init_perturbed_actors(s, jax.random.PRNGKey(6), 4)
-    explored = ddpg.act(s, obs[:4], jax.random.PRNGKey(3), True, actors)
+    actors = _init_perturbed(s, jax.random.PRNGKey(6), 4)
+    explored = _act(s, obs[:4], jax.random.PRNGKey(3), True, actors)
     for i in (0, 3):
-        row_actor = jax.tree.map(lambda x: x[i], actors.params)
-        np.testing.assert_allclose(explored[i], jnp.clip(
-            ddpg.policy(s, obs[i:i + 1], row_actor)[0], -1, 1), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(explored[i], _row_policy(s, obs, actors.params, i),
+                                   rtol=1e-5, atol=1e-6)
     assert not np.allclose(explored[0], explored[3])
     with pytest.raises(ValueError, match="perturbed"):
-        ddpg.act(s, obs, jax.random.PRNGKey(3), True)
+        _act(s, obs, jax.random.PRNGKey(3), True)
     # Repeated adaptation converges near the desired distance.
     s = s.replace(param_noise_stddev=jnp.float32(1.0))
     s, dists = jax.lax.scan(lambda s, k: ddpg.adapt_param_noise(s, obs, k), s,
