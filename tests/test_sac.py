@@ -141,6 +141,38 @@ def _leaves_equal(a, b):
     return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
+def _np(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+# The hand computations, jitted: op by op they compiled ~140 small programs.
+@jax.jit
+def _hand_critic_grad(s0, b, k_target):
+    y = sac.soft_target(s0, b.reward, b.next_obs, b.terminal, k_target)
+
+    def critic_loss(cp):
+        return sum(0.5 * jnp.mean((_hand_critic(cp, i, b.obs, b.action) - y) ** 2)
+                   for i in (0, 1))
+
+    return jax.value_and_grad(critic_loss)(s0.critic_params)
+
+
+@jax.jit
+def _hand_actor_grad(actor_params, critic_params, obs, k_actor):
+    def actor_loss(ap):
+        mean, log_std = _hand_dist(ap, obs)
+        u = mean + jnp.exp(log_std) * jax.random.normal(k_actor, mean.shape)
+        z = (u - mean) / jnp.exp(log_std)
+        logp = jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
+                       - (jnp.log(4.0) - 2 * jnp.logaddexp(u, -u)), -1)
+        q = jnp.minimum(_hand_critic(critic_params, 0, obs, jnp.tanh(u)),
+                        _hand_critic(critic_params, 1, obs, jnp.tanh(u)))
+        return jnp.mean(0.3 * logp - q), logp
+
+    (la, logp), ga = jax.value_and_grad(actor_loss, has_aux=True)(actor_params)
+    return la, logp, ga
+
+
 def test_update_by_hand():
     cfg = sac.SACConfig(hidden=(4,), gamma=0.9, tau=0.1, critic_lr=3e-2, actor_lr=1e-2,
                         alpha_lr=1e-2)
@@ -151,37 +183,23 @@ def test_update_by_hand():
     k_target, k_actor = jax.random.split(key)
 
     # Critics: 0.5 * sum_i mean((Q_i - y)^2) at the soft target, one Adam step.
-    y = sac.soft_target(s0, b.reward, b.next_obs, b.terminal, k_target)
-
-    def critic_loss(cp):
-        return sum(0.5 * jnp.mean((_hand_critic(cp, i, b.obs, b.action) - y) ** 2)
-                   for i in (0, 1))
-
-    lc, gc = jax.value_and_grad(critic_loss)(s0.critic_params)
+    lc, gc = _hand_critic_grad(s0, b, k_target)
     np.testing.assert_allclose(float(m["critic_loss"]), float(lc), rtol=1e-5)
-    c1 = jax.tree.map(lambda p, g: p - 3e-2 * g / (np.abs(g) + 1e-8), s0.critic_params, gc)
+    c1 = jax.tree.map(lambda p, g: np.asarray(p) - 3e-2 * g / (np.abs(g) + 1e-8),
+                      s0.critic_params, _np(gc))
     jax.tree.map(lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-5, atol=1e-6),
                  s1.critic_params, c1)
     # Targets: a soft update towards the new critics, every update.
     jax.tree.map(lambda t, o, n: np.testing.assert_allclose(t, 0.9 * o + 0.1 * n, rtol=1e-5,
                                                             atol=1e-7),
-                 s1.target_critic_params, s0.target_critic_params, s1.critic_params)
+                 s1.target_critic_params, _np(s0.target_critic_params), _np(s1.critic_params))
 
     # Actor: mean(alpha log pi - min_i Q_i) against the updated critics.
-    def actor_loss(ap):
-        mean, log_std = _hand_dist(ap, b.obs)
-        u = mean + jnp.exp(log_std) * jax.random.normal(k_actor, mean.shape)
-        z = (u - mean) / jnp.exp(log_std)
-        logp = jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
-                       - (jnp.log(4.0) - 2 * jnp.logaddexp(u, -u)), -1)
-        q = jnp.minimum(_hand_critic(s1.critic_params, 0, b.obs, jnp.tanh(u)),
-                        _hand_critic(s1.critic_params, 1, b.obs, jnp.tanh(u)))
-        return jnp.mean(0.3 * logp - q), logp
-
-    (la, logp), ga = jax.value_and_grad(actor_loss, has_aux=True)(s0.actor_params)
+    la, logp, ga = _hand_actor_grad(s0.actor_params, s1.critic_params, b.obs, k_actor)
     np.testing.assert_allclose(float(m["actor_loss"]), float(la), rtol=1e-3, atol=1e-3)
-    np.testing.assert_allclose(float(m["entropy"]), -float(jnp.mean(logp)), rtol=1e-3, atol=1e-3)
-    a1 = jax.tree.map(lambda p, g: p - 1e-2 * g / (np.abs(g) + 1e-8), s0.actor_params, ga)
+    np.testing.assert_allclose(float(m["entropy"]), -float(np.mean(logp)), rtol=1e-3, atol=1e-3)
+    a1 = jax.tree.map(lambda p, g: np.asarray(p) - 1e-2 * g / (np.abs(g) + 1e-8),
+                      s0.actor_params, _np(ga))
     jax.tree.map(lambda a, w: np.testing.assert_allclose(a, w, rtol=1e-4, atol=1e-5),
                  s1.actor_params, a1)
     np.testing.assert_allclose(float(m["alpha"]), 0.3, rtol=1e-6)
