@@ -4,6 +4,7 @@ bandit it must learn (vmapped over seeds), and (slow) a short CRM run on the swi
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -60,6 +61,7 @@ def _hand_critic(params, i, x, a):
     return _mlp(p, jnp.concatenate([x, a], -1))[..., 0]
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))  # one program, not one per op
 def _batch(key, n, obs_size, action_size):
     ks = jax.random.split(key, 4)
     return Transition(
@@ -70,6 +72,7 @@ def _batch(key, n, obs_size, action_size):
         terminal=jnp.arange(n) % 3 == 0)
 
 
+@jax.jit
 def _state(cfg, log_alpha=math.log(0.3)):
     state = _init(jax.random.PRNGKey(0), cfg, 3, 2)
     # A log_std output above the clip on the second action dimension; targets unlike the
