@@ -97,13 +97,17 @@ def test_ddpg_updates_in_bfloat16_track_float32():
                   terminal=jnp.zeros((B,), bool))
 
     def losses(dtype):
-        state = ddpg.init(key, ddpg.DDPGConfig(hidden=(64, 64), matmul_dtype=dtype), 10 + U, 2)
+        def run(key, batch):  # init inside the jit: op by op it compiled ~20 programs
+            state = ddpg.init(key, ddpg.DDPGConfig(hidden=(64, 64), matmul_dtype=dtype),
+                              10 + U, 2)
 
-        def body(s, _):
-            s, m = ddpg.update(s, network_transition(batch, U), key)
-            return s, (m["td_loss"], m["actor_loss"])
+            def body(s, _):
+                s, m = ddpg.update(s, network_transition(batch, U), key)
+                return s, (m["td_loss"], m["actor_loss"])
 
-        return jax.jit(lambda s: jax.lax.scan(body, s, None, length=50)[1])(state)
+            return jax.lax.scan(body, state, None, length=50)[1]
+
+        return jax.jit(run)(key, batch)
 
     td32, actor32 = losses("float32")
     td16, actor16 = losses("bfloat16")
