@@ -166,12 +166,13 @@ def test_target_network_refreshes_every_n_updates():
     learner = registry.get("dqn").build(
         {"hidden": [4], "lr": 1e-2, "target_update_every": 3},
         Sizes(obs_size=3, action_size=1, num_actions=2, total_steps=100))
-    state = learner.init(jax.random.PRNGKey(1))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(1))
     first = state.target_params
     same = lambda a, b: all(np.array_equal(x, y) for x, y in  # noqa: E731
                             zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    update = jax.jit(learner.update)  # as the trainer runs it (op by op: ~80 programs)
     for i in range(1, 7):
-        state, _ = learner.update(state, _chain_batch(), jax.random.PRNGKey(i))
+        state, _ = update(state, _chain_batch(), jax.random.PRNGKey(i))
         if i % 3:
             assert not same(state.target_params, state.params)
         else:
