@@ -138,7 +138,7 @@ def test_frames_are_stored_as_uint8_and_learnt_from_as_float(rm):
     U = rm.num_states
     learner = hrm_deep.build(TINY, Sizes(obs_size=D + U, action_size=1, num_actions=4,
                                          total_steps=1000, obs_dtype="uint8"), rm=rm)
-    state = learner.init(jax.random.key(0))
+    state = jax.jit(learner.init)(jax.random.key(0))  # op by op: ~60 programs
     assert state.option_replay.data["obs"].dtype == jnp.uint8
     assert state.controller_replay.data["obs_env"].dtype == jnp.uint8
     rec = _record(0, 1, E, 1.0)
@@ -185,10 +185,12 @@ def test_options_batch_and_replay_scale_with_the_options():
     small = {"buffer_size": 7, "options": {"hidden": [4]}, "controller": {"hidden": [4]}}
     learner = hrm_deep.build(small, sizes, rm=env.rm)
     assert learner.info["hrm"]["options_batch_rows"] == 500
-    assert learner.init(jax.random.key(0)).option_replay.data["obs"].shape[0] == 7 * O
+    # shapes only: traced, nothing compiled
+    assert jax.eval_shape(learner.init, jax.random.key(0)).option_replay.data["obs"].shape[0] \
+        == 7 * O
     plain = hrm_deep.build({**small, "scale_with_options": False}, sizes, rm=env.rm)
     assert plain.info["hrm"]["options_batch_rows"] == 100
-    assert plain.init(jax.random.key(0)).option_replay.data["obs"].shape[0] == 7
+    assert jax.eval_shape(plain.init, jax.random.key(0)).option_replay.data["obs"].shape[0] == 7
 
 
 @pytest.fixture(scope="module")
