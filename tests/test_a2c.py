@@ -67,7 +67,7 @@ def test_nstep_returns_by_hand():
 
 def test_update_loss_equals_the_hand_computed_value(bandit):
     learner, update = bandit
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))  # jitted: one program, not ~40
     K, N, gamma = 4, 2, 0.99
     obs_seq = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (K + 1, N, 3)), np.float32)
     obs, next_obs = obs_seq[:-1].copy(), obs_seq[1:].copy()
@@ -85,8 +85,9 @@ def test_update_loss_equals_the_hand_computed_value(bandit):
                          reward=jnp.asarray(reward), next_obs=jnp.asarray(next_obs),
                          terminal=jnp.asarray(terminal), ended=jnp.asarray(ended))
 
-    out, value = (np.asarray(x, np.float64) for x in ppo.forward(state, state.params, obs))
-    _, v_next = (np.asarray(x, np.float64) for x in ppo.forward(state, state.params, next_obs))
+    forward = jax.jit(ppo.forward)
+    out, value = (np.asarray(x, np.float64) for x in forward(state, state.params, obs))
+    _, v_next = (np.asarray(x, np.float64) for x in forward(state, state.params, next_obs))
     R = np.zeros((K, N))
     for n in range(N):
         for t in reversed(range(K)):
@@ -99,7 +100,7 @@ def test_update_loss_equals_the_hand_computed_value(bandit):
     ent = -np.sum(np.exp(logp) * logp, axis=-1)
     want = (-np.mean(chosen * adv) + 0.25 * np.mean(np.square(adv)) - 0.05 * np.mean(ent))
 
-    total, parts = a2c.loss(state, state.params, jnp.asarray(obs), jnp.asarray(action),
+    total, parts = jax.jit(a2c.loss)(state, state.params, jnp.asarray(obs), jnp.asarray(action),
                             jnp.asarray(R, jnp.float32))
     assert float(total) == pytest.approx(want, rel=1e-5, abs=1e-6)
     new, metrics = update(state, rollout, jax.random.PRNGKey(2))
@@ -108,7 +109,8 @@ def test_update_loss_equals_the_hand_computed_value(bandit):
     assert float(metrics["return_mean"]) == pytest.approx(np.mean(R), rel=1e-5)
     # one gradient step: the counter, the steps trained on, and parameters that moved
     assert int(new.updates) == 1 and float(new.steps) == K * N
-    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), state.params, new.params)
+    moved = jax.tree.map(lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
+                         state.params, new.params)
     assert max(jax.tree.leaves(moved)) > 0
 
 

@@ -8,6 +8,7 @@ and tiny DDPG runs on the slider task."""
 
 from __future__ import annotations
 
+import functools
 import types
 from pathlib import Path
 
@@ -363,22 +364,26 @@ def test_replay_rows_are_shaped_at_sample_time_with_the_current_potential(mode, 
                       algo=algo, tags_example=sh.tags_example())
     pri = pr.init(buf, U, algo) if prioritized else None
     astate = sh.init(2)
+    # The library's steps jitted, as the trainer runs them (op by op: ~120 small programs).
+    update = jax.jit(functools.partial(sh.update, crm=algo == "crm"))
+    add = jax.jit(lambda buf, t, c, a, tags: replay.add_steps(buf, t, c, a, rm, tags))
+    add_pri = jax.jit(lambda pri, buf, t: pr.add_steps(pri, buf, t, 0.6))
+    sample = jax.jit(lambda buf, key: replay.sample(buf, key, 256, rm, algo))
+    sample_pri = jax.jit(lambda pri, buf, key: pr.sample(pri, buf, key, 256, rm, algo, 0.4)[0])
+    shape_rows = jax.jit(sh.shape_rows)
     for i in range(3):
         t, c, a, r = synthetic_steps(rm, 8 * i, batch_shape=(4, 2), seed=i)
         steps = {"transition": t, "crm": c, "action": a, "reward": r}
-        astate, tags = sh.update(astate, steps, crm=algo == "crm")
+        astate, tags = update(astate, steps)
         if pri is not None:
-            pri = pr.add_steps(pri, buf, t, 0.6)
-        buf = replay.add_steps(buf, t, c, a, rm, tags)
+            pri = add_pri(pri, buf, t)
+        buf = add(buf, t, c, a, tags)
     assert float(astate.counts.sum()) > 0 and int(astate.iteration) == 3
     for i, value in enumerate([jnp.asarray([0.5, 0.7, 1.3, 0.0]),
                                jnp.asarray([2.0, -1.0, 0.25, 0.0])]):
         key = jax.random.PRNGKey(i)
-        if pri is None:
-            rows = replay.sample(buf, key, 256, rm, algo)
-        else:
-            rows, _, _ = pr.sample(pri, buf, key, 256, rm, algo, 0.4)
-        shaped = sh.shape_rows(value, rows)
+        rows = sample(buf, key) if pri is None else sample_pri(pri, buf, key)
+        shaped = shape_rows(value, rows)
         v, u, u2 = np.asarray(value), np.asarray(rows.rm_state), np.asarray(rows.next_rm_state)
         terminal = np.asarray(rows.terminal) | (u2 >= U)
         attack = np.asarray(rows.action)[:, 0] > 0

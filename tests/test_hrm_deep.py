@@ -286,17 +286,22 @@ def test_controller_target_is_double_q_over_the_valid_options(rm):
     assert {"state_value_out", "action_value_out"} <= set(state.params["params"])
     net = dqn.make_network(cfg, 5)
     update = jax.jit(hrm_deep.controller_update, static_argnums=(3, 4))
-    target = jax.tree.map(lambda p: p + 0.5 * jax.random.normal(jax.random.key(7), p.shape),
-                          state.params)
-    state = state._replace(target_params=target)
     B = 64
-    key = jax.random.key(8)
-    nu = jax.random.randint(key, (B,), 0, rm.num_states)
-    batch = {"obs": jax.random.normal(key, (B, D + rm.num_states)), "option": nu % 5,
-             "ret": jnp.linspace(-1, 1, B), "k": 1 + (nu % 3),
-             "next_obs": jax.random.normal(jax.random.key(9), (B, D + rm.num_states)),
-             "terminal": nu == 3}  # u' = 0 (two valid options) bootstraps
-    valid = jnp.asarray(hrm.rm_options(rm).valid)[nu]
+
+    @jax.jit  # the case's arrays in one program (op by op: ~40)
+    def case(params):
+        target = jax.tree.map(lambda p: p + 0.5 * jax.random.normal(jax.random.key(7), p.shape),
+                              params)
+        key = jax.random.key(8)
+        nu = jax.random.randint(key, (B,), 0, rm.num_states)
+        batch = {"obs": jax.random.normal(key, (B, D + rm.num_states)), "option": nu % 5,
+                 "ret": jnp.linspace(-1, 1, B), "k": 1 + (nu % 3),
+                 "next_obs": jax.random.normal(jax.random.key(9), (B, D + rm.num_states)),
+                 "terminal": nu == 3}  # u' = 0 (two valid options) bootstraps
+        return target, batch, jnp.asarray(hrm.rm_options(rm).valid)[nu]
+
+    target, batch, valid = case(state.params)
+    state = state._replace(target_params=target)
     online = np.where(valid, np.asarray(net.apply(state.params, batch["next_obs"])), -np.inf)
     q_t = np.asarray(net.apply(target, batch["next_obs"]))
     q_sa = np.asarray(net.apply(state.params, batch["obs"]))[np.arange(B), batch["option"]]

@@ -22,8 +22,6 @@ from rmjax import storage
 from rmjax import store
 from rmjax.train import processes as seed_processes
 
-ray = pytest.importorskip("ray")
-
 pytestmark = [pytest.mark.slow,
               pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")]
 
@@ -86,6 +84,9 @@ def _env():
 
 @pytest.fixture(scope="module")
 def cluster(moto_s3):  # noqa: F811 - started first: the nodes' workers inherit its AWS_*
+    # imported here, not at module level: importing ray takes seconds, and collection
+    # imports every test module in every xdist worker (these tests are all slow)
+    pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
     saved = os.environ.get("PYTHONPATH")
