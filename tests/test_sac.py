@@ -239,9 +239,9 @@ def test_init_alpha_config_errors_and_registry():
         "sac", "off-policy", ("continuous",), (100, 50))
     learner = spec.build({"hidden": [4], "init_alpha": 0.2}, Sizes(obs_size=3, action_size=1))
     assert learner.observe is None and learner.batch_size == 256 and learner.learning_starts == 0
-    s = learner.init(jax.random.PRNGKey(0))
+    s = jax.jit(learner.init)(jax.random.PRNGKey(0))  # op by op: ~45 programs
     np.testing.assert_allclose(float(sac.alpha(s)), 0.2, rtol=1e-6)
-    assert bool(learner.is_finite(s))
+    assert bool(jax.jit(learner.is_finite)(s))
     for bad, words in (({"tau": 0.0}, "tau"), ({"init_alpha": 0}, "init_alpha"),
                        ({"hidden": [8, -1]}, "hidden"), ({"auto_alpha": "yes"}, "auto_alpha"),
                        ({"target_entropy": "auto"}, "target_entropy"),
