@@ -28,13 +28,17 @@ def _config(env: str, **values):
                                 {"env": env, "learner": "a2c", **values}))
 
 
+_forward = jax.jit(ppo.forward)  # the network's (logits, value), one program per shape
+
+
 @pytest.fixture(scope="module")
 def bandit():
-    """A discrete learner over 3 inputs and 2 actions, and its jitted update."""
+    """A discrete learner over 3 inputs and 2 actions, its jitted update and its initial state
+    (jitted: op by op the init compiled ~40 programs)."""
     sizes = Sizes(obs_size=3, action_size=1, num_actions=2, num_envs=2)
     learner = registry.get("a2c").build({"hidden": [8], "lr": 1e-2, "vf_coef": 0.25,
                                          "ent_coef": 0.05}, sizes)
-    return learner, jax.jit(learner.update)
+    return learner, jax.jit(learner.update), jax.jit(learner.init)(jax.random.PRNGKey(0))
 
 
 # -- n-step returns and the loss by hand -------------------------------------------------------
@@ -66,8 +70,7 @@ def test_nstep_returns_by_hand():
 
 
 def test_update_loss_equals_the_hand_computed_value(bandit):
-    learner, update = bandit
-    state = jax.jit(learner.init)(jax.random.PRNGKey(0))  # jitted: one program, not ~40
+    learner, update, state = bandit
     K, N, gamma = 4, 2, 0.99
     obs_seq = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (K + 1, N, 3)), np.float32)
     obs, next_obs = obs_seq[:-1].copy(), obs_seq[1:].copy()
@@ -85,9 +88,8 @@ def test_update_loss_equals_the_hand_computed_value(bandit):
                          reward=jnp.asarray(reward), next_obs=jnp.asarray(next_obs),
                          terminal=jnp.asarray(terminal), ended=jnp.asarray(ended))
 
-    forward = jax.jit(ppo.forward)
-    out, value = (np.asarray(x, np.float64) for x in forward(state, state.params, obs))
-    _, v_next = (np.asarray(x, np.float64) for x in forward(state, state.params, next_obs))
+    out, value = (np.asarray(x, np.float64) for x in _forward(state, state.params, obs))
+    _, v_next = (np.asarray(x, np.float64) for x in _forward(state, state.params, next_obs))
     R = np.zeros((K, N))
     for n in range(N):
         for t in reversed(range(K)):
@@ -123,26 +125,26 @@ def test_gradient_clip_only_when_asked():
                          terminal=jnp.zeros((3, 1), bool), ended=jnp.zeros((3, 1), bool))
     for clip in (0.0, 0.5):
         learner = registry.get("a2c").build({"hidden": [4], "max_grad_norm": clip}, sizes)
-        s1, m = jax.jit(learner.update)(learner.init(jax.random.PRNGKey(0)), rollout,
-                                        jax.random.PRNGKey(1))
+        # init inside the jit: op by op it compiled ~20 programs
+        s1, m = jax.jit(lambda k, r, k1: learner.update(learner.init(k), r, k1))(
+            jax.random.PRNGKey(0), rollout, jax.random.PRNGKey(1))
         norm = float(m["grad_norm"])  # the raw gradient's norm
         assert norm > 1.0
         applied = norm if clip == 0.0 else clip
-        nu = sum(float(jnp.sum(x)) for x in jax.tree.leaves(s1.opt_state.nu))
+        nu = sum(float(np.sum(np.asarray(x))) for x in jax.tree.leaves(s1.opt_state.nu))
         assert nu == pytest.approx(0.01 * applied ** 2, rel=1e-4)
 
 
 def test_learns_a_two_armed_bandit(bandit):
     """One state, action 1 pays 1 and action 0 nothing, each step its own episode: 40 updates
     on rollouts sampled from the current policy take pi(1) from about 1/2 to above 0.9."""
-    learner, update = bandit
-    state = learner.init(jax.random.PRNGKey(0))
+    learner, update, state = bandit
     K, N = 8, 2
     obs = jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0]), (K, N, 3))
     done = jnp.ones((K, N), bool)
 
     def probs(s):
-        return float(jax.nn.softmax(ppo.forward(s, s.params, obs[0, :1])[0])[0, 1])
+        return float(jax.nn.softmax(_forward(s, s.params, obs[0, :1])[0])[0, 1])
 
     start = probs(state)
 
@@ -162,7 +164,7 @@ def test_learns_a_two_armed_bandit(bandit):
 def test_continuous_actions_update():
     sizes = Sizes(obs_size=3, action_size=2)
     learner = registry.get("a2c").build({"hidden": [8]}, sizes)
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (4, 2, 3))
     action, _ = jax.jit(learner.act, static_argnums=4)(state, obs.reshape(8, 3), (),
                                                        jax.random.PRNGKey(2), True)
