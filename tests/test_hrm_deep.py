@@ -285,6 +285,7 @@ def test_controller_target_is_double_q_over_the_valid_options(rm):
     state = jax.jit(lambda k: dqn.init(k, cfg, D + rm.num_states, 5))(jax.random.key(0))
     assert {"state_value_out", "action_value_out"} <= set(state.params["params"])
     net = dqn.make_network(cfg, 5)
+    apply = jax.jit(net.apply)  # op by op the three forward passes compiled ~20 programs
     update = jax.jit(hrm_deep.controller_update, static_argnums=(3, 4))
     B = 64
 
@@ -302,9 +303,9 @@ def test_controller_target_is_double_q_over_the_valid_options(rm):
 
     target, batch, valid = case(state.params)
     state = state._replace(target_params=target)
-    online = np.where(valid, np.asarray(net.apply(state.params, batch["next_obs"])), -np.inf)
-    q_t = np.asarray(net.apply(target, batch["next_obs"]))
-    q_sa = np.asarray(net.apply(state.params, batch["obs"]))[np.arange(B), batch["option"]]
+    online = np.where(valid, np.asarray(apply(state.params, batch["next_obs"])), -np.inf)
+    q_t = np.asarray(apply(target, batch["next_obs"]))
+    q_sa = np.asarray(apply(state.params, batch["obs"]))[np.arange(B), batch["option"]]
 
     def loss(q_next):
         y = np.asarray(batch["ret"]) + np.where(np.asarray(batch["terminal"]), 0.0,
@@ -339,16 +340,17 @@ def test_ddpg_options_explore_with_parameter_noise(rm, ddpg_options):
     learner, state = ddpg_options
     assert learner.info["hrm"]["options_learner_settings"]["ddpg"]["noise_type"] == \
         "adaptive-param"
-    actors = learner.init_actor_state(state, jax.random.key(1), 2)
+    init_actors = jax.jit(learner.init_actor_state, static_argnums=2)  # op by op: ~30 programs
+    actors = init_actors(state, jax.random.key(1), 2)
     redrawn = jax.jit(learner.end_episodes)(state, actors, jnp.asarray([True, False]))
-    old, new = jax.tree.leaves(actors.inner.params), jax.tree.leaves(redrawn.inner.params)
-    assert all(bool(jnp.any(a[0] != b[0])) for a, b in zip(old, new))
-    assert all(bool(jnp.all(a[1] == b[1])) for a, b in zip(old, new))
+    old = [np.asarray(x) for x in jax.tree.leaves(actors.inner.params)]
+    new = [np.asarray(x) for x in jax.tree.leaves(redrawn.inner.params)]
+    assert all(np.any(a[0] != b[0]) for a, b in zip(old, new))
+    assert all(np.all(a[1] == b[1]) for a, b in zip(old, new))
     obs = _obs(rm, [0, 0])
     act = jax.jit(learner.act, static_argnums=4)
     noisy, _ = act(state, obs, actors, jax.random.key(2), True)
-    greedy, _ = act(state, obs, learner.init_actor_state(state, None, 2), jax.random.key(2),
-                    False)
+    greedy, _ = act(state, obs, init_actors(state, None, 2), jax.random.key(2), False)
     assert not np.allclose(np.asarray(noisy), np.asarray(greedy))
 
 
