@@ -419,12 +419,13 @@ def test_conv_torso_option_builds_the_nature_network_and_checks_its_table():
     sizes = Sizes(obs_size=60 * 80 * 4 + 3, action_size=1, num_actions=3, total_steps=1000)
     learner = dqn.build({"hidden": [], "torso": {"kind": "nature", "frame_shape": [60, 80, 4]}},
                         sizes)
-    params = learner.init(jax.random.PRNGKey(0)).params["params"]
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))  # op by op: a program per op
+    params = state.params["params"]
     assert set(params) == {"torso", "action_value_out"}
     assert params["torso"]["conv_0"]["kernel"].shape == (8, 8, 4, 32)
     obs = jnp.zeros((2, sizes.obs_size))
-    actions, _ = learner.act(learner.init(jax.random.PRNGKey(0)), obs, (), jax.random.PRNGKey(1),
-                             False)
+    actions, _ = jax.jit(learner.act, static_argnums=4)(state, obs, (), jax.random.PRNGKey(1),
+                                                        False)
     assert actions.shape == (2,)
     with pytest.raises(ValueError, match="torso.kind"):
         dqn.DQNConfig(torso={"kind": "impala", "frame_shape": [60, 80, 4]})
