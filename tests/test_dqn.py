@@ -184,10 +184,11 @@ def test_epsilon_schedule_follows_the_learners_step_counter():
     learner = registry.get("dqn").build(
         {"hidden": [4], "exploration_fraction": 0.1, "exploration_final_eps": 0.0},
         Sizes(obs_size=3, action_size=1, num_actions=5, total_steps=1000))
-    state = learner.init(jax.random.PRNGKey(0))
+    state = jax.jit(learner.init)(jax.random.PRNGKey(0))  # op by op: ~40 programs
     obs = jnp.tile(jnp.eye(3)[:1], (4000, 1))
     act = jax.jit(lambda s, k: learner.act(s, obs, (), k, True)[0])
-    greedy = np.asarray(learner.act(state, obs[:1], None, jax.random.PRNGKey(9), False)[0])[0]
+    greedy = np.asarray(jax.jit(learner.act, static_argnums=4)(
+        state, obs[:1], None, jax.random.PRNGKey(9), False)[0])[0]
     a0 = np.asarray(act(state, jax.random.PRNGKey(2)))  # epsilon(0) = 1: uniform
     counts = np.bincount(a0, minlength=5)
     assert np.all(np.abs(counts - 800) < 5 * np.sqrt(4000 * 0.2 * 0.8))
