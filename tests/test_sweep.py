@@ -20,13 +20,14 @@ from rmjax.train import processes as seed_processes
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-# Two office runs with many short chunks, so the second is caught mid-way.
+# Two office runs with many short chunks, so the second is caught mid-way (20 chunks of 200
+# steps take about 1 s after the first checkpoint: the test polls every 10 ms).
 RESUME_EXP = """
 name = "resume"
 [defaults]
 seeds = 2
-steps = 10_000
-eval_points = 40
+steps = 4_000
+eval_points = 20
 stats_window = 10
 [[grid]]
 env = "office-t3"
@@ -35,6 +36,9 @@ algo = ["cpb", "crm"]
 threshold = 0.5
 bootstrap_reps = 100
 """
+
+
+ONE_WORKER = ("--no-report", "--processes", "1")
 
 
 def _sweep_cmd(exp_file, results, *extra):
@@ -69,7 +73,10 @@ def test_resume_after_kill(tmp_path):
     results = tmp_path / "killed"
     first, second = results / "resume" / "office-t3__cpb", results / "resume" / "office-t3__crm"
 
-    proc = subprocess.Popen(_sweep_cmd(exp_file, results, "--no-report"), env=_env(),
+    # One worker process per run (2 seeds vmapped): the kill and the orphan check need a
+    # worker, not two; its programs are those of the in-process clean run below, which the
+    # persistent cache then serves. Multi-worker resume: test_processes.py.
+    proc = subprocess.Popen(_sweep_cmd(exp_file, results, *ONE_WORKER), env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=ROOT)
     deadline = time.monotonic() + 240
     killed_at = None
@@ -98,7 +105,7 @@ def test_resume_after_kill(tmp_path):
     assert not _workers_in(results)
     first_mtime = (first / "metrics.csv").stat().st_mtime_ns
 
-    rerun = subprocess.run(_sweep_cmd(exp_file, results, "--no-report"), env=_env(), cwd=ROOT,
+    rerun = subprocess.run(_sweep_cmd(exp_file, results, *ONE_WORKER), env=_env(), cwd=ROOT,
                            capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert "office-t3__cpb: already complete, skipped" in rerun.stderr
@@ -121,7 +128,7 @@ def test_changed_config_is_refused(tmp_path):
     from rmjax.errors import UserError
 
     exp_file = tmp_path / "resume.toml"
-    exp_file.write_text(RESUME_EXP.replace("10_000", "1_000").replace("eval_points = 40",
+    exp_file.write_text(RESUME_EXP.replace("4_000", "1_000").replace("eval_points = 20",
                                                                        "eval_points = 2"))
     exp = load_experiment(exp_file)
     run_sweep(exp, tmp_path, only=["*__crm"], write_report=False)
@@ -147,7 +154,7 @@ def test_ray_launcher(tmp_path):
     ray = pytest.importorskip("ray")
     exp_file = tmp_path / "ray.toml"
     exp_file.write_text(RESUME_EXP.replace('name = "resume"', 'name = "ray"')
-                        .replace("10_000", "2_000").replace("eval_points = 40", "eval_points = 2")
+                        .replace("4_000", "2_000").replace("eval_points = 20", "eval_points = 2")
                         .replace('algo = ["cpb", "crm"]', 'algo = ["crm"]'))
     exp = load_experiment(exp_file)
     seen = []
