@@ -37,8 +37,10 @@ def steps_to_optimum(rows, seeds) -> float:
 @pytest.fixture(scope="module")
 def office_t3_runs():
     out = {}
+    # 36k steps in chunks of 2,000: every CRM seed is optimal by 24k-26k (median 26k), no CPB
+    # seed within 60k (measured 2026-12-24); SPEC 2.3's CPB takes about 67k.
     for algo in ("crm", "cpb"):
-        cfg = office_config(algo=algo, seeds=10, steps=60_000, eval_points=30)
+        cfg = office_config(algo=algo, seeds=10, steps=36_000, eval_points=18)
         out[algo] = train(cfg)
     return out
 
@@ -48,13 +50,13 @@ def test_office_t3_crm_reaches_optimum_before_cpb(office_t3_runs):
     seeds = range(10)
     crm_steps = steps_to_optimum(crm.rows, seeds)
     cpb_steps = steps_to_optimum(cpb.rows, seeds)
-    # The median CRM greedy policy is optimal well before the end of the 6e4 steps...
-    assert crm_steps <= 50_000, crm_steps
+    # The median CRM greedy policy is optimal before the end of the 3.6e4 steps...
+    assert crm_steps <= 32_000, crm_steps
     final = pd.DataFrame(crm.rows).query("step == step.max()")
     assert np.median(final.normalized_eval_reward_per_step) == pytest.approx(1.0, rel=1e-4)
-    # ... and sooner than CPB's (SPEC 2.3: about 25k vs 67k steps; inf: not within 6e4).
+    # ... and sooner than CPB's (SPEC 2.3: about 25k vs 67k steps; inf: not within 3.6e4).
     assert crm_steps < cpb_steps, (crm_steps, cpb_steps)
-    assert crm.summary["complete"] and crm.summary["steps"] == 60_000
+    assert crm.summary["complete"] and crm.summary["steps"] == 36_000
 
 
 def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
