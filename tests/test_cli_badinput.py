@@ -1,8 +1,10 @@
 """Bad input on the command line: exit status 2, one line naming the file, table and key (or
 the output path), never a traceback.
 
-The representative cases run the CLI as subprocesses, all started at once by one fixture
-(each stops before anything is compiled). A read-only directory is a read-only tmpfs mount
+One fixture runs the representative cases, each stopping before anything is compiled: a
+train and a sweep case as CLI subprocesses, started at once (a fresh process's stderr and exit
+status), the others through :func:`rmjax.cli.main` in this process (a CLI process costs about
+3 s of imports). A read-only directory is a read-only tmpfs mount
 when running as root (root writes through file modes), else a directory of mode 0555; a full
 disk is a 64 KiB tmpfs filled up before the run (both mounts need root: skipped without).
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import io
 import os
 import subprocess
 import sys
@@ -54,6 +57,19 @@ def _full_disk(path) -> bool:
     return True
 
 
+def _main_in(cwd, args) -> tuple[int, str, str]:
+    """``(status, stdout, stderr)`` of the CLI run in this process, in directory ``cwd``."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.chdir(cwd), contextlib.redirect_stdout(out), \
+            contextlib.redirect_stderr(err), pytest.raises(SystemExit) as info:
+        main(list(args))
+    return info.value.code, out.getvalue(), err.getvalue()
+
+
+# The cases run as subprocesses; the rest run in this process.
+SUBPROCESS_CASES = ("set_abc", "toml_list")
+
+
 @pytest.fixture(scope="module")
 def cli_runs(tmp_path_factory):
     """``case -> (status, stdout, stderr)``, or ``None`` where the case cannot be set up."""
@@ -80,9 +96,10 @@ def cli_runs(tmp_path_factory):
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     procs = {name: subprocess.Popen([sys.executable, "-m", "rmjax", *args], cwd=tmp, env=env,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for name, args in cases.items()}
+             for name, args in cases.items() if name in SUBPROCESS_CASES}
     try:
-        results = {}
+        results = {name: _main_in(tmp, args) for name, args in cases.items()
+                   if name not in SUBPROCESS_CASES}
         for name, proc in procs.items():
             out, err = proc.communicate(timeout=300)
             results[name] = (proc.returncode, out, err)
