@@ -199,7 +199,9 @@ def test_hrm_learns_office_t3():
         "learner_finite", True)).all())
 
 
-def test_cli_hrm_and_crm_error(tmp_path):
+def test_cli_hrm_and_crm_error(tmp_path, capsys):
+    from rmjax.cli import main
+
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "rmjax", "train", "office-t3", "--learner", "hrm",  # algo: cpb
@@ -211,13 +213,14 @@ def test_cli_hrm_and_crm_error(tmp_path):
     assert record["learner"]["name"] == "hrm" and record["config"]["hrm"]["r_max"] == 2
     assert record["config"]["algo"] == "cpb"  # the default for a learner CRM does not fit
     assert json.loads((out / "summary.json").read_text())["complete"] is True
-    for algo in ("crm", "crm-rs"):
-        bad = subprocess.run(
-            [sys.executable, "-m", "rmjax", "train", "office-t3", "--learner", "hrm", "--algo",
-             algo, "--steps", "10", "--processes", "inline", "--no-progress", "--out",
-             str(tmp_path / "bad")], capture_output=True, text=True, timeout=300, cwd=ROOT)
-        lines = bad.stderr.strip().splitlines()
-        assert bad.returncode == 2 and len(lines) == 1, bad.stderr
+    capsys.readouterr()
+    for algo in ("crm", "crm-rs"):  # in this process: the error comes before any training
+        with pytest.raises(SystemExit) as info:
+            main(["train", "office-t3", "--learner", "hrm", "--algo", algo, "--steps", "10",
+                  "--processes", "inline", "--no-progress", "--out", str(tmp_path / "bad")])
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert info.value.code == 2 and len(lines) == 1, err
         assert "does not combine" in lines[0] and "hrm" in lines[0]
 
 
