@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -139,20 +138,5 @@ def test_cli_rejects_a_bad_process_count(tmp_path):
     assert "Traceback" not in out.stderr
 
 
-def test_cli_trains_in_processes(tmp_path):
-    # Two seeds per worker in chunks of 1,000 steps: the programs of test_api's run and of
-    # the watchdog tests, which the persistent cache then holds.
-    out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--seeds", "3",
-                          "--steps", "2000", "--processes", "2", "--no-progress", "--out",
-                          str(tmp_path / "run"), "--set", "eval_points=2"],
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["complete"] and summary["processes"] == 2
-    metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
-    assert len(metrics) == 1 + 3 * 2  # header + 3 seeds x 2 points
-    # the parent writes the merged learner rows and one event directory per real seed
-    learner = (tmp_path / "run" / "learner.csv").read_text().splitlines()
-    assert learner[0] == "seed,step,epsilon,q_mean,td_abs_mean" and len(learner) == 1 + 3 * 2
-    assert sorted(p.name for p in (tmp_path / "run" / "tb").iterdir()) == [
-        "seed_0", "seed_1", "seed_2"]
+# The CLI training over worker processes:
+# test_train.py::test_train_cli_writes_config_metrics_summary.

@@ -150,32 +150,43 @@ def rmjax_cli(*args, **kw):
 
 
 def test_train_cli_writes_config_metrics_summary(tmp_path):
+    # Also the CLI's run over worker processes (merged with test_processes' CLI test: one run):
+    # two seeds per worker in chunks of 1,000 steps, the programs of test_api's run and of
+    # small_office_trainer, which the persistent cache then holds.
     out = tmp_path / "run"
-    proc = rmjax_cli("train", "office-t3", "--algo", "crm", "--seeds", "2", "--steps", "1000",
-                     "--out", str(out), "--set", "eval_points=2", "--no-progress")
+    proc = rmjax_cli("train", "office-t3", "--algo", "crm", "--seeds", "3", "--steps", "2000",
+                     "--processes", "2", "--out", str(out), "--set", "eval_points=2",
+                     "--no-progress")
     assert proc.returncode == 0, proc.stderr
     record = json.loads((out / "config.json").read_text())
-    assert record["config"]["algo"] == "crm" and record["config"]["seeds"] == 2
+    assert record["config"]["algo"] == "crm" and record["config"]["seeds"] == 3
     assert record["versions"]["jax"] and "git_commit" in record
     assert record["learner"]["name"] == "qlearning" and record["schedule"]["num_chunks"] == 2
     metrics = pd.read_csv(out / "metrics.csv")
     for col in ("seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
                 "normalized_reward_per_step", "normalized_eval_reward_per_step"):
         assert col in metrics.columns
-    assert sorted(metrics.seed.unique()) == [0, 1] and metrics.step.max() == 1000
+    assert sorted(metrics.seed.unique()) == [0, 1, 2] and metrics.step.max() == 2000
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3 * 2  # 3 seeds x 2
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["complete"] is True
+    assert summary["complete"] is True and summary["processes"] == 2
+    # the parent writes the merged learner rows and one event directory per real seed
+    learner = (out / "learner.csv").read_text().splitlines()
+    assert learner[0] == "seed,step,epsilon,q_mean,td_abs_mean" and len(learner) == 1 + 3 * 2
+    assert sorted(p.name for p in (out / "tb").iterdir()) == ["seed_0", "seed_1", "seed_2"]
     # stdout: each seed's final metrics, their median, then the JSON line
     lines = proc.stdout.strip().splitlines()
-    assert lines[0] == "final metrics (2 seeds):" and json.loads(lines[-1])["complete"] is True
-    header, seed0, seed1, median = (ln.split() for ln in lines[1:5])
+    assert lines[0] == "final metrics (3 seeds):" and json.loads(lines[-1])["complete"] is True
+    header, seed0, seed1, seed2, median = (ln.split() for ln in lines[1:6])
     assert header[:2] == ["seed", "step"] and "reward_per_step" in header
-    assert seed0[:2] == ["0", "1000"] and seed1[0] == "1" and median[0] == "median"
+    assert seed0[:2] == ["0", "2000"] and seed1[0] == "1" and seed2[0] == "2"
+    assert median[0] == "median"
     for col in ("reward_per_step", "episodes"):
         i = header.index(col)
         assert float(median[i]) == pytest.approx(summary[col]["median"], rel=1e-3)
-        last = metrics[metrics.step == 1000].sort_values("seed")[col].tolist()
-        assert [float(seed0[i]), float(seed1[i])] == pytest.approx(last, rel=1e-3)
+        last = metrics[metrics.step == 2000].sort_values("seed")[col].tolist()
+        assert [float(seed0[i]), float(seed1[i]), float(seed2[i])] == pytest.approx(last,
+                                                                                    rel=1e-3)
 
 
 @pytest.mark.parametrize("args, message", [
