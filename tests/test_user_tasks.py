@@ -286,6 +286,11 @@ def test_ray_task_body_resolves_relative_paths_against_the_driver(tmp_path, monk
     from rmjax.train.config import merge, resolve_config
     from rmjax.train.defaults import task_defaults
 
+    ray = pytest.importorskip("ray")
+    # The task body asks Ray for its node id only to record it; without a Ray worker here
+    # that call would start a local Ray instance (~20 s). The real launcher: test_sweep.py.
+    monkeypatch.setattr(ray, "get_runtime_context",
+                        lambda: type("Context", (), {"get_node_id": lambda self: "n" * 56})())
     monkeypatch.chdir(ROOT)
     cfg = resolve_config(merge(task_defaults(LINE), {"env": LINE, "seeds": 1, "steps": 200,
                                                      "eval_points": 1}))
