@@ -130,7 +130,8 @@ def test_eval_no_checkpoint(office_run, tmp_path, capsys):
 
 
 def test_eval_round_robin_covers_every_task(tmp_path, capsys):
-    run_to_dir(_config("office", seeds=2, steps=2000), tmp_path)
+    # one chunk, one evaluation point: what is checked is `rmjax eval`'s round robin
+    run_to_dir(_config("office", seeds=2, steps=2000, eval_points=1), tmp_path)
     code, out, err = _eval(capsys, str(tmp_path), "--seed", "1", "--episodes", "5", "--json")
     assert code == 0, err
     assert [ep["task"] for ep in json.loads(out)["episodes"]] == [0, 1, 2, 3, 0]
