@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import pandas as pd
+import pytest
 
 import rmjax
 from rmjax import store
 
 
-def test_run_gives_the_clis_config_and_metrics(tmp_path):
+def test_run_gives_the_clis_config_and_metrics(tmp_path, capsys):
+    from rmjax.cli import main
+
     res = rmjax.run("office-t3", algo="crm", seeds=2, steps=2000, eval_points=2,
                     qlearning={"epsilon": 0.2})
     # The task's defaults (the README's old resolve_config call skipped them: stats window 10
@@ -23,13 +23,13 @@ def test_run_gives_the_clis_config_and_metrics(tmp_path):
     assert set(res.curve["seed"]) == {0, 1} and sorted(set(res.curve["step"])) == [1000, 2000]
 
     cli = tmp_path / "cli"
-    proc = subprocess.run(
-        [sys.executable, "-m", "rmjax", "train", "office-t3", "--algo", "crm", "--seeds", "2",
-         "--steps", "2000", "--set", "eval_points=2", "--set", "qlearning.epsilon=0.2",
-         "--processes", "inline", "--no-progress", "--no-tensorboard", "--out", str(cli)],
-        env=dict(os.environ, RMJAX_CPU_DEVICES="1"), capture_output=True, text=True,
-        timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    # `rmjax train` through its entry point in this process (a CLI process would spend ~3 s
+    # importing; the CLI's own process: test_train.py)
+    with pytest.raises(SystemExit) as info:
+        main(["train", "office-t3", "--algo", "crm", "--seeds", "2", "--steps", "2000",
+              "--set", "eval_points=2", "--set", "qlearning.epsilon=0.2", "--processes",
+              "inline", "--no-progress", "--no-tensorboard", "--out", str(cli)])
+    assert info.value.code == 0, capsys.readouterr().err[-2000:]
     stored = json.loads((cli / "config.json").read_text())["config"]
     assert stored == res.config.model_dump(mode="json")
     theirs = store.read_metrics(cli).drop(columns=["wall_time_s"], errors="ignore")

@@ -28,7 +28,7 @@ def _eval(capsys, *args: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def office_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("office_t3")
-    run_to_dir(_config("office-t3", seeds=1, steps=3000), run_dir)
+    run_to_dir(_config("office-t3", seeds=1, steps=3000, eval_points=1), run_dir)  # 1 chunk
     return run_dir
 
 
