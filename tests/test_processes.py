@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -128,14 +126,16 @@ def test_watchdog_gives_up_with_a_clear_error(tmp_path):
     assert not _worker_pids()  # every worker was stopped
 
 
-def test_cli_rejects_a_bad_process_count(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--processes",
-                          "0", "--out", str(tmp_path)], capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 2
-    err = [ln for ln in out.stderr.splitlines() if ln.startswith("rmjax:")]
+def test_cli_rejects_a_bad_process_count(tmp_path, capsys):
+    from rmjax.cli import main
+
+    with pytest.raises(SystemExit) as info:  # in this process: it fails before any training
+        main(["train", "office-t3", "--processes", "0", "--out", str(tmp_path)])
+    stderr = capsys.readouterr().err
+    assert info.value.code == 2
+    err = [ln for ln in stderr.splitlines() if ln.startswith("rmjax:")]
     assert err and "--processes" in err[0] and "positive integer" in err[0]
-    assert "Traceback" not in out.stderr
+    assert "Traceback" not in stderr
 
 
 # The CLI training over worker processes:

@@ -144,6 +144,16 @@ def test_config_errors_name_the_key():
         make_train(office_config(ddpg={"actor_lr": 0.1}))
 
 
+def cli_in_process(capsys, *args: str) -> tuple[int, str]:
+    """``(exit status, stderr)`` of ``rmjax ARGS`` run through :func:`rmjax.cli.main`."""
+    from rmjax.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        main(list(args))
+    return info.value.code, capsys.readouterr().err
+
+
 def rmjax_cli(*args, **kw):
     return subprocess.run([sys.executable, "-m", "rmjax", *args], capture_output=True,
                           text=True, timeout=300, **kw)
@@ -194,18 +204,19 @@ def test_train_cli_writes_config_metrics_summary(tmp_path):
     (["--set", "nokey"], "expected key=value"),
     (["--algo", "xyz"], "Invalid value for '--algo'"),
 ])
-def test_train_cli_user_errors(tmp_path, args, message):
-    proc = rmjax_cli("train", "office-t3", "--steps", "10", "--out", str(tmp_path / "x"),
-                     "--no-progress", *args)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+def test_train_cli_user_errors(tmp_path, capsys, args, message):
+    # rmjax.cli.main in this process (a CLI process's own stderr: test_cli_badinput)
+    code, err = cli_in_process(capsys, "train", "office-t3", "--steps", "10", "--out",
+                               str(tmp_path / "x"), "--no-progress", *args)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in err
 
 
-def test_train_cli_unknown_env(tmp_path):
-    proc = rmjax_cli("train", "no-such-env", "--out", str(tmp_path / "x"))
-    assert proc.returncode == 2 and "office-t3" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+def test_train_cli_unknown_env(tmp_path, capsys):
+    code, err = cli_in_process(capsys, "train", "no-such-env", "--out", str(tmp_path / "x"))
+    assert code == 2 and "office-t3" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_run_dir_with_another_config_is_refused(tmp_path, small_office_trainer):
