@@ -72,7 +72,7 @@ def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
 
 @pytest.fixture(scope="module")
 def small_office_trainer():
-    # chunks of 1,000 steps over 2 seeds: the office programs of test_api and test_processes
+    # chunks of 1,000 steps over 2 seeds: the office programs of test_api and the CLI run below
     cfg = office_config(algo="crm", seeds=2, steps=4_000, eval_points=4)
     return cfg, make_train(cfg)
 
