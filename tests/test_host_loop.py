@@ -163,11 +163,12 @@ def test_off_policy_learner_learns_and_survives_a_killed_worker(monkeypatch, tmp
         killed["pid"] = pool.pids[0]
         os.kill(pool.pids[0], signal.SIGKILL)
 
-    res = train_host(cfg, out_dir=str(tmp_path), on_pool=kill_one)
+    trainer = make_host_train(cfg)  # built once: the run's learner reports its replay
+    res = train_host(cfg, out_dir=str(tmp_path), trainer=trainer, on_pool=kill_one)
     assert res.summary["complete"]
     last = res.rows[-1]
     assert last["worker_restarts"] == 1 and last["dropped_episodes"] == 2
-    info = make_host_train(cfg).learner.info["replay"]
+    info = trainer.learner.info["replay"]
     assert info["mode"] == "ground" and info["batch_size"] == 8 * 2  # x U under CRM
     assert last["env_terminations"] > 20 and np.isfinite(last["episode_return"])
 
