@@ -85,10 +85,11 @@ def test_per_task_normalisation_of_a_hand_made_window():
     tr = {"env_terminated": jnp.zeros(2, bool), "terminated": jnp.zeros(2, bool),
           "fell_off": jnp.zeros(2, bool), "events": {}}
     tasks = jnp.array([0, 1], jnp.int32)
+    update = jax.jit(update_stats)  # one program; op by op the 1,000 steps took ~5 s
     for t in range(1, 1001):  # env 0: 10 steps (reward 1), then 990 (0); env 1: 40 (1)
         reward = jnp.array([1.0 if t == 10 else 0.0, 1.0 if t == 40 else 0.0])
         ended = jnp.array([t in (10, 1000), t == 40])
-        stats = update_stats(stats, reward, ended, tr, tasks)
+        stats = update(stats, reward, ended, tr, tasks)
         if t == 40:
             tasks = jnp.array([0, 0], jnp.int32)  # env 1's next episode (never ends here)
     out = jax.device_get(summarize(stats, num_tasks=2))
