@@ -142,29 +142,30 @@ def _record(rm_state, next_rm_state, label, reward, *, terminated=False, truncat
 def test_controller_smdp_update_by_hand(rm):
     U, O = rm.num_states, 5
     learner = _learner(rm)
-    state = learner.init(jax.random.key(0))
+    state = jax.jit(learner.init)(jax.random.key(0))
+    learn = jax.jit(learner.learn_record)  # one program for the four records, not op by op
     qc = state.q_controller.at[6 * U + 1].set(jnp.asarray([5.0, 5.0, 0.3, 5.0, 5.0]))
     state = state.replace(q_controller=qc)
     # Option 0 (0 -> 1) started at (cell 5, u 0), two steps ago, discounted reward 0.5 so far.
     actor = hrm.ActingState(option=jnp.asarray([0]), start=jnp.asarray([5 * U + 0]),
                             ret=jnp.asarray([0.5]), steps=jnp.asarray([2]))
     # A step inside the option (RM stays in 0, reward 0.25): accumulates, no update.
-    st1, a1, _ = learner.learn_record(state, actor, _record(0, 0, 0, 0.25), None)
+    st1, a1, _ = learn(state, actor, _record(0, 0, 0, 0.25), None)
     assert np.array_equal(np.asarray(st1.q_controller), np.asarray(state.q_controller))
     assert float(a1.ret[0]) == pytest.approx(0.5 + 0.81 * 0.25) and int(a1.steps[0]) == 3
     assert int(a1.option[0]) == 0
     # The option's last step (0 -> 1 on e): R = 0.5, k = 3, bootstrap from the options valid
     # in u' = 1 only (option 2: 0.3, not the 5.0 of the invalid ones).
-    st2, a2, m = learner.learn_record(state, actor, _record(0, 1, E, 0.0), None)
+    st2, a2, m = learn(state, actor, _record(0, 1, E, 0.0), None)
     q0 = float(hrm.HRMConfig().init_value)  # every untouched entry
     target = 0.5 + 0.9 ** 3 * 0.3
     assert float(st2.q_controller[5 * U, 0]) == pytest.approx(q0 + 0.5 * (target - q0))
     assert int(a2.option[0]) == -1 and float(a2.ret[0]) == 0 and int(a2.steps[0]) == 0
     assert float(m["controller_updates"]) == 1
     # Terminated: no bootstrap. Truncated (RM state unchanged): ends, bootstraps from u.
-    st3, _, _ = learner.learn_record(state, actor, _record(0, 4, N, 0.0, terminated=True), None)
+    st3, _, _ = learn(state, actor, _record(0, 4, N, 0.0, terminated=True), None)
     assert float(st3.q_controller[5 * U, 0]) == pytest.approx(q0 + 0.5 * (0.5 - q0))
-    st4, a4, _ = learner.learn_record(state, actor, _record(0, 0, 0, 0.0, truncated=True), None)
+    st4, a4, _ = learn(state, actor, _record(0, 0, 0, 0.0, truncated=True), None)
     boot = 0.5 + 0.9 ** 3 * q0  # options valid at (cell 6, u 0): both still q0
     assert float(st4.q_controller[5 * U, 0]) == pytest.approx(q0 + 0.5 * (boot - q0))
     assert int(a4.option[0]) == -1
