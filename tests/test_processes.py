@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -99,7 +96,9 @@ def _freeze_first_worker_after_a_chunk(run_dir, frozen: list):
 
 
 def _run_with_a_frozen_worker(run_dir, max_restarts):
-    config = _office_config(seeds=2, steps=100_000, eval_points=100)
+    # 20 chunks: worker 0 is frozen after its first; the other 19 took 1.8 s (load 4.6 on
+    # the 2-core EPYC), against this 50 ms poll, so the freeze always comes mid-run.
+    config = _office_config(seeds=2, steps=20_000, eval_points=20)
     frozen: list[int] = []
     watcher = threading.Thread(target=_freeze_first_worker_after_a_chunk,
                                args=(run_dir, frozen), daemon=True)
@@ -127,30 +126,17 @@ def test_watchdog_gives_up_with_a_clear_error(tmp_path):
     assert not _worker_pids()  # every worker was stopped
 
 
-def test_cli_rejects_a_bad_process_count(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--processes",
-                          "0", "--out", str(tmp_path)], capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 2
-    err = [ln for ln in out.stderr.splitlines() if ln.startswith("rmjax:")]
+def test_cli_rejects_a_bad_process_count(tmp_path, capsys):
+    from rmjax.cli import main
+
+    with pytest.raises(SystemExit) as info:  # in this process: it fails before any training
+        main(["train", "office-t3", "--processes", "0", "--out", str(tmp_path)])
+    stderr = capsys.readouterr().err
+    assert info.value.code == 2
+    err = [ln for ln in stderr.splitlines() if ln.startswith("rmjax:")]
     assert err and "--processes" in err[0] and "positive integer" in err[0]
-    assert "Traceback" not in out.stderr
+    assert "Traceback" not in stderr
 
 
-def test_cli_trains_in_processes(tmp_path):
-    # Two seeds per worker in chunks of 1,000 steps: the programs of test_api's run and of
-    # the watchdog tests, which the persistent cache then holds.
-    out = subprocess.run([sys.executable, "-m", "rmjax", "train", "office-t3", "--seeds", "3",
-                          "--steps", "2000", "--processes", "2", "--no-progress", "--out",
-                          str(tmp_path / "run"), "--set", "eval_points=2"],
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["complete"] and summary["processes"] == 2
-    metrics = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
-    assert len(metrics) == 1 + 3 * 2  # header + 3 seeds x 2 points
-    # the parent writes the merged learner rows and one event directory per real seed
-    learner = (tmp_path / "run" / "learner.csv").read_text().splitlines()
-    assert learner[0] == "seed,step,epsilon,q_mean,td_abs_mean" and len(learner) == 1 + 3 * 2
-    assert sorted(p.name for p in (tmp_path / "run" / "tb").iterdir()) == [
-        "seed_0", "seed_1", "seed_2"]
+# The CLI training over worker processes:
+# test_train.py::test_train_cli_writes_config_metrics_summary.

@@ -37,8 +37,10 @@ def steps_to_optimum(rows, seeds) -> float:
 @pytest.fixture(scope="module")
 def office_t3_runs():
     out = {}
+    # 36k steps in chunks of 2,000: every CRM seed is optimal by 24k-26k (median 26k), no CPB
+    # seed within 60k (measured 2026-12-24); SPEC 2.3's CPB takes about 67k.
     for algo in ("crm", "cpb"):
-        cfg = office_config(algo=algo, seeds=10, steps=60_000, eval_points=30)
+        cfg = office_config(algo=algo, seeds=10, steps=36_000, eval_points=18)
         out[algo] = train(cfg)
     return out
 
@@ -48,13 +50,13 @@ def test_office_t3_crm_reaches_optimum_before_cpb(office_t3_runs):
     seeds = range(10)
     crm_steps = steps_to_optimum(crm.rows, seeds)
     cpb_steps = steps_to_optimum(cpb.rows, seeds)
-    # The median CRM greedy policy is optimal well before the end of the 6e4 steps...
-    assert crm_steps <= 50_000, crm_steps
+    # The median CRM greedy policy is optimal before the end of the 3.6e4 steps...
+    assert crm_steps <= 32_000, crm_steps
     final = pd.DataFrame(crm.rows).query("step == step.max()")
     assert np.median(final.normalized_eval_reward_per_step) == pytest.approx(1.0, rel=1e-4)
-    # ... and sooner than CPB's (SPEC 2.3: about 25k vs 67k steps; inf: not within 6e4).
+    # ... and sooner than CPB's (SPEC 2.3: about 25k vs 67k steps; inf: not within 3.6e4).
     assert crm_steps < cpb_steps, (crm_steps, cpb_steps)
-    assert crm.summary["complete"] and crm.summary["steps"] == 60_000
+    assert crm.summary["complete"] and crm.summary["steps"] == 36_000
 
 
 def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
@@ -70,7 +72,7 @@ def test_office_metrics_are_normalised_by_the_oracle(office_t3_runs):
 
 @pytest.fixture(scope="module")
 def small_office_trainer():
-    # chunks of 1,000 steps over 2 seeds: the office programs of test_api and test_processes
+    # chunks of 1,000 steps over 2 seeds: the office programs of test_api and the CLI run below
     cfg = office_config(algo="crm", seeds=2, steps=4_000, eval_points=4)
     return cfg, make_train(cfg)
 
@@ -142,38 +144,59 @@ def test_config_errors_name_the_key():
         make_train(office_config(ddpg={"actor_lr": 0.1}))
 
 
+def cli_in_process(capsys, *args: str) -> tuple[int, str]:
+    """``(exit status, stderr)`` of ``rmjax ARGS`` run through :func:`rmjax.cli.main`."""
+    from rmjax.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        main(list(args))
+    return info.value.code, capsys.readouterr().err
+
+
 def rmjax_cli(*args, **kw):
     return subprocess.run([sys.executable, "-m", "rmjax", *args], capture_output=True,
                           text=True, timeout=300, **kw)
 
 
 def test_train_cli_writes_config_metrics_summary(tmp_path):
+    # Also the CLI's run over worker processes (merged with test_processes' CLI test: one run):
+    # two seeds per worker in chunks of 1,000 steps, the programs of test_api's run and of
+    # small_office_trainer, which the persistent cache then holds.
     out = tmp_path / "run"
-    proc = rmjax_cli("train", "office-t3", "--algo", "crm", "--seeds", "2", "--steps", "1000",
-                     "--out", str(out), "--set", "eval_points=2", "--no-progress")
+    proc = rmjax_cli("train", "office-t3", "--algo", "crm", "--seeds", "3", "--steps", "2000",
+                     "--processes", "2", "--out", str(out), "--set", "eval_points=2",
+                     "--no-progress")
     assert proc.returncode == 0, proc.stderr
     record = json.loads((out / "config.json").read_text())
-    assert record["config"]["algo"] == "crm" and record["config"]["seeds"] == 2
+    assert record["config"]["algo"] == "crm" and record["config"]["seeds"] == 3
     assert record["versions"]["jax"] and "git_commit" in record
     assert record["learner"]["name"] == "qlearning" and record["schedule"]["num_chunks"] == 2
     metrics = pd.read_csv(out / "metrics.csv")
     for col in ("seed", "step", "episodes", "episode_return", "reward_per_step", "eval_return",
                 "normalized_reward_per_step", "normalized_eval_reward_per_step"):
         assert col in metrics.columns
-    assert sorted(metrics.seed.unique()) == [0, 1] and metrics.step.max() == 1000
+    assert sorted(metrics.seed.unique()) == [0, 1, 2] and metrics.step.max() == 2000
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3 * 2  # 3 seeds x 2
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["complete"] is True
+    assert summary["complete"] is True and summary["processes"] == 2
+    # the parent writes the merged learner rows and one event directory per real seed
+    learner = (out / "learner.csv").read_text().splitlines()
+    assert learner[0] == "seed,step,epsilon,q_mean,td_abs_mean" and len(learner) == 1 + 3 * 2
+    assert sorted(p.name for p in (out / "tb").iterdir()) == ["seed_0", "seed_1", "seed_2"]
     # stdout: each seed's final metrics, their median, then the JSON line
     lines = proc.stdout.strip().splitlines()
-    assert lines[0] == "final metrics (2 seeds):" and json.loads(lines[-1])["complete"] is True
-    header, seed0, seed1, median = (ln.split() for ln in lines[1:5])
+    assert lines[0] == "final metrics (3 seeds):" and json.loads(lines[-1])["complete"] is True
+    header, seed0, seed1, seed2, median = (ln.split() for ln in lines[1:6])
     assert header[:2] == ["seed", "step"] and "reward_per_step" in header
-    assert seed0[:2] == ["0", "1000"] and seed1[0] == "1" and median[0] == "median"
+    assert seed0[:2] == ["0", "2000"] and seed1[0] == "1" and seed2[0] == "2"
+    assert median[0] == "median"
     for col in ("reward_per_step", "episodes"):
         i = header.index(col)
         assert float(median[i]) == pytest.approx(summary[col]["median"], rel=1e-3)
-        last = metrics[metrics.step == 1000].sort_values("seed")[col].tolist()
-        assert [float(seed0[i]), float(seed1[i])] == pytest.approx(last, rel=1e-3)
+        last = metrics[metrics.step == 2000].sort_values("seed")[col].tolist()
+        assert [float(seed0[i]), float(seed1[i]), float(seed2[i])] == pytest.approx(last,
+                                                                                    rel=1e-3)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -181,18 +204,19 @@ def test_train_cli_writes_config_metrics_summary(tmp_path):
     (["--set", "nokey"], "expected key=value"),
     (["--algo", "xyz"], "Invalid value for '--algo'"),
 ])
-def test_train_cli_user_errors(tmp_path, args, message):
-    proc = rmjax_cli("train", "office-t3", "--steps", "10", "--out", str(tmp_path / "x"),
-                     "--no-progress", *args)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+def test_train_cli_user_errors(tmp_path, capsys, args, message):
+    # rmjax.cli.main in this process (a CLI process's own stderr: test_cli_badinput)
+    code, err = cli_in_process(capsys, "train", "office-t3", "--steps", "10", "--out",
+                               str(tmp_path / "x"), "--no-progress", *args)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in err
 
 
-def test_train_cli_unknown_env(tmp_path):
-    proc = rmjax_cli("train", "no-such-env", "--out", str(tmp_path / "x"))
-    assert proc.returncode == 2 and "office-t3" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+def test_train_cli_unknown_env(tmp_path, capsys):
+    code, err = cli_in_process(capsys, "train", "no-such-env", "--out", str(tmp_path / "x"))
+    assert code == 2 and "office-t3" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_run_dir_with_another_config_is_refused(tmp_path, small_office_trainer):
