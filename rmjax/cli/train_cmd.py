@@ -64,6 +64,7 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     ENV: a registered task (rmjax env list) or a user task's import path,
     package.module:function or path/to/file.py:function."""
     import rmjax.envs
+    from rmjax.train.drivers import check_algorithm
     from rmjax.train.runner import run_to_dir
     from rmjax.train.defaults import resolve_like_cli
 
@@ -75,6 +76,7 @@ def train_command(env, algo, learner, seeds, steps, out_dir, overrides, processe
     config = resolve_like_cli(env, algo=algo, learner=learner, seeds=seeds, steps=steps,
                               overrides=parse_set_options(overrides))
     algo = config.algo  # crm, or cpb for a learner CRM does not fit
+    check_algorithm(config)  # e.g. --algo crm with HRM: refused before --out is created
     rmjax.envs.make_task(env, **config.env_options)  # bad options / RM files: a clear error
     warning = slow_bfloat16_warning([config])
     if warning:

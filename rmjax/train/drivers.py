@@ -116,6 +116,16 @@ def action_space(env) -> str:
     return "discrete" if hasattr(env.unwrapped, "num_actions") else "continuous"
 
 
+def check_algorithm(config: TrainConfig) -> None:
+    """The run's algorithm against its learner's driver, before any task is built or file
+    written (the one-line error :func:`driver_setup` would give later)."""
+    try:
+        spec = registry.get(learner_name(config))
+    except Exception:  # noqa: BLE001 - an unknown learner or task is reported where it is built
+        return
+    algorithms.get(config.algo).check(spec.driver, spec.name)
+
+
 def learner_spec(config: TrainConfig, env) -> LearnerSpec:
     """The run's learner (``config.learner`` or the task's default), checked against the
     task's action space and the config's learner tables."""

@@ -13,6 +13,7 @@ from rmjax import store
 from rmjax.store import checkpoint
 from rmjax.train import inputs, processes as seed_processes
 from rmjax.train.config import TrainConfig, config_differences
+from rmjax.train.drivers import check_algorithm
 from rmjax.train.loop import make_train
 from rmjax.train.run import TrainResult, summarize_rows, train
 
@@ -123,6 +124,7 @@ def _run_here(config: TrainConfig, run_dir: pathlib.Path,
               progress_fn: Callable[[dict], None] | None, *, extra_record: dict | None,
               stop_after_chunks: int | None, processes: int | None, watchdog_s: float,
               tensorboard: bool) -> TrainResult:
+    check_algorithm(config)  # a refused combination writes nothing
     run_dir.mkdir(parents=True, exist_ok=True)
     _refuse_other_config(run_dir, config)
     # The run trains on its own copies of the RM / map / task files (config.json keeps the
