@@ -98,6 +98,9 @@ def _freeze_first_worker_after_a_chunk(run_dir, frozen: list):
 def _run_with_a_frozen_worker(run_dir, max_restarts):
     # 20 chunks: worker 0 is frozen after its first; the other 19 took 1.8 s (load 4.6 on
     # the 2-core EPYC), against this 50 ms poll, so the freeze always comes mid-run.
+    # One worker with both seeds: the watchdog watches each worker on its own, and this
+    # process's `train(config)` then runs the worker's programs (persistent cache hits).
+    # Two workers side by side: test_train's processes test.
     config = _office_config(seeds=2, steps=20_000, eval_points=20)
     frozen: list[int] = []
     watcher = threading.Thread(target=_freeze_first_worker_after_a_chunk,
@@ -105,7 +108,7 @@ def _run_with_a_frozen_worker(run_dir, max_restarts):
     watcher.start()
     try:
         return config, frozen, train_in_processes(
-            config, run_dir, processes=2, watchdog_s=3.0, startup_s=240.0,
+            config, run_dir, processes=1, watchdog_s=3.0, startup_s=240.0,
             max_restarts=max_restarts)
     finally:
         watcher.join(timeout=1)
@@ -121,7 +124,7 @@ def test_watchdog_restarts_a_stalled_worker(tmp_path):
 
 
 def test_watchdog_gives_up_with_a_clear_error(tmp_path):
-    with pytest.raises(TrainingStalled, match=r"no progress for \d+ s .*seeds 0\.\.0 .*resume"):
+    with pytest.raises(TrainingStalled, match=r"no progress for \d+ s .*seeds 0\.\.1 .*resume"):
         _run_with_a_frozen_worker(tmp_path, max_restarts=0)
     assert not _worker_pids()  # every worker was stopped
 
