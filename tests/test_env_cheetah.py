@@ -322,11 +322,13 @@ def test_reset_draws_braxs_start_states():
 def test_mjx_float32_matches_mujoco_c(product):
     """The shipped env (float32) through the product step vs MuJoCo C on gym's file.
 
-    Rows 0-3: gentle actions, compared over 200 env steps; rows 4-7: full random actions
+    Rows 0-3: gentle actions, compared over 100 env steps; rows 4-7: full random actions
     (chaotic: rounding differences grow ~10x per env step), compared over 10.
     """
     env, reset, step = product
-    n, n_chaotic, half = 200, 10, B // 2
+    # 100 env steps, not 200: the -O0 step runs ~60 ms per call at B = 8, and row 3's foot
+    # contact one physics step apart (the largest gap) already happens before step 100.
+    n, n_chaotic, half = 100, 10, B // 2
     s = reset(jax.random.split(jax.random.PRNGKey(3), B))
     q0 = np.asarray(s.pipeline_state.qpos, np.float64)
     v0 = np.asarray(s.pipeline_state.qvel, np.float64)
@@ -344,10 +346,11 @@ def test_mjx_float32_matches_mujoco_c(product):
         if b < half:
             assert contact > 0.8 * n * cheetah.FRAME_SKIP, contact  # on the ground
             # Measured on the AMD EPYC (2026-12-23): up to 7.1e-6 / 7.4e-4 over 50 env steps,
-            # 1.5e-3 / 1.7e-2 over 200 (row 3: a foot contact one physics step apart).
+            # 5.5e-4 / 1.7e-2 over 100 (row 3: a foot contact one physics step apart; over
+            # 200: 1.5e-3 / 1.7e-2); contact in 439 or more of the 500 physics steps.
             assert eq[49] < 5e-4 and ev[49] < 2e-2, (b, eq[49], ev[49])
             assert eq[-1] < 2e-2 and ev[-1] < 0.3, (b, eq[-1], ev[-1])
-        else:  # measured: up to 1.7e-5 / 3.2e-4
+        else:  # measured: up to 1.7e-5 / 3.2e-4; contact in 223 or more of 500
             assert contact > 0.2 * n * cheetah.FRAME_SKIP, contact
             h = n_chaotic - 1
             assert eq[h] < 1e-4 and ev[h] < 5e-3, (b, eq[h], ev[h])

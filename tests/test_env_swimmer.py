@@ -98,7 +98,10 @@ def test_reset_obs_and_start(product):
 def test_mjx_float32_matches_mujoco_c(product):
     """The shipped env (float32, 2 / 6 solver iterations) vs MuJoCo C (float64, defaults)."""
     env, reset, step = product
-    n = 200
+    # Measured on the AMD EPYC (2026-12-24), over 100 env steps: up to 9.4e-6 (qpos) and
+    # 1.2e-4 (qvel) apart, 95 physics steps at a joint limit (over 200: 8.1e-5 / 3.5e-4 and
+    # 224); 100, not 200, because the -O0 step is most of this test's time.
+    n = 100
     s = reset(jax.random.split(jax.random.PRNGKey(1), B))
     q0, v0 = np.asarray(s.pipeline_state.qpos, np.float64), np.asarray(s.pipeline_state.qvel,
                                                                          np.float64)
