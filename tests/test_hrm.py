@@ -223,6 +223,16 @@ def test_cli_hrm_and_crm_error(tmp_path, capsys):
         lines = err.strip().splitlines()
         assert info.value.code == 2 and len(lines) == 1, err
         assert "does not combine" in lines[0] and "hrm" in lines[0]
+        assert not (tmp_path / "bad").exists()  # refused before --out is created
+    from rmjax.train.runner import run_to_dir
+    from rmjax.train.config import resolve_config
+
+    from rmjax.errors import UserError
+
+    bad = resolve_config({"env": "office-t3", "learner": "hrm", "algo": "crm", "steps": 10})
+    with pytest.raises(UserError, match="does not combine"):
+        run_to_dir(bad, tmp_path / "api")
+    assert not (tmp_path / "api").exists()  # nor does the library write anything
 
 
 def test_experiment_file_lists():

@@ -51,6 +51,7 @@ def run_to_dir(config: TrainConfig, run_dir: str | pathlib.Path,
     :mod:`rmjax.storage`) trains in a local staging copy, downloaded first and uploaded after
     every chunk (:class:`rmjax.store.StagedRun`).
     """
+    check_algorithm(config)  # a refused combination writes nothing, not even the lock
     kwargs = dict(stop_after_chunks=stop_after_chunks, processes=processes,
                   watchdog_s=watchdog_s, tensorboard=tensorboard)
     lock = store.RunLock(run_dir, wait_s=lock_wait_s, **(lock_options or {}))
@@ -124,7 +125,6 @@ def _run_here(config: TrainConfig, run_dir: pathlib.Path,
               progress_fn: Callable[[dict], None] | None, *, extra_record: dict | None,
               stop_after_chunks: int | None, processes: int | None, watchdog_s: float,
               tensorboard: bool) -> TrainResult:
-    check_algorithm(config)  # a refused combination writes nothing
     run_dir.mkdir(parents=True, exist_ok=True)
     _refuse_other_config(run_dir, config)
     # The run trains on its own copies of the RM / map / task files (config.json keeps the
