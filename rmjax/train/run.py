@@ -130,7 +130,10 @@ def train(config: TrainConfig, keys: jax.Array | None = None, *,
     elapsed_before = 0.0
     if out_dir is not None and checkpoint.exists(out_dir):
         host_carry, progress = checkpoint.restore(out_dir, carry)
-        carry = jax.device_put(host_carry, sharding)
+        # each leaf on the fresh carry's own sharding: the chunk program compiled for a fresh
+        # start then serves the resumed run too (the seed axis's NamedSharding is a different
+        # jit cache key on one device, so resuming used to compile every program again)
+        carry = jax.tree.map(lambda h, c: jax.device_put(h, c.sharding), host_carry, carry)
         rows = progress["rows"]
         learner_rows = progress.get("learner_rows", [])  # none in older checkpoints
         start_chunk = progress["chunks_done"]
