@@ -7,8 +7,6 @@ prioritized replay, and the CLI."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -355,34 +353,34 @@ def test_every_algorithm_runs_with_prioritized_replay(algo):
     assert result.summary["complete"]
 
 
-def test_cli_trains_water_with_dqn(tmp_path):
-    from rmjax.cli import cli
+def test_cli_trains_water_with_dqn(tmp_path, capsys):
+    from rmjax.cli import cli, main
 
     res = CliRunner().invoke(cli, ["train", "--help"])
     assert res.exit_code == 0 and "ddqn" in res.output and "dqn" in res.output
     out = tmp_path / "run"
     # water_config's run exactly, in this process's layout (inline: both seeds vmapped, as
-    # `auto` does with a GPU), so its compiled programs come from the persistent cache
+    # `auto` does with a GPU), so its compiled programs come from the persistent cache.
+    # rmjax.cli.main in this process: a subprocess would import JAX and MJX again (~3 s);
+    # `python -m rmjax` and the console script are tested in test_cli_misc/test_user_tasks.
     sets = ["seeds=2", "eval_points=3", "eval_episodes=1", "replay_capacity=100",
             "replay_mode=ground", "env_options.episode_length=40", "dqn.hidden=[8]",
             "dqn.batch_size=4", "dqn.learning_starts=20", "dqn.target_update_every=10"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "rmjax", "train", "water-single-m1", "--algo", "crm",
-         "--learner", "dqn", "--steps", "120", "--out", str(out), "--no-progress",
-         "--processes", "inline",
-         *(arg for s in sets for arg in ("--set", s))],
-        capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
+    with pytest.raises(SystemExit) as info:
+        main(["train", "water-single-m1", "--algo", "crm", "--learner", "dqn", "--steps",
+              "120", "--out", str(out), "--no-progress", "--processes", "inline",
+              *(arg for s in sets for arg in ("--set", s))])
+    assert info.value.code == 0, capsys.readouterr().err
     record = json.loads((out / "config.json").read_text())
     assert record["learner"]["name"] == "dqn" and record["config"]["dqn"]["hidden"] == [8]
     assert record["config"] == water_config().model_dump(mode="json")  # the same run
     assert json.loads((out / "summary.json").read_text())["complete"] is True
-    bad = subprocess.run(
-        [sys.executable, "-m", "rmjax", "train", "water-single-m1", "--learner", "ddqn",
-         "--steps", "10", "--out", str(tmp_path / "bad"), "--no-progress",
-         "--set", "dqn.lr=-1"], capture_output=True, text=True, timeout=300)
-    lines = bad.stderr.strip().splitlines()
-    assert bad.returncode == 2 and len(lines) == 1 and "key 'dqn.lr'" in lines[0], bad.stderr
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        main(["train", "water-single-m1", "--learner", "ddqn", "--steps", "10", "--out",
+              str(tmp_path / "bad"), "--no-progress", "--set", "dqn.lr=-1"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and len(lines) == 1 and "key 'dqn.lr'" in lines[0], lines
 
 
 def test_water_experiment_protocol():
