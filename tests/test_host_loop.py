@@ -156,7 +156,8 @@ def test_hrm_runs_on_a_host_task_and_resumes(tmp_path, kind):
 
 def test_off_policy_learner_learns_and_survives_a_killed_worker(monkeypatch, tmp_path):
     install_learner(monkeypatch, "tinyq", linear_net)
-    cfg = corridor_config(learner="tinyq", steps=4000, eval_points=2, algo="crm")
+    # 1,200 steps (was 4,000): 310 terminations against the 20 asked for (1,058 at 4,000)
+    cfg = corridor_config(learner="tinyq", steps=1200, eval_points=2, algo="crm")
     killed = {}
 
     def kill_one(pool):  # a worker dies before the first step: the run goes on
