@@ -231,7 +231,7 @@ def test_short_doom_training_run_checkpoint_and_resume(monkeypatch, tmp_path):
 
     from rmjax.train.config import merge, resolve_config
     from rmjax.train.defaults import task_defaults
-    from rmjax.train.host_loop import train_host
+    from rmjax.train.host_loop import make_host_train, train_host
 
     task = rmjax.envs.make_task("doom-basic")
     cfg_conv = ConvConfig(frame_shape=task.frame_shape, dense=32)
@@ -244,9 +244,10 @@ def test_short_doom_training_run_checkpoint_and_resume(monkeypatch, tmp_path):
                     "env_options": {"workers": 2}})
     values.pop("qlearning", None)
     cfg = resolve_config(values)
-    first = train_host(cfg, out_dir=str(tmp_path), stop_after_chunks=1)
+    trainer = make_host_train(cfg)  # built once: the resume reuses its compiled programs
+    first = train_host(cfg, out_dir=str(tmp_path), trainer=trainer, stop_after_chunks=1)
     assert first.summary["chunks_done"] == 1
-    done = train_host(cfg, out_dir=str(tmp_path))
+    done = train_host(cfg, out_dir=str(tmp_path), trainer=trainer)
     assert done.summary["complete"] and [r["step"] for r in done.rows] == [24, 48]
     assert done.rows[-1]["shots"] >= 0 and "kills" in done.rows[-1]
     assert json.dumps(done.rows[0]) == json.dumps(first.rows[0])
