@@ -1,6 +1,6 @@
 """Tracking (issue 13): the learner's diagnostics per chunk in ``learner.csv`` and TensorBoard
 event files of every run, through resume; configs shared with other tests where a compiled
-program exists (the golden swimmer, test_dqn's water run)."""
+program exists (the golden office and swimmer runs, test_dqn's water run)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,9 @@ from rmjax.train.defaults import task_defaults
 from rmjax.train.drivers import chunk_diagnostics
 from test_dqn import water_config
 
-OFFICE = {"env": "office-t3", "algo": "crm", "seeds": 2, "steps": 3000, "eval_points": 3}
+# the golden office-t3/crm run (default tier), so its compiled programs come from the
+# persistent cache
+OFFICE = CASES["office-t3/crm"]
 
 
 def office_config(**values):
