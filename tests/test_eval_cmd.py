@@ -8,6 +8,8 @@ import math
 
 import pytest
 
+from golden_runs import CASES
+
 from rmjax.cli import main
 from rmjax.train.runner import run_to_dir
 from rmjax.train.config import merge, resolve_config
@@ -28,7 +30,8 @@ def _eval(capsys, *args: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def office_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("office_t3")
-    run_to_dir(_config("office-t3", seeds=1, steps=3000, eval_points=1), run_dir)  # 1 chunk
+    # the golden office-t3/crm run (default tier): its programs come from the persistent cache
+    run_to_dir(resolve_config(merge(task_defaults("office-t3"), CASES["office-t3/crm"])), run_dir)
     return run_dir
 
 
