@@ -11,11 +11,13 @@ import sys
 import pytest
 
 import rmjax.results
+from golden_runs import CASES
 from rmjax import rm as rm_lib
 from rmjax.errors import UserError
 from rmjax.train.runner import run_to_dir
 from rmjax.train import inputs
-from rmjax.train.config import resolve_config
+from rmjax.train.config import merge, resolve_config
+from rmjax.train.defaults import task_defaults
 
 TINY = {"env": "office-t3", "algo": "crm", "seeds": 1, "steps": 400, "eval_points": 2,
         "eval_episodes": 1}
@@ -34,7 +36,11 @@ def own_rm(tmp_path, monkeypatch):
 
 def test_run_copies_its_rm_resumes_from_it_and_refuses_a_changed_one(own_rm, tmp_path):
     work, rel = own_rm
-    config = resolve_config({**TINY, "env_options": {"rm": rel}}, source="test")
+    # the golden office-t3/crm run with the same RM from a file: the builtin run's programs
+    # (default tier) come from the persistent cache
+    config = resolve_config(merge(task_defaults("office-t3"),
+                                  {**CASES["office-t3/crm"], "env_options": {"rm": rel}}),
+                            source="test")
     run = tmp_path / "runs" / "x"
     partial = run_to_dir(config, run, stop_after_chunks=1, tensorboard=False)
     assert not partial.summary["complete"]
