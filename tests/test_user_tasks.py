@@ -238,15 +238,16 @@ def test_import_path_from_cli_and_toml(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
     code, out, err = run_main(capsys, "env", "show", LINE)
     assert code == 0 and "LineEnv" in out and "go_right" in out
-    # A tiny training run.
+    # A tiny training run: the sweep's crm run below exactly, so that run's programs come
+    # from the persistent cache.
     run = tmp_path / "line"
-    code, out, err = run_main(capsys, "train", LINE, "--algo", "crm", "--steps", "600",
-                              "--set", "eval_points=2", "--processes", "inline",
-                              "--no-progress", "--out", str(run))
+    code, out, err = run_main(capsys, "train", LINE, "--algo", "crm", "--steps", "300",
+                              "--seeds", "1", "--set", "eval_points=1", "--processes",
+                              "inline", "--no-progress", "--out", str(run))
     assert code == 0, err
     record = json.loads((run / "config.json").read_text())
     assert record["config"]["env"] == LINE and record["learner"]["name"] == "qlearning"
-    assert pd.read_csv(run / "metrics.csv").step.max() == 600
+    assert pd.read_csv(run / "metrics.csv").step.max() == 300
     # An experiment file: listed, run, reported.
     exp = tmp_path / "line.toml"
     exp.write_text(f'name = "line"\n[defaults]\nseeds = 1\nsteps = 300\neval_points = 1\n'
@@ -260,6 +261,9 @@ def test_import_path_from_cli_and_toml(tmp_path, capsys, monkeypatch):
     code, out, err = run_main(capsys, "sweep", str(exp), "--results", str(results),
                               "--processes", "inline", "--no-progress")
     assert code == 0, err
+    swept = json.loads((results / "line" / "examples-line_task.py-make_task__crm"
+                        / "config.json").read_text())
+    assert swept["config"] == record["config"]  # the same run as the one above
     report = (results / "line" / "report.md").read_text()
     assert f"## {LINE}" in report and "tabular" in report
     assert (results / "line" / "plots" / "curves_examples-line_task.py-make_task.png").is_file()
