@@ -64,6 +64,18 @@ SHARED_ICARTE_RMS = SHARED / "data" / "rms" / "icarte"  # the project's source c
 PACKAGED_RMS = ROOT / "rmjax" / "rm" / "data"  # shipped with the package (same files)
 
 
+def run_main(capsys, *args: str) -> tuple[int, str, str]:
+    """``rmjax ARGS`` through :func:`rmjax.cli.main` in this process (a CLI process spends
+    ~3 s importing JAX and MJX): ``(exit status, stdout, stderr)`` of this call only."""
+    from rmjax.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        main(list(args))
+    out = capsys.readouterr()
+    return info.value.code, out.out, out.err
+
+
 @pytest.fixture(scope="session")
 def icarte_dir() -> pathlib.Path:
     """The original-format RM files; the shared copies when present, else the packaged ones."""

@@ -10,9 +10,10 @@ import pytest
 import rmjax
 from rmjax import store
 
+from conftest import run_main
+
 
 def test_run_gives_the_clis_config_and_metrics(tmp_path, capsys):
-    from rmjax.cli import main
 
     res = rmjax.run("office-t3", algo="crm", seeds=2, steps=2000, eval_points=2,
                     qlearning={"epsilon": 0.2})
@@ -25,11 +26,11 @@ def test_run_gives_the_clis_config_and_metrics(tmp_path, capsys):
     cli = tmp_path / "cli"
     # `rmjax train` through its entry point in this process (a CLI process would spend ~3 s
     # importing; the CLI's own process: test_train.py)
-    with pytest.raises(SystemExit) as info:
-        main(["train", "office-t3", "--algo", "crm", "--seeds", "2", "--steps", "2000",
-              "--set", "eval_points=2", "--set", "qlearning.epsilon=0.2", "--processes",
-              "inline", "--no-progress", "--no-tensorboard", "--out", str(cli)])
-    assert info.value.code == 0, capsys.readouterr().err[-2000:]
+    code, _, err = run_main(capsys, "train", "office-t3", "--algo", "crm", "--seeds", "2",
+                            "--steps", "2000", "--set", "eval_points=2", "--set",
+                            "qlearning.epsilon=0.2", "--processes", "inline", "--no-progress",
+                            "--no-tensorboard", "--out", str(cli))
+    assert code == 0, err[-2000:]
     stored = json.loads((cli / "config.json").read_text())["config"]
     assert stored == res.config.model_dump(mode="json")
     theirs = store.read_metrics(cli).drop(columns=["wall_time_s"], errors="ignore")

@@ -24,7 +24,7 @@ from rmjax.cli import main
 from rmjax.cli.outdir import output_errors, prepare_output_dir
 from rmjax.errors import UserError, output_error
 
-from conftest import ROOT
+from conftest import ROOT, run_main
 
 EXPERIMENT = 'name = "t"\n[defaults]\nsteps = 10\n[[grid]]\nenv = "office-t3"\n'
 
@@ -152,12 +152,6 @@ def test_full_disk(cli_runs, case, option):
                                         "left on the device")
 
 
-def run_main(capsys, *args: str) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as info:
-        main(list(args))
-    return info.value.code, capsys.readouterr().err
-
-
 @pytest.mark.parametrize("setting, want", [
     ("qlearning.lr=-1", "--set: key 'qlearning.lr': expected a number > 0, got -1"),
     ("qlearning.epsilon=1.5", "--set: key 'qlearning.epsilon': expected a number in [0, 1], "
@@ -170,8 +164,8 @@ def run_main(capsys, *args: str) -> tuple[int, str]:
                                      "'episode_length'?)"),
 ])
 def test_bad_settings_in_process(capsys, tmp_path, setting, want):
-    code, err = run_main(capsys, "train", "office-t3", "--steps", "10", "--out",
-                         str(tmp_path / "o"), "--set", setting)
+    code, _, err = run_main(capsys, "train", "office-t3", "--steps", "10", "--out",
+                            str(tmp_path / "o"), "--set", setting)
     assert code == 2 and err.count("\n") == 1 and want in err, err
     assert not (tmp_path / "o").exists()  # nothing was written
 

@@ -23,6 +23,8 @@ from rmjax.train.defaults import task_defaults
 from rmjax.train.loop import make_train
 from rmjax.train.run import train
 
+from conftest import run_main
+
 
 def linear_params(kernel, bias, value=None):
     """Parameters of a QNetwork without hidden layers: Q = s W + b (dueling: V = s w + c)."""
@@ -354,7 +356,7 @@ def test_every_algorithm_runs_with_prioritized_replay(algo):
 
 
 def test_cli_trains_water_with_dqn(tmp_path, capsys):
-    from rmjax.cli import cli, main
+    from rmjax.cli import cli
 
     res = CliRunner().invoke(cli, ["train", "--help"])
     assert res.exit_code == 0 and "ddqn" in res.output and "dqn" in res.output
@@ -366,21 +368,19 @@ def test_cli_trains_water_with_dqn(tmp_path, capsys):
     sets = ["seeds=2", "eval_points=3", "eval_episodes=1", "replay_capacity=100",
             "replay_mode=ground", "env_options.episode_length=40", "dqn.hidden=[8]",
             "dqn.batch_size=4", "dqn.learning_starts=20", "dqn.target_update_every=10"]
-    with pytest.raises(SystemExit) as info:
-        main(["train", "water-single-m1", "--algo", "crm", "--learner", "dqn", "--steps",
-              "120", "--out", str(out), "--no-progress", "--processes", "inline",
-              *(arg for s in sets for arg in ("--set", s))])
-    assert info.value.code == 0, capsys.readouterr().err
+    code, _, err = run_main(capsys, "train", "water-single-m1", "--algo", "crm", "--learner",
+                            "dqn", "--steps", "120", "--out", str(out), "--no-progress",
+                            "--processes", "inline", *(arg for s in sets for arg in ("--set", s)))
+    assert code == 0, err
     record = json.loads((out / "config.json").read_text())
     assert record["learner"]["name"] == "dqn" and record["config"]["dqn"]["hidden"] == [8]
     assert record["config"] == water_config().model_dump(mode="json")  # the same run
     assert json.loads((out / "summary.json").read_text())["complete"] is True
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        main(["train", "water-single-m1", "--learner", "ddqn", "--steps", "10", "--out",
-              str(tmp_path / "bad"), "--no-progress", "--set", "dqn.lr=-1"])
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert info.value.code == 2 and len(lines) == 1 and "key 'dqn.lr'" in lines[0], lines
+    code, _, err = run_main(capsys, "train", "water-single-m1", "--learner", "ddqn", "--steps",
+                            "10", "--out", str(tmp_path / "bad"), "--no-progress", "--set",
+                            "dqn.lr=-1")
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "key 'dqn.lr'" in lines[0], lines
 
 
 def test_water_experiment_protocol():

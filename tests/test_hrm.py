@@ -16,6 +16,8 @@ import pytest
 from rmjax.agents import hrm
 from rmjax.agents.base import Sizes
 
+from conftest import run_main
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 E, F, G, N = 1, 2, 4, 8  # office-t3's label bits (props e, f, g, n)
 
@@ -201,8 +203,6 @@ def test_hrm_learns_office_t3():
 
 
 def test_cli_hrm_and_crm_error(tmp_path, capsys):
-    from rmjax.cli import main
-
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "rmjax", "train", "office-t3", "--learner", "hrm",  # algo: cpb
@@ -214,14 +214,12 @@ def test_cli_hrm_and_crm_error(tmp_path, capsys):
     assert record["learner"]["name"] == "hrm" and record["config"]["hrm"]["r_max"] == 2
     assert record["config"]["algo"] == "cpb"  # the default for a learner CRM does not fit
     assert json.loads((out / "summary.json").read_text())["complete"] is True
-    capsys.readouterr()
     for algo in ("crm", "crm-rs"):  # in this process: the error comes before any training
-        with pytest.raises(SystemExit) as info:
-            main(["train", "office-t3", "--learner", "hrm", "--algo", algo, "--steps", "10",
-                  "--processes", "inline", "--no-progress", "--out", str(tmp_path / "bad")])
-        err = capsys.readouterr().err
+        code, _, err = run_main(capsys, "train", "office-t3", "--learner", "hrm", "--algo",
+                                algo, "--steps", "10", "--processes", "inline", "--no-progress",
+                                "--out", str(tmp_path / "bad"))
         lines = err.strip().splitlines()
-        assert info.value.code == 2 and len(lines) == 1, err
+        assert code == 2 and len(lines) == 1, err
         assert "does not combine" in lines[0] and "hrm" in lines[0]
         assert not (tmp_path / "bad").exists()  # refused before --out is created
     from rmjax.train.runner import run_to_dir

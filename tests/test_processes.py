@@ -16,6 +16,8 @@ from rmjax.train.processes import (SeedGroup, TrainingStalled, locate_seed, plan
                                    train_in_processes, worker_dirs)
 from rmjax.train.run import train
 
+from conftest import run_main
+
 
 def _office_config(seeds: int, steps: int = 6_000, eval_points: int = 3):
     return resolve_config(merge(task_defaults("office-t3"), {
@@ -130,12 +132,10 @@ def test_watchdog_gives_up_with_a_clear_error(tmp_path):
 
 
 def test_cli_rejects_a_bad_process_count(tmp_path, capsys):
-    from rmjax.cli import main
-
-    with pytest.raises(SystemExit) as info:  # in this process: it fails before any training
-        main(["train", "office-t3", "--processes", "0", "--out", str(tmp_path)])
-    stderr = capsys.readouterr().err
-    assert info.value.code == 2
+    # in this process: it fails before any training
+    code, _, stderr = run_main(capsys, "train", "office-t3", "--processes", "0", "--out",
+                               str(tmp_path))
+    assert code == 2
     err = [ln for ln in stderr.splitlines() if ln.startswith("rmjax:")]
     assert err and "--processes" in err[0] and "positive integer" in err[0]
     assert "Traceback" not in stderr

@@ -13,20 +13,12 @@ import sys
 
 import pytest
 
-from rmjax.cli import main
 from rmjax.cli.rm_cmd import load_rm_arg
 
-from conftest import ROOT, SHARED_ICARTE_RMS
+from conftest import ROOT, SHARED_ICARTE_RMS, run_main
 
 BAD = ROOT / "tests" / "data" / "bad_rms"
 
-
-def run_main(capsys, *args: str) -> tuple[int, str, str]:
-    """Run the CLI in-process; returns (exit code, stdout, stderr)."""
-    with pytest.raises(SystemExit) as info:
-        main(list(args))
-    out = capsys.readouterr()
-    return info.value.code, out.out, out.err
 
 
 def run_subprocess(*args: str) -> subprocess.CompletedProcess:

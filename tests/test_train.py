@@ -18,6 +18,8 @@ from rmjax.train.defaults import task_defaults
 from rmjax.train.loop import make_train
 from rmjax.train.run import TrainingDiverged, seed_keys, train
 
+from conftest import run_main
+
 
 def office_config(**values):
     env = values.pop("env", "office-t3")
@@ -144,16 +146,6 @@ def test_config_errors_name_the_key():
         make_train(office_config(ddpg={"actor_lr": 0.1}))
 
 
-def cli_in_process(capsys, *args: str) -> tuple[int, str]:
-    """``(exit status, stderr)`` of ``rmjax ARGS`` run through :func:`rmjax.cli.main`."""
-    from rmjax.cli import main
-
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as info:
-        main(list(args))
-    return info.value.code, capsys.readouterr().err
-
-
 def rmjax_cli(*args, **kw):
     return subprocess.run([sys.executable, "-m", "rmjax", *args], capture_output=True,
                           text=True, timeout=300, **kw)
@@ -206,15 +198,15 @@ def test_train_cli_writes_config_metrics_summary(tmp_path):
 ])
 def test_train_cli_user_errors(tmp_path, capsys, args, message):
     # rmjax.cli.main in this process (a CLI process's own stderr: test_cli_badinput)
-    code, err = cli_in_process(capsys, "train", "office-t3", "--steps", "10", "--out",
-                               str(tmp_path / "x"), "--no-progress", *args)
+    code, _, err = run_main(capsys, "train", "office-t3", "--steps", "10", "--out",
+                            str(tmp_path / "x"), "--no-progress", *args)
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in err
 
 
 def test_train_cli_unknown_env(tmp_path, capsys):
-    code, err = cli_in_process(capsys, "train", "no-such-env", "--out", str(tmp_path / "x"))
+    code, _, err = run_main(capsys, "train", "no-such-env", "--out", str(tmp_path / "x"))
     assert code == 2 and "office-t3" in err
     assert len(err.strip().splitlines()) == 1
 

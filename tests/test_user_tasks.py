@@ -15,10 +15,11 @@ import pandas as pd
 import pytest
 
 import rmjax.envs
-from rmjax.cli import main
 from rmjax.envs import registry
 from rmjax.errors import UserError
 from rmjax.train.defaults import default_learner
+
+from conftest import run_main
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 LINE = "examples/line_task.py:make_task"
@@ -50,13 +51,6 @@ go_d -> dead : kill_zone                reward -100
 go_d -> done : quad_d & !kill_zone      reward 100
 go_d -> go_d : !quad_d & !kill_zone     reward control
 """
-
-
-def run_main(capsys, *args: str) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as info:
-        main(list(args))
-    out = capsys.readouterr()
-    return info.value.code, out.out, out.err
 
 
 def one_line_error(capsys, *args: str) -> str:
