@@ -9,7 +9,10 @@
 - XLA's LLVM backend compiles without optimisation (``--xla_backend_optimization_level=0``,
   ``--xla_llvm_disable_expensive_passes=true``): the tests run tiny shapes, so compilation is
   most of the suite's time, and an unoptimised build compiles about twice as fast (the second
-  flag takes another 15-20% off the swimmer golden run's cold compile on the AMD EPYC). It
+  flag takes another 15-20% off the swimmer golden run's cold compile on the AMD EPYC).
+  ``--xla_cpu_use_fusion_emitters=false`` keeps XLA's older loop emitters for fusions, which
+  compile in about 40% of the CPU time of the new MLIR ones (swimmer golden chunk 27 s ->
+  12 s, toy chunk 9 s -> 3 s; AMD EPYC). The build
   computes the same functions up to float rounding (FMA contraction, reassociation;
   ``golden_runs.py`` compares within a tolerance that covers both settings and both CPUs
   seen). Worker processes the tests start inherit it through
@@ -33,7 +36,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 if os.environ.get("RMJAX_TEST_XLA_OPT", "0") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
     for _flag in ("--xla_backend_optimization_level=0",
-                  "--xla_llvm_disable_expensive_passes=true"):
+                  "--xla_llvm_disable_expensive_passes=true",
+                  "--xla_cpu_use_fusion_emitters=false"):
         if _flag.split("=")[0] not in _flags:
             _flags = f"{_flags} {_flag}".strip()
     os.environ["XLA_FLAGS"] = _flags
