@@ -73,7 +73,8 @@ def make_toy(episode_length=6, **kw) -> RMProductEnv:
     rm = rmlib.compile_rm(rmlib.loads(TOY_RM, "original"))
     task = Task(name="toy", env=LineEnv(), prop_names=("c", "b", "a"), label_fn=_labels,
                 feature_fn=kw.pop("feature_fn", _features), rm=rm,
-                episode_length=episode_length, event_fn=_events)
+                episode_length=episode_length, event_fn=_events,
+                time_limit_terminal=kw.pop("time_limit_terminal", False))
     return RMProductEnv(task)
 
 
@@ -147,6 +148,33 @@ def test_truncation_is_not_termination(toy):
     assert bool(tr["truncated"]) and not bool(tr["terminated"])
     assert int(last.info["steps"]) == 0 and int(last.info["rm_state"]) == 0
     assert float(states[6].info["truncation"]) == 0.0 and int(states[6].info["steps"]) == 1
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_time_limit_terminal_option(on):
+    from rmjax.experience.rows import counterfactual_rows, expand_ground
+
+    env = make_toy(episode_length=2, time_limit_terminal=on)
+    s = env.reset(jax.random.PRNGKey(3))
+    s1, s2 = run(jax.jit(env.step), s, [0.0, 0.0])
+    assert not bool(s1.info["transition"]["env_terminated"])  # only the limit's step changes
+    tr, crm = s2.info["transition"], s2.info["crm"]
+    assert float(s2.done) == 1.0 and int(s2.info["steps"]) == 0
+    assert bool(tr["env_terminated"]) == on and bool(tr["terminated"]) == on
+    assert bool(tr["truncated"]) == (not on) and float(s2.info["truncation"]) == float(not on)
+    rows = counterfactual_rows(tr, crm, jnp.zeros(1))
+    assert np.asarray(rows.terminal).tolist() == [on] * env.num_rm_states
+    # A ground-replay row rebuilt at sample time from the stored env_terminated.
+    for u in range(env.num_rm_states):
+        row = expand_ground(env.rm, jnp.int32(u), tr["obs_env"], jnp.zeros(1),
+                            tr["next_obs_env"], tr["label"], tr["features"],
+                            tr["env_terminated"])
+        assert bool(row.terminal) == on
+
+
+def test_time_limit_terminal_bad_value_is_a_user_error():
+    with pytest.raises(UserError, match="swimmer-circle.*time_limit_terminal"):
+        rmjax.envs.make_task("swimmer-circle", time_limit_terminal="yes")
 
 
 def test_fall_off_and_env_termination(toy):

@@ -44,3 +44,7 @@ class Task:
     # An exact oracle exists (the office and craft grids, rmjax.envs.grid_oracle): metrics
     # are normalised by its optimal and epsilon-greedy reward rates.
     has_oracle: bool = False
+    # Diagnostic (off by default; SPEC 1.2 bootstraps through time limits): the step that hits
+    # ``episode_length`` counts as an environment termination, as the original stores
+    # gym's TimeLimit end (no bootstrap, CRM rows terminal too).
+    time_limit_terminal: bool = False

@@ -319,14 +319,16 @@ GAMMA_RS = 0.9  # the RS potential's discount (compile_rm's default)
 
 
 def make_task(which: int = 1, rm=None, *, episode_length: int = EPISODE_LENGTH,
-              gamma_rs: float = GAMMA_RS, **env_kwargs):
+              gamma_rs: float = GAMMA_RS, time_limit_terminal: bool = False,
+              **env_kwargs):
     """Task ``cheetah-rm1`` (``which=1``, RM cheetah_t1) or ``cheetah-rm2`` (cheetah_t2).
 
     ``rm``: an RM file in either format, a built-in RM's name, a list of them (a round robin),
     a ``RewardMachine`` or a ``CompiledRM``; default the task's built-in. Its propositions
     must be among :data:`PROP_NAMES` (``a`` .. ``g``) and its reward terms among ``control``
-    and ``forward``. ``gamma_rs``: the RS potential's discount. Other keywords go to
-    :func:`make_base_env`.
+    and ``forward``. ``gamma_rs``: the RS potential's discount. ``time_limit_terminal``:
+    the time limit's step counts as a termination (diagnostic, docs/tasks.md). Other keywords
+    go to :func:`make_base_env`.
     """
     from rmjax.envs import task_options
     from rmjax.envs.base import Task
@@ -334,7 +336,8 @@ def make_task(which: int = 1, rm=None, *, episode_length: int = EPISODE_LENGTH,
     if which not in (1, 2):
         raise ValueError(f"which must be 1 or 2, got {which!r}")
     name = f"cheetah-rm{which}"
-    options = {"episode_length": episode_length, "gamma_rs": gamma_rs}
+    options = {"episode_length": episode_length, "gamma_rs": gamma_rs,
+               "time_limit_terminal": time_limit_terminal}
     builtin = f"cheetah_t{which}"
     rm, sources = task_options.task_rm(
         name, rm, (builtin,), PROP_NAMES, "the half-cheetah", features=("control", "forward"),
@@ -352,6 +355,7 @@ def make_task(which: int = 1, rm=None, *, episode_length: int = EPISODE_LENGTH,
         feature_fn=_feature_fn(float(env.dt)),
         rm=rm,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
+        time_limit_terminal=task_options.time_limit_terminal(name, options),
         event_fn=_event_fn(rm),
         description=f"HalfCheetah (MJX): {desc}",
     )

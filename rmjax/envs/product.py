@@ -172,6 +172,8 @@ class RMProductEnv(Env):
         crm_valid = reachable(self.rm, info["label"], info["steps"] == 0)
 
         env_terminated = nxt.done > 0
+        if self.task.time_limit_terminal:  # Python-level: off, the traced program is unchanged
+            env_terminated = env_terminated | (info["steps"] + 1 >= self.task.episode_length)
         terminated = rm_step.done | env_terminated
         steps = info["steps"] + 1
         truncated = (steps >= self.task.episode_length) & ~terminated

@@ -213,22 +213,24 @@ GAMMA_RS = 0.9  # the RS potential's discount (compile_rm's default)
 
 
 def make_task(rm=None, *, episode_length: int = EPISODE_LENGTH, gamma_rs: float = GAMMA_RS,
-              **env_kwargs):
+              time_limit_terminal: bool = False, **env_kwargs):
     """The ``swimmer-circle`` task.
 
     ``rm``: an RM file in either format (``.txt`` original, ``.rm`` native), a built-in RM's
     name, a list of them (a round robin, the next RM at every reset), a ``RewardMachine`` or
     a ``CompiledRM``; default the built-in ``swimmer_circle``. Its propositions must be among
     :data:`PROP_NAMES` and its reward terms ``control`` only. ``gamma_rs``: the RS potential's
-    discount. Other keywords go to :class:`SwimmerEnv`. Laps are counted when the RM has the
-    built-in's ``wait_a`` and ``wait_b`` states.
+    discount. ``time_limit_terminal``: the time limit's step counts as a termination
+    (diagnostic, docs/tasks.md). Other keywords go to :class:`SwimmerEnv`. Laps are counted
+    when the RM has the built-in's ``wait_a`` and ``wait_b`` states.
     """
     from rmjax.envs import task_options
     from rmjax.envs.base import Task
     from rmjax.envs.cheetah import NanGuard
 
     name = "swimmer-circle"
-    options = {"episode_length": episode_length, "gamma_rs": gamma_rs}
+    options = {"episode_length": episode_length, "gamma_rs": gamma_rs,
+               "time_limit_terminal": time_limit_terminal}
     rm, sources = task_options.task_rm(
         name, rm, ("swimmer_circle",), PROP_NAMES, "the swimmer", features=("control",),
         gamma_rs=task_options.gamma_rs(name, options, GAMMA_RS))
@@ -249,6 +251,7 @@ def make_task(rm=None, *, episode_length: int = EPISODE_LENGTH, gamma_rs: float 
         feature_fn=feature_fn,
         rm=rm,
         episode_length=task_options.episode_length(name, options, EPISODE_LENGTH),
+        time_limit_terminal=task_options.time_limit_terminal(name, options),
         event_fn=_event_fn(lap_from, lap_to, rm.terminal_index),
         description=desc,
     )

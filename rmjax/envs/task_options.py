@@ -138,3 +138,11 @@ def gamma_rs(task: str, options: Mapping, default: float) -> float:
         raise UserError(f"environment '{task}': option 'gamma_rs': expected a number in "
                         f"[0, 1), got {value!r}")
     return float(value)
+
+
+def time_limit_terminal(task: str, options: Mapping) -> bool:
+    value = options.get("time_limit_terminal", False)
+    if not isinstance(value, bool):
+        raise UserError(f"environment '{task}': option 'time_limit_terminal': expected true or "
+                        f"false, got {value!r}")
+    return value
