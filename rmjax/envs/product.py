@@ -171,12 +171,13 @@ class RMProductEnv(Env):
         # info["label"] is the previous step's label; steps == 0 on an episode's first step.
         crm_valid = reachable(self.rm, info["label"], info["steps"] == 0)
 
+        steps = info["steps"] + 1
+        time_up = steps >= self.task.episode_length
         env_terminated = nxt.done > 0
         if self.task.time_limit_terminal:  # Python-level: off, the traced program is unchanged
-            env_terminated = env_terminated | (info["steps"] + 1 >= self.task.episode_length)
+            env_terminated = env_terminated | time_up
         terminated = rm_step.done | env_terminated
-        steps = info["steps"] + 1
-        truncated = (steps >= self.task.episode_length) & ~terminated
+        truncated = time_up & ~terminated
         ended = terminated | truncated
         events = {k: jnp.asarray(v, jnp.float32) for k, v in
                   self.task.event_fn(rm_state, rm_step.next_state, label).items()}
