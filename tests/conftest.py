@@ -33,11 +33,12 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
+OLD_FUSION_EMITTERS = "--xla_cpu_use_fusion_emitters=false"  # the suite's, not the library's
 if os.environ.get("RMJAX_TEST_XLA_OPT", "0") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
     for _flag in ("--xla_backend_optimization_level=0",
                   "--xla_llvm_disable_expensive_passes=true",
-                  "--xla_cpu_use_fusion_emitters=false"):
+                  OLD_FUSION_EMITTERS):
         if _flag.split("=")[0] not in _flags:
             _flags = f"{_flags} {_flag}".strip()
     os.environ["XLA_FLAGS"] = _flags

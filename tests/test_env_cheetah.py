@@ -418,10 +418,12 @@ print("RESULT " + json.dumps(out))
 
 
 def run_x64_script(*extra):
+    from conftest import OLD_FUSION_EMITTERS  # here: the script imports this module
+
     env = dict(os.environ, JAX_ENABLE_X64="1", RMJAX_CPU_DEVICES="1")
     # The bit-identity comparison holds for the fusion emitters the library compiles with; the
     # suite's older ones (conftest) round the while_loop and the scan versions differently.
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "")
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(OLD_FUSION_EMITTERS, "")
     here = os.path.dirname(os.path.abspath(__file__))
     proc = subprocess.run([sys.executable, "-c", X64_SCRIPT, here, *extra], env=env,
                           capture_output=True, text=True, timeout=900)
