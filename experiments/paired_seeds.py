@@ -22,28 +22,26 @@ METRICS = ["reward_per_step", "eval_reward_per_step", "bonus", "env_terminations
 LEARNER = ["q_mean", "td_loss"]
 
 
-def at_step(frame: pd.DataFrame, step: int, columns: list[str]) -> pd.DataFrame:
-    """Each seed's row at the last step not after ``step``, indexed by seed."""
-    frame = frame[frame.step <= step].sort_values("step")
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        raise SystemExit(f"error: no column(s) {', '.join(missing)}")
-    return frame.groupby("seed").last()[["step"] + columns]
-
-
-def read(run_dir: pathlib.Path, name: str) -> pd.DataFrame:
+def at_step(run_dir: pathlib.Path, name: str, step: int, columns: list[str]) -> pd.DataFrame:
+    """``columns`` of ``run_dir/name`` for each seed at the last step not after ``step``,
+    indexed by seed."""
     path = run_dir / name
     if not path.is_file():
         raise SystemExit(f"error: {path}: no such file (expected a run directory)")
-    return pd.read_csv(path)
+    frame = pd.read_csv(path)
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise SystemExit(f"error: {path}: no column(s) {', '.join(missing)}")
+    # the last row per seed (groupby().last() would take each column's last non-empty value)
+    rows = frame[frame.step <= step].sort_values("step").groupby("seed").tail(1)
+    return rows.set_index("seed").sort_index()[columns]
 
 
 def table(runs: list[pathlib.Path], labels: list[str], step: int) -> str:
     parts = []
     for run, label in zip(runs, labels):
-        m = at_step(read(run, "metrics.csv"), step, METRICS)
-        le = at_step(read(run, "learner.csv"), step, LEARNER).drop(columns="step")
-        both = m.join(le).drop(columns="step")
+        both = at_step(run, "metrics.csv", step, METRICS).join(
+            at_step(run, "learner.csv", step, LEARNER))
         parts.append(both.add_prefix(f"{label} "))
     joined = pd.concat(parts, axis=1, join="inner")
     head = ["seed"] + list(joined.columns)

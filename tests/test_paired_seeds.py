@@ -39,3 +39,10 @@ def test_a_directory_without_results_is_a_one_line_error(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(SystemExit, match=r"empty/metrics.csv: no such file"):
         paired_seeds.table([tmp_path / "empty", tmp_path / "empty"], ["a", "b"], step=1)
+
+
+def test_a_missing_column_names_the_file(tmp_path):
+    run = _run(tmp_path / "a", 0.0)
+    (run / "learner.csv").write_text("seed,step,q_mean\n0,10,1.0\n")
+    with pytest.raises(SystemExit, match=r"a/learner.csv: no column\(s\) td_loss"):
+        paired_seeds.table([run, run], ["a", "b"], step=10)
