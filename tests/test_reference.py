@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 
 import numpy as np
@@ -50,6 +51,18 @@ def _fisher_two_sided(a, b, c, d):
     p0 = prob(a)
     return sum(prob(x) for x in range(max(0, row + col - n), min(row, col) + 1)
                if prob(x) <= p0 * (1 + 1e-7))
+
+
+def _rank_sum_two_sided(ours, theirs):
+    """The exact Mann-Whitney U test by hand (no ties): every way of drawing len(ours) of the
+    pooled ranks, the two-sided p twice the smaller tail at ours' U, at most 1."""
+    pooled = sorted(ours + theirs)
+    ranks = {v: i + 1 for i, v in enumerate(pooled)}
+    n = len(ours)
+    u = sum(ranks[v] for v in ours) - n * (n + 1) / 2
+    us = [sum(c) - n * (n + 1) / 2 for c in itertools.combinations(range(1, len(pooled) + 1), n)]
+    low, high = sum(x <= u for x in us) / len(us), sum(x >= u for x in us) / len(us)
+    return min(1.0, 2 * min(low, high))
 
 
 def _section(report, env):
@@ -115,6 +128,19 @@ def test_per_seed_table_against_the_shipped_cheetah_seeds(cheetah_dir):
         good = [v for v in theirs if v > 0]
         assert row["ref. learned range"] == (f"{min(good):.3g} to {max(good):.3g}" if good
                                              else "-")
+    # medians over all seeds, and the rank-sum test of all seeds' values (CRM has no ties)
+    ours_at = {("crm", "100,000"): [1.0, -0.5, -0.6], ("crm", "500,000"): [6.5, 3.0, -0.6],
+               ("cpb", "100,000"): [-0.6, -0.6, -0.6], ("cpb", "500,000"): [-0.6, -0.6, 2.5]}
+    for (algo, step), row in learned.items():
+        theirs = [float(r[f"rps_{int(step.replace(',', '')) // 1000}k"])
+                  for r in _original_csv(algo, "cheetah-rm1")]
+        assert row["ours median"] == f"{np.median(ours_at[(algo, step)]):.3g}"
+        assert row["ref. median"] == f"{np.median(theirs):.3g}"
+        if algo == "crm":
+            p = _rank_sum_two_sided(ours_at[(algo, step)], theirs)
+            assert float(row["rank-sum p"]) == pytest.approx(p, rel=1e-2)
+    # ours 6.5, 3.0, -0.6 among the original's 2.08-7.49: no clear shift in level
+    assert float(learned[("crm", "500,000")]["rank-sum p"]) > 0.1
     # the shipped data's README: at 500k, task 1 CRM 20/20 learned, CPB 1/20
     assert learned[("crm", "500,000")]["ref. learned"] == "20/20"
     assert learned[("cpb", "500,000")]["ref. learned"] == "1/20"
@@ -129,6 +155,18 @@ def test_per_seed_table_against_the_shipped_cheetah_seeds(cheetah_dir):
     assert bonus["crm"]["ref. seeds"] == f"{len(theirs)}/20"
     assert bonus["crm"]["ref. median"] == f"{int(np.median(theirs)):,}"
     assert bonus["cpb"]["ours seeds"] == "1/3" and bonus["cpb"]["ours median"] == "250,000"
+
+
+def test_learned_row_sees_a_shift_in_level_where_every_seed_learns():
+    # every seed learns in both (Fisher p = 1), but ours sit below all of theirs
+    theirs = np.linspace(5.0, 9.0, 20)
+    low = reference.learned_row(np.array([1.0, 1.5, 2.0, 2.5, 3.0, 3.5]), theirs)
+    assert low["k"] == 6 and low["K"] == 20 and low["p"] == 1.0
+    assert low["p_rank"] < 0.001 and low["ours_median"] == 2.25 and low["theirs_median"] == 7.0
+    alike = reference.learned_row(theirs[::4] + 0.01, theirs)
+    assert alike["p_rank"] > 0.5
+    none = reference.learned_row(np.array([]), theirs)
+    assert math.isnan(none["p"]) and math.isnan(none["p_rank"]) and math.isnan(none["ours_median"])
 
 
 def test_an_unfinished_run_is_compared_where_it_has_got_to(tmp_path):

@@ -248,14 +248,19 @@ def _range(vals: np.ndarray) -> str:
 
 def learned_row(ours: np.ndarray, theirs: np.ndarray) -> dict[str, Any]:
     """Seeds learned (reward per step > 0) ours k/n against theirs K/N, Fisher's exact test
-    (two-sided), and the learned seeds' values."""
-    from scipy.stats import fisher_exact
+    (two-sided), the learned seeds' values; and, since every seed may learn but at another
+    level, both medians and the Mann-Whitney U test (two-sided) of all seeds' values."""
+    from scipy.stats import fisher_exact, mannwhitneyu
 
     ours, theirs = ours[np.isfinite(ours)], theirs[np.isfinite(theirs)]
     k, n, big_k, big_n = int((ours > 0).sum()), ours.size, int((theirs > 0).sum()), theirs.size
-    p = float(fisher_exact([[k, n - k], [big_k, big_n - big_k]]).pvalue) if n and big_n \
+    both = bool(n and big_n)
+    p = float(fisher_exact([[k, n - k], [big_k, big_n - big_k]]).pvalue) if both else math.nan
+    p_rank = float(mannwhitneyu(ours, theirs, alternative="two-sided").pvalue) if both \
         else math.nan
-    return {"k": k, "n": n, "K": big_k, "N": big_n, "p": p,
+    return {"k": k, "n": n, "K": big_k, "N": big_n, "p": p, "p_rank": p_rank,
+            "ours_median": float(np.median(ours)) if n else math.nan,
+            "theirs_median": float(np.median(theirs)) if big_n else math.nan,
             "ours_learned": ours[ours > 0], "theirs_learned": theirs[theirs > 0]}
 
 
@@ -379,7 +384,9 @@ def _per_seed_lines(seeds, ours_of: dict, last: int, steps: list[int] | None,
                               theirs[f"rps_{s // 1000}k"].to_numpy(dtype=float))
             rows.append([lab, algo, f"{s:,}", f"{row['k']}/{row['n']}",
                          f"{row['K']}/{row['N']}", _fmt(row["p"]),
-                         _range(row["ours_learned"]), _range(row["theirs_learned"])])
+                         _range(row["ours_learned"]), _range(row["theirs_learned"]),
+                         _fmt(row["ours_median"]), _fmt(row["theirs_median"]),
+                         _fmt(row["p_rank"])])
         if "first_bonus_step" in theirs.columns and "bonus" in r.metrics.columns:
             ours_first = first_event_steps(r.metrics, "bonus")
             theirs_first = theirs["first_bonus_step"].to_numpy(dtype=float)
@@ -395,12 +402,16 @@ def _per_seed_lines(seeds, ours_of: dict, last: int, steps: list[int] | None,
                 f"`reward_per_step`, the running mean over the last {win} episodes, at the "
                 "last metric point not after the step; the reference: the last 100 episodes "
                 "ended by it) is above 0. Fisher's exact test (two-sided) of ours k/n against "
-                "the reference's; the ranges are the learned seeds' reward per step."
+                "the reference's; the ranges are the learned seeds' reward per step. The "
+                "medians are over all seeds, and the rank-sum p is the Mann-Whitney U test "
+                "(two-sided) of all seeds' reward per step, ours against the reference's: it "
+                "sees a shift in level where both learn."
                 + " An unfinished run is compared up to the step all its seeds have reached."
                 + (f" Step counts past our runs or not in the reference left out: "
                    f"{', '.join(f'{s:,}' for s in skipped)}." if skipped else ""), "",
                 *_table(["ours", "reference algo", "step", "ours learned", "ref. learned",
-                         "Fisher p", "ours learned range", "ref. learned range"], rows), ""]
+                         "Fisher p", "ours learned range", "ref. learned range",
+                         "ours median", "ref. median", "rank-sum p"], rows), ""]
     if bonus_rows:
         out += ["First bonus by the step each run has reached (its length when complete): "
                 "ours, the first metric point at which the seed's cumulative `bonus` count is "
